@@ -1,0 +1,205 @@
+"""The ``protocomm`` command: parses flags, calls the library, prints results.
+
+Each subcommand lives in a small ``_cmd_*`` function; errors that users can fix
+(missing data, bad files, bad flags) print one sentence and exit with status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import fields
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from agents import data, registry
+
+
+class UsageError(Exception):
+    """A bad command line or input file; printed as one sentence."""
+
+
+USER_ERRORS: tuple[type[Exception], ...] = (
+    UsageError,
+    data.DataError,
+    registry.ArtifactError,
+    ValueError,
+    FileNotFoundError,
+)
+
+
+def _progress_bar(desc: str) -> Callable[[int, int], None]:
+    bar = tqdm(desc=desc, unit="B", unit_scale=True)
+
+    def update(done: int, total: int) -> None:
+        if total and bar.total != total:
+            bar.total = total
+        bar.update(done - bar.n)
+
+    return update
+
+
+def _cmd_data_fetch(args: argparse.Namespace) -> None:
+    counts = data.fetch(url=args.url, md5=args.md5, progress=_progress_bar("CIFAR-10"))
+    print(f"imported {counts['train']} train and {counts['test']} test images into {data.cache_dir()}")
+
+
+def _cmd_data_import(args: argparse.Namespace) -> None:
+    counts = data.import_path(Path(args.path))
+    print(f"imported {counts['train']} train and {counts['test']} test images into {data.cache_dir()}")
+
+
+def _cmd_features_build(args: argparse.Namespace) -> None:
+    from agents import features  # torch-heavy; imported only when needed
+
+    overrides = {f.name: getattr(args, f.name) for f in fields(features.FeatureConfig)}
+    cfg = features.FeatureConfig(**{k: v for k, v in overrides.items() if v is not None})
+    bars: dict[str, Any] = {}
+
+    def progress(desc: str, done: int, total: int) -> None:
+        bar = bars.get("bar")
+        if bar is None or done == 1:
+            if bar is not None:
+                bar.close()
+            bar = bars["bar"] = tqdm(total=total, unit="batch", leave=False)
+        bar.set_description(desc)
+        bar.update(1)
+
+    metrics = features.build(cfg, progress=progress)
+    if bars.get("bar"):
+        bars["bar"].close()
+    print(json.dumps(metrics, indent=2))
+
+
+def _cmd_models_list(args: argparse.Namespace) -> None:
+    artifacts = registry.list_artifacts(args.kind)
+    if args.json:
+        rows = [{"id": a.id, "created": a.created, "metrics": a.metrics} for a in artifacts]
+        print(json.dumps(rows, indent=2))
+        return
+    if not artifacts:
+        print(f"no models in {registry.models_dir()}")
+        return
+    for artifact in artifacts:
+        shown = ", ".join(
+            f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}"
+            for k, v in artifact.metrics.items()
+            if isinstance(v, int | float)
+        )
+        print(f"{artifact.id:40s} {artifact.created}  {shown}")
+
+
+def _cmd_embed(args: argparse.Namespace) -> None:
+    from agents import language
+
+    embedder = language.load_embedder(args.embedder)
+    for text, token in zip(args.texts, embedder.embed(args.texts)):
+        print(json.dumps({"text": text, "token": [round(float(v), 4) for v in token]}))
+
+
+def _cmd_language_build(args: argparse.Namespace) -> None:
+    from agents import language
+
+    artifact = language.build_pca()
+    print(f"saved {artifact.id} (explained variance {artifact.metrics['explained_variance']:.3f})")
+    if args.figure:
+        language.render_figure(Path(args.figure))
+        print(f"wrote {args.figure}")
+
+
+def _cmd_serve(args: argparse.Namespace) -> None:
+    import uvicorn
+
+    uvicorn.run(
+        "app.main:create_app",
+        factory=True,
+        host=args.host,
+        port=args.port,
+        workers=args.workers,
+        log_level="info",
+    )
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="protocomm", description=__doc__.splitlines()[0])
+    parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
+    commands = parser.add_subparsers(dest="command", required=True)
+
+    data_parser = commands.add_parser("data", help="CIFAR-10: fetch or import").add_subparsers(
+        dest="action", required=True
+    )
+    fetch = data_parser.add_parser("fetch", help="download the official CIFAR-10 archive")
+    fetch.add_argument("--url", default=data.OFFICIAL_URL)
+    fetch.add_argument("--md5", default=data.OFFICIAL_MD5)
+    fetch.set_defaults(run=_cmd_data_fetch)
+    imp = data_parser.add_parser("import", help="import an official archive or image tree")
+    imp.add_argument("path", help="cifar-10-python.tar.gz, an image-folder tarball, or a folder")
+    imp.set_defaults(run=_cmd_data_import)
+
+    feats = commands.add_parser("features", help="image features").add_subparsers(
+        dest="action", required=True
+    )
+    build = feats.add_parser("build", help="train the CNN, extract features, fit the PCA")
+    build.add_argument("--width", type=int)
+    build.add_argument("--epochs", type=int)
+    build.add_argument("--batch-size", dest="batch_size", type=int)
+    build.add_argument("--lr", type=float)
+    build.add_argument("--seed", type=int)
+    build.add_argument("--threads", type=int)
+    for name in ("warmup_fraction", "weight_decay", "label_smoothing", "pca_dims"):
+        build.set_defaults(**{name: None})
+    build.set_defaults(run=_cmd_features_build)
+
+    models = commands.add_parser("models", help="trained artifacts").add_subparsers(
+        dest="action", required=True
+    )
+    listing = models.add_parser("list", help="list installed artifacts")
+    listing.add_argument("--kind", help="only this kind (features, language, teams, ...)")
+    listing.add_argument("--json", action="store_true")
+    listing.set_defaults(run=_cmd_models_list)
+
+    embed = commands.add_parser("embed", help="embed text as a 3-D token")
+    embed.add_argument("texts", nargs="+")
+    embed.add_argument("--embedder", default="bert", choices=("bert", "hand"))
+    embed.set_defaults(run=_cmd_embed)
+
+    lang = commands.add_parser("language", help="language embedder").add_subparsers(
+        dest="action", required=True
+    )
+    lang_build = lang.add_parser("build", help="fit the 3-D PCA on the paper's 68 sentences")
+    lang_build.add_argument("--figure", help="also render the 2-D PCA figure to this PNG")
+    lang_build.set_defaults(run=_cmd_language_build)
+
+    serve = commands.add_parser("serve", help="run the web service")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--workers", type=int, default=1)
+    serve.set_defaults(run=_cmd_serve)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(
+        level=logging.INFO if args.verbose else logging.WARNING,
+        format="%(asctime)s %(name)s: %(message)s",
+    )
+    try:
+        args.run(args)
+    except USER_ERRORS as exc:
+        print(f"protocomm: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("protocomm: interrupted", file=sys.stderr)
+        return 130
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
