@@ -58,6 +58,12 @@ def image_tree_tarball(tmp_path: Path) -> Callable[..., Path]:
     return make
 
 
+def _interleaved(labels: np.ndarray) -> np.ndarray:
+    """Row order that round-robins over classes, each class keeping its own order."""
+    within = np.concatenate([np.arange((labels == c).sum()) for c in np.unique(labels)])
+    return np.lexsort((labels, within))
+
+
 @pytest.fixture
 def official_archive(tmp_path: Path) -> Callable[..., Path]:
     """Write a tiny archive in the official python format (pickled batches)."""
@@ -66,11 +72,9 @@ def official_archive(tmp_path: Path) -> Callable[..., Path]:
         path = tmp_path / "cifar-10-python.tar.gz"
         train_images, train_labels = make_images("train")
         test_images, test_labels = make_images("test")
-        rng = np.random.default_rng(1)
-        order = rng.permutation(len(train_labels))  # the official files interleave classes
-        batches = {
-            f"data_batch_{i + 1}": order[i::5] for i in range(5)
-        }
+        # The official files interleave the classes; keep each class's own order.
+        order = _interleaved(train_labels)
+        batches = {f"data_batch_{i + 1}": rows for i, rows in enumerate(np.array_split(order, 5))}
         with tarfile.open(path, "w:gz") as tar:
             for name, rows in batches.items():
                 if name == drop:
@@ -80,7 +84,7 @@ def official_archive(tmp_path: Path) -> Callable[..., Path]:
                     b"labels": train_labels[rows].tolist(),
                 }
                 _add(tar, f"cifar-10-batches-py/{name}", pickle.dumps(payload))
-            test_order = rng.permutation(len(test_labels))
+            test_order = _interleaved(test_labels)
             payload = {
                 b"data": test_images[test_order].transpose(0, 3, 1, 2).reshape(len(test_order), -1),
                 b"labels": test_labels[test_order].tolist(),
@@ -89,3 +93,9 @@ def official_archive(tmp_path: Path) -> Callable[..., Path]:
         return path
 
     return make
+
+
+@pytest.fixture
+def tiny_images() -> Callable[[str], tuple[np.ndarray, np.ndarray]]:
+    """The images and labels the archive fixtures write, for comparisons."""
+    return make_images
