@@ -112,6 +112,46 @@ def _cmd_language_build(args: argparse.Namespace) -> None:
         print(f"wrote {args.figure}")
 
 
+def _load_json(path: str) -> Any:
+    try:
+        return json.loads(Path(path).read_text())
+    except json.JSONDecodeError as exc:
+        raise UsageError(f"{path} is not valid JSON: {exc.msg} at line {exc.lineno}") from exc
+
+
+def _json_arg(text: str | None, name: str) -> Any:
+    if text is None:
+        return None
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise UsageError(f"{name} must be JSON, e.g. [[1, 0], [0, 1]]; got {text!r}") from exc
+
+
+def _cmd_theory_appendix(args: argparse.Namespace) -> None:
+    from agents import theory
+
+    print(json.dumps(theory.appendix_report(args.sigma, args.trials, args.seed)))
+
+
+def _cmd_theory_simulate(args: argparse.Namespace) -> None:
+    from agents import theory
+
+    game, trials, seed = theory.parse_spec(_load_json(args.spec))
+    print(json.dumps(theory.evaluate(game, trials, seed)))
+
+
+def _cmd_theory_optimize(args: argparse.Namespace) -> None:
+    from agents import theory
+
+    init = args.init if args.init in ("one-hot", "random") else _json_arg(args.init, "--init")
+    tokens = theory.initial_tokens(init, args.z, args.c, args.seed)
+    prior, reward = _json_arg(args.prior, "--prior"), _json_arg(args.reward, "--reward")
+    game = theory.Game.create(tokens, prior, reward, args.sigma)
+    config = theory.OptimizeConfig(steps=args.steps, lr=args.lr, samples=args.samples)
+    print(json.dumps(theory.optimize_report(game, config, args.seed, args.trials)))
+
+
 def _cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
@@ -174,6 +214,31 @@ def build_parser() -> argparse.ArgumentParser:
     lang_build = lang.add_parser("build", help="fit the 3-D PCA on the paper's 68 sentences")
     lang_build.add_argument("--figure", help="also render the 2-D PCA figure to this PNG")
     lang_build.set_defaults(run=_cmd_language_build)
+
+    theory = commands.add_parser("theory", help="noisy-channel decision theory").add_subparsers(
+        dest="action", required=True
+    )
+    appendix = theory.add_parser("appendix", help="one-hot vs the appendix's alternative tokens")
+    appendix.add_argument("--sigma", type=float, default=0.5, help="noise standard deviation")
+    appendix.add_argument("--trials", type=int, default=100_000)
+    appendix.add_argument("--seed", type=int, default=0)
+    appendix.set_defaults(run=_cmd_theory_appendix)
+    simulate = theory.add_parser("simulate", help="expected reward of the tokens in SPEC.json")
+    simulate.add_argument("spec", help='{"tokens": [[...]], "prior", "reward", "sigma", ...}')
+    simulate.set_defaults(run=_cmd_theory_simulate)
+    optimize = theory.add_parser("optimize", help="gradient ascent on the tokens T")
+    optimize.add_argument("--z", type=int, default=3, help="number of tokens")
+    optimize.add_argument("--c", type=int, default=3, help="channel dimensions")
+    optimize.add_argument("--sigma", type=float, default=0.5, help="noise standard deviation")
+    optimize.add_argument("--prior", help="JSON list of z probabilities (default uniform)")
+    optimize.add_argument("--reward", help="JSON z-by-z matrix (default identity)")
+    optimize.add_argument("--init", default="random", help='"one-hot", "random" or JSON matrix')
+    optimize.add_argument("--steps", type=int, default=300)
+    optimize.add_argument("--lr", type=float, default=0.02)
+    optimize.add_argument("--samples", type=int, default=1024, help="noise draws per step")
+    optimize.add_argument("--trials", type=int, default=100_000, help="Monte Carlo trials")
+    optimize.add_argument("--seed", type=int, default=0)
+    optimize.set_defaults(run=_cmd_theory_optimize)
 
     serve = commands.add_parser("serve", help="run the web service")
     serve.add_argument("--host", default="127.0.0.1")
