@@ -112,7 +112,7 @@ class ResNet9(nn.Module):
 
 def to_input(images: np.ndarray | torch.Tensor) -> torch.Tensor:
     """(n, 32, 32, 3) uint8 -> normalised float (n, 3, 32, 32), channels_last."""
-    x = torch.as_tensor(np.asarray(images)).permute(0, 3, 1, 2).float().div_(255)
+    x = torch.tensor(np.asarray(images)).permute(0, 3, 1, 2).float().div_(255)
     mean = torch.tensor(MEAN).view(1, 3, 1, 1)
     std = torch.tensor(STD).view(1, 3, 1, 1)
     return ((x - mean) / std).contiguous(memory_format=torch.channels_last)
