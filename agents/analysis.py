@@ -1,0 +1,256 @@
+"""The user study's analysis: per-group accuracy, binomial tests, Pearson chi-square.
+
+Follows the paper's appendix: trials completed in extremely short or long time
+(outside 3 standard deviations of the completion time, over all trials) are dropped;
+the baseline group is compared with the pooled other groups and with each group by
+a Pearson chi-square test on the 2x2 table (group x correct) without continuity
+correction. For the paper's table (BERT 393/597 vs pooled Proto 1035/1496) this
+gives chi2(1, N=2093) = 3.21, p = .073.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy import stats
+
+REQUIRED_COLUMNS = ("group", "worker_id", "correct", "duration_ms")
+TRUE = {"1", "true", "True", "TRUE", "yes"}
+FALSE = {"0", "false", "False", "FALSE", "no"}
+
+
+class AnalysisError(ValueError):
+    """An export that cannot be analysed (missing columns, unknown groups, no rows)."""
+
+
+@dataclass(frozen=True)
+class AnalysisConfig:
+    """How an export is analysed; defaults follow the paper."""
+
+    baseline: str
+    """The group compared with the others (the paper's BERT group)."""
+    exclude: tuple[str, ...] = ()
+    """Groups left out entirely (the paper's second test drops Proto-1)."""
+    sd_filter: float | None = 3.0
+    """Drop trials whose duration is outside mean +- this many SDs; None keeps all."""
+    chance: float = 0.5
+    """Accuracy under guessing (two images)."""
+
+
+@dataclass(frozen=True)
+class Response:
+    """One scored trial of an export."""
+
+    group: str
+    worker: str
+    correct: bool
+    duration_ms: float
+
+
+@dataclass(frozen=True)
+class GroupStats:
+    samples: int
+    unique_workers: int
+    correct: int
+    accuracy: float
+    ci_low: float
+    ci_high: float
+    binom_p: float
+
+
+@dataclass(frozen=True)
+class ChiSquare:
+    chi2: float
+    p: float
+    dof: int
+    n: int
+
+
+@dataclass(frozen=True)
+class Analysis:
+    groups: dict[str, GroupStats]
+    pooled: ChiSquare
+    per_group: dict[str, ChiSquare]
+    dropped_by_time: int
+    kept: int
+    notes: list[str] = field(default_factory=list)
+
+    def to_json(self) -> dict[str, object]:
+        """The shape ``protocomm analyze --json`` prints."""
+        return {
+            "groups": {
+                name: {
+                    "samples": g.samples,
+                    "unique_workers": g.unique_workers,
+                    "accuracy": g.accuracy,
+                    "correct": g.correct,
+                    "ci95": [g.ci_low, g.ci_high],
+                    "binom_p": g.binom_p,
+                }
+                for name, g in self.groups.items()
+            },
+            "pooled": vars_of(self.pooled),
+            "per_group": {name: vars_of(c) for name, c in self.per_group.items()},
+            "dropped_by_time": self.dropped_by_time,
+            "kept": self.kept,
+        }
+
+
+def vars_of(c: ChiSquare) -> dict[str, float | int]:
+    return {"chi2": c.chi2, "p": c.p, "dof": c.dof, "n": c.n}
+
+
+def _flag(value: str, column: str, line: int) -> bool:
+    if value in TRUE:
+        return True
+    if value in FALSE:
+        return False
+    raise AnalysisError(f"line {line}: {column} must be 1/0 or true/false, got {value!r}")
+
+
+def read_export(path: Path) -> list[Response]:
+    """Read a responses CSV (as the service exports it); attention checks are skipped.
+
+    Rows without an answer (``correct`` empty) are skipped too.
+    """
+    try:
+        with Path(path).open(newline="", encoding="utf-8-sig") as handle:
+            return parse_rows(csv.DictReader(handle))
+    except FileNotFoundError as exc:
+        raise AnalysisError(f"{path} does not exist") from exc
+
+
+def parse_rows(rows: Iterable[Mapping[str, str]]) -> list[Response]:
+    """Responses from CSV rows (dicts); see read_export."""
+    responses: list[Response] = []
+    columns_checked = False
+    for line, row in enumerate(rows, start=2):
+        if not columns_checked:
+            missing = [c for c in REQUIRED_COLUMNS if c not in row]
+            if missing:
+                raise AnalysisError(f"the export lacks the column(s) {', '.join(missing)}")
+            columns_checked = True
+        if (row.get("attention_check") or "").strip() in TRUE or not (row["correct"] or "").strip():
+            continue
+        try:
+            duration = float(row["duration_ms"])
+        except ValueError as exc:
+            raise AnalysisError(f"line {line}: duration_ms must be a number") from exc
+        responses.append(
+            Response(
+                group=row["group"].lstrip("'"),
+                worker=row["worker_id"],
+                correct=_flag(row["correct"].strip(), "correct", line),
+                duration_ms=duration,
+            )
+        )
+    return responses
+
+
+def time_filter(responses: Sequence[Response], sds: float | None) -> list[Response]:
+    """Keep trials within mean +- ``sds`` standard deviations of duration (all trials)."""
+    if sds is None or len(responses) < 2:
+        return list(responses)
+    durations = np.array([r.duration_ms for r in responses])  # (n,)
+    mean, sd = float(durations.mean()), float(durations.std())
+    return [r for r in responses if abs(r.duration_ms - mean) <= sds * sd]
+
+
+def wilson(correct: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """The Wilson 95% interval of a proportion."""
+    if n == 0:
+        return (math.nan, math.nan)
+    p = correct / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def chi_square(a: tuple[int, int], b: tuple[int, int]) -> ChiSquare:
+    """Pearson chi-square (no continuity correction) of two (correct, n) counts."""
+    table = np.array([[a[0], a[1] - a[0]], [b[0], b[1] - b[0]]])  # (2 groups, correct/wrong)
+    if (table.sum(axis=0) == 0).any() or (table.sum(axis=1) == 0).any():
+        return ChiSquare(math.nan, math.nan, 1, int(table.sum()))
+    result = stats.chi2_contingency(table, correction=False)
+    return ChiSquare(
+        float(result.statistic), float(result.pvalue), int(result.dof), int(table.sum())
+    )
+
+
+def group_stats(responses: Sequence[Response], chance: float) -> GroupStats:
+    n = len(responses)
+    correct = sum(r.correct for r in responses)
+    low, high = wilson(correct, n)
+    p = float(stats.binomtest(correct, n, chance).pvalue) if n else math.nan
+    return GroupStats(
+        samples=n,
+        unique_workers=len({r.worker for r in responses}),
+        correct=correct,
+        accuracy=correct / n if n else math.nan,
+        ci_low=low,
+        ci_high=high,
+        binom_p=p,
+    )
+
+
+def analyse(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
+    """Per-group statistics and the baseline's chi-square tests.
+
+    Raises: AnalysisError when the baseline is absent or nothing is left to compare.
+    """
+    present = {r.group for r in responses}
+    unknown = [g for g in cfg.exclude if g not in present]
+    if unknown:
+        raise AnalysisError(
+            f"--exclude names unknown group(s) {unknown}; groups: {sorted(present)}"
+        )
+    kept_groups = [r for r in responses if r.group not in cfg.exclude]
+    kept = time_filter(kept_groups, cfg.sd_filter)
+    by_group: dict[str, list[Response]] = {}
+    for r in kept:
+        by_group.setdefault(r.group, []).append(r)
+    if cfg.baseline not in by_group:
+        raise AnalysisError(
+            f"the baseline group {cfg.baseline!r} has no responses; groups: {sorted(by_group)}"
+        )
+    groups = {name: group_stats(by_group[name], cfg.chance) for name in sorted(by_group)}
+    base = groups[cfg.baseline]
+    others = [g for name, g in groups.items() if name != cfg.baseline]
+    if not others:
+        raise AnalysisError("only the baseline group has responses: nothing to compare it with")
+    pooled = chi_square(
+        (base.correct, base.samples),
+        (sum(g.correct for g in others), sum(g.samples for g in others)),
+    )
+    per_group = {
+        name: chi_square((base.correct, base.samples), (g.correct, g.samples))
+        for name, g in groups.items()
+        if name != cfg.baseline
+    }
+    return Analysis(groups, pooled, per_group, len(kept_groups) - len(kept), len(kept))
+
+
+def format_report(result: Analysis, cfg: AnalysisConfig) -> str:
+    """A plain-text table and test lines, as ``protocomm analyze`` prints them."""
+    header = f"{'group':12s} {'samples':>7s} {'workers':>7s} {'accuracy':>8s}"
+    lines = [header + "  95% CI          binomial p"]
+    for name, g in result.groups.items():
+        lines.append(
+            f"{name:12s} {g.samples:7d} {g.unique_workers:7d} {g.accuracy:8.2%}  "
+            f"[{g.ci_low:.3f}, {g.ci_high:.3f}]  {g.binom_p:.3g}"
+        )
+    p = result.pooled
+    lines.append(
+        f"{cfg.baseline} vs pooled others: chi2({p.dof}, N={p.n}) = {p.chi2:.2f}, p = {p.p:.3g}"
+    )
+    for name, c in result.per_group.items():
+        lines.append(f"{cfg.baseline} vs {name}: chi2(1, N={c.n}) = {c.chi2:.2f}, p = {c.p:.3g}")
+    filt = "off" if cfg.sd_filter is None else f"{cfg.sd_filter:g} SD"
+    lines.append(f"time filter {filt}: dropped {result.dropped_by_time}, kept {result.kept}")
+    return "\n".join(lines)

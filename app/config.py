@@ -1,0 +1,66 @@
+"""The service's settings: one pydantic-settings class read from ``PROTOCOMM_*`` variables."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+from agents import data, registry
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+class Settings(BaseSettings):
+    """Everything the service reads from its environment (prefix ``PROTOCOMM_``)."""
+
+    model_config = SettingsConfigDict(env_prefix="PROTOCOMM_", extra="ignore")
+
+    environment: Literal["development", "production"] = "development"
+    """``production`` refuses weak admin tokens and requires an explicit database URL."""
+    data_dir: Path = Field(default_factory=data.data_dir)
+    """Where the CIFAR-10 cache lives (the same folder `protocomm data import` writes)."""
+    models_dir: Path = Field(default_factory=registry.models_dir)
+    """The registry's models directory (teams, features, language PCA)."""
+    database_url: str = ""
+    """SQLAlchemy URL; empty means the SQLite file ``<data_dir>/protocomm.db``."""
+    admin_token: str = ""
+    """The experimenters' login token; empty: generated at first start and logged once."""
+    hash_worker_ids: bool = False
+    """Store platform ids (worker, assignment, session) only as salted SHA-256 hashes."""
+    worker_id_salt: str = ""
+    """Salt for hashed worker ids; empty: a random salt generated once and kept in the database."""
+    auto_migrate: bool = True
+    """Run the Alembic migrations to head at start."""
+    preload_embedder: bool = True
+    """Load Sentence-BERT at start (about 7 s) instead of on the first request that needs it."""
+    default_team: str = ""
+    """The listener team used by the listener API when a request names none."""
+    max_caption_chars: int = 500
+    """Longest caption the listener API accepts."""
+    max_label_chars: int = 60
+    """Longest single label a participant may type in caption collection."""
+    max_batch: int = 256
+    """Most items in one batch listener request."""
+    templates_dir: Path = REPO_ROOT / "templates"
+    static_dir: Path = REPO_ROOT / "static"
+
+    @model_validator(mode="after")
+    def _refuse_weak_secrets(self) -> Settings:
+        if self.environment == "production":
+            if self.admin_token and len(self.admin_token) < 16:
+                raise ValueError(
+                    "PROTOCOMM_ADMIN_TOKEN must be at least 16 characters in production"
+                )
+            if not self.database_url:
+                raise ValueError(
+                    "set PROTOCOMM_DATABASE_URL in production (SQLite is for development)"
+                )
+        return self
+
+    @property
+    def resolved_database_url(self) -> str:
+        """The database URL, defaulting to a SQLite file in the data directory."""
+        return self.database_url or f"sqlite:///{self.data_dir / 'protocomm.db'}"

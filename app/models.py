@@ -1,0 +1,150 @@
+"""Database tables (SQLAlchemy 2). Migrations in app/migrations mirror these exactly.
+
+A participant's trials are generated when they start the task and stored with
+everything needed to reproduce what was shown (provenance): the team id and its
+checkpoint hash, the token vectors drawn, the PCA version, and the image pair.
+"""
+
+from __future__ import annotations
+
+from datetime import UTC, datetime
+from typing import Any
+
+from sqlalchemy import (
+    JSON,
+    Boolean,
+    DateTime,
+    ForeignKey,
+    Integer,
+    String,
+    Text,
+    UniqueConstraint,
+)
+from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
+
+STUDY_KINDS = ("caption", "token")
+STUDY_STATUSES = ("open", "paused", "closed")
+PARTICIPANT_STATES = ("consent", "instructions", "task", "done", "declined")
+
+
+def utcnow() -> datetime:
+    return datetime.now(UTC)
+
+
+class Base(DeclarativeBase):
+    pass
+
+
+class Study(Base):
+    """A caption-collection or token-interpretation study and its design."""
+
+    __tablename__ = "studies"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    slug: Mapped[str] = mapped_column(String(32), unique=True, index=True)
+    name: Mapped[str] = mapped_column(String(200))
+    kind: Mapped[str] = mapped_column(String(16))
+    status: Mapped[str] = mapped_column(String(16), default="open")
+    trials_per_participant: Mapped[int] = mapped_column(Integer)
+    attention_checks: Mapped[int] = mapped_column(Integer, default=0)
+    completion_code: Mapped[str | None] = mapped_column(String(100), nullable=True)
+    redirect_url: Mapped[str | None] = mapped_column(String(500), nullable=True)
+    config: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    conditions: Mapped[list[Condition]] = relationship(
+        back_populates="study", order_by="Condition.position", cascade="all, delete-orphan"
+    )
+
+
+class Condition(Base):
+    """One between-subjects group: a registered team, or the Sentence-BERT-PCA baseline."""
+
+    __tablename__ = "conditions"
+    __table_args__ = (UniqueConstraint("study_id", "name"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    name: Mapped[str] = mapped_column(String(100))
+    source: Mapped[str] = mapped_column(String(16))  # "team" | "baseline" | "none"
+    team_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    team_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    position: Mapped[int] = mapped_column(Integer, default=0)
+
+    study: Mapped[Study] = relationship(back_populates="conditions")
+
+
+class Participant(Base):
+    """One worker's run through one study. ``token`` is the opaque key in their URLs."""
+
+    __tablename__ = "participants"
+    __table_args__ = (UniqueConstraint("study_id", "worker_key"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    token: Mapped[str] = mapped_column(String(64), unique=True, index=True)
+    worker_key: Mapped[str] = mapped_column(String(200))
+    platform: Mapped[str] = mapped_column(String(16))  # "mturk" | "prolific" | "direct" | "pilot"
+    assignment_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    hit_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    condition_id: Mapped[int | None] = mapped_column(
+        ForeignKey("conditions.id", ondelete="SET NULL"), nullable=True, index=True
+    )
+    state: Mapped[str] = mapped_column(String(16), default="consent")
+    pilot: Mapped[bool] = mapped_column(Boolean, default=False)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    consented_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    completed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+    study: Mapped[Study] = relationship()
+    condition: Mapped[Condition | None] = relationship()
+    trials: Mapped[list[Trial]] = relationship(
+        back_populates="participant", order_by="Trial.index", cascade="all, delete-orphan"
+    )
+
+
+class Trial(Base):
+    """One trial as shown, with its answer (server-side only) and the response."""
+
+    __tablename__ = "trials"
+    __table_args__ = (UniqueConstraint("participant_id", "index"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    index: Mapped[int] = mapped_column(Integer)
+    public_id: Mapped[str] = mapped_column(String(32), unique=True, index=True)
+    attention: Mapped[bool] = mapped_column(Boolean, default=False)
+    # The images in display order; the participant only ever sees the opaque keys.
+    image_ids: Mapped[list[str]] = mapped_column(JSON)
+    image_keys: Mapped[list[str]] = mapped_column(JSON)
+    target_image: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    target_class: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    distractor_class: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    # Provenance of the communication shown (token studies).
+    team_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    team_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    pca_version: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    labelled_tokens: Mapped[dict[str, list[float]] | None] = mapped_column(JSON, nullable=True)
+    token: Mapped[list[float] | None] = mapped_column(JSON, nullable=True)
+    # Attention-check instruction for caption trials (the word to type).
+    check_word: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    # The response.
+    shown_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    submitted_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    chosen_image: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    correct: Mapped[bool | None] = mapped_column(Boolean, nullable=True)
+    labels: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
+
+    participant: Mapped[Participant] = relationship(back_populates="trials")
+
+
+class Secret(Base):
+    """Values generated once per deployment (admin token hash, session key, id salt)."""
+
+    __tablename__ = "secrets"
+
+    name: Mapped[str] = mapped_column(String(64), primary_key=True)
+    value: Mapped[str] = mapped_column(Text)

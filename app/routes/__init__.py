@@ -1,0 +1,1 @@
+"""One router per resource: participant pages, admin pages, study API, listener API."""

@@ -1,0 +1,120 @@
+"""The experimenters' JSON API: studies, status, live counts, CSV exports, analysis."""
+
+from __future__ import annotations
+
+from typing import Annotated
+
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import Response
+
+from app.deps import AdminDep, ResourcesDep, SessionDep
+from app.models import Study
+from app.schemas import (
+    ConditionPublic,
+    StatusChange,
+    StudyCounts,
+    StudyCreate,
+    StudyPublic,
+)
+from app.services import export, studies
+from app.services.analysis_view import analyse_study
+
+router = APIRouter(prefix="/api/v1/studies", tags=["studies"])
+
+
+def study_public(study: Study, request: Request) -> StudyPublic:
+    return StudyPublic(
+        id=study.id,
+        slug=study.slug,
+        name=study.name,
+        kind=study.kind,
+        status=study.status,
+        trials_per_participant=study.trials_per_participant,
+        attention_checks=study.attention_checks,
+        completion_code=study.completion_code,
+        redirect_url=study.redirect_url,
+        config=dict(study.config),
+        created_at=study.created_at,
+        conditions=[
+            ConditionPublic(
+                name=c.name, source=c.source, team_id=c.team_id, team_sha256=c.team_sha256
+            )
+            for c in study.conditions
+        ],
+        entry_url=str(request.url_for("entry", slug=study.slug)),
+    )
+
+
+@router.post("", status_code=201)
+def create(
+    spec: StudyCreate, request: Request, session: SessionDep, res: ResourcesDep, _: AdminDep
+) -> StudyPublic:
+    """Create a study with its conditions (groups)."""
+    return study_public(studies.create_study(session, spec, res), request)
+
+
+@router.get("")
+def list_all(request: Request, session: SessionDep, _: AdminDep) -> list[StudyPublic]:
+    return [study_public(s, request) for s in studies.list_studies(session)]
+
+
+@router.get("/{study_id}")
+def get_one(study_id: int, request: Request, session: SessionDep, _: AdminDep) -> StudyPublic:
+    return study_public(studies.get_study(session, study_id), request)
+
+
+@router.post("/{study_id}/status")
+def change_status(
+    study_id: int, change: StatusChange, request: Request, session: SessionDep, _: AdminDep
+) -> StudyPublic:
+    """Open, pause (no new participants) or close (no more responses) a study."""
+    study = studies.set_status(session, studies.get_study(session, study_id), change.status)
+    return study_public(study, request)
+
+
+@router.get("/{study_id}/counts")
+def live_counts(
+    study_id: int, session: SessionDep, _: AdminDep, include_pilot: bool = False
+) -> StudyCounts:
+    return studies.counts(session, studies.get_study(session, study_id), include_pilot)
+
+
+@router.get("/{study_id}/export/{what}.csv", response_class=Response)
+def export_csv(
+    study_id: int, what: str, session: SessionDep, _: AdminDep, include_pilot: bool = False
+) -> Response:
+    """CSV of ``responses`` (one row per answered trial) or ``captions``."""
+    if what not in ("responses", "captions"):
+        from app.services.errors import NotFound
+
+        raise NotFound("exports are responses.csv and captions.csv")
+    study = studies.get_study(session, study_id)
+    body = export.export_csv(session, study, what, include_pilot)
+    filename = f"study-{study.id}-{what}.csv"
+    return Response(
+        body,
+        media_type="text/csv; charset=utf-8",
+        headers={"Content-Disposition": f'attachment; filename="{filename}"'},
+    )
+
+
+@router.get("/{study_id}/analysis")
+def analysis_json(
+    study_id: int,
+    session: SessionDep,
+    _: AdminDep,
+    baseline: str,
+    exclude: Annotated[list[str], Query()] = [],  # noqa: B006 - FastAPI query list default
+    time_filter: bool = True,
+    include_pilot: bool = False,
+) -> dict[str, object]:
+    """The same analysis as `protocomm analyze --json` on this study's responses."""
+    result, _cfg, _chart = analyse_study(
+        session,
+        studies.get_study(session, study_id),
+        baseline,
+        tuple(exclude),
+        3.0 if time_filter else None,
+        include_pilot,
+    )
+    return result.to_json()

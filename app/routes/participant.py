@@ -1,0 +1,192 @@
+"""Participant pages: entry (MTurk / Prolific / direct), consent, instructions, trials, done.
+
+Routes are thin; the flow lives in app.services.participants. Pages and image URLs
+carry only opaque keys: no class names of held-out images, dataset ids or answers.
+"""
+
+from __future__ import annotations
+
+from typing import Annotated, Any
+
+import numpy as np
+from fastapi import APIRouter, Form, Request
+from fastapi.responses import RedirectResponse, Response
+
+from app.deps import ResourcesDep, SecretsDep, SessionDep, SettingsDep
+from app.models import Participant, Study, Trial
+from app.services import design, images, participants, plot, studies
+from app.services.errors import Invalid, NotFound
+
+router = APIRouter(tags=["participant"], include_in_schema=False)
+
+NO_STORE = {"Cache-Control": "no-store"}
+
+
+def _page(request: Request, name: str, context: dict[str, Any], status: int = 200) -> Response:
+    return request.app.state.templates.TemplateResponse(
+        request=request, name=name, context=context, status_code=status, headers=NO_STORE
+    )
+
+
+@router.get("/s/{slug}")
+def entry(
+    slug: str,
+    request: Request,
+    session: SessionDep,
+    res: ResourcesDep,
+    secrets: SecretsDep,
+    settings: SettingsDep,
+) -> Response:
+    """The link a platform opens; MTurk's preview shows the task and records nothing."""
+    study = studies.get_study_by_slug(session, slug)
+    ids = participants.parse_entry(dict(request.query_params))
+    if ids is None or ids.preview:
+        return _preview(request, study, res, secrets.signing_key)
+    salt = secrets.worker_salt if settings.hash_worker_ids else None
+    participant = participants.enter(session, study, ids, salt)
+    return RedirectResponse(f"/p/{participant.token}", status_code=303)
+
+
+def _preview(request: Request, study: Study, res: ResourcesDep, key: str) -> Response:
+    split = str(study.config["split"])
+    pool = images.preview_pool(res, split)
+    rng = np.random.default_rng(0)
+    context: dict[str, Any] = {"study": study, "preview": True}
+    if study.kind == "token":
+        source = design.token_source(study, study.conditions[0], res)
+        hidden = source.pairs[0]
+        labelled = {
+            c: [float(v) for v in t] for c, t in source.class_tokens.items() if c not in hidden
+        }
+        shown = [c for c in labelled]
+        example = shown[int(rng.integers(len(shown)))]
+        context["svg"] = plot.communication_plot(
+            labelled, [float(v) for v in source.class_tokens[example]]
+        )
+    by_class = {res.image_class(i): i for i in pool}
+    ids = list(by_class.values())[:2]
+    context["image_urls"] = [
+        f"/s/{study.slug}/preview/{images.preview_key(key, i)}.png" for i in ids
+    ]
+    return _page(request, "preview.html", context)
+
+
+@router.get("/s/{slug}/preview/{key}.png")
+def preview_image(
+    slug: str, key: str, session: SessionDep, res: ResourcesDep, secrets: SecretsDep
+) -> Response:
+    study = studies.get_study_by_slug(session, slug)
+    for image_id in images.preview_pool(res, str(study.config["split"])):
+        if images.preview_key(secrets.signing_key, image_id) == key:
+            return Response(images.png_bytes(res.image(image_id)), media_type="image/png")
+    raise NotFound("no such image")
+
+
+@router.get("/p/{token}")
+def participant_page(
+    token: str, request: Request, session: SessionDep, settings: SettingsDep
+) -> Response:
+    """Whatever this participant should see now; a reload resumes where they left."""
+    p = participants.by_token(session, token)
+    study = p.study
+    base: dict[str, Any] = {"study": study, "p": p, "hashed": settings.hash_worker_ids}
+    if p.state == "consent":
+        return _page(request, "consent.html", base)
+    if p.state == "instructions":
+        return _page(request, "instructions.html", base)
+    if p.state == "declined":
+        return _page(request, "declined.html", base)
+    if p.state == "done":
+        return _page(request, "done.html", base)
+    trial = participants.current_trial(session, p)
+    if trial is None:  # all answered between requests
+        return _page(request, "done.html", base)
+    return _trial_page(request, p, trial, settings.max_label_chars)
+
+
+def _trial_page(
+    request: Request,
+    p: Participant,
+    trial: Trial,
+    max_chars: int,
+    error: str | None = None,
+    values: list[str] | None = None,
+    status: int = 200,
+) -> Response:
+    done, total = participants.progress(p)
+    context: dict[str, Any] = {
+        "study": p.study,
+        "p": p,
+        "trial": trial,
+        "number": done + 1,
+        "total": total,
+        "image_urls": [f"/p/{p.token}/img/{k}.png" for k in trial.image_keys],
+        "keys": trial.image_keys,
+        "error": error,
+        "values": values or ["", "", ""],
+        "max_chars": max_chars,
+    }
+    if p.study.kind == "token":
+        assert trial.labelled_tokens is not None and trial.token is not None
+        context["svg"] = plot.communication_plot(trial.labelled_tokens, trial.token)
+        return _page(request, "trial_token.html", context, status)
+    return _page(request, "trial_caption.html", context, status)
+
+
+@router.post("/p/{token}/consent")
+def give_consent(token: str, session: SessionDep, agree: Annotated[str, Form()] = "no") -> Response:
+    p = participants.by_token(session, token)
+    participants.consent(session, p, agree == "yes")
+    return RedirectResponse(f"/p/{token}", status_code=303)
+
+
+@router.post("/p/{token}/start")
+def start_task(token: str, session: SessionDep, res: ResourcesDep) -> Response:
+    p = participants.by_token(session, token)
+    participants.start(session, p, res)
+    return RedirectResponse(f"/p/{token}", status_code=303)
+
+
+@router.post("/p/{token}/trial/{trial_id}")
+def answer(
+    token: str,
+    trial_id: str,
+    request: Request,
+    session: SessionDep,
+    settings: SettingsDep,
+    choice: Annotated[str | None, Form(max_length=64)] = None,
+    label_1: Annotated[str, Form(max_length=2000)] = "",
+    label_2: Annotated[str, Form(max_length=2000)] = "",
+    label_3: Annotated[str, Form(max_length=2000)] = "",
+) -> Response:
+    """Record an answer (committed), then show the next page. Resubmitting changes nothing."""
+    p = participants.by_token(session, token)
+    if p.study.kind == "token":
+        if choice is None:
+            raise Invalid("choose one of the two images")
+        participants.submit_choice(session, p, trial_id, choice)
+    else:
+        labels = [label_1, label_2, label_3]
+        try:
+            participants.submit_labels(session, p, trial_id, labels, settings.max_label_chars)
+        except Invalid as exc:
+            trial = participants.current_trial(session, p)
+            if trial is None or trial.public_id != trial_id:
+                raise
+            return _trial_page(request, p, trial, settings.max_label_chars, str(exc), labels, 422)
+    return RedirectResponse(f"/p/{token}", status_code=303)
+
+
+@router.get("/p/{token}/img/{key}.png")
+def trial_image(token: str, key: str, session: SessionDep, res: ResourcesDep) -> Response:
+    """An image of one of this participant's trials, by its opaque per-trial key."""
+    p = participants.by_token(session, token)
+    for trial in p.trials:
+        if key in trial.image_keys:
+            image_id = trial.image_ids[trial.image_keys.index(key)]
+            return Response(
+                images.png_bytes(res.image(image_id)),
+                media_type="image/png",
+                headers={"Cache-Control": "private, max-age=3600"},
+            )
+    raise NotFound("no such image")

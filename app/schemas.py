@@ -1,0 +1,195 @@
+"""Request and response schemas. Public families never carry answers, classes or teams."""
+
+from __future__ import annotations
+
+from datetime import datetime
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from agents import data
+
+DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (
+    ("cat", "truck"),
+    ("dog", "automobile"),
+    ("horse", "ship"),
+    ("deer", "airplane"),
+)
+"""Four animal-vehicle held-out pairs (the paper used four but does not name them)."""
+
+
+class ConditionCreate(BaseModel):
+    """A group: a registered team (``team``) or the Sentence-BERT-PCA baseline (``baseline``)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9 _.\-]*$")
+    team: str | None = Field(default=None, max_length=200)
+    baseline: bool = False
+
+    @model_validator(mode="after")
+    def _one_source(self) -> ConditionCreate:
+        if self.baseline == (self.team is not None):
+            raise ValueError("a condition names exactly one of `team` or `baseline: true`")
+        return self
+
+
+class StudyCreate(BaseModel):
+    """What an experimenter fills in to create a study."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=200)
+    kind: Literal["caption", "token"]
+    trials_per_participant: int = Field(default=10, ge=1, le=200)
+    attention_checks: int = Field(default=0, ge=0, le=20)
+    completion_code: str | None = Field(default=None, max_length=100)
+    redirect_url: str | None = Field(default=None, max_length=500)
+    conditions: list[ConditionCreate] = Field(default_factory=list, max_length=20)
+    split: Literal["train", "test"] | None = None
+    """Images' split; defaults: train for captions (as in the paper), test for tokens."""
+    classes: list[str] = Field(default_factory=lambda: list(data.CLASSES))
+    """Caption collection: the classes whose images are shown."""
+    pairs: list[tuple[str, str]] = Field(default_factory=lambda: list(DEFAULT_PAIRS))
+    """Token interpretation: held-out (animal, vehicle) pairs for teams trained on all classes."""
+    seed: int = Field(default=0, ge=0)
+
+    @field_validator("redirect_url")
+    @classmethod
+    def _http_url(cls, value: str | None) -> str | None:
+        if value and not value.startswith(("https://", "http://")):
+            raise ValueError("redirect_url must start with https:// or http://")
+        return value or None
+
+    @field_validator("classes")
+    @classmethod
+    def _known_classes(cls, value: list[str]) -> list[str]:
+        unknown = [c for c in value if c not in data.CLASSES]
+        if unknown or not value:
+            raise ValueError(f"classes must be CIFAR-10 class names {data.CLASSES}, got {unknown}")
+        return list(dict.fromkeys(value))
+
+    @field_validator("pairs")
+    @classmethod
+    def _animal_vehicle(cls, value: list[tuple[str, str]]) -> list[tuple[str, str]]:
+        if not value:
+            raise ValueError("pairs must name at least one (animal, vehicle) pair")
+        for animal, vehicle in value:
+            if animal not in data.ANIMALS or vehicle not in data.VEHICLES:
+                raise ValueError(f"each pair is (animal, vehicle); got ({animal!r}, {vehicle!r})")
+        return value
+
+    @model_validator(mode="after")
+    def _conditions_fit_kind(self) -> StudyCreate:
+        names = [c.name for c in self.conditions]
+        if len(set(names)) != len(names):
+            raise ValueError("condition names must be unique")
+        if self.kind == "token" and not self.conditions:
+            raise ValueError("a token-interpretation study needs at least one condition")
+        if self.kind == "caption" and any(c.baseline or c.team for c in self.conditions):
+            raise ValueError("caption-collection studies have no teams or baseline conditions")
+        if not self.completion_code and not self.redirect_url:
+            raise ValueError("give a completion_code, a redirect_url (Prolific), or both")
+        return self
+
+    @property
+    def resolved_split(self) -> str:
+        return self.split or ("train" if self.kind == "caption" else "test")
+
+
+class ConditionPublic(BaseModel):
+    name: str
+    source: str
+    team_id: str | None
+    team_sha256: str | None
+
+
+class StudyPublic(BaseModel):
+    """A study as experimenters see it (admin API)."""
+
+    id: int
+    slug: str
+    name: str
+    kind: str
+    status: str
+    trials_per_participant: int
+    attention_checks: int
+    completion_code: str | None
+    redirect_url: str | None
+    config: dict[str, object]
+    created_at: datetime
+    conditions: list[ConditionPublic]
+    entry_url: str
+
+
+class StatusChange(BaseModel):
+    status: Literal["open", "paused", "closed"]
+
+
+class GroupCounts(BaseModel):
+    started: int
+    completed: int
+    responses: int
+    accuracy: float | None
+
+
+class StudyCounts(BaseModel):
+    study_id: int
+    status: str
+    participants: int
+    completed: int
+    groups: dict[str, GroupCounts]
+
+
+class ListenerRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    caption: str
+    image_ids: list[str] = Field(min_length=2, max_length=2)
+    team: str | None = None
+
+
+class ListenerResponse(BaseModel):
+    choice: str
+    probabilities: list[float]
+    token: list[float]
+    team: str
+
+
+class ListenerBatchRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    items: list[ListenerRequest] = Field(min_length=1)
+
+
+class ListenerBatchResponse(BaseModel):
+    results: list[ListenerResponse]
+
+
+class EmbedRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    texts: list[str] = Field(min_length=1, max_length=256)
+
+
+class EmbedResponse(BaseModel):
+    tokens: list[list[float]]
+    pca_version: str
+
+
+class ImageInfo(BaseModel):
+    id: str
+    class_name: str = Field(serialization_alias="class")
+    url: str
+
+
+class ImageList(BaseModel):
+    images: list[ImageInfo]
+
+
+class TeamInfo(BaseModel):
+    id: str
+    method: str
+    sha256: str
+    holdout: list[str] | None
+    comm_dim: int

@@ -1,0 +1,38 @@
+"""The admin page's analysis: the CLI's analysis (agents.analysis) run on a study's export."""
+
+from __future__ import annotations
+
+import csv
+import io
+
+from sqlalchemy.orm import Session
+
+from agents import analysis
+from app.models import Study
+from app.services import export, plot
+from app.services.errors import Invalid
+
+
+def analyse_study(
+    session: Session,
+    study: Study,
+    baseline: str,
+    exclude: tuple[str, ...] = (),
+    sd_filter: float | None = 3.0,
+    include_pilot: bool = False,
+) -> tuple[analysis.Analysis, analysis.AnalysisConfig, str]:
+    """Analyse the study's responses exactly as `protocomm analyze` would its CSV export.
+
+    Returns: the result, its config, and an SVG bar chart of accuracy per group.
+    """
+    text = export.export_csv(session, study, "responses", include_pilot)
+    rows = analysis.parse_rows(csv.DictReader(io.StringIO(text)))
+    cfg = analysis.AnalysisConfig(baseline=baseline, exclude=exclude, sd_filter=sd_filter)
+    try:
+        result = analysis.analyse(rows, cfg)
+    except analysis.AnalysisError as exc:
+        raise Invalid(str(exc)) from exc
+    chart = plot.accuracy_chart(
+        {name: (g.accuracy, g.ci_low, g.ci_high) for name, g in result.groups.items()}
+    )
+    return result, cfg, chart

@@ -1,0 +1,180 @@
+"""CSV exports of responses and captions, safe to open in a spreadsheet.
+
+Any text cell that a spreadsheet would read as a formula (starting with ``=``, ``+``,
+``-``, ``@``, a tab or a carriage return) is prefixed with a single quote.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+from collections.abc import Iterator
+from datetime import datetime
+
+from sqlalchemy import select
+from sqlalchemy.orm import Session, selectinload
+
+from app.models import Participant, Study, Trial
+
+RESPONSE_COLUMNS = (
+    "study_id",
+    "participant_id",
+    "worker_id",
+    "group",
+    "trial_index",
+    "target_image",
+    "distractor_image",
+    "chosen_image",
+    "correct",
+    "started_at",
+    "submitted_at",
+    "duration_ms",
+    "attention_check",
+    "pilot",
+    "platform",
+    "target_class",
+    "distractor_class",
+    "team_id",
+    "team_sha256",
+    "pca_version",
+    "token",
+    "labelled_tokens",
+    "image_order",
+)
+CAPTION_COLUMNS = (
+    "study_id",
+    "participant_id",
+    "worker_id",
+    "image_id",
+    "class",
+    "label_1",
+    "label_2",
+    "label_3",
+    "submitted_at",
+    "shown_at",
+    "duration_ms",
+    "attention_check",
+    "check_word",
+    "passed_check",
+    "pilot",
+)
+FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
+
+
+def safe_cell(value: object) -> object:
+    """Neutralise spreadsheet formulas in text; numbers and empty cells pass through."""
+    if value is None:
+        return ""
+    if isinstance(value, bool):
+        return int(value)
+    if isinstance(value, datetime):
+        return value.isoformat(timespec="milliseconds")
+    if isinstance(value, str) and value.startswith(FORMULA_START):
+        return "'" + value
+    return value
+
+
+def duration_ms(trial: Trial) -> int | None:
+    if trial.shown_at is None or trial.submitted_at is None:
+        return None
+    return round((_aware(trial.submitted_at) - _aware(trial.shown_at)).total_seconds() * 1000)
+
+
+def _aware(moment: datetime) -> datetime:
+    from datetime import UTC
+
+    return moment if moment.tzinfo else moment.replace(tzinfo=UTC)
+
+
+def worker_id(participant: Participant) -> str:
+    """The platform's worker id as stored (raw, or its hash when ids are hashed)."""
+    return participant.worker_key.partition(":")[2]
+
+
+def _submitted_trials(
+    session: Session, study: Study, include_pilot: bool
+) -> Iterator[tuple[Participant, Trial]]:
+    query = (
+        select(Participant)
+        .where(Participant.study_id == study.id)
+        .options(selectinload(Participant.trials), selectinload(Participant.condition))
+        .order_by(Participant.id)
+    )
+    if not include_pilot:
+        query = query.where(Participant.pilot.is_(False))
+    for participant in session.scalars(query):
+        for trial in participant.trials:
+            if trial.submitted_at is not None:
+                yield participant, trial
+
+
+def response_rows(session: Session, study: Study, include_pilot: bool = False) -> Iterator[dict]:
+    for p, t in _submitted_trials(session, study, include_pilot):
+        distractor = next((i for i in t.image_ids if i != t.target_image), None)
+        yield {
+            "study_id": study.id,
+            "participant_id": p.id,
+            "worker_id": worker_id(p),
+            "group": p.condition.name if p.condition else "",
+            "trial_index": t.index,
+            "target_image": t.target_image,
+            "distractor_image": distractor,
+            "chosen_image": t.chosen_image,
+            "correct": t.correct,
+            "started_at": t.shown_at,
+            "submitted_at": t.submitted_at,
+            "duration_ms": duration_ms(t),
+            "attention_check": t.attention,
+            "pilot": p.pilot,
+            "platform": p.platform,
+            "target_class": t.target_class,
+            "distractor_class": t.distractor_class,
+            "team_id": t.team_id,
+            "team_sha256": t.team_sha256,
+            "pca_version": t.pca_version,
+            "token": json.dumps(t.token) if t.token is not None else None,
+            "labelled_tokens": json.dumps(t.labelled_tokens) if t.labelled_tokens else None,
+            "image_order": json.dumps(t.image_ids),
+        }
+
+
+def caption_rows(session: Session, study: Study, include_pilot: bool = False) -> Iterator[dict]:
+    for p, t in _submitted_trials(session, study, include_pilot):
+        labels = (t.labels or []) + ["", "", ""]
+        yield {
+            "study_id": study.id,
+            "participant_id": p.id,
+            "worker_id": worker_id(p),
+            "image_id": t.image_ids[0],
+            "class": t.target_class,
+            "label_1": labels[0],
+            "label_2": labels[1],
+            "label_3": labels[2],
+            "submitted_at": t.submitted_at,
+            "shown_at": t.shown_at,
+            "duration_ms": duration_ms(t),
+            "attention_check": t.attention,
+            "check_word": t.check_word,
+            "passed_check": t.correct if t.attention else None,
+            "pilot": p.pilot,
+        }
+
+
+def to_csv(rows: Iterator[dict], columns: tuple[str, ...]) -> str:
+    """Rows as CSV text with a header; every cell through ``safe_cell``."""
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(columns)
+    for row in rows:
+        writer.writerow([safe_cell(row.get(c)) for c in columns])
+    return out.getvalue()
+
+
+def export_csv(session: Session, study: Study, what: str, include_pilot: bool = False) -> str:
+    """``what`` is "responses" (token studies) or "captions" (caption studies)."""
+    if what == "responses":
+        return to_csv(response_rows(session, study, include_pilot), RESPONSE_COLUMNS)
+    if what == "captions":
+        return to_csv(caption_rows(session, study, include_pilot), CAPTION_COLUMNS)
+    raise ValueError(f"export must be 'responses' or 'captions', got {what!r}")

@@ -1,0 +1,202 @@
+"""What the service loads at start: CIFAR-10, the 10-D image features, teams, the embedder.
+
+Anything missing is recorded with the command that fixes it, so the server starts on
+a fresh machine and says (log, /health, pages) what to run. One ``Resources`` object
+hangs on ``app.state``; nothing here is a module global.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import threading
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from agents import data, registry
+from app.config import Settings
+from app.services.errors import NotFound, Unavailable
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Missing:
+    """A missing resource: what it is and the command that provides it."""
+
+    what: str
+    fix: str
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class BaselineTokens:
+    """The Sentence-BERT-PCA baseline: label tokens' first two PCA dims, (10, 2)."""
+
+    tokens: np.ndarray  # (10, 2)
+    version: str
+
+
+@dataclass
+class Resources:
+    """Loaded models and data, plus what could not be loaded."""
+
+    settings: Settings
+    splits: dict[str, data.Split] = field(default_factory=dict)
+    features: Any = None  # agents.features.ImageFeatures
+    teams: dict[str, Any] = field(default_factory=dict)  # team id -> agents.team.Team
+    missing: dict[str, Missing] = field(default_factory=dict)
+    _embedder: Any = None
+    _baseline: BaselineTokens | None = None
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    # --- loading ----------------------------------------------------------------------
+
+    @classmethod
+    def load(cls, settings: Settings) -> Resources:
+        """Load everything that is installed; record what is not (never raises)."""
+        res = cls(settings)
+        res._load_data()
+        res._load_features()
+        res._load_teams()
+        if settings.preload_embedder:
+            with contextlib.suppress(Unavailable):  # recorded in res.missing
+                res.embedder()
+        for item in res.missing.values():
+            log.warning("missing %s: %s (%s)", item.what, item.fix, item.detail)
+        return res
+
+    def _load_data(self) -> None:
+        for split in data.SPLITS:
+            try:
+                self.splits[split] = data.load_split(split, self.settings.data_dir)
+            except data.DataError as exc:
+                self.missing["data"] = Missing(
+                    "CIFAR-10 images",
+                    "protocomm data import PATH (or protocomm data fetch)",
+                    str(exc),
+                )
+
+    def _load_features(self) -> None:
+        from agents import features
+
+        try:
+            self.features = features.load_features(self.settings.models_dir)
+        except registry.ArtifactError as exc:
+            self.missing["features"] = Missing(
+                "10-D image features", "protocomm features build", str(exc)
+            )
+
+    def _load_teams(self) -> None:
+        try:
+            from agents import team as team_module  # type: ignore[attr-defined,unused-ignore]
+        except ImportError as exc:
+            self.missing["teams"] = Missing("listener teams", "protocomm teams train", str(exc))
+            return
+        try:
+            teams = team_module.list_teams(self.settings.models_dir)
+        except Exception as exc:  # a corrupt team must not stop the server from starting
+            self.missing["teams"] = Missing("listener teams", "protocomm teams train", str(exc))
+            return
+        self.teams = {t.id: t for t in teams}
+        if not teams:
+            self.missing["teams"] = Missing(
+                "listener teams", "protocomm teams train", f"no teams in {self.settings.models_dir}"
+            )
+
+    # --- access -----------------------------------------------------------------------
+
+    def split(self, name: str) -> data.Split:
+        if name not in data.SPLITS:
+            raise NotFound(f"unknown split {name!r}; expected one of {', '.join(data.SPLITS)}")
+        if name not in self.splits:
+            raise Unavailable("CIFAR-10 is not imported: run `protocomm data import PATH`")
+        return self.splits[name]
+
+    def image(self, image_id: str) -> np.ndarray:
+        """The (32, 32, 3) uint8 image with a stable id like ``test-00042``."""
+        split, index = self._parse(image_id)
+        images = self.split(split).images
+        return np.asarray(images[index])  # (32, 32, 3)
+
+    def image_class(self, image_id: str) -> str:
+        split, index = self._parse(image_id)
+        return data.CLASSES[int(self.split(split).labels[index])]
+
+    def image_features(self, image_ids: list[str]) -> np.ndarray:
+        """The 10-D features of these images, (n, 10) float32."""
+        if self.features is None:
+            raise Unavailable("the 10-D image features are missing: run `protocomm features build`")
+        rows = []
+        for image_id in image_ids:
+            split, index = self._parse(image_id)
+            table, _ = self.features.split(split)
+            rows.append(table[index])
+        return np.stack(rows).astype(np.float32)  # (n, 10)
+
+    def _parse(self, image_id: str) -> tuple[str, int]:
+        try:
+            split, index = data.parse_image_id(image_id)
+        except ValueError as exc:
+            raise NotFound(str(exc)) from exc
+        count = (
+            len(self.splits[split])
+            if split in self.splits
+            else 50000
+            if split == "train"
+            else 10000
+        )
+        if index >= count:
+            raise NotFound(f"no image {image_id!r}: the {split} split has {count} images")
+        return split, index
+
+    def team(self, team_id: str) -> Any:
+        if team_id not in self.teams:
+            known = (
+                ", ".join(sorted(self.teams)) or "none are installed (run `protocomm teams train`)"
+            )
+            raise NotFound(f"unknown team {team_id!r}; registered teams: {known}")
+        return self.teams[team_id]
+
+    def embedder(self) -> Any:
+        """The Sentence-BERT + fixed PCA embedder, loaded on first use (thread-safe)."""
+        with self._lock:
+            if self._embedder is None:
+                from agents import language
+
+                try:
+                    embedder = language.load_embedder("bert", self.settings.models_dir)
+                    embedder.embed(["warm up"])  # loads the MiniLM weights now, not mid-request
+                except (registry.ArtifactError, language.LanguageError, OSError) as exc:
+                    self.missing["language"] = Missing(
+                        "language embedder", "protocomm language build", str(exc)
+                    )
+                    raise Unavailable(f"the language embedder is missing: {exc}") from exc
+                self.missing.pop("language", None)
+                self._embedder = embedder
+            return self._embedder
+
+    def baseline_tokens(self) -> BaselineTokens:
+        """The paper's BERT baseline: first 2 PCA dims of each label's token, (10, 2)."""
+        from agents import language
+
+        if self._baseline is None:
+            embedder = self.embedder()
+            tokens = language.label_tokens(embedder)[:, :2].astype(np.float64)  # (10, 2)
+            self._baseline = BaselineTokens(tokens, str(embedder.version))
+        return self._baseline
+
+    def health(self) -> dict[str, Any]:
+        """A JSON-able summary for /health."""
+        return {
+            "status": "ok" if not self.missing else "degraded",
+            "data": sorted(self.splits),
+            "features": self.features is not None,
+            "teams": sorted(self.teams),
+            "embedder": "loaded" if self._embedder is not None else "not loaded yet",
+            "missing": [
+                {"what": m.what, "fix": m.fix, "detail": m.detail} for m in self.missing.values()
+            ],
+        }

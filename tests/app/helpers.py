@@ -1,0 +1,61 @@
+"""Small helpers the service tests share: create a study, walk a participant through it."""
+
+from __future__ import annotations
+
+import re
+
+from fastapi.testclient import TestClient
+
+TRIAL_FORM = re.compile(r'action="(/p/[^"]+/trial/[^"]+)"')
+CHOICE = re.compile(r'name="choice" value="([^"]+)"')
+
+
+def create_study(client: TestClient, admin: dict[str, str], **spec: object) -> dict:
+    body = {
+        "name": "Token study",
+        "kind": "token",
+        "trials_per_participant": 4,
+        "completion_code": "CODE-1234",
+        "conditions": [{"name": "BERT", "baseline": True}],
+    }
+    body.update(spec)
+    response = client.post("/api/v1/studies", json=body, headers=admin)
+    assert response.status_code == 201, response.text
+    return response.json()
+
+
+def enter(client: TestClient, slug: str, **params: str) -> str:
+    """Open the entry link; returns the participant page path it redirects to."""
+    response = client.get(f"/s/{slug}", params=params, follow_redirects=False)
+    assert response.status_code == 303, response.text
+    return response.headers["location"]
+
+
+def consent_and_start(client: TestClient, page: str) -> None:
+    assert client.post(f"{page}/consent", data={"agree": "yes"}).status_code == 200
+    assert client.post(f"{page}/start").status_code == 200
+
+
+def answer_token_trial(client: TestClient, page: str, pick: int = 0) -> str:
+    """Answer the current trial by picking image ``pick``; returns that page's HTML."""
+    html = client.get(page).text
+    action = TRIAL_FORM.search(html)
+    assert action, html
+    keys = CHOICE.findall(html)
+    assert len(keys) == 2
+    response = client.post(action.group(1), data={"choice": keys[pick]})
+    assert response.status_code == 200, response.text
+    return html
+
+
+def answer_caption_trial(client: TestClient, page: str, labels: list[str]) -> str:
+    html = client.get(page).text
+    action = TRIAL_FORM.search(html)
+    assert action, html
+    check = re.search(r"type the word <strong>(\w+)</strong>", html)
+    if check:
+        labels = [check.group(1), *labels[1:]]
+    form = {f"label_{i + 1}": v for i, v in enumerate(labels)}
+    response = client.post(action.group(1), data=form)
+    assert response.status_code == 200, response.text
+    return html
