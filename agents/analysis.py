@@ -87,10 +87,10 @@ class Analysis:
                 name: {
                     "samples": g.samples,
                     "unique_workers": g.unique_workers,
-                    "accuracy": g.accuracy,
+                    "accuracy": _finite(g.accuracy),
                     "correct": g.correct,
-                    "ci95": [g.ci_low, g.ci_high],
-                    "binom_p": g.binom_p,
+                    "ci95": [_finite(g.ci_low), _finite(g.ci_high)],
+                    "binom_p": _finite(g.binom_p),
                 }
                 for name, g in self.groups.items()
             },
@@ -101,8 +101,13 @@ class Analysis:
         }
 
 
-def vars_of(c: ChiSquare) -> dict[str, float | int]:
-    return {"chi2": c.chi2, "p": c.p, "dof": c.dof, "n": c.n}
+def vars_of(c: ChiSquare) -> dict[str, float | int | None]:
+    return {"chi2": _finite(c.chi2), "p": _finite(c.p), "dof": c.dof, "n": c.n}
+
+
+def _finite(value: float) -> float | None:
+    """NaN (an undefined statistic, e.g. a group with no answers) becomes JSON null."""
+    return None if math.isnan(value) else value
 
 
 def _flag(value: str, column: str, line: int) -> bool:

@@ -152,6 +152,32 @@ def _cmd_theory_optimize(args: argparse.Namespace) -> None:
     print(json.dumps(theory.optimize_report(game, config, args.seed, args.trials)))
 
 
+def _cmd_analyze(args: argparse.Namespace) -> None:
+    from agents import analysis
+
+    cfg = analysis.AnalysisConfig(
+        baseline=args.baseline,
+        exclude=tuple(args.exclude),
+        sd_filter=None if args.no_time_filter else args.sd,
+    )
+    result = analysis.analyse(analysis.read_export(Path(args.export)), cfg)
+    if args.json:
+        print(json.dumps(result.to_json(), indent=2))
+    else:
+        print(analysis.format_report(result, cfg))
+
+
+def _cmd_pilot(args: argparse.Namespace) -> None:
+    from app.services.errors import ServiceError  # the service's own CLI entry points
+    from app.services.pilot import pilot_from_settings
+
+    try:
+        report = pilot_from_settings(args.study, args.participants, args.team, args.seed)
+    except ServiceError as exc:
+        raise UsageError(str(exc)) from exc
+    print(json.dumps(report.to_json(), indent=2))
+
+
 def _cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
@@ -245,6 +271,23 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--port", type=int, default=8000)
     serve.add_argument("--workers", type=int, default=1)
     serve.set_defaults(run=_cmd_serve)
+
+    analyze = commands.add_parser("analyze", help="analyse a study's responses.csv export")
+    analyze.add_argument("export", help="responses CSV exported by the study service")
+    analyze.add_argument("--baseline", required=True, help="the group compared with the others")
+    analyze.add_argument(
+        "--exclude", action="extend", nargs="+", default=[], help="leave out these groups"
+    )
+    analyze.add_argument("--sd", type=float, default=3.0, help="time filter width in SDs")
+    analyze.add_argument("--no-time-filter", action="store_true", help="keep every trial")
+    analyze.add_argument("--json", action="store_true")
+    analyze.set_defaults(run=_cmd_analyze)
+    pilot = commands.add_parser("pilot", help="run simulated participants through a study")
+    pilot.add_argument("study", help="study id or slug")
+    pilot.add_argument("--participants", type=int, default=10)
+    pilot.add_argument("--team", help="answer with this 2-D listener team (default: at random)")
+    pilot.add_argument("--seed", type=int, default=0)
+    pilot.set_defaults(run=_cmd_pilot)
     return parser
 
 

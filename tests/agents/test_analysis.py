@@ -1,0 +1,110 @@
+"""The study analysis on hand-made exports with known counts (the paper's Table)."""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import pytest
+
+from agents import analysis, cli
+
+# The paper's user-study table: group -> (samples, accuracy); correct = round(n * acc).
+PAPER = {
+    "BERT": (597, 0.6583),
+    "Proto-1": (294, 0.4932),
+    "Proto-2": (301, 0.7608),
+    "Proto-3": (296, 0.7027),
+    "Proto-4": (300, 0.7900),
+    "Proto-5": (305, 0.7410),
+}
+
+
+def write_export(path: Path, groups: dict[str, tuple[int, float]], outliers: int = 0) -> None:
+    """A responses.csv with the given counts; workers cycle through 30 ids per group."""
+    columns = [
+        "study_id",
+        "participant_id",
+        "worker_id",
+        "group",
+        "trial_index",
+        "correct",
+        "duration_ms",
+        "attention_check",
+    ]
+    with path.open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow(columns)
+        for name, (n, acc) in groups.items():
+            correct = round(n * acc)
+            for i in range(n):
+                duration = 4000 + (i % 7) * 100
+                writer.writerow([1, i, f"{name}-w{i % 30}", name, i, int(i < correct), duration, 0])
+        # Attention checks are never scored; outliers are dropped by the 3-SD rule.
+        writer.writerow([1, 0, "x", "BERT", 99, 0, 4000, 1])
+        for i in range(outliers):
+            writer.writerow([1, 0, "slow", "BERT", 100 + i, 0, 10_000_000, 0])
+
+
+def test_paper_chi_square_is_reproduced(tmp_path: Path) -> None:
+    export = tmp_path / "responses.csv"
+    write_export(export, PAPER)
+    result = analysis.analyse(analysis.read_export(export), analysis.AnalysisConfig("BERT"))
+    assert result.groups["BERT"].samples == 597
+    assert result.groups["BERT"].correct == 393
+    assert result.groups["BERT"].unique_workers == 30
+    assert result.pooled.n == 2093 and result.pooled.dof == 1
+    assert result.pooled.chi2 == pytest.approx(3.21, abs=0.005)
+    assert result.pooled.p == pytest.approx(0.073, abs=0.0005)
+    # Without Proto-1: chi2(1, N=1799) = 16.15, p < .0001.
+    cfg = analysis.AnalysisConfig("BERT", exclude=("Proto-1",))
+    without = analysis.analyse(analysis.read_export(export), cfg)
+    assert without.pooled.n == 1799
+    assert without.pooled.chi2 == pytest.approx(16.15, abs=0.005)
+    assert without.pooled.p < 1e-4
+
+
+def test_time_filter_drops_outliers_and_can_be_switched_off(tmp_path: Path) -> None:
+    export = tmp_path / "responses.csv"
+    write_export(export, {"BERT": (100, 0.6), "Proto": (100, 0.8)}, outliers=2)
+    responses = analysis.read_export(export)
+    on = analysis.analyse(responses, analysis.AnalysisConfig("BERT"))
+    off = analysis.analyse(responses, analysis.AnalysisConfig("BERT", sd_filter=None))
+    assert on.dropped_by_time == 2 and on.groups["BERT"].samples == 100
+    assert off.dropped_by_time == 0 and off.groups["BERT"].samples == 102
+
+
+def test_accuracy_interval_and_binomial_test() -> None:
+    low, high = analysis.wilson(70, 100)
+    assert low < 0.7 < high and high - low == pytest.approx(0.18, abs=0.01)
+    stats = analysis.group_stats(
+        [analysis.Response("g", f"w{i}", i < 70, 1.0) for i in range(100)], 0.5
+    )
+    assert stats.accuracy == 0.7 and stats.binom_p < 0.001
+
+
+def test_cli_json_shape(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    export = tmp_path / "responses.csv"
+    write_export(export, PAPER)
+    assert cli.main(["analyze", str(export), "--baseline", "BERT", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert set(out) >= {"groups", "pooled", "per_group"}
+    assert out["groups"]["Proto-2"]["samples"] == 301
+    assert set(out["pooled"]) >= {"chi2", "p", "dof", "n"}
+    assert set(out["per_group"]["Proto-1"]) >= {"chi2", "p", "n"}
+    assert cli.main(["analyze", str(export), "--baseline", "BERT", "--exclude", "Proto-1"]) == 0
+    text = capsys.readouterr().out
+    assert "chi2(1, N=1799) = 16.15" in text
+
+
+def test_cli_errors_are_one_sentence(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    export = tmp_path / "responses.csv"
+    write_export(export, PAPER)
+    assert cli.main(["analyze", str(export), "--baseline", "Nope"]) == 2
+    assert "baseline group 'Nope'" in capsys.readouterr().err
+    bad = tmp_path / "bad.csv"
+    bad.write_text("a,b\n1,2\n")
+    assert cli.main(["analyze", str(bad), "--baseline", "BERT"]) == 2
+    assert "lacks the column" in capsys.readouterr().err
+    assert cli.main(["analyze", str(tmp_path / "missing.csv"), "--baseline", "BERT"]) == 2
