@@ -46,12 +46,16 @@ def _progress_bar(desc: str) -> Callable[[int, int], None]:
 
 def _cmd_data_fetch(args: argparse.Namespace) -> None:
     counts = data.fetch(url=args.url, md5=args.md5, progress=_progress_bar("CIFAR-10"))
-    print(f"imported {counts['train']} train and {counts['test']} test images into {data.cache_dir()}")
+    print(
+        f"imported {counts['train']} train and {counts['test']} test images into {data.cache_dir()}"
+    )
 
 
 def _cmd_data_import(args: argparse.Namespace) -> None:
     counts = data.import_path(Path(args.path))
-    print(f"imported {counts['train']} train and {counts['test']} test images into {data.cache_dir()}")
+    print(
+        f"imported {counts['train']} train and {counts['test']} test images into {data.cache_dir()}"
+    )
 
 
 def _cmd_features_build(args: argparse.Namespace) -> None:

@@ -21,6 +21,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -160,7 +161,9 @@ def evaluate(model: ResNet9, images: np.ndarray, labels: np.ndarray, tta: bool =
 def extract(model: ResNet9, images: np.ndarray, batch: int = 1000) -> np.ndarray:
     """Penultimate-layer features, (n, 8 * width) float32."""
     model.eval()
-    chunks = [model.features(to_input(images[lo : lo + batch])) for lo in range(0, len(images), batch)]
+    chunks = [
+        model.features(to_input(images[lo : lo + batch])) for lo in range(0, len(images), batch)
+    ]
     return torch.cat(chunks).numpy().astype(np.float32)
 
 
@@ -198,12 +201,16 @@ def train_classifier(
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)  # initialisation only; batches use explicit generators
-    model = ResNet9(cfg.width).to(memory_format=torch.channels_last)
-    decay, no_decay = [], []
-    for name, param in model.named_parameters():
-        (no_decay if param.ndim == 1 else decay).append(param)
+    model = ResNet9(cfg.width).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
+    # BatchNorm scales and shifts are not decayed.
+    decay = [p for p in model.parameters() if p.ndim > 1]
+    no_decay = [p for p in model.parameters() if p.ndim == 1]
+    groups: list[dict[str, Any]] = [
+        {"params": decay, "weight_decay": cfg.weight_decay},
+        {"params": no_decay, "weight_decay": 0.0},
+    ]
     optimizer = torch.optim.SGD(
-        [{"params": decay, "weight_decay": cfg.weight_decay}, {"params": no_decay}],
+        groups,
         lr=0.0,
         momentum=0.9,
         nesterov=True,
@@ -228,7 +235,11 @@ def train_classifier(
             loss.backward()
             optimizer.step()
             if progress:
-                progress(f"epoch {epoch + 1}/{cfg.epochs} loss {loss.item():.3f}", step + 1, steps_per_epoch)
+                progress(
+                    f"epoch {epoch + 1}/{cfg.epochs} loss {loss.item():.3f}",
+                    step + 1,
+                    steps_per_epoch,
+                )
         elapsed += time.perf_counter() - began
         accuracy = evaluate(model, np.asarray(test.images), np.asarray(test.labels), tta=False)
         log.info("epoch %d: test accuracy %.4f (%.0f s so far)", epoch + 1, accuracy, elapsed)
@@ -297,7 +308,10 @@ def build(
     train, test = data.load_split("train", root), data.load_split("test", root)
     checkpoint_dir = checkpoint_dir or data.data_dir() / "features-build"
     model, metrics = train_classifier(cfg, train, test, checkpoint_dir, progress)
-    train_x, test_x = extract(model, np.asarray(train.images)), extract(model, np.asarray(test.images))
+    train_x, test_x = (
+        extract(model, np.asarray(train.images)),
+        extract(model, np.asarray(test.images)),
+    )
     mean, components, ratio = fit_pca(train_x, cfg.pca_dims)
     metrics["pca_explained_variance"] = float(ratio.sum())
     settings = asdict(cfg)
@@ -349,7 +363,9 @@ class ImageFeatures:
 def load_features(models: Path | None = None) -> ImageFeatures:
     """Load the 10-D features; raises ArtifactError naming `protocomm features build`."""
     try:
-        meta, tensors = registry.load("features/cifar10", {"train": (-1, -1), "test": (-1, -1)}, models)
+        meta, tensors = registry.load(
+            "features/cifar10", {"train": (-1, -1), "test": (-1, -1)}, models
+        )
     except registry.ArtifactError as exc:
         raise registry.ArtifactError(f"{exc}; build them with `protocomm features build`") from exc
     return ImageFeatures(

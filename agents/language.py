@@ -127,7 +127,9 @@ def check_texts(texts: list[str]) -> list[str]:
         if not isinstance(text, str) or not text.strip():
             raise LanguageError("every text must be a non-empty string")
         if len(text) > MAX_TEXT_CHARS:
-            raise LanguageError(f"texts must be at most {MAX_TEXT_CHARS} characters, got {len(text)}")
+            raise LanguageError(
+                f"texts must be at most {MAX_TEXT_CHARS} characters, got {len(text)}"
+            )
         cleaned.append(text.strip())
     return cleaned
 
@@ -198,7 +200,9 @@ def load_embedder(
     if name != "bert":
         raise LanguageError(f"unknown embedder {name!r}; expected 'bert' or 'hand'")
     try:
-        meta, tensors = registry.load(PCA_ARTIFACT, {"mean": (384,), "components": (3, 384)}, models)
+        meta, tensors = registry.load(
+            PCA_ARTIFACT, {"mean": (384,), "components": (3, 384)}, models
+        )
     except registry.ArtifactError as exc:
         raise registry.ArtifactError(f"{exc}; fit it with `protocomm language build`") from exc
     return BertEmbedder(
@@ -231,8 +235,14 @@ def render_figure(path: Path, encoder: SentenceEncoder | None = None) -> None:
         rows = [i for i, (c, _) in enumerate(pairs) if c == cls]
         ax.scatter(points[rows, 0], points[rows, 1], color=colours(index), label=cls, s=30)
         for i in rows:
-            ax.annotate(pairs[i][1], points[i], fontsize=6, alpha=0.7, xytext=(3, 2),
-                        textcoords="offset points")
+            ax.annotate(
+                pairs[i][1],
+                points[i],
+                fontsize=6,
+                alpha=0.7,
+                xytext=(3, 2),
+                textcoords="offset points",
+            )
     ax.set_title("2-D PCA of MiniLM embeddings of the 68 PCA sentences")
     ax.set_xlabel("PC 1")
     ax.set_ylabel("PC 2")

@@ -49,7 +49,10 @@ def main() -> None:
     base = seconds_per_epoch(16, True, args.batches)
     print(f"{'setting':32s} {'s/epoch':>8s} {'ratio':>6s}")
     print(f"{'width 16, channels_last (default)':32s} {base:8.1f} {1.0:6.2f}")
-    for label, width, cl in (("width 16, contiguous", 16, False), ("width 24, channels_last", 24, True)):
+    for label, width, cl in (
+        ("width 16, contiguous", 16, False),
+        ("width 24, channels_last", 24, True),
+    ):
         value = seconds_per_epoch(width, cl, args.batches)
         print(f"{label:32s} {value:8.1f} {value / base:6.2f}")
     try:

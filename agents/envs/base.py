@@ -66,7 +66,9 @@ def check_env(env: Env, batch: int = 4, seed: int = 0) -> None:
         for obs, spec in zip(observations, env.agents):
             assert obs.shape == (batch, spec.obs_dim), f"{spec.name}: obs {tuple(obs.shape)}"
             assert torch.isfinite(obs).all(), f"{spec.name}: non-finite observation"
-        actions = [torch.rand(batch, spec.total_action_dim, generator=generator) for spec in env.agents]
+        actions = [
+            torch.rand(batch, spec.total_action_dim, generator=generator) for spec in env.agents
+        ]
         observations, reward, done = env.step(actions)
         assert reward.shape == (batch,), f"reward must be (batch,), got {tuple(reward.shape)}"
         steps += 1

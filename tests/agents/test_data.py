@@ -53,7 +53,7 @@ def test_import_from_a_plain_folder(tmp_path, tiny_images):
 
 def test_classes_groups_and_ids():
     assert data.CLASSES[0] == "airplane" and data.CLASSES[-1] == "truck"
-    assert data.VEHICLES == {"airplane", "automobile", "ship", "truck"}
+    assert set(data.VEHICLES) == {"airplane", "automobile", "ship", "truck"}
     assert len(data.ANIMALS) == 6 and not data.ANIMALS & data.VEHICLES
     assert data.parse_image_id("train-01234") == ("train", 1234)
     for bad in ("val-00001", "test-1", "test-abcde", "../etc"):
@@ -117,7 +117,9 @@ def test_fetch_downloads_checks_md5_and_imports(tmp_path, official_archive):
     server, base = _serve(archive.parent)
     try:
         seen: list[int] = []
-        counts = data.fetch(tmp_path / "root", f"{base}/{archive.name}", md5, lambda d, t: seen.append(d))
+        counts = data.fetch(
+            tmp_path / "root", f"{base}/{archive.name}", md5, lambda d, t: seen.append(d)
+        )
         assert counts == {"train": 30, "test": 20} and seen[-1] == archive.stat().st_size
         with pytest.raises(data.DataError, match="checksum"):
             data.fetch(tmp_path / "other", f"{base}/{archive.name}", "0" * 32)

@@ -68,9 +68,7 @@ def test_augment_outputs_are_crops_of_the_padded_image_or_their_mirrors():
     assert out.shape == x.shape
     padded = torch.nn.functional.pad(x, (4, 4, 4, 4), mode="reflect")
     for i in range(len(x)):
-        windows = [
-            padded[i, :, dy : dy + 32, dx : dx + 32] for dy in range(9) for dx in range(9)
-        ]
+        windows = [padded[i, :, dy : dy + 32, dx : dx + 32] for dy in range(9) for dx in range(9)]
         assert any(torch.equal(out[i], w) or torch.equal(out[i], w.flip(2)) for w in windows)
 
 
