@@ -182,6 +182,17 @@ def _cmd_pilot(args: argparse.Namespace) -> None:
     print(json.dumps(report.to_json(), indent=2))
 
 
+def _cmd_evaluate_captions(args: argparse.Namespace) -> None:
+    from app.services.errors import ServiceError
+    from app.services.loop import evaluate_from_settings
+
+    try:
+        scores = evaluate_from_settings(args.study, args.team, args.trials, args.seed)
+    except ServiceError as exc:
+        raise UsageError(str(exc)) from exc
+    print(json.dumps(scores, indent=2))
+
+
 def _cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
@@ -292,6 +303,14 @@ def build_parser() -> argparse.ArgumentParser:
     pilot.add_argument("--team", help="answer with this 2-D listener team (default: at random)")
     pilot.add_argument("--seed", type=int, default=0)
     pilot.set_defaults(run=_cmd_pilot)
+    loop = commands.add_parser(
+        "evaluate-captions", help="evaluate a listener team with a caption study's labels"
+    )
+    loop.add_argument("study", help="caption study id or slug")
+    loop.add_argument("--team", required=True, help="a proto-bert or cont-bert team id")
+    loop.add_argument("--trials", type=int, default=500, help="trials per condition")
+    loop.add_argument("--seed", type=int, default=0)
+    loop.set_defaults(run=_cmd_evaluate_captions)
     return parser
 
 

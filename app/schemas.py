@@ -193,3 +193,18 @@ class TeamInfo(BaseModel):
     sha256: str
     holdout: list[str] | None
     comm_dim: int
+
+
+class EvaluateRequest(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    team: str
+    trials: int = Field(default=500, ge=10, le=5000)
+    seed: int = Field(default=0, ge=0)
+    include_pilot: bool = False
+
+
+class CaptionEvaluation(BaseModel):
+    team: str
+    study_id: int
+    scores: dict[str, float]

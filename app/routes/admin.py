@@ -10,7 +10,7 @@ from pydantic import ValidationError
 
 from app.deps import ResourcesDep, SecretsDep, SessionDep, is_admin
 from app.schemas import ConditionCreate, StudyCreate
-from app.services import studies
+from app.services import loop, studies
 from app.services.analysis_view import analyse_study
 from app.services.auth import COOKIE, COOKIE_MAX_AGE
 from app.services.errors import Invalid, ServiceError
@@ -173,12 +173,22 @@ def _form_error(
     )
 
 
+def _study_context(request: Request, session: Any, res: Any, study: Any) -> dict[str, Any]:
+    return {
+        "study": study,
+        "counts": studies.counts(session, study),
+        "entry": str(request.url_for("entry", slug=study.slug)),
+        "caption_teams": [t.id for t in res.teams.values() if t.embedder == "bert" and t.lexicon],
+    }
+
+
 @router.get("/admin/studies/{study_id}")
 def study_page(
     study_id: int,
     request: Request,
     session: SessionDep,
     secrets: SecretsDep,
+    res: ResourcesDep,
     baseline: str | None = None,
     exclude: Annotated[list[str], Query()] = [],  # noqa: B006 - FastAPI query list default
     time_filter: str = "on",
@@ -186,14 +196,8 @@ def study_page(
     if not is_admin(request, secrets):
         return _login_redirect()
     study = studies.get_study(session, study_id)
-    context: dict[str, Any] = {
-        "study": study,
-        "counts": studies.counts(session, study),
-        "entry": str(request.url_for("entry", slug=study.slug)),
-        "baseline": baseline,
-        "exclude": exclude,
-        "time_filter": time_filter,
-    }
+    context = _study_context(request, session, res, study)
+    context.update(baseline=baseline, exclude=exclude, time_filter=time_filter)
     if study.kind == "token" and baseline:
         try:
             result, cfg, chart = analyse_study(
@@ -217,3 +221,25 @@ def study_status(
         return _login_redirect()
     studies.set_status(session, studies.get_study(session, study_id), status)
     return RedirectResponse(f"/admin/studies/{study_id}", status_code=303)
+
+
+@router.post("/admin/studies/{study_id}/evaluate")
+def evaluate_team(
+    study_id: int,
+    request: Request,
+    session: SessionDep,
+    secrets: SecretsDep,
+    res: ResourcesDep,
+    team: Annotated[str, Form()],
+) -> Response:
+    """Evaluate a listener team with this caption study's labels; shows the scores."""
+    if not is_admin(request, secrets):
+        return _login_redirect()
+    study = studies.get_study(session, study_id)
+    context = _study_context(request, session, res, study)
+    context["eval_team"] = team
+    try:
+        context["scores"] = loop.evaluate_team(session, study, res, team)
+    except ServiceError as exc:
+        context["eval_error"] = str(exc)
+    return _page(request, "admin_study.html", context)

@@ -10,14 +10,17 @@ from fastapi.responses import Response
 from app.deps import AdminDep, ResourcesDep, SessionDep
 from app.models import Study
 from app.schemas import (
+    CaptionEvaluation,
     ConditionPublic,
+    EvaluateRequest,
     StatusChange,
     StudyCounts,
     StudyCreate,
     StudyPublic,
 )
-from app.services import export, studies
+from app.services import export, loop, studies
 from app.services.analysis_view import analyse_study
+from app.services.errors import NotFound
 
 router = APIRouter(prefix="/api/v1/studies", tags=["studies"])
 
@@ -83,13 +86,16 @@ def live_counts(
 def export_csv(
     study_id: int, what: str, session: SessionDep, _: AdminDep, include_pilot: bool = False
 ) -> Response:
-    """CSV of ``responses`` (one row per answered trial) or ``captions``."""
-    if what not in ("responses", "captions"):
-        from app.services.errors import NotFound
-
-        raise NotFound("exports are responses.csv and captions.csv")
+    """CSV of ``responses`` (one row per answered trial), ``captions`` (one row per image),
+    or ``caption-texts`` (``class,text``, one row per label: the file agents.eval reads)."""
     study = studies.get_study(session, study_id)
-    body = export.export_csv(session, study, what, include_pilot)
+    if what == "caption-texts":
+        rows = loop.caption_text_rows(session, study, include_pilot)
+        body = export.to_csv(iter(rows), ("class", "text"))
+    elif what in ("responses", "captions"):
+        body = export.export_csv(session, study, what, include_pilot)
+    else:
+        raise NotFound("exports are responses.csv, captions.csv and caption-texts.csv")
     filename = f"study-{study.id}-{what}.csv"
     return Response(
         body,
@@ -118,3 +124,15 @@ def analysis_json(
         include_pilot,
     )
     return result.to_json()
+
+
+@router.post("/{study_id}/evaluate")
+def evaluate(
+    study_id: int, body: EvaluateRequest, session: SessionDep, res: ResourcesDep, _: AdminDep
+) -> CaptionEvaluation:
+    """Evaluate a listener team with this caption study's labels (Caption In / Out)."""
+    study = studies.get_study(session, study_id)
+    scores = loop.evaluate_team(
+        session, study, res, body.team, body.trials, body.seed, body.include_pilot
+    )
+    return CaptionEvaluation(team=body.team, study_id=study.id, scores=scores)

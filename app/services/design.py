@@ -93,16 +93,18 @@ def caption_trials(study: Study, res: Resources, rng: np.random.Generator) -> li
 class TokenSource:
     """Where a condition's tokens come from, resolved once per participant."""
 
-    class_tokens: dict[str, np.ndarray]  # class -> (2,)
+    class_tokens: dict[str, np.ndarray]  # class -> (2,), the labelled nodes' positions
     team: Any | None
     team_id: str | None
     team_sha256: str | None
     pca_version: str
     pairs: list[tuple[str, str]]
+    speak_target: bool = False
+    """True when the team has no per-class tokens: its speaker talks about the target image."""
 
     def target_token(self, res: Resources, cls: str, image_id: str) -> np.ndarray:
         """The unlabelled token: the class's token, or the team speaking about the image."""
-        if cls in self.class_tokens:
+        if not self.speak_target and cls in self.class_tokens:
             return self.class_tokens[cls]
         assert self.team is not None
         spoken = self.team.speak(res.image_features([image_id]))  # (1, comm_dim)
@@ -127,11 +129,13 @@ def token_source(study: Study, cond: Condition, res: Resources) -> TokenSource:
     if team.holdout is not None:
         pairs = [(str(team.holdout[0]), str(team.holdout[1]))]
     tokens = {c: np.asarray(v, dtype=np.float64)[:2] for c, v in (team.class_tokens or {}).items()}
+    never_seen = set(team.holdout or ())
     for cls in data.CLASSES:
-        if cls not in tokens and not any(cls in p for p in pairs):
+        if cls not in tokens and cls not in never_seen:
             tokens[cls] = _mean_spoken_token(team, res, cls, study)
     pca = res.features.pca_sha256 if res.features is not None else ""
-    return TokenSource(tokens, team, team.id, team.sha256, str(pca), pairs)
+    speak = not team.class_tokens
+    return TokenSource(tokens, team, team.id, team.sha256, str(pca), pairs, speak_target=speak)
 
 
 def _mean_spoken_token(team: Any, res: Resources, cls: str, study: Study) -> np.ndarray:

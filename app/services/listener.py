@@ -1,4 +1,9 @@
-"""The zero-shot listener: caption -> Sentence-BERT + fixed PCA token -> a team's listener."""
+"""The zero-shot listener: caption -> language token -> a team's lexicon -> its listener.
+
+The token is the caption's embedding by the team's own language embedder (Sentence-BERT
++ the fixed 3-D PCA for bert teams, the paper's table for hand teams); the team's
+lexicon maps it into its channel, and its listener scores the two candidate images.
+"""
 
 from __future__ import annotations
 
@@ -10,7 +15,7 @@ import numpy as np
 
 from agents import data
 from app.services.errors import Invalid, NotFound, Unavailable
-from app.services.resources import Resources
+from app.services.resources import TEAMS_FIX, Resources
 
 log = logging.getLogger(__name__)
 
@@ -23,24 +28,28 @@ class Prediction:
     team: str
 
 
+def reads_language(team: Any) -> bool:
+    return team.lexicon is not None and team.embedder is not None
+
+
 def pick_team(res: Resources, team_id: str | None) -> Any:
-    """The named team, the configured default, or the first registered 3-D (caption) team."""
+    """The named team, the configured default, or the first registered team with a lexicon."""
     if team_id:
         team = res.team(team_id)
     elif res.settings.default_team:
         team = res.team(res.settings.default_team)
     else:
-        speakers = [t for t in res.teams.values() if t.comm_dim == 3]
-        if not speakers:
+        readers = [t for t in res.teams.values() if reads_language(t) and t.embedder == "bert"]
+        if not readers:
             raise Unavailable(
-                "no listener team that reads 3-D language tokens is registered: train one "
-                "(see `protocomm models list --kind teams`)"
+                "no registered team reads language (proto-bert, cont-bert): "
+                f"run `{TEAMS_FIX}` or name a team"
             )
-        team = speakers[0]
-    if team.comm_dim != 3:
+        team = readers[0]
+    if not reads_language(team):
         raise Invalid(
-            f"team {team.id!r} reads {team.comm_dim}-D tokens; captions embed to 3-D tokens, "
-            "so pick a team trained with language tokens (comm_dim 3)"
+            f"team {team.id!r} ({team.method}) has no language channel; use a proto-bert, "
+            "proto-hand or cont-bert team"
         )
     return team
 
@@ -62,27 +71,39 @@ def check_pair(res: Resources, image_ids: list[str]) -> None:
             data.parse_image_id(image_id)
         except ValueError as exc:
             raise NotFound(str(exc)) from exc
-        res.image_class(image_id) if res.splits else None  # raises NotFound for out-of-range ids
+    res.image_features(image_ids)  # raises NotFound for ids past the end of a split
+
+
+def _embed(res: Resources, embedder: str, texts: list[str]) -> np.ndarray:
+    from agents import language
+
+    try:
+        return np.asarray(res.language_embedder(embedder).embed(texts), dtype=np.float32)
+    except language.LanguageError as exc:
+        raise Invalid(str(exc)) from exc
 
 
 def predict(res: Resources, items: list[tuple[str, list[str], str | None]]) -> list[Prediction]:
     """Batch prediction: (caption, [image a, image b], team or None) per item.
 
-    Captions are embedded in one batch; each team listens to its items in one call.
+    Captions are embedded in one batch per embedder; each team listens in one call.
     """
     max_chars = res.settings.max_caption_chars
     captions = [check_caption(caption, max_chars) for caption, _, _ in items]
     teams = [pick_team(res, team_id) for _, _, team_id in items]
     for _, image_ids, _ in items:
         check_pair(res, image_ids)
-    tokens = np.asarray(res.embedder().embed(captions), dtype=np.float32)  # (n, 3)
+    tokens = np.zeros((len(items), 3), dtype=np.float32)  # (n, 3)
+    for embedder in {t.embedder for t in teams}:
+        rows = [i for i, t in enumerate(teams) if t.embedder == embedder]
+        tokens[rows] = _embed(res, embedder, [captions[i] for i in rows])
     candidates = np.stack([res.image_features(ids) for _, ids, _ in items])  # (n, 2, 10)
-    probs = np.zeros((len(items), 2), dtype=np.float64)
+    probs = np.zeros((len(items), 2), dtype=np.float64)  # (n, 2)
     for team_id in {t.id for t in teams}:
         rows = [i for i, t in enumerate(teams) if t.id == team_id]
         team = res.team(team_id)
-        out = np.asarray(team.listen(tokens[rows], candidates[rows]), dtype=np.float64)  # (k, 2)
-        probs[rows] = out
+        messages = team.language_messages(tokens[rows])  # (k, comm_dim)
+        probs[rows] = np.asarray(team.listen(messages, candidates[rows]), dtype=np.float64)
     return [
         Prediction(
             choice=items[i][1][int(np.argmax(probs[i]))],

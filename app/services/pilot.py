@@ -123,16 +123,7 @@ def _tally(report: PilotReport, p: Participant) -> None:
 
 def pilot_from_settings(ref: str, n: int, team_id: str | None, seed: int) -> PilotReport:
     """Run a pilot against the database and models the ``PROTOCOMM_*`` settings name."""
-    from app import db
-    from app.config import Settings
+    from app.services.standalone import service_session
 
-    settings = Settings(preload_embedder=False)
-    engine = db.make_engine(settings.resolved_database_url)
-    try:
-        if settings.auto_migrate:
-            db.migrate(engine)
-        res = Resources.load(settings)
-        with db.session_factory(engine)() as session:
-            return run_pilot(session, find_study(session, ref), res, n, team_id, seed)
-    finally:
-        engine.dispose()
+    with service_session() as (session, res):
+        return run_pilot(session, find_study(session, ref), res, n, team_id, seed)

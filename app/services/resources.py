@@ -21,6 +21,8 @@ from app.services.errors import NotFound, Unavailable
 
 log = logging.getLogger(__name__)
 
+TEAMS_FIX = "protocomm teams train"
+
 
 @dataclass(frozen=True)
 class Missing:
@@ -90,20 +92,20 @@ class Resources:
             )
 
     def _load_teams(self) -> None:
-        try:
-            from agents import team as team_module  # type: ignore[attr-defined,unused-ignore]
-        except ImportError as exc:
-            self.missing["teams"] = Missing("listener teams", "protocomm teams train", str(exc))
-            return
-        try:
-            teams = team_module.list_teams(self.settings.models_dir)
-        except Exception as exc:  # a corrupt team must not stop the server from starting
-            self.missing["teams"] = Missing("listener teams", "protocomm teams train", str(exc))
-            return
-        self.teams = {t.id: t for t in teams}
-        if not teams:
+        """Load every registered team; a broken one is logged and skipped, not fatal."""
+        from agents import team as team_module
+
+        models = self.settings.models_dir
+        for artifact in registry.list_artifacts(team_module.KIND, models):
+            try:
+                loaded = team_module.load_team(artifact.id, models)
+            except registry.ArtifactError as exc:
+                log.error("skipping team %s: %s", artifact.id, exc)
+                continue
+            self.teams[loaded.id] = loaded
+        if not self.teams:
             self.missing["teams"] = Missing(
-                "listener teams", "protocomm teams train", f"no teams in {self.settings.models_dir}"
+                "listener teams", TEAMS_FIX, f"no loadable teams in {models / team_module.KIND}"
             )
 
     # --- access -----------------------------------------------------------------------
@@ -135,6 +137,13 @@ class Resources:
             table, _ = self.features.split(split)
             rows.append(table[index])
         return np.stack(rows).astype(np.float32)  # (n, 10)
+
+    def image_features_table(self, split: str) -> tuple[np.ndarray, np.ndarray]:
+        """All (n, 10) features of a split and their (n,) labels."""
+        if self.features is None:
+            raise Unavailable("the 10-D image features are missing: run `protocomm features build`")
+        features, labels = self.features.split(split)
+        return np.asarray(features), np.asarray(labels)
 
     def _parse(self, image_id: str) -> tuple[str, int]:
         try:
@@ -177,6 +186,14 @@ class Resources:
                 self.missing.pop("language", None)
                 self._embedder = embedder
             return self._embedder
+
+    def language_embedder(self, name: str) -> Any:
+        """The embedder a team's lexicon reads: "bert" (loaded once) or "hand" (a table)."""
+        if name == "bert":
+            return self.embedder()
+        from agents import language
+
+        return language.load_embedder(name, self.settings.models_dir)
 
     def baseline_tokens(self) -> BaselineTokens:
         """The paper's BERT baseline: first 2 PCA dims of each label's token, (10, 2)."""

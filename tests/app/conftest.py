@@ -19,12 +19,12 @@ import torch
 from fastapi.testclient import TestClient
 from PIL import Image
 from sqlalchemy import create_engine, text
+from study_helpers import ADMIN_TOKEN
 
 from agents import data, registry
 from app.config import Settings
 from app.main import create_app
 
-ADMIN_TOKEN = "test-admin-token-0123456789"
 PER_CLASS = {"train": 6, "test": 8}
 PG_ADMIN_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 REPO = Path(__file__).resolve().parents[2]
@@ -79,6 +79,42 @@ def embedder(installed: tuple[Path, Path]) -> object:
     return loaded
 
 
+@pytest.fixture(scope="session")
+def teams(installed: tuple[Path, Path], embedder: object) -> dict[str, str]:
+    """Tiny but really trained teams in the models directory, by role -> team id.
+
+    ``human``: proto-free, c = 2, all classes, with per-class most frequent tokens (the
+    paper's human-study recipe, a few episodes); ``human-spoken``: the same team without
+    class tokens (the service must ask its speaker); ``zero-shot``: proto-bert holding out
+    cat and truck (reads captions).
+    """
+    from dataclasses import replace
+
+    from agents import features, language
+    from agents import team as team_module
+
+    models = installed[1]
+    feats = features.load_features(models)
+    train_x, train_y = feats.train, feats.train_labels
+    human_cfg = team_module.TeamConfig(
+        method="proto-free", comm_dim=2, sigma=0.2, episodes=100, grounding_examples=20
+    )
+    human = team_module.train_team(human_cfg, train_x, train_y).team
+    tokens = team_module.most_frequent_tokens(human, feats.test, feats.test_labels, runs=200)
+    saved = team_module.save_team(replace(human, class_tokens=tokens), {}, models)
+    spoken = team_module.save_team(
+        replace(human, id="teams/proto-free-spoken", class_tokens=None), {}, models
+    )
+    bert_cfg = team_module.TeamConfig(
+        method="proto-bert", holdout=("cat", "truck"), episodes=100, grounding_examples=20
+    )
+    labels = np.asarray(language.label_tokens(embedder))  # type: ignore[arg-type]
+    zero = team_module.save_team(
+        team_module.train_team(bert_cfg, train_x, train_y, labels).team, {}, models
+    )
+    return {"human": saved.id, "human-spoken": spoken.id, "zero-shot": zero.id}
+
+
 def _postgres_database() -> Iterator[str]:
     name = f"protocomm_test_{uuid.uuid4().hex[:12]}"
     admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
@@ -124,7 +160,7 @@ def settings(installed: tuple[Path, Path], database_url: str) -> Settings:
 
 
 @pytest.fixture
-def client(settings: Settings, embedder: object) -> Iterator[TestClient]:
+def client(settings: Settings, embedder: object, teams: dict[str, str]) -> Iterator[TestClient]:
     app = create_app(settings)
     app.state.resources._embedder = embedder  # share the session's loaded MiniLM
     with TestClient(app) as test_client:

@@ -8,7 +8,7 @@ import json
 import re
 
 from fastapi.testclient import TestClient
-from helpers import answer_token_trial, consent_and_start, create_study, enter
+from study_helpers import ADMIN_TOKEN, answer_token_trial, consent_and_start, create_study, enter
 
 from agents import data
 
@@ -118,7 +118,7 @@ def test_paused_and_closed_studies(client: TestClient, admin: dict[str, str]) ->
 
 
 def test_hashed_worker_ids(installed, database_url, embedder) -> None:  # type: ignore[no-untyped-def]
-    from conftest import ADMIN_TOKEN, make_settings
+    from conftest import make_settings
 
     from app.main import create_app
 

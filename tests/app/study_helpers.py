@@ -6,6 +6,7 @@ import re
 
 from fastapi.testclient import TestClient
 
+ADMIN_TOKEN = "test-admin-token-0123456789"
 TRIAL_FORM = re.compile(r'action="(/p/[^"]+/trial/[^"]+)"')
 CHOICE = re.compile(r'name="choice" value="([^"]+)"')
 

@@ -1,0 +1,85 @@
+"""Closing the loop: a caption study's labels evaluate a listener team (Caption In / Out).
+
+The labels participants typed become the caption pool of ``agents.eval`` (texts per
+class), which embeds them with the team's Sentence-BERT + PCA and plays 500 trials
+per condition on test images, as in the paper's AMT columns.
+"""
+
+from __future__ import annotations
+
+from sqlalchemy.orm import Session
+
+from agents import data
+from app.models import Study
+from app.services import export
+from app.services.errors import Invalid
+from app.services.resources import Resources
+
+
+def caption_texts(
+    session: Session, study: Study, include_pilot: bool = False
+) -> dict[int, list[str]]:
+    """Class index -> every label typed for images of that class (attention checks left out)."""
+    if study.kind != "caption":
+        raise Invalid("only caption-collection studies have captions to evaluate with")
+    texts: dict[int, list[str]] = {}
+    for row in export.caption_rows(session, study, include_pilot):
+        if row["attention_check"]:
+            continue
+        cls = data.CLASSES.index(str(row["class"]))
+        texts.setdefault(cls, []).extend(
+            str(row[c]) for c in ("label_1", "label_2", "label_3") if row[c]
+        )
+    return texts
+
+
+def caption_text_rows(session: Session, study: Study, include_pilot: bool = False) -> list[dict]:
+    """Rows ``{"class", "text"}``: the ``class,text`` CSV that ``agents.eval`` reads."""
+    return [
+        {"class": data.CLASSES[cls], "text": text}
+        for cls, texts in sorted(caption_texts(session, study, include_pilot).items())
+        for text in texts
+    ]
+
+
+def evaluate_team(
+    session: Session,
+    study: Study,
+    res: Resources,
+    team_id: str,
+    trials: int = 500,
+    seed: int = 0,
+    include_pilot: bool = False,
+) -> dict[str, float]:
+    """Run ``agents.eval.evaluate`` with this study's captions; returns every condition's score.
+
+    Raises: Invalid when the team reads no Sentence-BERT tokens or a needed class has no
+        caption; Unavailable when features or the embedder are missing.
+    """
+    from agents import eval as evaluation
+
+    team = res.team(team_id)
+    if team.lexicon is None or team.embedder != "bert":
+        raise Invalid(
+            f"team {team.id!r} ({team.method}) does not read Sentence-BERT captions; use a "
+            "proto-bert or cont-bert team"
+        )
+    captions = caption_texts(session, study, include_pilot)
+    if not captions:
+        raise Invalid("this study has no captions yet")
+    features, labels = res.image_features_table("test")
+    try:
+        return evaluation.evaluate(
+            team, features, labels, captions, res.embedder().embed, trials, seed
+        )
+    except ValueError as exc:
+        raise Invalid(str(exc)) from exc
+
+
+def evaluate_from_settings(ref: str, team_id: str, trials: int, seed: int) -> dict[str, float]:
+    """``evaluate_team`` against the database and models the ``PROTOCOMM_*`` settings name."""
+    from app.services.pilot import find_study
+    from app.services.standalone import service_session
+
+    with service_session() as (session, res):
+        return evaluate_team(session, find_study(session, ref), res, team_id, trials, seed)

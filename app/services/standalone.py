@@ -1,0 +1,27 @@
+"""The service's database and resources outside a web server, for CLI commands."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from contextlib import contextmanager
+
+from sqlalchemy.orm import Session
+
+from app import db
+from app.config import Settings
+from app.services.resources import Resources
+
+
+@contextmanager
+def service_session(settings: Settings | None = None) -> Iterator[tuple[Session, Resources]]:
+    """A session on the configured (migrated) database and the installed resources."""
+    settings = settings or Settings(preload_embedder=False)
+    engine = db.make_engine(settings.resolved_database_url)
+    try:
+        if settings.auto_migrate:
+            db.migrate(engine)
+        res = Resources.load(settings)
+        with db.session_factory(engine)() as session:
+            yield session, res
+    finally:
+        engine.dispose()

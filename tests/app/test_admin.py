@@ -1,0 +1,91 @@
+"""Experimenters: login, study creation by form and API, validation, counts, analysis page."""
+
+from __future__ import annotations
+
+from fastapi.testclient import TestClient
+from study_helpers import ADMIN_TOKEN, answer_token_trial, consent_and_start, create_study, enter
+
+
+def test_admin_pages_need_login(client: TestClient) -> None:
+    assert client.get("/admin", follow_redirects=False).headers["location"] == "/admin/login"
+    assert client.get("/api/v1/studies").status_code == 401
+    bad = client.post("/admin/login", data={"token": "wrong"})
+    assert bad.status_code == 401 and "not the admin token" in bad.text
+    assert (
+        client.get("/api/v1/studies", headers={"Authorization": "Bearer wrong"}).status_code == 401
+    )
+
+
+def test_create_study_by_form_and_analyse(client: TestClient, admin: dict[str, str]) -> None:
+    assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
+    response = client.post(
+        "/admin/studies",
+        data={
+            "name": "Form study",
+            "kind": "token",
+            "trials": "2",
+            "completion_code": "DONE",
+            "conditions": "BERT = baseline\nBERT2 = baseline",
+            "pairs": "cat-truck, dog-ship",
+        },
+    )
+    assert response.status_code == 200 and "Form study" in response.text
+    study_id = int(str(response.url).rstrip("/").rsplit("/", 1)[1])
+    slug = client.get(f"/api/v1/studies/{study_id}").json()["slug"]
+    for worker in ("a", "b", "c", "d"):
+        page = enter(client, slug, participant=worker)
+        consent_and_start(client, page)
+        answer_token_trial(client, page, pick=0)
+        answer_token_trial(client, page, pick=1)
+    page = client.get(f"/admin/studies/{study_id}", params={"baseline": "BERT"})
+    assert page.status_code == 200
+    assert "vs pooled others" in page.text and "<svg" in page.text
+    data = client.get(f"/api/v1/studies/{study_id}/analysis", params={"baseline": "BERT"}).json()
+    assert data["groups"]["BERT"]["samples"] + data["groups"]["BERT2"]["samples"] == 8
+    assert data["pooled"]["n"] == 8
+
+
+def test_form_errors_are_shown(client: TestClient) -> None:
+    client.post("/admin/login", data={"token": ADMIN_TOKEN})
+    response = client.post(
+        "/admin/studies",
+        data={"name": "x", "kind": "token", "conditions": "A = teams/none", "completion_code": "C"},
+    )
+    assert response.status_code == 422 and "unknown team" in response.text
+    response = client.post("/admin/studies", data={"name": "x", "kind": "token", "conditions": ""})
+    assert response.status_code == 422 and "at least one condition" in response.text
+
+
+def test_api_validation_is_4xx_with_messages(client: TestClient, admin: dict[str, str]) -> None:
+    base = {"name": "x", "kind": "token", "completion_code": "C"}
+    cases = [
+        ({**base, "conditions": []}, "at least one condition"),
+        ({**base, "conditions": [{"name": "A", "team": "teams/missing"}]}, "unknown team"),
+        (
+            {**base, "conditions": [{"name": "A", "baseline": True}], "pairs": [["cat", "dog"]]},
+            "(animal, vehicle)",
+        ),
+        ({**base, "conditions": [{"name": "A"}]}, "exactly one"),
+        (
+            {"name": "x", "kind": "token", "conditions": [{"name": "A", "baseline": True}]},
+            "completion_code",
+        ),
+        ({**base, "kind": "poll"}, "kind"),
+    ]
+    for body, message in cases:
+        response = client.post("/api/v1/studies", json=body, headers=admin)
+        assert 400 <= response.status_code < 500, body
+        assert message in response.json()["detail"], (message, response.json())
+    assert client.get("/api/v1/studies/999", headers=admin).status_code == 404
+    study = create_study(client, admin)
+    bad = client.post(
+        f"/api/v1/studies/{study['id']}/status", json={"status": "gone"}, headers=admin
+    )
+    assert bad.status_code == 422
+
+
+def test_unknown_links_are_404_pages(client: TestClient) -> None:
+    assert client.get("/s/nope", params={"participant": "x"}).status_code == 404
+    assert client.get("/p/nope").status_code == 404
+    response = client.get("/s/nope")
+    assert response.status_code == 404 and "not valid" in response.text

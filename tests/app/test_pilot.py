@@ -1,0 +1,57 @@
+"""`protocomm pilot`: simulated participants through a study, kept out of real exports."""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+
+import pytest
+from fastapi.testclient import TestClient
+from study_helpers import create_study
+
+from agents import cli
+from app.config import Settings
+
+
+def test_pilot_runs_participants_end_to_end(
+    client: TestClient,
+    admin: dict[str, str],
+    settings: Settings,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    study = create_study(
+        client,
+        admin,
+        trials_per_participant=3,
+        attention_checks=1,
+        conditions=[{"name": "A", "baseline": True}, {"name": "B", "baseline": True}],
+    )
+    monkeypatch.setenv("PROTOCOMM_DATABASE_URL", settings.resolved_database_url)
+    monkeypatch.setenv("PROTOCOMM_DATA_DIR", str(settings.data_dir))
+    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(settings.models_dir))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    assert cli.main(["pilot", study["slug"], "--participants", "4", "--seed", "3"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    assert report["participants"] == 4 and report["trials"] == 16
+    assert {g: v["participants"] for g, v in report["groups"].items()} == {"A": 2, "B": 2}
+    url = f"/api/v1/studies/{study['id']}/export/responses.csv"
+    assert len(list(csv.DictReader(io.StringIO(client.get(url, headers=admin).text)))) == 0
+    piloted = client.get(url, params={"include_pilot": "true"}, headers=admin).text
+    rows = list(csv.DictReader(io.StringIO(piloted)))
+    assert len(rows) == 16 and all(r["pilot"] == "1" for r in rows)
+    assert (
+        client.get(f"/api/v1/studies/{study['id']}/counts", headers=admin).json()["participants"]
+        == 0
+    )
+
+
+def test_pilot_unknown_study_is_one_sentence(
+    settings: Settings, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    monkeypatch.setenv("PROTOCOMM_DATABASE_URL", settings.resolved_database_url)
+    monkeypatch.setenv("PROTOCOMM_DATA_DIR", str(settings.data_dir))
+    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(settings.models_dir))
+    assert cli.main(["pilot", "no-such-study"]) == 2
+    assert "no study 'no-such-study'" in capsys.readouterr().err

@@ -1,0 +1,65 @@
+"""The server starts on a fresh machine and says what is missing and how to fix it."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+from sqlalchemy import create_engine, inspect
+
+from app import db
+from app.config import Settings
+from app.main import create_app
+
+
+def test_starts_without_models_or_data(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    settings = Settings(
+        data_dir=tmp_path / "empty-data",
+        models_dir=tmp_path / "empty-models",
+        database_url=f"sqlite:///{tmp_path / 'fresh.db'}",
+        preload_embedder=True,
+    )
+    with caplog.at_level(logging.WARNING):
+        app = create_app(settings)
+    log = caplog.text
+    assert "protocomm data import PATH" in log and "protocomm features build" in log
+    assert "generated the admin token" in log
+    with TestClient(app) as client:
+        health = client.get("/health").json()
+        assert health["status"] == "degraded"
+        fixes = {m["fix"] for m in health["missing"]}
+        assert any("protocomm data import" in f for f in fixes)
+        assert "protocomm features build" in fixes
+        assert "protocomm language build" in fixes
+        home = client.get("/").text
+        assert "protocomm features build" in home
+        assert client.get("/images/test-00001.png").status_code == 503
+        response = client.post("/api/v1/embed", json={"texts": ["a dog"]})
+        assert response.status_code == 503 and "language build" in response.json()["detail"]
+    # The generated token is logged only at the first start.
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        create_app(settings)
+    assert "generated the admin token" not in caplog.text
+
+
+def test_production_refuses_weak_settings() -> None:
+    with pytest.raises(ValueError, match="at least 16"):
+        Settings(environment="production", admin_token="short", database_url="sqlite://")
+    with pytest.raises(ValueError, match="DATABASE_URL"):
+        Settings(environment="production")
+
+
+def test_migrations_upgrade_and_downgrade(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'm.db'}"
+    engine = db.make_engine(url)
+    db.migrate(engine)
+    db.migrate(engine)  # idempotent
+    tables = set(inspect(engine).get_table_names())
+    assert {"studies", "conditions", "participants", "trials", "secrets"} <= tables
+    from alembic import command
+
+    command.downgrade(db.alembic_config(url), "base")
+    assert set(inspect(create_engine(url)).get_table_names()) <= {"alembic_version"}
