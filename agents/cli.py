@@ -193,6 +193,47 @@ def _cmd_evaluate_captions(args: argparse.Namespace) -> None:
     print(json.dumps(scores, indent=2))
 
 
+def _sweep_config(args: argparse.Namespace) -> Any:
+    from agents import selfplay
+
+    rows = tuple(r for r in args.rows.split(",") if r) if args.rows else selfplay.SweepConfig.rows
+    return selfplay.SweepConfig(
+        rows=rows,
+        seeds=args.seeds,
+        eval_episodes=args.eval_episodes,
+        episode_scale=args.episode_scale,
+        workers=args.workers,
+        batch_size=args.batch_size,
+    )
+
+
+def _cmd_sweep_selfplay(args: argparse.Namespace) -> None:
+    from agents import selfplay
+
+    sweep = _sweep_config(args)
+
+    def progress(score: Any, count: int, total: int) -> None:
+        print(
+            f"[{count}/{total}] {score.row} {score.method} seed {score.seed}: "
+            f"{score.reward:.1f} ({score.wall_s:.0f} s)",
+            flush=True,
+        )
+
+    scores = selfplay.run_sweep(sweep, Path(args.out), progress)
+    print(selfplay.format_tables(selfplay.summarize(scores), sweep.rows))
+    print(f"teams recorded in {args.out}")
+
+
+def _cmd_sweep_figures(args: argparse.Namespace) -> None:
+    from agents import selfplay
+
+    teams = selfplay.figure_teams(args.episode_scale, args.seed, retrain=args.retrain)
+    for name, (_, score) in teams.items():
+        print(f"{name} team ({score.row}, {score.episodes} episodes): reward {score.reward:.1f}")
+    for path in selfplay.render_figures(teams, Path(args.out), args.seed):
+        print(f"wrote {path}")
+
+
 def _cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
@@ -280,6 +321,27 @@ def build_parser() -> argparse.ArgumentParser:
     optimize.add_argument("--trials", type=int, default=100_000, help="Monte Carlo trials")
     optimize.add_argument("--seed", type=int, default=0)
     optimize.set_defaults(run=_cmd_theory_optimize)
+
+    sweep = commands.add_parser("sweep", help="self-play sweeps").add_subparsers(
+        dest="action", required=True
+    )
+    selfplay_cmd = sweep.add_parser("selfplay", help="robustness and uniform tables (resumable)")
+    selfplay_cmd.add_argument("--rows", help="comma-separated rows (default: all six)")
+    selfplay_cmd.add_argument("--seeds", type=int, default=5)
+    selfplay_cmd.add_argument("--eval-episodes", dest="eval_episodes", type=int, default=500)
+    selfplay_cmd.add_argument(
+        "--episode-scale", dest="episode_scale", type=float, default=1.0, help="fraction of paper's"
+    )
+    selfplay_cmd.add_argument("--workers", type=int, default=2)
+    selfplay_cmd.add_argument("--batch-size", dest="batch_size", type=int, default=1024)
+    selfplay_cmd.add_argument("--out", default="runs/selfplay.csv", help="CSV of teams")
+    selfplay_cmd.set_defaults(run=_cmd_sweep_selfplay)
+    figures = sweep.add_parser("figures", help="prototype, path and interpolation figures")
+    figures.add_argument("--out", default="docs", help="folder for the PNGs")
+    figures.add_argument("--episode-scale", dest="episode_scale", type=float, default=1.0)
+    figures.add_argument("--seed", type=int, default=0)
+    figures.add_argument("--retrain", action="store_true", help="ignore saved figure teams")
+    figures.set_defaults(run=_cmd_sweep_figures)
 
     serve = commands.add_parser("serve", help="run the web service")
     serve.add_argument("--host", default="127.0.0.1")
