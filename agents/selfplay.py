@@ -51,7 +51,10 @@ class Row:
     world: particle.ParticleConfig
     """The world every team of this row trains in (c is the prototype agents' c)."""
     z: int
-    """Prototypes of the prototype agents (one-hot agents use c = z channel dims)."""
+    """Prototypes of the prototype agents."""
+    one_hot_c: int
+    """Channel dimensions (= tokens) of the one-hot agents: the row's c in the robustness
+    table, z (5) in the uniform world."""
     episodes: int
     """Training episodes (the paper's)."""
     episodes_per_update: int
@@ -62,9 +65,9 @@ class Row:
     """Methods scored at their best checkpoint, saved every this many episodes."""
 
     def world_for(self, method: Method) -> particle.ParticleConfig:
-        """One-hot agents need one channel dimension per token: c = z."""
+        """The world as ``method``'s agents see it (one-hot agents: c = ``one_hot_c``)."""
         if method == "one-hot":
-            return replace(self.world, c=self.z)
+            return replace(self.world, c=self.one_hot_c)
         return self.world
 
 
@@ -83,6 +86,7 @@ def _target_row(
         label=label,
         world=world,
         z=z,
+        one_hot_c=world.c,
         episodes=episodes,
         episodes_per_update=2,
         paper={"proto": paper[0], "one-hot": paper[1]},
@@ -138,6 +142,7 @@ ROWS: tuple[Row, ...] = (
         label="Uniform  0.0  3",
         world=particle.ParticleConfig("uniform", c=3, sigma=0.0),
         z=5,
+        one_hot_c=5,
         episodes=5_000,
         episodes_per_update=1,
         paper={"cont": (-97.8, 3.8), "proto": (-113.6, 3.8), "one-hot": (-111.8, 3.4)},

@@ -32,7 +32,8 @@ def test_rows_carry_the_papers_settings() -> None:
     assert rows["9p-c3"].best_checkpoint_every == {"one-hot": 1000}
     assert rows["uniform"].episodes_per_update == 1 and rows["tri-unif"].episodes_per_update == 2
     assert rows["uniform"].world_for("one-hot").c == 5  # one channel dim per token
-    assert rows["tri-unif"].world_for("one-hot").c == 3
+    assert rows["tri-unif"].world_for("one-hot").c == 9  # 9 one-hot tokens vs 3 prototypes
+    assert rows["9p-c3"].world_for("one-hot").c == 3  # too few tokens for 9 landmarks
 
 
 @pytest.mark.parametrize("row", selfplay.ROWS, ids=lambda r: r.key)
