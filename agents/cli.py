@@ -330,7 +330,7 @@ def build_parser() -> argparse.ArgumentParser:
     selfplay_cmd.add_argument("--seeds", type=int, default=5)
     selfplay_cmd.add_argument("--eval-episodes", dest="eval_episodes", type=int, default=500)
     selfplay_cmd.add_argument(
-        "--episode-scale", dest="episode_scale", type=float, default=1.0, help="fraction of paper's"
+        "--episode-scale", dest="episode_scale", type=float, default=1.0, help="x paper episodes"
     )
     selfplay_cmd.add_argument("--workers", type=int, default=2)
     selfplay_cmd.add_argument("--batch-size", dest="batch_size", type=int, default=1024)
