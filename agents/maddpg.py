@@ -13,7 +13,8 @@ stores every timestep of every episode in the replay buffer as one transition, a
 runs ``updates_per_round`` gradient updates for every agent:
 
 * critic i: ``Q_i(o_1..o_N, a_1..a_N) -> r + gamma * (1 - done) * Q'_i(o', mu'_1(o'_1)..)``
-  with target actors acting greedily (argmax for one-hot outputs);
+  with target actors acting greedily (argmax for one-hot outputs), or, with
+  ``critic_target="monte-carlo"``, to the episode's observed discounted return-to-go;
 * actor i: ``-Q_i(o, a_1..mu_i(o_i)..a_N)`` with agent i's action re-sampled through its
   straight-through Gumbel-softmax (or tanh) and the others' taken from the buffer, plus
   a small penalty on raw outputs and any extra loss the caller's hook returns (e.g. the
@@ -74,6 +75,10 @@ class MADDPGConfig:
     """Weight of the mean squared raw policy outputs in the policy loss."""
     exploration_noise: float = 0.1
     """Std of Gaussian noise added to continuous outputs during rollouts."""
+    critic_target: str = "td"
+    """"td": r + gamma * Q'(o', mu'(o')), the classic target through the target networks;
+    "monte-carlo": the observed discounted return-to-go of the episode, which needs no
+    bootstrapping (short episodes such as the two-step reference game)."""
 
     def __post_init__(self) -> None:
         positive = {
@@ -92,6 +97,11 @@ class MADDPGConfig:
             raise ValueError(f"MADDPGConfig.lr must be > 0, got {self.lr}")
         if not 0 <= self.gamma <= 1:
             raise ValueError(f"MADDPGConfig.gamma must be in [0, 1], got {self.gamma}")
+        if self.critic_target not in ("td", "monte-carlo"):
+            raise ValueError(
+                "MADDPGConfig.critic_target must be 'td' or 'monte-carlo', "
+                f"got {self.critic_target!r}"
+            )
 
     @property
     def rounds(self) -> int:
@@ -126,6 +136,7 @@ class ReplayBuffer:
         self.next_obs = [torch.zeros(capacity, d) for d in obs_dims]
         self.actions = [torch.zeros(capacity, d) for d in action_dims]
         self.rewards = torch.zeros(capacity)
+        self.returns = torch.zeros(capacity)
         self.dones = torch.zeros(capacity)
 
     def add(
@@ -135,8 +146,10 @@ class ReplayBuffer:
         rewards: torch.Tensor,
         next_obs: list[torch.Tensor],
         done: bool,
+        returns: torch.Tensor,
     ) -> None:
-        """Store a batch of transitions: lists of (batch, dim) per agent, rewards (batch,)."""
+        """Store a batch of transitions: lists of (batch, dim) per agent; rewards and
+        discounted returns-to-go (batch,)."""
         n = rewards.shape[0]
         if n > self.capacity:
             raise ValueError(f"a batch of {n} transitions exceeds the buffer ({self.capacity})")
@@ -149,24 +162,34 @@ class ReplayBuffer:
             for tensor, value in zip(store, values):
                 tensor[index] = value
         self.rewards[index] = rewards
+        self.returns[index] = returns
         self.dones[index] = float(done)
         self.cursor = (self.cursor + n) % self.capacity
         self.size = min(self.size + n, self.capacity)
 
-    def sample(
-        self, batch: int, generator: torch.Generator
-    ) -> tuple[
-        list[torch.Tensor], list[torch.Tensor], torch.Tensor, list[torch.Tensor], torch.Tensor
-    ]:
-        """(obs, actions, rewards, next_obs, dones), each (batch, ...), sampled uniformly."""
+    def sample(self, batch: int, generator: torch.Generator) -> Batch:
+        """A uniform sample of ``batch`` transitions."""
         index = torch.randint(self.size, (batch,), generator=generator)
-        return (
+        return Batch(
             [t[index] for t in self.obs],
             [t[index] for t in self.actions],
             self.rewards[index],
+            self.returns[index],
             [t[index] for t in self.next_obs],
             self.dones[index],
         )
+
+
+@dataclass(frozen=True)
+class Batch:
+    """Sampled transitions; per-agent lists of (batch, dim), the rest (batch,)."""
+
+    obs: list[torch.Tensor]
+    actions: list[torch.Tensor]
+    rewards: torch.Tensor
+    returns: torch.Tensor
+    next_obs: list[torch.Tensor]
+    dones: torch.Tensor
 
 
 def _continuous_mask(actor: Actor) -> torch.Tensor:
@@ -215,28 +238,28 @@ class _Learner:
     ) -> None:
         cfg = self.cfg
         for i in range(len(self.actors)):
-            obs, actions, rewards, next_obs, dones = buffer.sample(cfg.batch_size, generator)
-            self._update_critic(i, obs, actions, rewards, next_obs, dones)
-            self._update_actor(i, obs, actions, generator, extra_loss)
+            batch = buffer.sample(cfg.batch_size, generator)
+            self._update_critic(i, batch)
+            self._update_actor(i, batch.obs, batch.actions, generator, extra_loss)
         for target, source in zip(self.target_actors, self.actors):
             soft_update(target, source, cfg.tau)
         for target_critic, critic in zip(self.target_critics, self.critics):
             soft_update(target_critic, critic, cfg.tau)
 
-    def _update_critic(
-        self,
-        i: int,
-        obs: list[torch.Tensor],
-        actions: list[torch.Tensor],
-        rewards: torch.Tensor,
-        next_obs: list[torch.Tensor],
-        dones: torch.Tensor,
-    ) -> None:
+    def _critic_target(self, i: int, batch: Batch) -> torch.Tensor:
+        """(batch,) regression target of critic i."""
+        if self.cfg.critic_target == "monte-carlo":
+            return batch.returns
         with torch.no_grad():
-            next_actions = [t(o, greedy=True) for t, o in zip(self.target_actors, next_obs)]
-            future = self.target_critics[i](torch.cat(next_obs, -1), torch.cat(next_actions, -1))
-            target = rewards + self.cfg.gamma * (1.0 - dones) * future  # (batch,)
-        value = self.critics[i](torch.cat(obs, -1), torch.cat(actions, -1))  # (batch,)
+            next_actions = [t(o, greedy=True) for t, o in zip(self.target_actors, batch.next_obs)]
+            future = self.target_critics[i](
+                torch.cat(batch.next_obs, -1), torch.cat(next_actions, -1)
+            )
+            return batch.rewards + self.cfg.gamma * (1.0 - batch.dones) * future
+
+    def _update_critic(self, i: int, batch: Batch) -> None:
+        target = self._critic_target(i, batch)  # (batch,)
+        value = self.critics[i](torch.cat(batch.obs, -1), torch.cat(batch.actions, -1))
         loss = F.mse_loss(value, target)
         self.critic_opts[i].zero_grad()
         loss.backward()
@@ -275,6 +298,7 @@ def rollout(
     exploration_noise: float = 0.0,
     buffer: ReplayBuffer | None = None,
     greedy: bool = False,
+    gamma: float = 0.95,
 ) -> torch.Tensor:
     """Play ``batch`` episodes; store transitions in ``buffer`` if given.
 
@@ -283,6 +307,10 @@ def rollout(
     masks = [_continuous_mask(a) for a in actors]
     obs = env.reset(batch, generator)
     returns = torch.zeros(batch)
+    steps: list[
+        tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor, list[torch.Tensor], bool]
+    ]
+    steps = []
     done = False
     with torch.no_grad():
         while not done:
@@ -294,10 +322,14 @@ def rollout(
                     action = torch.where(mask, (action + noise).clamp(-1.0, 1.0), action)
                 actions.append(action)
             next_obs, reward, done = env.step(actions)
-            if buffer is not None:
-                buffer.add(obs, actions, reward, next_obs, done)
+            steps.append((obs, actions, reward, next_obs, done))
             returns += reward
             obs = next_obs
+    if buffer is not None:
+        to_go = torch.zeros(batch)
+        for step_obs, step_actions, reward, step_next, step_done in reversed(steps):
+            to_go = reward + gamma * to_go  # (batch,) discounted return from this step
+            buffer.add(step_obs, step_actions, reward, step_next, step_done, to_go)
     return returns
 
 
@@ -333,7 +365,9 @@ def train(
     result = TrainResult(list(actors), learner.critics)
     for round_index in range(cfg.rounds):
         batch = min(cfg.episodes_per_update, cfg.episodes - round_index * cfg.episodes_per_update)
-        returns = rollout(env, actors, batch, generator, cfg.exploration_noise, buffer)
+        returns = rollout(
+            env, actors, batch, generator, cfg.exploration_noise, buffer, gamma=cfg.gamma
+        )
         result.rewards.append(float(returns.mean()))
         if buffer.size >= cfg.batch_size:
             for _ in range(cfg.updates_per_round):

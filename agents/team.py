@@ -108,6 +108,9 @@ class TeamConfig:
 
     @property
     def trainer(self) -> maddpg.MADDPGConfig:
+        # The paper's TD targets with tau = 1e-4: the target critics barely move in 400
+        # updates, so the speaker learns its messages from the grounding loss, the
+        # listener from its critic (its step is terminal, so its target is the reward).
         return maddpg.MADDPGConfig(episodes=self.episodes, updates_per_round=self.updates_per_round)
 
     @property

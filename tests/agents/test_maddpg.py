@@ -1,0 +1,138 @@
+"""MADDPG: solves a tiny signalling game; refuses actors and configs that do not fit."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import pytest
+import torch
+
+from agents import comm, maddpg
+from agents.envs.base import AgentSpec, check_env
+from agents.nets import Actor
+
+K = 2
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    """Tiny networks run fastest on one thread (and leave the other core to others)."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+class SignallingGame:
+    """Speaker sees one of K states; the listener hears the message one step later and
+    must name the state. Reward 1 if right. Two timesteps, like the reference game."""
+
+    horizon = 2
+
+    def __init__(self) -> None:
+        self.agents = (
+            AgentSpec("speaker", K, K, 0, "none"),
+            AgentSpec("listener", K + 1, 0, K, "discrete"),
+        )
+
+    def reset(self, batch: int, generator: torch.Generator) -> list[torch.Tensor]:
+        self.state = torch.randint(K, (batch,), generator=generator)
+        self.t = 0
+        speaker = torch.nn.functional.one_hot(self.state, K).float()
+        return [speaker, torch.zeros(batch, K + 1)]
+
+    def step(self, actions: list[torch.Tensor]) -> tuple[list[torch.Tensor], torch.Tensor, bool]:
+        speaker = torch.nn.functional.one_hot(self.state, K).float()
+        batch = self.state.shape[0]
+        if self.t == 0:
+            self.t = 1
+            self.heard = torch.cat([actions[0], torch.ones(batch, 1)], dim=-1)
+            return [speaker, self.heard], torch.zeros(batch), False
+        reward = (actions[1].argmax(-1) == self.state).float()
+        return [speaker, self.heard], reward, True
+
+
+def _actors(env: SignallingGame, temperature: float = 1.0) -> list[Actor]:
+    speaker = Actor(K, comm.OneHotHead(K, temperature))
+    listener = Actor(K + 1, None, K, "discrete", temperature)
+    return [speaker, listener]
+
+
+def test_tiny_signalling_game_is_solved() -> None:
+    env = SignallingGame()
+    check_env(env)
+    torch.manual_seed(0)
+    actors = _actors(env)
+    cfg = maddpg.MADDPGConfig(
+        episodes=3000,
+        episodes_per_update=10,
+        batch_size=128,
+        buffer_size=2000,
+        tau=0.01,
+        critic_target="monte-carlo",
+    )
+    generator = torch.Generator().manual_seed(0)
+    result = maddpg.train(env, actors, cfg, generator)
+    greedy = maddpg.rollout(env, actors, 1000, generator, greedy=True)
+    assert result.updates > 0
+    assert float(greedy.mean()) > 0.95  # chance is 1/2
+
+
+def test_rewards_are_recorded_per_round() -> None:
+    env = SignallingGame()
+    seen: list[int] = []
+    cfg = maddpg.MADDPGConfig(episodes=100, episodes_per_update=25, batch_size=64)
+    result = maddpg.train(
+        env,
+        _actors(env),
+        cfg,
+        torch.Generator().manual_seed(1),
+        on_round=lambda i, r: seen.append(i),
+    )
+    assert seen == [0, 1, 2, 3]
+    assert len(result.rewards) == 4 and result.updates == 3  # the buffer fills after round 0
+
+
+def test_extra_loss_hook_is_called_for_every_agent() -> None:
+    env = SignallingGame()
+    calls: list[int] = []
+
+    def hook(index: int, actor: Actor, generator: torch.Generator) -> torch.Tensor | None:
+        calls.append(index)
+        return None
+
+    cfg = maddpg.MADDPGConfig(episodes=40, episodes_per_update=20, batch_size=16)
+    maddpg.train(env, _actors(env), cfg, torch.Generator().manual_seed(0), extra_loss=hook)
+    assert calls == [0, 1, 0, 1]
+
+
+def test_defaults_are_the_papers_human_agent_settings() -> None:
+    cfg = maddpg.MADDPGConfig()
+    assert (cfg.episodes, cfg.episodes_per_update, cfg.batch_size) == (20_000, 50, 1024)
+    assert (cfg.buffer_size, cfg.tau, cfg.lr) == (10_000, 1e-4, 0.01)
+    assert cfg.rounds == 400
+
+
+@pytest.mark.parametrize(
+    ("field", "value", "message"),
+    [("episodes", 0, "episodes"), ("tau", 0.0, "tau"), ("lr", -1.0, "lr"), ("gamma", 2.0, "gamma")],
+)
+def test_bad_configs_are_refused(field: str, value: float, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        maddpg.MADDPGConfig(**{field: value})
+
+
+def test_actors_that_do_not_fit_the_env_are_refused() -> None:
+    env = SignallingGame()
+    wrong = [Actor(K, comm.OneHotHead(K + 1)), Actor(K + 1, None, K, "discrete")]
+    with pytest.raises(ValueError, match="speaker"):
+        maddpg.train(env, wrong, maddpg.MADDPGConfig(episodes=10), torch.Generator())
+    with pytest.raises(ValueError, match="2 agents"):
+        maddpg.train(env, wrong[:1], maddpg.MADDPGConfig(episodes=10), torch.Generator())
+
+
+def test_soft_update_moves_targets_by_tau() -> None:
+    source, target = torch.nn.Linear(2, 2), torch.nn.Linear(2, 2)
+    before = target.weight.detach().clone()
+    maddpg.soft_update(target, source, 0.25)
+    assert torch.allclose(target.weight, 0.75 * before + 0.25 * source.weight)
