@@ -557,13 +557,17 @@ def interpolated_destinations(
     return out
 
 
+TEAM_KIND = "selfplay"
+"""Registry kind of saved self-play teams (kept apart from the service's reference-game teams)."""
+
+
 def team_name(row: Row, method: Method, seed: int, episodes: int) -> str:
     """Registry name of a saved team, e.g. "selfplay-uniform-proto-s0-e5000"."""
     return f"selfplay-{row.key}-{method}-s{seed}-e{episodes}"
 
 
 def save_team(row: Row, actors: Sequence[nets.Actor], score: TeamScore) -> registry.Artifact:
-    """Store a team's weights under models/teams/ with its setting and score."""
+    """Store a team's weights under models/selfplay/ with its setting and score."""
     tensors = {
         f"agent{i}.{key}": value
         for i, actor in enumerate(actors)
@@ -576,7 +580,7 @@ def save_team(row: Row, actors: Sequence[nets.Actor], score: TeamScore) -> regis
         "episodes": score.episodes,
     }
     return registry.save(
-        "teams",
+        TEAM_KIND,
         team_name(row, score.method, score.seed, score.episodes),
         tensors,
         config,
@@ -588,7 +592,7 @@ def load_team(
     row: Row, method: Method, seed: int, episodes: int
 ) -> tuple[list[nets.Actor], TeamScore]:
     """Rebuild a saved team; raises registry.ArtifactError when it is not installed."""
-    meta, tensors = registry.load(f"teams/{team_name(row, method, seed, episodes)}")
+    meta, tensors = registry.load(f"{TEAM_KIND}/{team_name(row, method, seed, episodes)}")
     env = particle.make_world(row.world_for(method), channel_noise=False)
     actors = make_team(env, method, row.z, torch.Generator().manual_seed(seed))
     for i, actor in enumerate(actors):

@@ -150,7 +150,7 @@ def test_figures_are_rendered_and_teams_reused(
     assert cli.main(argv) == 0  # loads the saved teams instead of retraining
     second = capsys.readouterr().out
     assert first.splitlines()[:2] == second.splitlines()[:2]
-    assert (tmp_path / "models" / "teams").is_dir()
+    assert len(list((tmp_path / "models" / "selfplay").iterdir())) == 2
 
 
 def test_interpolation_ends_at_the_tokens_own_destinations() -> None:
