@@ -40,15 +40,35 @@ def communication_plot(labelled: dict[str, list[float]], token: list[float]) -> 
         'and one new point marked with a question mark">',
         f'<rect x="1" y="1" width="{WIDTH - 2}" height="{HEIGHT - 2}" class="frame"/>',
     ]
-    for name, point in sorted(labelled.items()):
-        x, y = at(point)
+    for (x, y), names in _merge_close({name: at(p) for name, p in labelled.items()}):
+        label = escape(" / ".join(names))
+        # Labels near the right edge go on the left of their node so they stay readable.
+        right = x < WIDTH - 12 - 7 * len(label)
+        tx, anchor = (x + 9, "start") if right else (x - 9, "end")
         parts.append(f'<circle cx="{x}" cy="{y}" r="6" class="known"/>')
-        parts.append(f'<text x="{x + 9}" y="{y + 4}" class="label">{escape(name)}</text>')
+        parts.append(
+            f'<text x="{tx}" y="{y + 4}" text-anchor="{anchor}" class="label">{label}</text>'
+        )
     x, y = at(token)
     parts.append(f'<circle cx="{x}" cy="{y}" r="9" class="new"/>')
     parts.append(f'<text x="{x}" y="{y + 5}" class="new-mark" text-anchor="middle">?</text>')
     parts.append("</svg>")
     return "".join(parts)
+
+
+def _merge_close(
+    points: dict[str, tuple[float, float]], within: float = 5.0
+) -> list[tuple[tuple[float, float], list[str]]]:
+    """Nodes that would overlap in the drawing become one node with all their names."""
+    merged: list[tuple[tuple[float, float], list[str]]] = []
+    for name, (x, y) in sorted(points.items()):
+        for (mx, my), names in merged:
+            if abs(mx - x) <= within and abs(my - y) <= within:
+                names.append(name)
+                break
+        else:
+            merged.append(((x, y), [name]))
+    return merged
 
 
 def accuracy_chart(groups: dict[str, tuple[float, float, float]]) -> str:

@@ -7,10 +7,18 @@ import io
 import json
 
 import numpy as np
+import pytest
 from fastapi.testclient import TestClient
-from study_helpers import answer_token_trial, consent_and_start, create_study, enter
+from study_helpers import (
+    answer_caption_trial,
+    answer_token_trial,
+    consent_and_start,
+    create_study,
+    enter,
+)
 
-from agents import data
+from agents import cli, data
+from app.config import Settings
 
 
 def export_rows(client: TestClient, admin: dict[str, str], study: dict, **params: str) -> list:
@@ -162,27 +170,42 @@ def test_pilot_with_a_listener_team(
 
 
 def test_caption_study_evaluates_a_listener_team(
-    client: TestClient, admin: dict[str, str], teams: dict[str, str]
+    client: TestClient,
+    admin: dict[str, str],
+    teams: dict[str, str],
+    settings: Settings,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
-    from app.services.pilot import find_study, run_pilot
-
     study = create_study(client, admin, kind="caption", trials_per_participant=10, conditions=[])
-    with client.app.state.sessions() as session:
-        run_pilot(
-            session, find_study(session, study["id"].__str__()), client.app.state.resources, 2
-        )
+    page = enter(client, study["slug"], participant="captioner")
+    consent_and_start(client, page)
+    for _ in range(10):  # one picture of each class
+        answer_caption_trial(client, page, ["thing", "pixel", "photo"])
     url = f"/api/v1/studies/{study['id']}/evaluate"
-    body = {"team": teams["zero-shot"], "trials": 50, "include_pilot": True}
+    body = {"team": teams["zero-shot"], "trials": 50}
     scores = client.post(url, json=body, headers=admin).json()["scores"]
     assert 0 <= scores["caption_in"] <= 1 and 0 <= scores["caption_out"] <= 1
     texts = client.get(
-        f"/api/v1/studies/{study['id']}/export/caption-texts.csv",
-        params={"include_pilot": "true"},
-        headers=admin,
-    ).text
-    assert texts.splitlines()[0] == "class,text" and len(texts.splitlines()) == 1 + 2 * 10 * 3
-    # Without the pilots' captions there is nothing to evaluate with: a clear 422.
-    empty = client.post(url, json={**body, "include_pilot": False}, headers=admin)
-    assert empty.status_code == 422 and "no captions" in empty.json()["detail"]
+        f"/api/v1/studies/{study['id']}/export/caption-texts.csv", headers=admin
+    ).text.splitlines()
+    assert texts[0] == "class,text" and len(texts) == 1 + 10 * 3
+    assert {line.split(",")[0] for line in texts[1:]} == set(data.CLASSES)
     wrong = client.post(url, json={**body, "team": teams["human"]}, headers=admin)
-    assert wrong.status_code == 422
+    assert wrong.status_code == 422 and "Sentence-BERT" in wrong.json()["detail"]
+    # The same from the command line.
+    monkeypatch.setenv("PROTOCOMM_DATABASE_URL", settings.resolved_database_url)
+    monkeypatch.setenv("PROTOCOMM_DATA_DIR", str(settings.data_dir))
+    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(settings.models_dir))
+    args = ["evaluate-captions", str(study["id"]), "--team", teams["zero-shot"], "--trials", "50"]
+    assert cli.main(args) == 0
+    assert json.loads(capsys.readouterr().out)["caption_in"] == scores["caption_in"]
+
+
+def test_caption_evaluation_needs_captions(
+    client: TestClient, admin: dict[str, str], teams: dict[str, str]
+) -> None:
+    study = create_study(client, admin, kind="caption", trials_per_participant=1, conditions=[])
+    url = f"/api/v1/studies/{study['id']}/evaluate"
+    empty = client.post(url, json={"team": teams["zero-shot"], "trials": 50}, headers=admin)
+    assert empty.status_code == 422 and "no captions" in empty.json()["detail"]

@@ -118,7 +118,7 @@ def test_paused_and_closed_studies(client: TestClient, admin: dict[str, str]) ->
 
 
 def test_hashed_worker_ids(installed, database_url, embedder) -> None:  # type: ignore[no-untyped-def]
-    from conftest import make_settings
+    from service_fixtures import make_settings
 
     from app.main import create_app
 
