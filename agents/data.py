@@ -19,9 +19,7 @@ import json
 import logging
 import os
 import pickle
-import shutil
 import tarfile
-import tempfile
 import urllib.request
 import zlib
 from collections.abc import Callable, Iterator
@@ -30,6 +28,8 @@ from pathlib import Path
 
 import numpy as np
 from PIL import Image
+
+from agents.atomic import replaced_folder
 
 log = logging.getLogger(__name__)
 
@@ -251,10 +251,7 @@ def _read_official(files: Iterator[tuple[str, Callable[[], bytes]]], origin: str
 
 def _write_cache(arrays: Arrays, root: Path | None, *, source: str, origin: str) -> None:
     target = cache_dir(root)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=".cifar10-", dir=target.parent))
-    staging.chmod(0o755)
-    try:
+    with replaced_folder(target) as staging:
         manifest: dict[str, object] = {"version": CACHE_VERSION, "source": source, "origin": origin}
         for split, (images, labels) in arrays.items():
             np.save(staging / f"{split}_images.npy", images)
@@ -264,12 +261,6 @@ def _write_cache(arrays: Arrays, root: Path | None, *, source: str, origin: str)
                 "sha256": hashlib.sha256(images.tobytes() + labels.tobytes()).hexdigest(),
             }
         (staging / "manifest.json").write_text(json.dumps(manifest, indent=2))
-        if target.exists():
-            shutil.rmtree(target)
-        staging.rename(target)
-    finally:
-        if staging.exists():
-            shutil.rmtree(staging)
     log.info("CIFAR-10 cache written to %s", target)
 
 

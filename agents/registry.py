@@ -14,8 +14,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -23,6 +21,8 @@ from typing import Any
 
 import torch
 from safetensors.torch import load_file, save_file
+
+from agents.atomic import replaced_folder
 
 WEIGHTS = "weights.safetensors"
 CONFIG = "config.json"
@@ -83,9 +83,7 @@ def save(
     if not kind or not name or "/" in kind or "/" in name or name.startswith("."):
         raise ArtifactError(f"artifact kind and name must be plain names, got {kind!r}/{name!r}")
     target = (root or models_dir()) / kind / name
-    target.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{name}-", dir=target.parent))
-    try:
+    with replaced_folder(target) as staging:
         contiguous = {key: value.detach().contiguous().cpu() for key, value in tensors.items()}
         save_file(contiguous, str(staging / WEIGHTS))
         meta = {
@@ -99,12 +97,6 @@ def save(
             **extra,
         }
         (staging / CONFIG).write_text(json.dumps(meta, indent=2, sort_keys=True) + "\n")
-        if target.exists():
-            shutil.rmtree(target)
-        staging.rename(target)
-    finally:
-        if staging.exists():
-            shutil.rmtree(staging)
     return read(target)
 
 
