@@ -15,12 +15,13 @@ from fastapi.responses import JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
 
-from app import db
+from app import db, middleware
 from app.config import Settings
 from app.routes import admin, api, listener, participant
 from app.services.auth import load_secrets
 from app.services.errors import ServiceError
 from app.services.resources import Resources
+from app.services.throttle import LoginThrottle
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +49,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     for module in (participant, admin, api, listener):
         app.include_router(module.router)
     _install_error_handlers(app)
+    app.state.login_throttle = LoginThrottle()
+    middleware.install(app)
     return app
 
 

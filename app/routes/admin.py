@@ -46,8 +46,17 @@ def login_page(request: Request) -> Response:
 
 @router.post("/admin/login")
 def login(request: Request, secrets: SecretsDep, token: Annotated[str, Form()] = "") -> Response:
+    throttle = request.app.state.login_throttle
+    client = request.client.host if request.client else "unknown"
+    if wait := throttle.retry_after(client):
+        error = f"too many failed logins; try again in {wait} s"
+        response = _page(request, "login.html", {"error": error}, 429)
+        response.headers["Retry-After"] = str(wait)
+        return response
     if not secrets.check_token(token.strip()):
+        throttle.fail(client)
         return _page(request, "login.html", {"error": "that token is not the admin token"}, 401)
+    throttle.succeed(client)
     response = RedirectResponse("/admin", status_code=303)
     response.set_cookie(
         COOKIE,

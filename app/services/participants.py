@@ -13,9 +13,10 @@ import secrets
 from collections.abc import Mapping
 from dataclasses import dataclass
 
-from sqlalchemy import select
+from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
+from sqlalchemy.orm.attributes import set_committed_value
 
 from app.models import Participant, Study, Trial, utcnow
 from app.services import design
@@ -254,7 +255,18 @@ def _finish_trial(session: Session, participant: Participant, trial: Trial) -> N
     now = utcnow()
     if trial.shown_at is None:  # answered without the page being fetched: count from now
         trial.shown_at = now
-    trial.submitted_at = now
+    # Claim the trial in the database: of two simultaneous submissions (double click, two
+    # tabs, two workers) only the first is recorded; the other rolls back, changing nothing.
+    claim = (
+        update(Trial)
+        .where(Trial.id == trial.id, Trial.submitted_at.is_(None))
+        .values(submitted_at=now)
+        .execution_options(synchronize_session=False)
+    )
+    if session.execute(claim).rowcount != 1:  # type: ignore[attr-defined]
+        session.rollback()
+        return
+    set_committed_value(trial, "submitted_at", now)
     if all(t.submitted_at is not None for t in participant.trials):
         participant.state = "done"
         participant.completed_at = now

@@ -21,7 +21,10 @@ from app.services.errors import NotFound, Unavailable
 
 log = logging.getLogger(__name__)
 
-TEAMS_FIX = "protocomm teams train"
+TEAMS_FIX = (
+    "protocomm train --human-study --seed N (token studies); "
+    "protocomm train --method proto-bert --holdout ANIMAL VEHICLE (listener API)"
+)
 
 
 @dataclass(frozen=True)
@@ -163,9 +166,7 @@ class Resources:
 
     def team(self, team_id: str) -> Any:
         if team_id not in self.teams:
-            known = (
-                ", ".join(sorted(self.teams)) or "none are installed (run `protocomm teams train`)"
-            )
+            known = ", ".join(sorted(self.teams)) or f"none are installed ({TEAMS_FIX})"
             raise NotFound(f"unknown team {team_id!r}; registered teams: {known}")
         return self.teams[team_id]
 

@@ -63,3 +63,47 @@ def test_migrations_upgrade_and_downgrade(tmp_path: Path) -> None:
 
     command.downgrade(db.alembic_config(url), "base")
     assert set(inspect(create_engine(url)).get_table_names()) <= {"alembic_version"}
+
+
+def test_concurrent_starts_migrate_once(tmp_path: Path) -> None:
+    """Several workers starting at once on one SQLite file (uvicorn --workers N)."""
+    import threading
+
+    url = f"sqlite:///{tmp_path / 'shared.db'}"
+    errors: list[BaseException] = []
+
+    def start() -> None:
+        try:
+            db.migrate(db.make_engine(url))
+        except BaseException as exc:  # noqa: BLE001 - collected and asserted below
+            errors.append(exc)
+
+    threads = [threading.Thread(target=start) for _ in range(4)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert errors == []
+    assert "trials" in inspect(create_engine(url)).get_table_names()
+
+
+def test_openapi_documents_the_listener_api(tmp_path: Path) -> None:
+    settings = Settings(
+        data_dir=tmp_path,
+        models_dir=tmp_path,
+        database_url=f"sqlite:///{tmp_path / 'o.db'}",
+        preload_embedder=False,
+    )
+    with TestClient(create_app(settings)) as client:
+        paths = client.get("/openapi.json").json()["paths"]
+        for path in (
+            "/api/v1/listener/predict",
+            "/api/v1/listener/predict/batch",
+            "/api/v1/embed",
+            "/api/v1/images",
+            "/api/v1/teams",
+            "/api/v1/studies",
+        ):
+            assert path in paths
+        assert not any(p.startswith("/p/") for p in paths)  # participant pages stay out
+        assert client.get("/docs").status_code == 200

@@ -1,0 +1,177 @@
+"""Protective ASGI middleware: body size limit, cross-site request refusal, security headers,
+and 503 + Retry-After when the database cannot be reached.
+
+Pure ASGI (no BaseHTTPMiddleware) so the hot participant path pays one dict lookup or two.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Awaitable, Callable, MutableMapping
+from typing import Any
+from urllib.parse import urlsplit
+
+from fastapi import FastAPI, Request
+from fastapi.responses import JSONResponse, Response
+from sqlalchemy.exc import InterfaceError, OperationalError
+
+from app.services.auth import COOKIE
+
+log = logging.getLogger(__name__)
+
+Scope = MutableMapping[str, Any]
+Message = MutableMapping[str, Any]
+Receive = Callable[[], Awaitable[Message]]
+Send = Callable[[Message], Awaitable[None]]
+ASGIApp = Callable[[Scope, Receive, Send], Awaitable[None]]
+
+MAX_BODY_BYTES = 1 << 20
+"""Largest request body accepted (1 MiB): a batch of 256 captions of 500 characters fits."""
+DB_RETRY_AFTER_S = 5
+"""The retry hint sent with a 503 when the database is unreachable."""
+UNSAFE = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+SECURITY_HEADERS = [
+    (b"x-content-type-options", b"nosniff"),
+    (b"x-frame-options", b"DENY"),
+    (b"referrer-policy", b"no-referrer"),
+]
+
+
+async def _send_json(send: Send, status: int, detail: str, extra: list[tuple[bytes, bytes]]) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
+    await send({"type": "http.response.start", "status": status, "headers": headers + extra})
+    await send({"type": "http.response.body", "body": body})
+
+
+class BodyLimit:
+    """Refuse bodies over ``limit`` bytes with 413, by Content-Length or while streaming."""
+
+    def __init__(self, app: ASGIApp, limit: int = MAX_BODY_BYTES) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        length = dict(scope["headers"]).get(b"content-length")
+        too_big = f"request body is larger than {self.limit} bytes"
+        if length is not None and (not length.isdigit() or int(length) > self.limit):
+            await _send_json(send, 413, too_big, [(b"connection", b"close")])
+            return
+        seen = 0
+        started = False
+
+        async def limited_receive() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise _TooBig
+            return message
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except _TooBig:
+            if not started:
+                await _send_json(send, 413, too_big, [(b"connection", b"close")])
+
+
+class _TooBig(Exception):
+    pass
+
+
+def _origin_of(value: str) -> str:
+    parts = urlsplit(value)
+    return f"{parts.scheme}://{parts.netloc}".lower() if parts.netloc else ""
+
+
+class CrossSiteGuard:
+    """Refuse (403) cross-site form posts to the experimenters' pages (CSRF).
+
+    A state-changing request to ``/admin/...`` (login included), or one to the API that is
+    authenticated by the admin cookie rather than a bearer token, must not come from another
+    site: browsers mark it with ``Sec-Fetch-Site: cross-site`` or an ``Origin``/``Referer``
+    naming another host, and such requests are refused. Together with the SameSite=Strict
+    cookie this is the OWASP "verify origin with standard headers" defence. Requests with
+    none of these headers are not from a browser and cannot carry a victim's cookie.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] == "http" and scope["method"] in UNSAFE and self._guarded(scope):
+            headers = {k.decode("latin-1"): v.decode("latin-1") for k, v in scope["headers"]}
+            if self._cross_site(headers):
+                await _send_json(send, 403, "cross-site request refused (CSRF protection)", [])
+                return
+        await self.app(scope, receive, send)
+
+    @staticmethod
+    def _guarded(scope: Scope) -> bool:
+        path: str = scope["path"]
+        if path == "/admin" or path.startswith("/admin/"):
+            return True
+        headers = dict(scope["headers"])
+        cookie = headers.get(b"cookie", b"").decode("latin-1")
+        bearer = headers.get(b"authorization", b"").lower().startswith(b"bearer ")
+        return path.startswith("/api/") and f"{COOKIE}=" in cookie and not bearer
+
+    @staticmethod
+    def _cross_site(headers: dict[str, str]) -> bool:
+        if headers.get("sec-fetch-site", "") in ("cross-site", "same-site"):
+            return True
+        host = headers.get("x-forwarded-host") or headers.get("host", "")
+        claimed = headers.get("origin") or headers.get("referer") or ""
+        if not claimed:
+            return False
+        if claimed == "null":  # sandboxed frames and privacy redirects: never our own pages
+            return True
+        origin = _origin_of(claimed)
+        return not origin or origin.split("://", 1)[1] != host.lower()
+
+
+class SecurityHeaders:
+    """nosniff, no framing (clickjacking) and no Referer (participant tokens sit in URLs)."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+
+        async def with_headers(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                message["headers"] = list(message.get("headers", [])) + SECURITY_HEADERS
+            await send(message)
+
+        await self.app(scope, receive, with_headers)
+
+
+def database_unavailable(request: Request, exc: Exception) -> Response:
+    """503 with ``Retry-After`` when the database is down, restarting or locked."""
+    log.warning("database unavailable on %s %s: %s", request.method, request.url.path, exc.args)
+    return JSONResponse(
+        {"detail": "the study database is briefly unavailable; please retry in a few seconds"},
+        status_code=503,
+        headers={"Retry-After": str(DB_RETRY_AFTER_S), "Cache-Control": "no-store"},
+    )
+
+
+def install(app: FastAPI) -> None:
+    """Add the middleware and the database-outage handler to ``app``."""
+    app.add_exception_handler(OperationalError, database_unavailable)
+    app.add_exception_handler(InterfaceError, database_unavailable)
+    app.add_middleware(CrossSiteGuard)
+    app.add_middleware(SecurityHeaders)
+    app.add_middleware(BodyLimit)

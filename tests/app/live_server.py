@@ -1,0 +1,91 @@
+"""A real uvicorn server in a child process, for tests (and bench/serve_load.py) that need
+one: kill -9, several workers, proxy headers. Loopback only."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return int(sock.getsockname()[1])
+
+
+@dataclass
+class LiveServer:
+    """``uvicorn app.main:create_app --factory`` on 127.0.0.1 with ``PROTOCOMM_*`` from ``env``."""
+
+    env: dict[str, str]
+    workers: int = 1
+    port: int = field(default_factory=free_port)
+    log_path: Path | None = None
+    process: subprocess.Popen[bytes] | None = None
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def start(self, timeout_s: float = 180.0) -> LiveServer:
+        """Start and wait until /health answers; raises with the server's log when it does not."""
+        env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", **self.env}
+        args = [sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory"]
+        args += ["--host", "127.0.0.1", "--port", str(self.port), "--workers", str(self.workers)]
+        args += ["--log-level", "warning", "--no-access-log"]
+        log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
+        self.process = subprocess.Popen(  # noqa: S603 - our own interpreter and arguments
+            args, cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True
+        )
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            if self.process.poll() is not None:
+                raise RuntimeError(f"the server exited with {self.process.returncode}: {self.log()}")
+            try:
+                if httpx.get(f"{self.url}/health", timeout=2).status_code == 200:
+                    return self
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.2)
+        self.stop()
+        raise RuntimeError(f"the server did not answer /health in {timeout_s} s: {self.log()}")
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace")[-4000:] if self.log_path else ""
+
+    def kill9(self) -> None:
+        """SIGKILL the whole process group (the uvicorn supervisor and its workers)."""
+        assert self.process is not None
+        os.killpg(self.process.pid, signal.SIGKILL)
+        self.process.wait(timeout=30)
+
+    def stop(self) -> None:
+        if self.process is None or self.process.poll() is not None:
+            return
+        os.killpg(self.process.pid, signal.SIGTERM)
+        try:
+            self.process.wait(timeout=30)
+        except subprocess.TimeoutExpired:
+            os.killpg(self.process.pid, signal.SIGKILL)
+            self.process.wait(timeout=30)
+
+
+def server_env(data_dir: Path, models_dir: Path, database_url: str, admin_token: str) -> dict:
+    """The ``PROTOCOMM_*`` variables of a test server (the embedder loads on first use)."""
+    return {
+        "PROTOCOMM_DATA_DIR": str(data_dir),
+        "PROTOCOMM_MODELS_DIR": str(models_dir),
+        "PROTOCOMM_DATABASE_URL": database_url,
+        "PROTOCOMM_ADMIN_TOKEN": admin_token,
+        "PROTOCOMM_PRELOAD_EMBEDDER": "false",
+    }
