@@ -11,7 +11,7 @@ import json
 import logging
 import sys
 from collections.abc import Callable, Sequence
-from dataclasses import fields
+from dataclasses import asdict, fields
 from pathlib import Path
 from typing import Any
 
@@ -234,6 +234,104 @@ def _cmd_sweep_figures(args: argparse.Namespace) -> None:
         print(f"wrote {path}")
 
 
+def _cmd_train(args: argparse.Namespace) -> None:
+    from agents import sweep, team
+
+    torch_threads(args.threads)
+    if args.human_study:
+        cfg = team.human_study_config(args.seed)
+    else:
+        holdout = tuple(args.holdout) if args.holdout else None
+        cfg = team.TeamConfig(method=args.method, holdout=holdout, seed=args.seed)
+    overrides = {"episodes": args.episodes, "sigma": args.sigma, "reward": args.reward}
+    overrides["grounding_examples"] = args.examples
+    cfg = team.TeamConfig(
+        **{**asdict(cfg), **{k: v for k, v in overrides.items() if v is not None}}
+    )
+    captions = Path(args.captions).resolve() if args.captions else None
+    context = sweep.load_context(registry.models_dir(), captions)
+    metrics, trained = sweep.run_team(cfg, context, args.trials, save=not args.no_save)
+    print(json.dumps({"team": trained.id, **metrics}, indent=2))
+    if not args.no_save:
+        print(f"saved {trained.id} ({trained.sha256[:12]})")
+
+
+def _cmd_sweep_reference(args: argparse.Namespace) -> None:
+    from agents import sweep
+
+    cfg = sweep.SweepConfig(
+        kind=args.action,
+        seeds=args.seeds,
+        holdouts=args.holdouts,
+        episodes=args.episodes,
+        trials=args.trials,
+        workers=args.workers,
+        save_teams=args.save_teams,
+    )
+
+    def progress(count: int, total: int, row: dict[str, Any]) -> None:
+        print(
+            f"[{count}/{total}] {row['key']}: label in {row['label_in']} out {row['label_out']}"
+            f" self in {row['self_in']} ({row['train_s']} s)",
+            flush=True,
+        )
+
+    out = Path(args.out or f"runs/{args.action}.csv")
+    captions = Path(args.captions).resolve() if args.captions else None
+    rows = sweep.run(cfg, out, registry.models_dir(), captions, progress)
+    print(sweep.table(args.action, rows))
+    print(f"teams recorded in {out}")
+
+
+def torch_threads(threads: int) -> None:
+    """Tiny networks train fastest on one torch thread."""
+    import torch
+
+    torch.set_num_threads(max(1, threads))
+
+
+def _add_reference_commands(commands: Any, sweep: Any) -> None:
+    """`protocomm train` and `protocomm sweep <reference-game kind>` (sweep.KINDS)."""
+    from agents import sweep as sweeps
+    from agents import team
+
+    train = commands.add_parser("train", help="train, evaluate and save one reference-game team")
+    train.add_argument("--method", default="proto-bert", choices=team.METHODS)
+    train.add_argument("--holdout", nargs=2, metavar=("ANIMAL", "VEHICLE"))
+    train.add_argument(
+        "--human-study",
+        dest="human_study",
+        action="store_true",
+        help="the human-study recipe (proto-free, c=2, all classes, sigma 0.2)",
+    )
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--episodes", type=int)
+    train.add_argument("--sigma", type=float)
+    train.add_argument("--reward", choices=("paper", "identity"))
+    train.add_argument("--examples", type=int, help="supervised grounding pairs (paper: 100)")
+    train.add_argument("--captions", help="class,text CSV for the Caption rows")
+    train.add_argument("--trials", type=int, default=500)
+    train.add_argument("--threads", type=int, default=1)
+    train.add_argument("--no-save", dest="no_save", action="store_true")
+    train.set_defaults(run=_cmd_train)
+    for kind in sweeps.KINDS:
+        cmd = sweep.add_parser(kind, help=f"the {kind} reference-game table (resumable)")
+        cmd.add_argument("--seeds", type=int, default=5)
+        cmd.add_argument("--holdouts", type=int, default=24, help="first N of the 24 pairs")
+        cmd.add_argument("--episodes", type=int, help="override the paper's episodes")
+        cmd.add_argument("--trials", type=int, default=500)
+        cmd.add_argument("--workers", type=int, default=2)
+        cmd.add_argument("--captions", help="class,text CSV for the Caption columns")
+        cmd.add_argument(
+            "--save-teams",
+            dest="save_teams",
+            action="store_true",
+            help="also save the seed-0 teams to the models directory",
+        )
+        cmd.add_argument("--out", help="CSV of teams (default runs/<kind>.csv)")
+        cmd.set_defaults(run=_cmd_sweep_reference)
+
+
 def _cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
@@ -342,6 +440,7 @@ def build_parser() -> argparse.ArgumentParser:
     figures.add_argument("--seed", type=int, default=0)
     figures.add_argument("--retrain", action="store_true", help="ignore saved figure teams")
     figures.set_defaults(run=_cmd_sweep_figures)
+    _add_reference_commands(commands, sweep)
 
     serve = commands.add_parser("serve", help="run the web service")
     serve.add_argument("--host", default="127.0.0.1")
