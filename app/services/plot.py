@@ -40,20 +40,44 @@ def communication_plot(labelled: dict[str, list[float]], token: list[float]) -> 
         'and one new point marked with a question mark">',
         f'<rect x="1" y="1" width="{WIDTH - 2}" height="{HEIGHT - 2}" class="frame"/>',
     ]
+    qx, qy = at(token)
     for (x, y), names in _merge_close({name: at(p) for name, p in labelled.items()}):
-        label = escape(" / ".join(names))
-        # Labels near the right edge go on the left of their node so they stay readable.
-        right = x < WIDTH - 12 - 7 * len(label)
-        tx, anchor = (x + 9, "start") if right else (x - 9, "end")
+        label = " / ".join(names)
+        tx, ty, anchor = _label_place(x, y, 7.0 * len(label), (qx, qy))
         parts.append(f'<circle cx="{x}" cy="{y}" r="6" class="known"/>')
         parts.append(
-            f'<text x="{tx}" y="{y + 4}" text-anchor="{anchor}" class="label">{label}</text>'
+            f'<text x="{tx}" y="{ty}" text-anchor="{anchor}" class="label">{escape(label)}</text>'
         )
-    x, y = at(token)
+    x, y = qx, qy
     parts.append(f'<circle cx="{x}" cy="{y}" r="9" class="new"/>')
     parts.append(f'<text x="{x}" y="{y + 5}" class="new-mark" text-anchor="middle">?</text>')
     parts.append("</svg>")
     return "".join(parts)
+
+
+def _label_place(
+    x: float, y: float, width: float, avoid: tuple[float, float]
+) -> tuple[float, float, str]:
+    """Where a node's label goes: right of it, else left, else above or below, choosing
+    the first spot that stays inside the drawing and clear of the unlabelled node."""
+
+    def clear(left: float, top: float) -> bool:
+        inside = left >= 2 and left + width <= WIDTH - 2 and top >= 2 and top + 14 <= HEIGHT - 2
+        ax, ay = avoid
+        near_x = left - 9 < ax < left + width + 9  # 9: the unlabelled node's radius
+        near_y = top - 9 < ay < top + 14 + 9
+        return inside and not (near_x and near_y)
+
+    spots = [
+        (x + 9, y + 4, "start", x + 9, y - 10),
+        (x - 9, y + 4, "end", x - 9 - width, y - 10),
+        (x, y - 10, "middle", x - width / 2, y - 24),
+        (x, y + 18, "middle", x - width / 2, y + 4),
+    ]
+    for tx, ty, anchor, left, top in spots:
+        if clear(left, top):
+            return round(tx, 1), round(ty, 1), anchor
+    return round(x + 9, 1), round(y + 4, 1), "start"
 
 
 def _merge_close(
