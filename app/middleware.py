@@ -38,7 +38,9 @@ SECURITY_HEADERS = [
 ]
 
 
-async def _send_json(send: Send, status: int, detail: str, extra: list[tuple[bytes, bytes]]) -> None:
+async def _send_json(
+    send: Send, status: int, detail: str, extra: list[tuple[bytes, bytes]]
+) -> None:
     body = json.dumps({"detail": detail}).encode()
     headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
     await send({"type": "http.response.start", "status": status, "headers": headers + extra})
