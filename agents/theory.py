@@ -37,6 +37,8 @@ PROB_TOLERANCE = 1e-6
 """How far a prior's sum may stray from 1."""
 CHUNK = 65536
 """Monte Carlo trials evaluated per vectorised chunk (bounds memory)."""
+MAX_GRID_POINTS = 250_000
+"""Largest grid :func:`exact_expected_reward` integrates on."""
 
 
 @dataclass(frozen=True)
@@ -198,7 +200,8 @@ def exact_expected_reward(game: Game, grid_step: float = 0.01) -> float:
     z = 2 (or all tokens identical) has a closed form; otherwise the noise is projected
     onto the tokens' affine span (noise orthogonal to it leaves the posterior unchanged)
     and, if that span has dimension <= 2, integrated on a midpoint grid of ``grid_step``
-    noise standard deviations out to 8 of them.
+    noise standard deviations (coarser if needed to stay under ``MAX_GRID_POINTS``) out
+    to 7 of them beyond the tokens.
 
     Raises:
         ValueError: if the span has dimension > 2 (use :func:`monte_carlo`).
@@ -270,8 +273,9 @@ def _grid_integral(game: Game, basis: np.ndarray, grid_step: float) -> float:
     """Integrate over the r <= 2 dimensional span on a midpoint grid."""
     coords = (game.tokens - game.tokens[0]) @ basis  # (z, r)
     r = basis.shape[1]
-    h = grid_step * game.sigma
-    lo, hi = coords.min(axis=0) - 8 * game.sigma, coords.max(axis=0) + 8 * game.sigma
+    lo, hi = coords.min(axis=0) - 7 * game.sigma, coords.max(axis=0) + 7 * game.sigma
+    # A step of grid_step sigmas, coarsened if needed to keep the grid under MAX_GRID_POINTS.
+    h = max(grid_step * game.sigma, float(np.prod(hi - lo)) ** (1 / r) / MAX_GRID_POINTS ** (1 / r))
     axes = [lo[k] + h * (np.arange(int(math.ceil((hi[k] - lo[k]) / h))) + 0.5) for k in range(r)]
     points = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, r)  # (g, r)
     value = 0.0
