@@ -1,0 +1,454 @@
+"""Zero-shot benchmarks of the direct trainer (issue 7): variants, the table, ablations, speed.
+
+Every subcommand trains teams on the real 10-D CIFAR-10 features (``protocomm features
+build`` must have run), evaluates each with the paper's protocol (500 trials per
+condition, test split, no channel noise) and appends one CSV row per team, so an
+interrupted run resumes where it stopped. It then prints a Markdown table: mean and
+standard error (sample std / sqrt(n)) over teams, in percent, beside the paper's row.
+
+Captions: ``bench/data/captions-tune.csv`` may be used to choose settings;
+``bench/data/captions-test.csv`` is the held-out caption split, reported as Caption
+In/Out and never used for tuning. Neither file is in any language-PCA sentence set.
+
+    python bench/direct.py variants --holdouts 6 --seeds 1      # compare trainer candidates
+    python bench/direct.py table --holdouts 24 --seeds 5        # the zero-shot table
+    python bench/direct.py table --trainer maddpg --holdouts 4  # MADDPG rows, same protocol
+    python bench/direct.py ablate-c --dims 2,3,5,8              # communication dimension
+    python bench/direct.py ablate-pca                           # 68 vs the larger set
+    python bench/direct.py speed                                # seconds per team
+
+Runs use ``--workers`` processes with one torch thread each (default 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import multiprocessing
+import os
+import statistics
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from agents import direct, eval, features, language, team  # noqa: E402
+from agents.envs.reference import all_holdouts  # noqa: E402
+
+DATA = Path(__file__).resolve().parent / "data"
+TUNE_CAPTIONS = DATA / "captions-tune.csv"
+TEST_CAPTIONS = DATA / "captions-test.csv"
+OUT = ROOT / "runs" / "direct"
+METHODS = ("cont-bert", "proto-bert", "proto-hand", "onehot")
+CONDITIONS = ("label_in", "label_out", "self_in", "self_out", "caption_in", "caption_out")
+PAPER = {
+    "cont-bert": (91, 55, 91, 68, 73, 53),
+    "proto-bert": (93, 58, 93, 66, 70, 56),
+    "proto-hand": (75, 62, 80, 58, None, None),
+    "onehot": (96, 50, 96, 69, None, None),
+}
+"""The paper's zero-shot table (AMT captions in its Caption columns), in percent."""
+
+VARIANTS: dict[str, direct.DirectConfig] = {
+    "e2e": direct.DirectConfig(listener_weight=0.0),
+    "e2e-ce": direct.DirectConfig(listener_weight=0.0, objective="ce"),
+    "e2e-schedule": direct.DirectConfig(listener_weight=0.0, sigma_start=0.3),
+    "listener": direct.DirectConfig(),
+    "listener-ce": direct.DirectConfig(objective="ce"),
+    "listener-soft": direct.DirectConfig(objective="soft"),
+    "listener-all": direct.DirectConfig(listener_pool="all"),
+    "listener-noise": direct.DirectConfig(listener_sigma=0.15),
+    "listener-schedule": direct.DirectConfig(sigma_start=0.3),
+    "listener-only": direct.DirectConfig(play_weight=0.0),
+}
+"""Trainer candidates; "listener" is DirectConfig's defaults."""
+BEST = "listener"
+
+# Extra stems for the larger language-PCA set: everyday phrasings of "a picture of X".
+# None of these sentences is a caption of either caption file (checked at run time).
+LARGE_STEMS: tuple[str, ...] = (
+    "",
+    "The ",
+    "A ",
+    "Pick the ",
+    "a photo of a ",
+    "a picture of the ",
+    "an image showing a ",
+    "this is a ",
+    "look at the ",
+    "I can see a ",
+    "there is a ",
+    "a blurry photo of a ",
+    "a close-up of a ",
+    "choose the ",
+    "it looks like a ",
+    "my favourite ",
+)
+
+
+def large_sentences() -> list[str]:
+    """The larger PCA sentence set: every class name x LARGE_STEMS (17 x 16 = 272)."""
+    return [
+        stem + name for names in language.NAMES.values() for name in names for stem in LARGE_STEMS
+    ]
+
+
+@dataclass(frozen=True)
+class Job:
+    """One team to train and evaluate."""
+
+    trainer: str
+    method: str
+    holdout: tuple[str, str]
+    seed: int
+    variant: str = BEST
+    dims: int = 3
+    pca: str = "paper"
+
+    @property
+    def key(self) -> str:
+        where = "-".join(self.holdout)
+        parts = (self.trainer, self.variant, self.method, where, f"s{self.seed}")
+        return "|".join((*parts, f"c{self.dims}", self.pca))
+
+
+FIELDS = (
+    "key",
+    "trainer",
+    "variant",
+    "method",
+    "holdout",
+    "seed",
+    "dims",
+    "pca",
+    *CONDITIONS,
+    "tune_caption_in",
+    "tune_caption_out",
+    "train_reward",
+    "wall_s",
+)
+
+
+# --- language: MiniLM once per process, then any fixed PCA -----------------------------
+
+
+@cache
+def encoder() -> language.SentenceEncoder:
+    return language.SentenceEncoder()
+
+
+@cache
+def sentence_vectors(texts: tuple[str, ...]) -> dict[str, np.ndarray]:
+    """MiniLM (384,) vector of each text."""
+    return dict(zip(texts, encoder().encode(list(texts))))
+
+
+def all_texts() -> tuple[str, ...]:
+    captions = [
+        t
+        for path in (TUNE_CAPTIONS, TEST_CAPTIONS)
+        for ts in eval.load_captions(path).values()
+        for t in ts
+    ]
+    paper = [s for _, s in language.pca_sentences()]
+    return tuple(
+        sorted(set([*language.LABELS, *captions, *paper, *large_sentences(), "animal", "vehicle"]))
+    )
+
+
+@cache
+def projection(pca: str, dims: int) -> tuple[np.ndarray, np.ndarray]:
+    """(384,) mean and (dims, 384) components of a language PCA."""
+    if pca == "paper" and dims == 3:
+        embedder = language.load_embedder("bert")
+        assert isinstance(embedder, language.BertEmbedder)
+        return embedder.mean, embedder.components
+    if pca == "paper":
+        sentences = [s for _, s in language.pca_sentences()]
+    elif pca == "large":
+        sentences = large_sentences()
+    else:
+        raise ValueError(f"unknown PCA sentence set {pca!r}; expected 'paper' or 'large'")
+    vectors = sentence_vectors(all_texts())
+    mean, components, _ = features.fit_pca(np.stack([vectors[s] for s in sentences]), dims)
+    return mean, components
+
+
+def bert_embed(pca: str, dims: int):  # type: ignore[no-untyped-def]
+    """texts -> (n, dims) through MiniLM and the named PCA."""
+    mean, components = projection(pca, dims)
+    vectors = sentence_vectors(all_texts())
+
+    def embed(texts: list[str]) -> np.ndarray:
+        missing = [t for t in texts if t not in vectors]
+        extra = dict(zip(missing, encoder().encode(missing))) if missing else {}
+        rows = np.stack([vectors[t] if t in vectors else extra[t] for t in texts])
+        return features.project(rows, mean, components)
+
+    return embed
+
+
+# --- one team ----------------------------------------------------------------------------
+
+
+@cache
+def image_features() -> features.ImageFeatures:
+    return features.load_features()
+
+
+def run_job(job: Job) -> dict[str, Any]:
+    """Train and evaluate one team; returns its CSV row."""
+    import torch
+
+    torch.set_num_threads(1)
+    feats = image_features()
+    embedder = team.EMBEDDERS.get(job.method)
+    embed = None
+    tokens = None
+    if embedder == "bert":
+        embed = bert_embed(job.pca, job.dims)
+        tokens = embed(list(language.LABELS))
+    elif embedder == "hand":
+        embed = language.load_embedder("hand").embed
+        tokens = language.label_tokens(language.load_embedder("hand"))
+    cfg = team.TeamConfig(method=job.method, holdout=job.holdout, seed=job.seed)
+    trained = direct.train(
+        cfg, feats.train, feats.train_labels, tokens, job.trainer, VARIANTS[job.variant]
+    )
+    row: dict[str, Any] = {
+        "key": job.key,
+        "trainer": job.trainer,
+        "variant": job.variant if job.trainer == "direct" else "",
+        "method": job.method,
+        "holdout": "-".join(job.holdout),
+        "seed": job.seed,
+        "dims": job.dims,
+        "pca": job.pca,
+        "train_reward": round(trained.train_reward, 4),
+        "wall_s": round(trained.wall_s, 2),
+    }
+    for split, path in (("", TEST_CAPTIONS), ("tune_", TUNE_CAPTIONS)):
+        captions = eval.load_captions(path)
+        scores = eval.evaluate(trained.team, feats.test, feats.test_labels, captions, embed)
+        if split:
+            row["tune_caption_in"] = scores.get("caption_in", "")
+            row["tune_caption_out"] = scores.get("caption_out", "")
+        else:
+            row.update({c: scores.get(c, "") for c in CONDITIONS})
+    return row
+
+
+def run(jobs: Sequence[Job], out: Path, workers: int) -> list[dict[str, Any]]:
+    """Run the jobs not yet in ``out``; returns every row of ``out`` for these jobs."""
+    out.parent.mkdir(parents=True, exist_ok=True)
+    done = {r["key"]: r for r in read(out)}
+    todo = [j for j in jobs if j.key not in done]
+    print(
+        f"{len(jobs) - len(todo)} of {len(jobs)} teams already in {out}; training {len(todo)}",
+        flush=True,
+    )
+    started = time.perf_counter()
+    new = not out.exists()
+    with out.open("a", newline="") as handle:
+        writer = csv.DictWriter(handle, FIELDS)
+        if new:
+            writer.writeheader()
+        context = multiprocessing.get_context("spawn")
+        with context.Pool(workers) as pool:
+            for index, row in enumerate(pool.imap_unordered(run_job, todo), start=1):
+                writer.writerow(row)
+                handle.flush()
+                done[row["key"]] = row
+                elapsed = time.perf_counter() - started
+                print(
+                    f"[{index}/{len(todo)} {elapsed:.0f}s] {row['key']}: label in/out "
+                    f"{row['label_in']}/{row['label_out']} ({row['wall_s']} s)",
+                    flush=True,
+                )
+    keys = {j.key for j in jobs}
+    return [r for k, r in done.items() if k in keys]
+
+
+def read(path: Path) -> list[dict[str, Any]]:
+    if not path.exists():
+        return []
+    with path.open(newline="") as handle:
+        return list(csv.DictReader(handle))
+
+
+# --- tables --------------------------------------------------------------------------------
+
+
+def cell(values: Sequence[str | float]) -> str:
+    """Mean (standard error) in percent of the non-empty values; "–" if none."""
+    xs = [float(v) for v in values if v not in ("", None)]
+    if not xs:
+        return "–"
+    mean = 100 * statistics.fmean(xs)
+    if len(xs) < 2:
+        return f"{mean:.1f}"
+    se = 100 * statistics.stdev(xs) / math.sqrt(len(xs))
+    return f"{mean:.1f} ({se:.1f})"
+
+
+def table(
+    rows: list[dict[str, Any]],
+    group: Sequence[str],
+    columns: Sequence[str] = CONDITIONS,
+    paper: bool = False,
+) -> str:
+    """Markdown: one row per distinct value of the ``group`` fields."""
+    head = [*group, "teams", *columns, "s/team"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    groups: dict[tuple[str, ...], list[dict[str, Any]]] = {}
+    for r in rows:
+        groups.setdefault(tuple(str(r[g]) for g in group), []).append(r)
+    for values, members in groups.items():
+        wall = statistics.fmean(float(m["wall_s"]) for m in members)
+        cells = [cell([m[c] for m in members]) for c in columns]
+        lines.append("| " + " | ".join([*values, str(len(members)), *cells, f"{wall:.1f}"]) + " |")
+        method = dict(zip(group, values)).get("method")
+        if paper and method in PAPER and list(columns) == list(CONDITIONS):
+            ref = ["–" if v is None else str(v) for v in PAPER[method]]
+            lines.append(
+                "| "
+                + " | ".join(
+                    ["paper" if g == "trainer" else values[i] for i, g in enumerate(group)]
+                    + ["120", *ref, "90 (GPU)"]
+                )
+                + " |"
+            )
+    return "\n".join(lines)
+
+
+def holdouts(n: int) -> list[tuple[str, str]]:
+    """The first ``n`` holdouts in an order that spreads animals and vehicles evenly."""
+    pairs = all_holdouts()  # 6 animals x 4 vehicles
+    order = sorted(range(len(pairs)), key=lambda i: ((i % 4 + i // 4) % 4, i))
+    return [pairs[i] for i in order][:n]
+
+
+# --- subcommands -------------------------------------------------------------------------
+
+
+def cmd_table(args: argparse.Namespace) -> None:
+    jobs = [
+        Job(args.trainer, m, h, s, args.variant)
+        for s in range(args.seeds)
+        for h in holdouts(args.holdouts)
+        for m in args.methods.split(",")
+    ]
+    rows = run(jobs, Path(args.out), args.workers)
+    print(table(rows, ("trainer", "method"), paper=True))
+
+
+def cmd_variants(args: argparse.Namespace) -> None:
+    names = args.variants.split(",") if args.variants else list(VARIANTS)
+    jobs = [
+        Job("direct", args.method, h, s, v)
+        for s in range(args.seeds)
+        for h in holdouts(args.holdouts)
+        for v in names
+    ]
+    rows = run(jobs, Path(args.out), args.workers)
+    cols = ("label_in", "label_out", "self_in", "self_out", "tune_caption_in", "tune_caption_out")
+    print(table(rows, ("variant", "method"), cols))
+
+
+def cmd_ablate_c(args: argparse.Namespace) -> None:
+    dims = [int(d) for d in args.dims.split(",")]
+    jobs = [
+        Job("direct", "proto-bert", h, s, args.variant, d)
+        for s in range(args.seeds)
+        for h in holdouts(args.holdouts)
+        for d in dims
+    ]
+    rows = run(jobs, Path(args.out), args.workers)
+    print(table(rows, ("dims", "method")))
+
+
+def cmd_ablate_pca(args: argparse.Namespace) -> None:
+    captions = {
+        t
+        for p in (TUNE_CAPTIONS, TEST_CAPTIONS)
+        for ts in eval.load_captions(p).values()
+        for t in ts
+    }
+    overlap = captions & set(large_sentences())
+    if overlap:
+        raise SystemExit(f"the larger PCA set contains evaluation captions: {sorted(overlap)}")
+    jobs = [
+        Job("direct", "proto-bert", h, s, args.variant, 3, p)
+        for s in range(args.seeds)
+        for h in holdouts(args.holdouts)
+        for p in ("paper", "large")
+    ]
+    rows = run(jobs, Path(args.out), args.workers)
+    print(
+        f"PCA sentence sets: paper {len(language.pca_sentences())}, large {len(large_sentences())}"
+    )
+    print(table(rows, ("pca", "method")))
+
+
+def cmd_speed(args: argparse.Namespace) -> None:
+    """Seconds per proto-bert team, both trainers, in this process (one thread)."""
+    jobs = [Job(t, "proto-bert", ("cat", "truck"), 0) for t in ("direct", "maddpg")]
+    for job in jobs:
+        row = run_job(job)
+        print(
+            f"{job.trainer}: {row['wall_s']} s per team, "
+            f"label in/out {row['label_in']}/{row['label_out']}"
+        )
+
+
+def main(argv: list[str] | None = None) -> None:
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    os.environ.setdefault("TRANSFORMERS_OFFLINE", "1")
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    def common(p: argparse.ArgumentParser, out: str, holdouts: int, seeds: int) -> None:
+        p.add_argument("--holdouts", type=int, default=holdouts, help="how many of the 24 holdouts")
+        p.add_argument("--seeds", type=int, default=seeds, help="seeds per holdout")
+        p.add_argument("--workers", type=int, default=2, help="worker processes")
+        p.add_argument("--out", default=str(OUT / out), help="CSV of teams (resumable)")
+        p.add_argument(
+            "--variant", default=BEST, choices=sorted(VARIANTS), help="direct-trainer settings"
+        )
+
+    t = sub.add_parser("table", help="the zero-shot table")
+    common(t, "table.csv", 24, 5)
+    t.add_argument("--trainer", default="direct", choices=direct.TRAINERS)
+    t.add_argument("--methods", default=",".join(METHODS))
+    t.set_defaults(func=cmd_table)
+    v = sub.add_parser("variants", help="compare direct-trainer candidates")
+    common(v, "variants.csv", 6, 1)
+    v.add_argument("--method", default="proto-bert", choices=METHODS)
+    v.add_argument("--variants", default="", help="comma-separated (default: all)")
+    v.set_defaults(func=cmd_variants)
+    c = sub.add_parser("ablate-c", help="communication dimension c")
+    common(c, "ablate-c.csv", 24, 1)
+    c.add_argument("--dims", default="2,3,5,8")
+    c.set_defaults(func=cmd_ablate_c)
+    p = sub.add_parser("ablate-pca", help="language-PCA sentence set")
+    common(p, "ablate-pca.csv", 24, 1)
+    p.set_defaults(func=cmd_ablate_pca)
+    s = sub.add_parser("speed", help="seconds per team, direct vs MADDPG")
+    s.set_defaults(func=cmd_speed)
+    args = parser.parse_args(argv)
+    args.func(args)
+
+
+if __name__ == "__main__":
+    main()
