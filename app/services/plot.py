@@ -41,9 +41,13 @@ def communication_plot(labelled: dict[str, list[float]], token: list[float]) -> 
         f'<rect x="1" y="1" width="{WIDTH - 2}" height="{HEIGHT - 2}" class="frame"/>',
     ]
     qx, qy = at(token)
-    for (x, y), names in _merge_close({name: at(p) for name, p in labelled.items()}):
+    nodes = _merge_close({name: at(p) for name, p in labelled.items()})
+    obstacles = [(qx, qy, 9.0)] + [(x, y, 6.0) for (x, y), _ in nodes]
+    taken: list[Box] = []
+    for (x, y), names in nodes:
         label = " / ".join(names)
-        tx, ty, anchor = _label_place(x, y, 7.0 * len(label), (qx, qy))
+        tx, ty, anchor, box = _label_place(x, y, 7.0 * len(label), obstacles, taken)
+        taken.append(box)
         parts.append(f'<circle cx="{x}" cy="{y}" r="6" class="known"/>')
         parts.append(
             f'<text x="{tx}" y="{ty}" text-anchor="{anchor}" class="label">{escape(label)}</text>'
@@ -55,29 +59,39 @@ def communication_plot(labelled: dict[str, list[float]], token: list[float]) -> 
     return "".join(parts)
 
 
-def _label_place(
-    x: float, y: float, width: float, avoid: tuple[float, float]
-) -> tuple[float, float, str]:
-    """Where a node's label goes: right of it, else left, else above or below, choosing
-    the first spot that stays inside the drawing and clear of the unlabelled node."""
+Box = tuple[float, float, float, float]  # left, top, right, bottom
 
-    def clear(left: float, top: float) -> bool:
-        inside = left >= 2 and left + width <= WIDTH - 2 and top >= 2 and top + 14 <= HEIGHT - 2
-        ax, ay = avoid
-        near_x = left - 9 < ax < left + width + 9  # 9: the unlabelled node's radius
-        near_y = top - 9 < ay < top + 14 + 9
-        return inside and not (near_x and near_y)
+
+def _label_place(
+    x: float,
+    y: float,
+    width: float,
+    obstacles: list[tuple[float, float, float]],
+    taken: list[Box],
+) -> tuple[float, float, str, Box]:
+    """Where a node's label goes: right of it, else left, above or below; the first spot
+    inside the drawing that covers no node (the unlabelled one above all) and no label."""
+
+    def clear(box: Box) -> bool:
+        left, top, right, bottom = box
+        if left < 2 or top < 2 or right > WIDTH - 2 or bottom > HEIGHT - 2:
+            return False
+        for ox, oy, r in obstacles:
+            if (ox, oy) != (x, y) and left - r < ox < right + r and top - r < oy < bottom + r:
+                return False
+        return not any(left < b[2] and b[0] < right and top < b[3] and b[1] < bottom for b in taken)
 
     spots = [
-        (x + 9, y + 4, "start", x + 9, y - 10),
-        (x - 9, y + 4, "end", x - 9 - width, y - 10),
-        (x, y - 10, "middle", x - width / 2, y - 24),
-        (x, y + 18, "middle", x - width / 2, y + 4),
+        (x + 9, y + 4, "start", (x + 9, y - 10, x + 9 + width, y + 4)),
+        (x - 9, y + 4, "end", (x - 9 - width, y - 10, x - 9, y + 4)),
+        (x, y - 10, "middle", (x - width / 2, y - 24, x + width / 2, y - 10)),
+        (x, y + 18, "middle", (x - width / 2, y + 4, x + width / 2, y + 18)),
     ]
-    for tx, ty, anchor, left, top in spots:
-        if clear(left, top):
-            return round(tx, 1), round(ty, 1), anchor
-    return round(x + 9, 1), round(y + 4, 1), "start"
+    for tx, ty, anchor, box in spots:
+        if clear(box):
+            return round(tx, 1), round(ty, 1), anchor, box
+    tx, ty, anchor, box = spots[0] if x < WIDTH / 2 else spots[1]
+    return round(tx, 1), round(ty, 1), anchor, box
 
 
 def _merge_close(

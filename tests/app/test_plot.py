@@ -29,3 +29,20 @@ def test_labels_avoid_the_unlabelled_node() -> None:
 def test_no_token_values_in_the_svg() -> None:
     svg = plot.communication_plot({"cat": [0.123456, 0.654321], "dog": [0.9, 0.1]}, [0.5, 0.5])
     assert "0.123456" not in svg and "0.654321" not in svg
+
+
+def test_labels_do_not_overlap_each_other() -> None:
+    svg = plot.communication_plot(
+        {"automobile": [0.40, 0.10], "horse": [0.45, 0.09], "airplane": [0.0, 0.0], "frog": [1, 1]},
+        [0.1, 0.9],
+    )
+    boxes = []
+    for x, y, anchor, text in re.findall(
+        r'<text x="([\d.]+)" y="([\d.]+)" text-anchor="(\w+)" class="label">([^<]+)<', svg
+    ):
+        width = 7.0 * len(text)
+        left = {"start": float(x), "end": float(x) - width, "middle": float(x) - width / 2}[anchor]
+        boxes.append((left, float(y) - 14, left + width, float(y)))
+    for i, a in enumerate(boxes):
+        for b in boxes[i + 1 :]:
+            assert not (a[0] < b[2] and b[0] < a[2] and a[1] < b[3] and b[1] < a[3]), (a, b)
