@@ -250,7 +250,9 @@ def _cmd_train(args: argparse.Namespace) -> None:
     )
     captions = Path(args.captions).resolve() if args.captions else None
     context = sweep.load_context(registry.models_dir(), captions)
-    metrics, trained = sweep.run_team(cfg, context, args.trials, save=not args.no_save)
+    metrics, trained = sweep.run_team(
+        cfg, context, args.trials, save=not args.no_save, trainer=args.trainer
+    )
     print(json.dumps({"team": trained.id, **metrics}, indent=2))
     if not args.no_save:
         print(f"saved {trained.id} ({trained.sha256[:12]})")
@@ -305,6 +307,7 @@ def _add_reference_commands(commands: Any, sweep: Any) -> None:
         help="the human-study recipe (proto-free, c=2, all classes, sigma 0.2)",
     )
     train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--trainer", default="maddpg", choices=("maddpg", "direct"))
     train.add_argument("--episodes", type=int)
     train.add_argument("--sigma", type=float)
     train.add_argument("--reward", choices=("paper", "identity"))

@@ -214,12 +214,18 @@ def load_context(models: Path | None, captions: Path | None) -> Context:
 
 
 def run_team(
-    cfg: teams.TeamConfig, context: Context, trials: int = evaluation.TRIALS, save: bool = False
+    cfg: teams.TeamConfig,
+    context: Context,
+    trials: int = evaluation.TRIALS,
+    save: bool = False,
+    trainer: str = "maddpg",
 ) -> tuple[dict[str, Any], teams.Team]:
-    """Train, evaluate (and optionally save) one team; returns its metrics and the team."""
+    """Train (with "maddpg" or "direct"), evaluate and optionally save one team."""
+    from agents import direct
+
     embedder = teams.EMBEDDERS.get(cfg.method)
-    trained = teams.train_team(
-        cfg, *context.train, context.label_tokens[embedder] if embedder else None
+    trained = direct.train(
+        cfg, *context.train, context.label_tokens[embedder] if embedder else None, trainer
     )
     started = time.perf_counter()
     team = trained.team
