@@ -337,7 +337,9 @@ def train_team_direct(
         loss_kind,
     )
     gcfg = grounding.GroundingConfig(examples=cfg.grounding_examples)
-    pre = grounding.pretrain(speaker, gset, gcfg, generator) if direct.pretrain else {}
+    pre = {"epochs": 0.0, "loss": float("nan")}
+    if direct.pretrain:
+        pre = grounding.pretrain(speaker, gset, gcfg, generator)
     pool, messages = listener_grounding(cfg.method, game, gset, class_messages, direct)
     fitted = fit(speaker, listener, game, direct, generator, gset, messages, pool)
     trained = team.Team(
