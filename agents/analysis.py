@@ -13,7 +13,7 @@ from __future__ import annotations
 import csv
 import math
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +40,8 @@ class AnalysisConfig:
     """Drop trials whose duration is outside mean +- this many SDs; None keeps all."""
     chance: float = 0.5
     """Accuracy under guessing (two images)."""
+    drop_failed_checks: bool = False
+    """Drop every trial of a worker who failed an attention check (off, as in the paper)."""
 
 
 @dataclass(frozen=True)
@@ -50,6 +52,8 @@ class Response:
     worker: str
     correct: bool
     duration_ms: float
+    attention: bool = False
+    """An attention-check trial: never scored, only used to find inattentive workers."""
 
 
 @dataclass(frozen=True)
@@ -78,7 +82,10 @@ class Analysis:
     per_group: dict[str, ChiSquare]
     dropped_by_time: int
     kept: int
-    notes: list[str] = field(default_factory=list)
+    failed_checks: int = 0
+    """Workers who failed at least one attention check."""
+    dropped_by_checks: int = 0
+    """Trials dropped because their worker failed a check (drop_failed_checks)."""
 
     def to_json(self) -> dict[str, object]:
         """The shape ``protocomm analyze --json`` prints."""
@@ -98,6 +105,8 @@ class Analysis:
             "per_group": {name: vars_of(c) for name, c in self.per_group.items()},
             "dropped_by_time": self.dropped_by_time,
             "kept": self.kept,
+            "workers_failing_checks": self.failed_checks,
+            "dropped_by_checks": self.dropped_by_checks,
         }
 
 
@@ -119,9 +128,10 @@ def _flag(value: str, column: str, line: int) -> bool:
 
 
 def read_export(path: Path) -> list[Response]:
-    """Read a responses CSV (as the service exports it); attention checks are skipped.
+    """Read a responses CSV (as the service exports it).
 
-    Rows without an answer (``correct`` empty) are skipped too.
+    Attention-check rows are kept, flagged, and never scored; rows without an answer
+    (``correct`` empty) are skipped.
     """
     try:
         with Path(path).open(newline="", encoding="utf-8-sig") as handle:
@@ -140,7 +150,7 @@ def parse_rows(rows: Iterable[Mapping[str, str]]) -> list[Response]:
             if missing:
                 raise AnalysisError(f"the export lacks the column(s) {', '.join(missing)}")
             columns_checked = True
-        if (row.get("attention_check") or "").strip() in TRUE or not (row["correct"] or "").strip():
+        if not (row["correct"] or "").strip():
             continue
         try:
             duration = float(row["duration_ms"])
@@ -152,6 +162,7 @@ def parse_rows(rows: Iterable[Mapping[str, str]]) -> list[Response]:
                 worker=row["worker_id"],
                 correct=_flag(row["correct"].strip(), "correct", line),
                 duration_ms=duration,
+                attention=(row.get("attention_check") or "").strip() in TRUE,
             )
         )
     return responses
@@ -215,7 +226,14 @@ def analyse(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
         raise AnalysisError(
             f"--exclude names unknown group(s) {unknown}; groups: {sorted(present)}"
         )
-    kept_groups = [r for r in responses if r.group not in cfg.exclude]
+    failed = {r.worker for r in responses if r.attention and not r.correct}
+    scored = [r for r in responses if not r.attention and r.group not in cfg.exclude]
+    if cfg.drop_failed_checks:
+        dropped_workers = [r for r in scored if r.worker in failed]
+        scored = [r for r in scored if r.worker not in failed]
+    else:
+        dropped_workers = []
+    kept_groups = scored
     kept = time_filter(kept_groups, cfg.sd_filter)
     by_group: dict[str, list[Response]] = {}
     for r in kept:
@@ -238,7 +256,15 @@ def analyse(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
         for name, g in groups.items()
         if name != cfg.baseline
     }
-    return Analysis(groups, pooled, per_group, len(kept_groups) - len(kept), len(kept))
+    return Analysis(
+        groups,
+        pooled,
+        per_group,
+        len(kept_groups) - len(kept),
+        len(kept),
+        failed_checks=len(failed),
+        dropped_by_checks=len(dropped_workers),
+    )
 
 
 def format_report(result: Analysis, cfg: AnalysisConfig) -> str:
@@ -258,4 +284,8 @@ def format_report(result: Analysis, cfg: AnalysisConfig) -> str:
         lines.append(f"{cfg.baseline} vs {name}: chi2(1, N={c.n}) = {c.chi2:.2f}, p = {c.p:.3g}")
     filt = "off" if cfg.sd_filter is None else f"{cfg.sd_filter:g} SD"
     lines.append(f"time filter {filt}: dropped {result.dropped_by_time}, kept {result.kept}")
+    checks = f"{result.failed_checks} worker(s) failed an attention check"
+    if cfg.drop_failed_checks:
+        checks += f"; their {result.dropped_by_checks} trials were dropped"
+    lines.append(checks)
     return "\n".join(lines)

@@ -163,6 +163,7 @@ def _cmd_analyze(args: argparse.Namespace) -> None:
         baseline=args.baseline,
         exclude=tuple(args.exclude),
         sd_filter=None if args.no_time_filter else args.sd,
+        drop_failed_checks=args.drop_failed_checks,
     )
     result = analysis.analyse(analysis.read_export(Path(args.export)), cfg)
     if args.json:
@@ -459,6 +460,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     analyze.add_argument("--sd", type=float, default=3.0, help="time filter width in SDs")
     analyze.add_argument("--no-time-filter", action="store_true", help="keep every trial")
+    analyze.add_argument(
+        "--drop-failed-checks",
+        action="store_true",
+        help="drop every trial of workers who failed an attention check",
+    )
     analyze.add_argument("--json", action="store_true")
     analyze.set_defaults(run=_cmd_analyze)
     pilot = commands.add_parser("pilot", help="run simulated participants through a study")

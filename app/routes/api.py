@@ -113,6 +113,7 @@ def analysis_json(
     exclude: Annotated[list[str], Query()] = [],  # noqa: B006 - FastAPI query list default
     time_filter: bool = True,
     include_pilot: bool = False,
+    drop_failed_checks: bool = False,
 ) -> dict[str, object]:
     """The same analysis as `protocomm analyze --json` on this study's responses."""
     result, _cfg, _chart = analyse_study(
@@ -122,6 +123,7 @@ def analysis_json(
         tuple(exclude),
         3.0 if time_filter else None,
         include_pilot,
+        drop_failed_checks,
     )
     return result.to_json()
 

@@ -20,6 +20,7 @@ def analyse_study(
     exclude: tuple[str, ...] = (),
     sd_filter: float | None = 3.0,
     include_pilot: bool = False,
+    drop_failed_checks: bool = False,
 ) -> tuple[analysis.Analysis, analysis.AnalysisConfig, str]:
     """Analyse the study's responses exactly as `protocomm analyze` would its CSV export.
 
@@ -27,7 +28,12 @@ def analyse_study(
     """
     text = export.export_csv(session, study, "responses", include_pilot)
     rows = analysis.parse_rows(csv.DictReader(io.StringIO(text)))
-    cfg = analysis.AnalysisConfig(baseline=baseline, exclude=exclude, sd_filter=sd_filter)
+    cfg = analysis.AnalysisConfig(
+        baseline=baseline,
+        exclude=exclude,
+        sd_filter=sd_filter,
+        drop_failed_checks=drop_failed_checks,
+    )
     try:
         result = analysis.analyse(rows, cfg)
     except analysis.AnalysisError as exc:

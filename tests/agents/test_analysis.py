@@ -108,3 +108,18 @@ def test_cli_errors_are_one_sentence(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert cli.main(["analyze", str(bad), "--baseline", "BERT"]) == 2
     assert "lacks the column" in capsys.readouterr().err
     assert cli.main(["analyze", str(tmp_path / "missing.csv"), "--baseline", "BERT"]) == 2
+
+
+def test_attention_checks_are_not_scored_and_can_exclude_workers(tmp_path: Path) -> None:
+    export = tmp_path / "responses.csv"
+    columns = "group,worker_id,correct,duration_ms,attention_check\n"
+    rows = ["A,good,1,1000,1", "A,good,1,1000,0", "A,good,0,1000,0", "A,lazy,0,1000,1"]
+    rows += ["A,lazy,1,1000,0", "B,other,1,1000,0", "B,other,0,1000,0"]
+    export.write_text(columns + "\n".join(rows) + "\n")
+    responses = analysis.read_export(export)
+    kept = analysis.analyse(responses, analysis.AnalysisConfig("A", sd_filter=None))
+    assert kept.groups["A"].samples == 3 and kept.failed_checks == 1
+    cfg = analysis.AnalysisConfig("A", sd_filter=None, drop_failed_checks=True)
+    dropped = analysis.analyse(responses, cfg)
+    assert dropped.groups["A"].samples == 2 and dropped.dropped_by_checks == 1
+    assert dropped.groups["A"].unique_workers == 1
