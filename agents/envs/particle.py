@@ -187,7 +187,7 @@ class TargetWorld:
             else nine_point_landmarks(cfg.radius, cfg.cluster_offset)
         )  # (n_landmarks, 2)
         self.channel = _Channel(cfg.sigma, channel_noise)
-        self.agents = (
+        self.agents: tuple[AgentSpec, ...] = (
             AgentSpec("speaker", 2, cfg.c, 0, "none"),
             AgentSpec("listener", 4 + cfg.c, 0, 2, "continuous"),
         )
@@ -242,7 +242,7 @@ class UniformWorld:
         self.cfg = cfg
         self.horizon = cfg.horizon
         self.channel = _Channel(cfg.sigma, channel_noise)
-        self.agents = (
+        self.agents: tuple[AgentSpec, ...] = (
             AgentSpec("seeker", 6 + cfg.c, cfg.c, 2, "continuous"),
             AgentSpec("observer", 8 + cfg.c, cfg.c, 2, "continuous"),
         )
