@@ -270,6 +270,7 @@ def _cmd_sweep_reference(args: argparse.Namespace) -> None:
         trials=args.trials,
         workers=args.workers,
         save_teams=args.save_teams,
+        methods=tuple(args.methods.split(",")) if args.methods else None,
     )
 
     def progress(count: int, total: int, row: dict[str, Any]) -> None:
@@ -332,6 +333,7 @@ def _add_reference_commands(commands: Any, sweep: Any) -> None:
             action="store_true",
             help="also save the seed-0 teams to the models directory",
         )
+        cmd.add_argument("--methods", help="comma-separated subset of the table's methods")
         cmd.add_argument("--out", help="CSV of teams (default runs/<kind>.csv)")
         cmd.set_defaults(run=_cmd_sweep_reference)
 
@@ -424,7 +426,7 @@ def build_parser() -> argparse.ArgumentParser:
     optimize.add_argument("--seed", type=int, default=0)
     optimize.set_defaults(run=_cmd_theory_optimize)
 
-    sweep = commands.add_parser("sweep", help="self-play sweeps").add_subparsers(
+    sweep = commands.add_parser("sweep", help="experiment sweeps (resumable)").add_subparsers(
         dest="action", required=True
     )
     selfplay_cmd = sweep.add_parser("selfplay", help="robustness and uniform tables (resumable)")
@@ -438,7 +440,7 @@ def build_parser() -> argparse.ArgumentParser:
     selfplay_cmd.add_argument("--batch-size", dest="batch_size", type=int, default=1024)
     selfplay_cmd.add_argument("--out", default="runs/selfplay.csv", help="CSV of teams")
     selfplay_cmd.set_defaults(run=_cmd_sweep_selfplay)
-    figures = sweep.add_parser("figures", help="prototype, path and interpolation figures")
+    figures = sweep.add_parser("selfplay-figures", help="prototype, path, interpolation PNGs")
     figures.add_argument("--out", default="docs", help="folder for the PNGs")
     figures.add_argument("--episode-scale", dest="episode_scale", type=float, default=1.0)
     figures.add_argument("--seed", type=int, default=0)

@@ -142,7 +142,14 @@ def test_figures_are_rendered_and_teams_reused(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
     monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(tmp_path / "models"))
-    argv = ["sweep", "figures", "--out", str(tmp_path / "docs"), "--episode-scale", "0.004"]
+    argv = [
+        "sweep",
+        "selfplay-figures",
+        "--out",
+        str(tmp_path / "docs"),
+        "--episode-scale",
+        "0.004",
+    ]
     assert cli.main(argv) == 0
     first = capsys.readouterr().out
     for name in ("prototypes.png", "uniform_paths.png", "interpolation.png"):
