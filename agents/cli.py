@@ -188,7 +188,9 @@ def _cmd_evaluate_captions(args: argparse.Namespace) -> None:
     from app.services.loop import evaluate_from_settings
 
     try:
-        scores = evaluate_from_settings(args.study, args.team, args.trials, args.seed)
+        scores = evaluate_from_settings(
+            args.study, args.team, args.trials, args.seed, args.include_pilot
+        )
     except ServiceError as exc:
         raise UsageError(str(exc)) from exc
     print(json.dumps(scores, indent=2))
@@ -482,6 +484,9 @@ def build_parser() -> argparse.ArgumentParser:
     loop.add_argument("--team", required=True, help="a proto-bert or cont-bert team id")
     loop.add_argument("--trials", type=int, default=500, help="trials per condition")
     loop.add_argument("--seed", type=int, default=0)
+    loop.add_argument(
+        "--include-pilot", action="store_true", help="also use `protocomm pilot` captions"
+    )
     loop.set_defaults(run=_cmd_evaluate_captions)
     return parser
 

@@ -76,10 +76,13 @@ def evaluate_team(
         raise Invalid(str(exc)) from exc
 
 
-def evaluate_from_settings(ref: str, team_id: str, trials: int, seed: int) -> dict[str, float]:
+def evaluate_from_settings(
+    ref: str, team_id: str, trials: int, seed: int, include_pilot: bool = False
+) -> dict[str, float]:
     """``evaluate_team`` against the database and models the ``PROTOCOMM_*`` settings name."""
     from app.services.pilot import find_study
     from app.services.standalone import service_session
 
     with service_session() as (session, res):
-        return evaluate_team(session, find_study(session, ref), res, team_id, trials, seed)
+        study = find_study(session, ref)
+        return evaluate_team(session, study, res, team_id, trials, seed, include_pilot)
