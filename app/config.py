@@ -45,7 +45,9 @@ class Settings(BaseSettings):
     max_batch: int = 256
     """Most items in one batch listener request."""
     templates_dir: Path = REPO_ROOT / "templates"
+    """The Jinja2 pages (the checkout's templates/; the Docker image sets its own)."""
     static_dir: Path = REPO_ROOT / "static"
+    """The stylesheet folder served at /static."""
 
     @model_validator(mode="after")
     def _refuse_weak_secrets(self) -> Settings:

@@ -97,7 +97,8 @@ def run_pilot(
                 )
             else:
                 labels = _pilot_labels(trial, rng)
-                participants.submit_labels(session, p, trial.public_id, labels, 60)
+                limit = res.settings.max_label_chars
+                participants.submit_labels(session, p, trial.public_id, labels, limit)
         _tally(report, p)
     return report
 
