@@ -107,3 +107,18 @@ def test_openapi_documents_the_listener_api(tmp_path: Path) -> None:
             assert path in paths
         assert not any(p.startswith("/p/") for p in paths)  # participant pages stay out
         assert client.get("/docs").status_code == 200
+
+
+def test_migrations_match_the_models(database_url: str) -> None:
+    """The tables the migrations build are exactly the SQLAlchemy models (no drift)."""
+    from alembic.autogenerate import compare_metadata
+    from alembic.runtime.migration import MigrationContext
+
+    from app.models import Base
+
+    engine = db.make_engine(database_url)
+    db.migrate(engine)
+    with engine.connect() as connection:
+        diff = compare_metadata(MigrationContext.configure(connection), Base.metadata)
+    engine.dispose()
+    assert diff == []
