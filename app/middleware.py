@@ -6,6 +6,7 @@ Pure ASGI (no BaseHTTPMiddleware) so the hot participant path pays one dict look
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 from collections.abc import Awaitable, Callable, MutableMapping
@@ -14,7 +15,7 @@ from urllib.parse import urlsplit
 
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
-from sqlalchemy.exc import InterfaceError, OperationalError
+from sqlalchemy.exc import DataError, InterfaceError, OperationalError
 
 from app.services.auth import COOKIE
 
@@ -63,27 +64,32 @@ class BodyLimit:
             await _send_json(send, 413, too_big, [(b"connection", b"close")])
             return
         seen = 0
-        started = False
+        started = refused = False
 
         async def limited_receive() -> Message:
-            nonlocal seen
+            # A streamed (chunked) body is counted as it arrives; past the limit the 413 goes
+            # out at once and whatever the app answers afterwards (it may catch the error
+            # while parsing and answer 400) is dropped.
+            nonlocal seen, refused
             message = await receive()
             if message["type"] == "http.request":
                 seen += len(message.get("body", b""))
-                if seen > self.limit:
+                if seen > self.limit and not refused:
+                    refused = True
+                    if not started:
+                        await _send_json(send, 413, too_big, [(b"connection", b"close")])
                     raise _TooBig
             return message
 
         async def tracking_send(message: Message) -> None:
             nonlocal started
+            if refused:
+                return
             started = started or message["type"] == "http.response.start"
             await send(message)
 
-        try:
+        with contextlib.suppress(_TooBig):
             await self.app(scope, limited_receive, tracking_send)
-        except _TooBig:
-            if not started:
-                await _send_json(send, 413, too_big, [(b"connection", b"close")])
 
 
 class _TooBig(Exception):
@@ -170,10 +176,23 @@ def database_unavailable(request: Request, exc: Exception) -> Response:
     )
 
 
+def unstorable_value(request: Request, exc: Exception) -> Response:
+    """422 when the database refuses a value (a NUL character, text longer than its column)."""
+    log.info("database refused a value on %s %s: %s", request.method, request.url.path, exc.args)
+    return JSONResponse(
+        {
+            "detail": "a value in the request cannot be stored: it is too long or contains a "
+            "NUL character"
+        },
+        status_code=422,
+    )
+
+
 def install(app: FastAPI) -> None:
     """Add the middleware and the database-outage handler to ``app``."""
     app.add_exception_handler(OperationalError, database_unavailable)
     app.add_exception_handler(InterfaceError, database_unavailable)
+    app.add_exception_handler(DataError, unstorable_value)
     app.add_middleware(CrossSiteGuard)
     app.add_middleware(SecurityHeaders)
     app.add_middleware(BodyLimit)

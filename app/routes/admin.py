@@ -224,7 +224,7 @@ def study_status(
     request: Request,
     session: SessionDep,
     secrets: SecretsDep,
-    status: Annotated[str, Form()],
+    status: Annotated[str, Form()] = "",  # optional so a missing login redirects, not 422
 ) -> Response:
     if not is_admin(request, secrets):
         return _login_redirect()
@@ -239,7 +239,7 @@ def evaluate_team(
     session: SessionDep,
     secrets: SecretsDep,
     res: ResourcesDep,
-    team: Annotated[str, Form()],
+    team: Annotated[str, Form()] = "",  # optional so a missing login redirects, not 422
 ) -> Response:
     """Evaluate a listener team with this caption study's labels; shows the scores."""
     if not is_admin(request, secrets):

@@ -59,7 +59,7 @@ def embed(body: EmbedRequest, res: ResourcesDep) -> EmbedResponse:
     texts = [listener.check_caption(t, res.settings.max_caption_chars) for t in body.texts]
     embedder = res.embedder()
     try:
-        tokens = np.asarray(embedder.embed(texts))  # (n, 3)
+        tokens = res.caption_batcher().embed(texts)  # (n, 3), batched with other requests
     except language.LanguageError as exc:
         raise Invalid(str(exc)) from exc
     return EmbedResponse(

@@ -16,6 +16,7 @@ import numpy as np
 from agents import data
 from app.services.errors import Invalid, NotFound, Unavailable
 from app.services.resources import TEAMS_FIX, Resources
+from app.services.text import plain_text
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +56,7 @@ def pick_team(res: Resources, team_id: str | None) -> Any:
 
 
 def check_caption(caption: str, max_chars: int) -> str:
-    text = " ".join(caption.split())
+    text = plain_text(caption, "caption")
     if not text:
         raise Invalid("caption is empty: send a short description of the target image")
     if len(caption) > max_chars:
@@ -78,6 +79,8 @@ def _embed(res: Resources, embedder: str, texts: list[str]) -> np.ndarray:
     from agents import language
 
     try:
+        if embedder == "bert":  # shared across concurrent requests: one encode for many
+            return res.caption_batcher().embed(texts)  # (n, 3)
         return np.asarray(res.language_embedder(embedder).embed(texts), dtype=np.float32)
     except language.LanguageError as exc:
         raise Invalid(str(exc)) from exc

@@ -23,6 +23,7 @@ from app.services import design
 from app.services.assignment import assign_group
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.resources import Resources
+from app.services.text import plain_text
 
 log = logging.getLogger(__name__)
 
@@ -227,7 +228,7 @@ def clean_labels(labels: list[str], max_chars: int) -> list[str]:
     """Trim three labels; each must be non-empty and at most ``max_chars`` characters."""
     if len(labels) != 3:
         raise Invalid("give exactly three labels")
-    cleaned = [" ".join(label.split()) for label in labels]
+    cleaned = [plain_text(label, f"label {n}") for n, label in enumerate(labels, start=1)]
     for number, label in enumerate(cleaned, start=1):
         if not label:
             raise Invalid(f"label {number} is empty: type a word or short phrase")

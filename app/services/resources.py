@@ -17,6 +17,7 @@ import numpy as np
 
 from agents import data, registry
 from app.config import Settings
+from app.services.batching import EncodeBatcher
 from app.services.errors import NotFound, Unavailable
 
 log = logging.getLogger(__name__)
@@ -55,6 +56,7 @@ class Resources:
     missing: dict[str, Missing] = field(default_factory=dict)
     _embedder: Any = None
     _baseline: BaselineTokens | None = None
+    _batcher: EncodeBatcher | None = None
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     # --- loading ----------------------------------------------------------------------
@@ -68,7 +70,7 @@ class Resources:
         res._load_teams()
         if settings.preload_embedder:
             with contextlib.suppress(Unavailable):  # recorded in res.missing
-                res.embedder()
+                res.caption_batcher().warm_up()
         for item in res.missing.values():
             log.warning("missing %s: %s (%s)", item.what, item.fix, item.detail)
         return res
@@ -187,6 +189,14 @@ class Resources:
                 self.missing.pop("language", None)
                 self._embedder = embedder
             return self._embedder
+
+    def caption_batcher(self) -> EncodeBatcher:
+        """The Sentence-BERT embedder behind a micro-batcher and an LRU cache of captions."""
+        embedder = self.embedder()
+        with self._lock:
+            if self._batcher is None or self._batcher.encode != embedder.embed:
+                self._batcher = EncodeBatcher(embedder.embed)
+            return self._batcher
 
     def language_embedder(self, name: str) -> Any:
         """The embedder a team's lexicon reads: "bert" (loaded once) or "hand" (a table)."""

@@ -1,0 +1,87 @@
+"""The Sentence-BERT micro-batcher: same tokens as a direct encode, fewer encode calls under
+concurrency, an LRU cache of captions, errors handed to the callers of the failed batch."""
+
+from __future__ import annotations
+
+import threading
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+import pytest
+
+from app.services.batching import BatchingConfig, EncodeBatcher
+
+
+class Counting:
+    """The real embedder's encode, counting calls and texts."""
+
+    def __init__(self, embedder: object) -> None:
+        self.embedder, self.calls, self.sizes = embedder, 0, []
+        self.lock = threading.Lock()
+
+    def __call__(self, texts: list[str]) -> np.ndarray:
+        with self.lock:
+            self.calls += 1
+            self.sizes.append(len(texts))
+        return np.asarray(self.embedder.embed(texts))  # type: ignore[attr-defined]
+
+
+CAPTIONS = [f"a small {w} on the {p}" for w in ("cat", "dog", "truck", "ship") for p in "abcdefgh"]
+
+
+def test_tokens_equal_a_direct_encode(embedder: object) -> None:
+    batcher = EncodeBatcher(Counting(embedder))
+    direct = np.asarray(embedder.embed(CAPTIONS[:5]))  # type: ignore[attr-defined]
+    got = batcher.embed(CAPTIONS[:5])
+    assert got.shape == (5, 3) and got.dtype == np.float32
+    np.testing.assert_allclose(got, direct, atol=1e-5)
+    again = batcher.embed([CAPTIONS[4], CAPTIONS[0], CAPTIONS[4]])  # order and repeats kept
+    np.testing.assert_allclose(again, direct[[4, 0, 4]], atol=1e-5)
+
+
+def test_concurrent_requests_share_encode_calls(embedder: object) -> None:
+    encode = Counting(embedder)
+    batcher = EncodeBatcher(encode, BatchingConfig(max_batch=64, max_wait_s=0.02))
+    barrier = threading.Barrier(len(CAPTIONS))
+
+    def one(caption: str) -> np.ndarray:
+        barrier.wait()
+        return batcher.embed([caption])[0]
+
+    with ThreadPoolExecutor(len(CAPTIONS)) as pool:
+        tokens = np.stack(list(pool.map(one, CAPTIONS)))  # (32, 3)
+    assert encode.calls < len(CAPTIONS) / 2, encode.sizes  # many requests per encode
+    assert sum(encode.sizes) == len(CAPTIONS)
+    np.testing.assert_allclose(tokens, np.asarray(embedder.embed(CAPTIONS)), atol=1e-5)  # type: ignore[attr-defined]
+
+
+def test_lru_cache_hits_and_eviction(embedder: object) -> None:
+    encode = Counting(embedder)
+    batcher = EncodeBatcher(encode, BatchingConfig(cache_size=3))
+    batcher.embed(CAPTIONS[:3])
+    batcher.embed(CAPTIONS[:3])
+    assert encode.calls == 1 and batcher.cache_hits == 3
+    batcher.embed([CAPTIONS[0]])  # refresh 0; then 3 evicts the least recent (1)
+    batcher.embed([CAPTIONS[3]])
+    calls = encode.calls
+    batcher.embed([CAPTIONS[0], CAPTIONS[2], CAPTIONS[3]])
+    assert encode.calls == calls
+    batcher.embed([CAPTIONS[1]])
+    assert encode.calls == calls + 1
+
+
+def test_errors_reach_the_callers_and_the_batcher_goes_on() -> None:
+    def encode(texts: list[str]) -> np.ndarray:
+        if any("boom" in t for t in texts):
+            raise RuntimeError("encoder failed")
+        return np.ones((len(texts), 3), np.float32)
+
+    batcher = EncodeBatcher(encode)
+    with pytest.raises(RuntimeError, match="encoder failed"):
+        batcher.embed(["boom"])
+    assert batcher.embed(["fine"]).shape == (1, 3)
+    with pytest.raises(ValueError, match="no texts"):
+        batcher.embed([])
+    bad = EncodeBatcher(lambda texts: np.ones((1, 3)))
+    with pytest.raises(ValueError, match="encode must return"):
+        bad.embed(["a", "b"])
