@@ -1,0 +1,110 @@
+"""The evaluation protocol: captions files, trial draws, conditions, interaction records."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from agents import data
+from agents import eval as evaluation
+from agents import team as teams
+
+CAPTIONS = Path(__file__).resolve().parent.parent / "data" / "captions.csv"
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def synthetic(n: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    labels = np.arange(n) % 10
+    centroids = rng.normal(size=(10, 10)) * 2
+    return ((centroids[labels] + rng.normal(size=(n, 10))) * 3).astype(np.float32), labels
+
+
+@pytest.fixture(scope="module")
+def onehot_team() -> teams.Team:
+    features, labels = synthetic()
+    cfg = teams.TeamConfig(method="onehot", holdout=("dog", "ship"), episodes=200)
+    return teams.train_team(cfg, features, labels).team
+
+
+def test_the_shipped_caption_file_has_every_class() -> None:
+    captions = evaluation.load_captions(CAPTIONS)
+    assert sorted(captions) == list(range(10))
+    assert all(len(texts) == 3 for texts in captions.values())
+
+
+@pytest.mark.parametrize(
+    ("content", "message"),
+    [
+        ("label,caption\ncat,a cat\n", "header 'class,text'"),
+        ("class,text\nunicorn,a horse with a horn\n", "unknown class 'unicorn'"),
+        ("class,text\ncat,\n", "empty caption"),
+    ],
+)
+def test_bad_caption_files_are_refused(tmp_path: Path, content: str, message: str) -> None:
+    path = tmp_path / "captions.csv"
+    path.write_text(content)
+    with pytest.raises(ValueError, match=message):
+        evaluation.load_captions(path)
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        evaluation.load_captions(tmp_path / "missing.csv")
+
+
+def test_out_trials_use_only_the_held_out_classes() -> None:
+    _, labels = synthetic()
+    held = (data.CLASSES.index("dog"), data.CLASSES.index("ship"))
+    trials = evaluation.draw_trials(labels, held, 500, seed=0)
+    assert set(labels[trials.target]) | set(labels[trials.distractor]) == set(held)
+    assert (labels[trials.target] != labels[trials.distractor]).all()
+    assert 0.4 < trials.target_slot.mean() < 0.6
+    again = evaluation.draw_trials(labels, held, 500, seed=0)
+    assert np.array_equal(trials.target, again.target)  # every team sees the same trials
+
+
+def test_onehot_teams_get_label_and_self_rows_only(onehot_team: teams.Team) -> None:
+    features, labels = synthetic(seed=1)
+    results = evaluation.evaluate(onehot_team, features, labels, trials=100)
+    accuracies = {k for k in results if not k.endswith("_reward")}
+    assert accuracies == {"label_in", "label_out", "self_in", "self_out"}
+    assert all(0 <= v <= 1 for v in results.values())
+    # Out trials always cross groups, so a wrong pick earns 0 and reward equals accuracy.
+    assert results["self_out_reward"] == pytest.approx(results["self_out"])
+
+
+def test_interactions_record_the_trial(onehot_team: teams.Team) -> None:
+    features, labels = synthetic(seed=2)
+    trials = evaluation.draw_trials(labels, tuple(range(10)), 50, seed=3)
+    messages = onehot_team.speak(features[trials.target])
+    records = evaluation.play(onehot_team, features, labels, trials, messages, noise=0.1)
+    assert len(records) == 50
+    record = records[0]
+    assert record.message != record.noisy_message and len(record.message) == 10
+    assert record.correct == (record.choice == record.target_slot)
+    assert record.reward == (1.0 if record.correct else record.reward)
+    assert record.candidates[record.target_slot] == f"test-{trials.target[0]:05d}"
+    assert evaluation.accuracy(records) == np.mean([r.correct for r in records])
+
+
+@pytest.mark.slow
+def test_bert_teams_read_labels_captions_and_binary_words() -> None:
+    from agents import language
+
+    embedder = language.load_embedder("bert")
+    features, labels = synthetic()
+    cfg = teams.TeamConfig(method="proto-bert", holdout=("cat", "truck"), episodes=200)
+    team = teams.train_team(cfg, features, labels, language.label_tokens(embedder)).team
+    captions = evaluation.load_captions(CAPTIONS)
+    results = evaluation.evaluate(team, features, labels, captions, embedder.embed, trials=50)
+    for row in ("label", "self", "caption", "binary"):
+        assert {f"{row}_in", f"{row}_out"} <= set(results)
