@@ -113,6 +113,8 @@ class SweepConfig:
     """Parallel worker processes."""
     save_teams: bool = False
     """Also save every seed-0 team (and every human-study team) to the models directory."""
+    methods: tuple[str, ...] | None = None
+    """Only these methods (None: all of the table's)."""
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:
@@ -124,6 +126,11 @@ class SweepConfig:
                 raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.episodes is not None and self.episodes < 1:
             raise ValueError(f"episodes must be >= 1, got {self.episodes}")
+        unknown = set(self.methods or ()) - set(teams.METHODS)
+        if unknown:
+            raise ValueError(
+                f"unknown method {', '.join(sorted(unknown))}; expected {', '.join(teams.METHODS)}"
+            )
 
 
 def jobs(cfg: SweepConfig) -> list[Job]:
@@ -132,6 +139,8 @@ def jobs(cfg: SweepConfig) -> list[Job]:
     out: list[Job] = []
 
     def add(group: str, **settings: Any) -> None:
+        if cfg.methods is not None and settings["method"] not in cfg.methods:
+            return
         team = teams.TeamConfig(**settings)
         if cfg.episodes is not None:
             team = replace(team, episodes=cfg.episodes)
