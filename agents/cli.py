@@ -421,7 +421,7 @@ def build_parser() -> argparse.ArgumentParser:
     optimize.add_argument("--prior", help="JSON list of z probabilities (default uniform)")
     optimize.add_argument("--reward", help="JSON z-by-z matrix (default identity)")
     optimize.add_argument("--init", default="random", help='"one-hot", "random" or JSON matrix')
-    optimize.add_argument("--steps", type=int, default=300)
+    optimize.add_argument("--steps", type=int, default=300, help="Adam steps")
     optimize.add_argument("--lr", type=float, default=0.02)
     optimize.add_argument("--samples", type=int, default=1024, help="noise draws per step")
     optimize.add_argument("--trials", type=int, default=100_000, help="Monte Carlo trials")

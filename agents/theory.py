@@ -301,11 +301,11 @@ def one_hot(z: int) -> np.ndarray:
 class OptimizeConfig:
     """Projected gradient ascent on T through a softmax-listener surrogate."""
 
-    steps: int = 400
+    steps: int = 300
     """Adam steps."""
     lr: float = 0.02
     """Adam learning rate on T (entries live in [0, 1])."""
-    samples: int = 2048
+    samples: int = 1024
     """Noise samples per token per step (reparameterised, redrawn every step)."""
     temperature: float = 0.05
     """Softmax temperature over the listener's expected rewards (0 = the Bayes listener)."""
