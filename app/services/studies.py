@@ -68,8 +68,11 @@ def _condition(
     )
 
 
+MAX_ID = 2**31 - 1  # ids are 32-bit integers; a larger one overflows SQLite's binding
+
+
 def get_study(session: Session, study_id: int) -> Study:
-    study = session.get(Study, study_id)
+    study = session.get(Study, study_id) if 1 <= study_id <= MAX_ID else None
     if study is None:
         raise NotFound(f"no study with id {study_id}")
     return study

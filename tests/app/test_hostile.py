@@ -297,3 +297,12 @@ def test_login_throttle_window_and_reset() -> None:
     for client in ("x", "y", "z"):
         small.fail(client)
     assert small.retry_after("x") == 0 and small.retry_after("z") > 0  # bounded memory
+
+
+@pytest.mark.parametrize("study_id", ["0", "-1", "2147483648", "9223372036854775808", "1" * 40])
+def test_out_of_range_ids_are_404(client: TestClient, admin: dict[str, str], study_id: str) -> None:
+    """Found by the schema fuzzer: 2**63 overflowed SQLite's integer binding (a 500)."""
+    for path in (f"/api/v1/studies/{study_id}", f"/api/v1/studies/{study_id}/counts"):
+        assert client.get(path, headers=admin).status_code in (404, 422), path
+    client.post("/admin/login", data={"token": ADMIN_TOKEN})
+    assert client.get(f"/admin/studies/{study_id}").status_code in (404, 422)
