@@ -1,0 +1,372 @@
+"""Load benchmark of the study service: uvicorn with 1 and 2 workers on SQLite and PostgreSQL.
+
+For each configuration it starts the server itself (loopback only), creates a token study
+and a caption study, drives concurrent simulated participants through whole studies, then
+API clients posting captions to the zero-shot listener; prints requests/s and p50/p95/p99
+per endpoint, raw batched Sentence-BERT encode throughput measured in the same run (with
+the predict endpoint's throughput as a ratio of it), and checks in the database that every
+acknowledged response is stored exactly once. Bounded in count and time.
+
+    PROTOCOMM_DATA_DIR=/work/data .venv/bin/python bench/serve_load.py \\
+        [--db sqlite postgres] [--workers 1 2] [--clients 32] [--participants 64]
+
+The last line is ``lost: N, duplicated: M, 5xx: K`` summed over every configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import os
+import re
+import sys
+import tempfile
+import time
+import uuid
+import zlib
+from collections import defaultdict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import httpx
+import numpy as np
+from sqlalchemy import create_engine, select, text
+from sqlalchemy.orm import Session
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO / "tests" / "app"))
+sys.path.insert(0, str(REPO))
+
+from live_server import LiveServer, server_env  # noqa: E402
+
+from agents import data  # noqa: E402
+from app.models import Participant, Trial  # noqa: E402
+
+PG_ADMIN_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
+TOKEN = "bench-admin-token-0123456789"
+ADMIN = {"Authorization": f"Bearer {TOKEN}"}
+TRIAL_FORM = re.compile(r'action="(/p/[^"]+/trial/[^"]+)"')
+CHOICE = re.compile(r'name="choice" value="([^"]+)"')
+CHECK = re.compile(r"type the word <strong>(\w+)</strong>")
+WORDS = [
+    "small",
+    "red",
+    "blue",
+    "dark",
+    "furry",
+    "metal",
+    "wet",
+    "fast",
+    "old",
+    "tiny",
+    "big",
+    "striped",
+    "shiny",
+    "wooden",
+]
+NOUNS = [
+    "cat",
+    "dog",
+    "bird",
+    "truck",
+    "car",
+    "ship",
+    "plane",
+    "frog",
+    "horse",
+    "deer",
+    "boat",
+    "animal",
+    "thing",
+]
+
+
+@dataclass
+class Stats:
+    """Latencies per endpoint, 5xx count and what the server acknowledged."""
+
+    latency: dict[str, list[float]] = field(default_factory=lambda: defaultdict(list))
+    errors_5xx: int = 0
+    failures: int = 0
+    lost: int = 0
+    duplicated: int = 0
+    acked: dict[str, tuple[str, str]] = field(default_factory=dict)  # trial id -> (kind, key)
+
+    async def call(
+        self, http: httpx.AsyncClient, name: str, method: str, url: str, **kw: object
+    ) -> httpx.Response | None:
+        start = time.perf_counter()
+        try:
+            response = await http.request(method, url, **kw)  # type: ignore[arg-type]
+        except httpx.HTTPError:
+            self.failures += 1
+            return None
+        self.latency[name].append(time.perf_counter() - start)
+        if response.status_code >= 500:
+            self.errors_5xx += 1
+        return response
+
+
+async def participant(
+    http: httpx.AsyncClient, slug: str, worker: str, kind: str, st: Stats
+) -> None:
+    """One whole run: entry, consent, instructions, every trial (page + save), done."""
+    rng = np.random.default_rng(zlib.crc32(worker.encode()))
+    entry = await st.call(http, "GET /s/{slug}", "GET", f"/s/{slug}", params={"workerId": worker})
+    if entry is None or entry.status_code != 303:
+        return
+    page = entry.headers["location"]
+    await st.call(http, "POST consent", "POST", f"{page}/consent", data={"agree": "yes"})
+    await st.call(http, "POST start", "POST", f"{page}/start")
+    for _ in range(500):
+        shown = await st.call(http, "GET /p/{token}", "GET", page)
+        if shown is None or shown.status_code != 200:
+            return
+        form = TRIAL_FORM.search(shown.text)
+        if form is None:
+            return
+        if kind == "token":
+            key = str(rng.choice(CHOICE.findall(shown.text)))
+            body = {"choice": key}
+        else:
+            check = CHECK.search(shown.text)
+            words = [str(w) for w in rng.choice(WORDS, 3)]
+            if check:
+                words[0] = check.group(1)
+            key = "|".join(words)
+            body = {f"label_{i + 1}": w for i, w in enumerate(words)}
+        saved = await st.call(http, f"POST save ({kind})", "POST", form.group(1), data=body)
+        if saved is not None and saved.status_code == 303:
+            st.acked[form.group(1).rsplit("/", 1)[1]] = (kind, key)
+
+
+async def run_participants(base: str, studies: dict[str, str], n: int, clients: int, st: Stats):
+    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    sem = asyncio.Semaphore(clients)
+    async with httpx.AsyncClient(base_url=base, timeout=60, limits=limits) as http:
+
+        async def one(i: int) -> None:
+            kind = "token" if i % 2 == 0 else "caption"
+            async with sem:
+                await participant(http, studies[kind], f"bench-{kind}-{i}", kind, st)
+
+        start = time.perf_counter()
+        await asyncio.gather(*(one(i) for i in range(n)))
+        return time.perf_counter() - start
+
+
+def captions(n: int, seed: int) -> list[str]:
+    """``n`` distinct captions (so the LRU cache does not flatter the listener)."""
+    rng = np.random.default_rng(seed)
+    out = set()
+    while len(out) < n:
+        out.add(f"a {' '.join(rng.choice(WORDS, 2))} {rng.choice(NOUNS)} number {len(out)}")
+    return sorted(out)
+
+
+async def run_predict(
+    base: str, pairs: list[list[str]], texts: list[str], clients: int, st: Stats, name: str
+) -> float:
+    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
+    queue = list(enumerate(texts))
+    async with httpx.AsyncClient(base_url=base, timeout=60, limits=limits) as http:
+
+        async def worker() -> None:
+            while queue:
+                i, caption = queue.pop()
+                body = {"caption": caption, "image_ids": pairs[i % len(pairs)]}
+                await st.call(http, name, "POST", "/api/v1/listener/predict", json=body)
+
+        start = time.perf_counter()
+        await asyncio.gather(*(worker() for _ in range(clients)))
+        return time.perf_counter() - start
+
+
+def load_embedder() -> object:
+    """The service's own Sentence-BERT + PCA embedder, loaded in this process."""
+    from agents import language
+
+    embedder = language.load_embedder("bert", REPO / "models")
+    embedder.embed(captions(64, 99))  # warm-up
+    return embedder
+
+
+def raw_encode_rate(embedder: object, seconds: float = 3.0, batch: int = 64) -> float:
+    """Captions/s of the embedder called directly with batches of ``batch`` distinct texts."""
+    done, start, seed = 0, time.perf_counter(), 0
+    while time.perf_counter() - start < seconds:
+        embedder.embed(captions(batch, seed))  # type: ignore[attr-defined]
+        done, seed = done + batch, seed + 1
+    return done / (time.perf_counter() - start)
+
+
+def percentiles(values: list[float]) -> str:
+    ms = np.asarray(values) * 1000
+    p50, p95, p99 = np.percentile(ms, [50, 95, 99])
+    return f"p50 {p50:7.1f}  p95 {p95:7.1f}  p99 {p99:7.1f} ms"
+
+
+def verify(url: str, st: Stats) -> tuple[int, int]:
+    """(lost, duplicated): acknowledged answers missing or changed; trials answered twice."""
+    engine = create_engine(url)
+    lost = duplicated = 0
+    try:
+        with Session(engine) as session:
+            trials = {t.public_id: t for t in session.scalars(select(Trial))}
+            for trial_id, (kind, key) in st.acked.items():
+                trial = trials.get(trial_id)
+                if trial is None or trial.submitted_at is None:
+                    lost += 1
+                elif kind == "token":
+                    lost += trial.chosen_image != trial.image_ids[trial.image_keys.index(key)]
+                else:
+                    lost += "|".join(trial.labels or []) != key
+            for p in session.scalars(select(Participant)):
+                indices = [t.index for t in p.trials]
+                duplicated += len(indices) - len(set(indices))
+            rows = session.execute(
+                text("SELECT participant_id, COUNT(*) FROM trials GROUP BY participant_id")
+            ).all()
+            expected = {
+                p.id: p.study.trials_per_participant + p.study.attention_checks
+                for p in session.scalars(select(Participant))
+            }
+            duplicated += sum(max(0, n - expected[pid]) for pid, n in rows)
+    finally:
+        engine.dispose()
+    return lost, duplicated
+
+
+def make_database(kind: str, folder: Path) -> tuple[str, str | None]:
+    if kind == "sqlite":
+        return f"sqlite:///{folder / 'bench.db'}", None
+    name = f"protocomm_bench_{uuid.uuid4().hex[:10]}"
+    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    admin.dispose()
+    return f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}", name
+
+
+def drop_database(name: str | None) -> None:
+    if name is None:
+        return
+    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+    admin.dispose()
+
+
+def setup_studies(base: str, trials: int) -> dict[str, str]:
+    with httpx.Client(base_url=base, headers=ADMIN, timeout=60) as http:
+        token = http.post(
+            "/api/v1/studies",
+            json={
+                "name": "bench token",
+                "kind": "token",
+                "trials_per_participant": trials,
+                "attention_checks": 1,
+                "completion_code": "BENCH",
+                "conditions": [{"name": "BERT", "baseline": True}],
+            },
+        )
+        caption = http.post(
+            "/api/v1/studies",
+            json={
+                "name": "bench captions",
+                "kind": "caption",
+                "trials_per_participant": trials,
+                "attention_checks": 1,
+                "completion_code": "BENCH",
+            },
+        )
+        for r in (token, caption):
+            r.raise_for_status()
+        return {"token": token.json()["slug"], "caption": caption.json()["slug"]}
+
+
+def image_pairs(base: str, n: int) -> list[list[str]]:
+    with httpx.Client(base_url=base, timeout=60) as http:
+        cats = http.get("/api/v1/images", params={"class": "cat", "limit": n}).json()["images"]
+        trucks = http.get("/api/v1/images", params={"class": "truck", "limit": n}).json()
+    return [[a["id"], b["id"]] for a, b in zip(cats, trucks["images"], strict=False)]
+
+
+def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object) -> Stats:
+    st = Stats()
+    with tempfile.TemporaryDirectory() as folder:
+        url, pg_name = make_database(db, Path(folder))
+        env = server_env(
+            Path(os.environ.get("PROTOCOMM_DATA_DIR", data.data_dir())), REPO / "models", url, TOKEN
+        )
+        env["PROTOCOMM_PRELOAD_EMBEDDER"] = "true"
+        server = LiveServer(env, workers=workers, log_path=Path(folder) / "server.log")
+        try:
+            server.start(timeout_s=300)
+            base = server.url
+            studies = setup_studies(base, args.trials)
+            wall = asyncio.run(run_participants(base, studies, args.participants, args.clients, st))
+            saves = sum(len(v) for k, v in st.latency.items() if k.startswith("POST save"))
+            print(
+                f"\n== {db}, {workers} worker(s): {args.participants} participants "
+                f"x {args.trials + 1} trials, {args.clients} concurrent clients =="
+            )
+            print(
+                f"whole studies: {saves} saved responses in {wall:.1f} s = "
+                f"{saves / wall:.0f} saves/s ({sum(map(len, st.latency.values())) / wall:.0f}"
+                " requests/s, every page and save included)"
+            )
+            pairs = image_pairs(base, 20)
+            low = Stats()
+            asyncio.run(run_predict(base, pairs, captions(40, 1), 1, low, "predict 1 client"))
+            # Raw encode measured now, in this process, while the (idle) server holds its
+            # model: the same machine state the predict phase right after it sees.
+            raw_rate = raw_encode_rate(embedder)
+            texts = captions(args.predict, 2)
+            pwall = asyncio.run(run_predict(base, pairs, texts, args.clients, st, "POST predict"))
+            rate = len(st.latency["POST predict"]) / pwall
+            st.latency["predict 1 client"] = low.latency["predict 1 client"]
+            st.errors_5xx += low.errors_5xx
+            for name, values in sorted(st.latency.items()):
+                print(f"  {name:22s} n={len(values):5d}  {percentiles(values)}")
+            print(
+                f"predict at {args.clients} clients: {rate:.0f} captions/s = "
+                f"{rate / raw_rate:.2f} x raw batched encode ({raw_rate:.0f} captions/s)"
+            )
+        finally:
+            server.stop()
+        st.lost, st.duplicated = verify(url, st)
+        print(
+            f"checked {len(st.acked)} acknowledged responses: lost {st.lost}, duplicated "
+            f"{st.duplicated}, 5xx {st.errors_5xx}, transport failures {st.failures}"
+        )
+        drop_database(pg_name)
+    return st
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument(
+        "--db", nargs="+", default=["sqlite", "postgres"], choices=["sqlite", "postgres"]
+    )
+    parser.add_argument("--workers", nargs="+", type=int, default=[1, 2])
+    parser.add_argument("--clients", type=int, default=32)
+    parser.add_argument("--participants", type=int, default=64)
+    parser.add_argument("--trials", type=int, default=10, help="trials per participant (+1 check)")
+    parser.add_argument("--predict", type=int, default=512, help="predict requests per config")
+    args = parser.parse_args(argv)
+    os.environ.setdefault("HF_HUB_OFFLINE", "1")
+    print(f"load: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at start")
+    embedder = load_embedder()
+    lost = dup = errors = 0
+    for db in args.db:
+        for workers in args.workers:
+            st = run_config(db, workers, args, embedder)
+            lost, dup, errors = lost + st.lost, dup + st.duplicated, errors + st.errors_5xx
+    print(f"load: {os.getloadavg()[0]:.1f} at the end")
+    print(f"lost: {lost}, duplicated: {dup}, 5xx: {errors}")
+    return 0 if lost == dup == errors == 0 else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
