@@ -74,6 +74,8 @@ class TeamConfig:
     """Supervised image -> communication pairs."""
     updates_per_round: int = 1
     """MADDPG updates after every 50 episodes."""
+    critic_target: str = "td"
+    """MADDPG critic target: "td" (the paper's, through target networks) or "monte-carlo"."""
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -111,7 +113,11 @@ class TeamConfig:
         # The paper's TD targets with tau = 1e-4: the target critics barely move in 400
         # updates, so the speaker learns its messages from the grounding loss, the
         # listener from its critic (its step is terminal, so its target is the reward).
-        return maddpg.MADDPGConfig(episodes=self.episodes, updates_per_round=self.updates_per_round)
+        return maddpg.MADDPGConfig(
+            episodes=self.episodes,
+            updates_per_round=self.updates_per_round,
+            critic_target=self.critic_target,
+        )
 
     @property
     def name(self) -> str:
