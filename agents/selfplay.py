@@ -171,13 +171,15 @@ class SweepConfig:
     """Transitions per MADDPG update."""
     tau: float = 0.01
     """Agent-only soft-update rate."""
+    threads: int = 1
+    """Torch threads while a team trains (these MLPs are fastest on one)."""
 
     def __post_init__(self) -> None:
         unknown = [key for key in self.rows if key not in ROWS_BY_KEY]
         if unknown:
             raise ValueError(f"unknown row(s) {unknown}; expected some of {list(ROWS_BY_KEY)}")
-        if self.seeds < 1 or self.eval_episodes < 1 or self.workers < 1:
-            raise ValueError("seeds, eval_episodes and workers must be >= 1")
+        if min(self.seeds, self.eval_episodes, self.workers, self.threads) < 1:
+            raise ValueError("seeds, eval_episodes, workers and threads must be >= 1")
         if not 0 < self.episode_scale <= 1:
             raise ValueError(f"episode_scale must be in (0, 1], got {self.episode_scale}")
 
@@ -262,13 +264,19 @@ def train_team(
 
     ``torch.nn`` layers draw their initial weights from torch's global generator, so the
     whole run happens inside ``torch.random.fork_rng`` seeded with ``seed``: a team is
-    reproducible and the caller's global random state is left untouched.
+    reproducible and the caller's global random state is left untouched. Torch's thread
+    count is set to ``sweep.threads`` for the run and restored afterwards.
     """
     if method not in row.paper:
         raise ValueError(f"row {row.key} compares {', '.join(row.paper)}, not {method!r}")
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(seed)
-        return _train_team(row, method, seed, sweep, on_round)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(sweep.threads)
+    try:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            return _train_team(row, method, seed, sweep, on_round)
+    finally:
+        torch.set_num_threads(threads)
 
 
 def _train_team(
@@ -336,8 +344,7 @@ class _BestCheckpoint:
 
 
 def run_job(job: Job) -> TeamScore:
-    """Worker entry point: one thread, one team."""
-    torch.set_num_threads(1)
+    """Worker entry point: one team."""
     _, score = train_team(ROWS_BY_KEY[job.row], job.method, job.seed, job.sweep)
     return score
 
