@@ -182,6 +182,24 @@ async def run_predict(
         return time.perf_counter() - start
 
 
+def server_cpu_s(root: int) -> float:
+    """CPU seconds (user + system) used so far by the uvicorn process ``root`` and its workers.
+
+    CPU time, unlike wall time, does not depend on what else the shared machine runs.
+    """
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        pid, ppid = int(stat.parent.name), int(fields[1])
+        if root in (pid, ppid):
+            total += (int(fields[11]) + int(fields[12])) / tick
+    return total
+
+
 def load_embedder() -> object:
     """The service's own Sentence-BERT + PCA embedder, loaded in this process."""
     from agents import language
@@ -191,13 +209,14 @@ def load_embedder() -> object:
     return embedder
 
 
-def raw_encode_rate(embedder: object, seconds: float = 3.0, batch: int = 64) -> float:
-    """Captions/s of the embedder called directly with batches of ``batch`` distinct texts."""
-    done, start, seed = 0, time.perf_counter(), 0
+def raw_encode_rate(embedder: object, seconds: float = 3.0, batch: int = 64) -> tuple[float, float]:
+    """(captions/s, CPU ms per caption) of the embedder called directly with batches of
+    ``batch`` distinct texts."""
+    done, start, cpu, seed = 0, time.perf_counter(), time.process_time(), 0
     while time.perf_counter() - start < seconds:
         embedder.embed(captions(batch, seed))  # type: ignore[attr-defined]
         done, seed = done + batch, seed + 1
-    return done / (time.perf_counter() - start)
+    return done / (time.perf_counter() - start), (time.process_time() - cpu) * 1000 / done
 
 
 def percentiles(values: list[float]) -> str:
@@ -305,7 +324,9 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             server.start(timeout_s=300)
             base = server.url
             studies = setup_studies(base, args.trials)
+            cpu0 = server_cpu_s(server.process.pid)  # type: ignore[union-attr]
             wall = asyncio.run(run_participants(base, studies, args.participants, args.clients, st))
+            cpu_ms = (server_cpu_s(server.process.pid) - cpu0) * 1000  # type: ignore[union-attr]
             saves = sum(len(v) for k, v in st.latency.items() if k.startswith("POST save"))
             print(
                 f"\n== {db}, {workers} worker(s): {args.participants} participants "
@@ -316,14 +337,23 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
                 f"{saves / wall:.0f} saves/s ({sum(map(len, st.latency.values())) / wall:.0f}"
                 " requests/s, every page and save included)"
             )
+            requests = sum(map(len, st.latency.values()))
+            per_request = cpu_ms / requests
+            print(
+                f"server CPU: {per_request:.1f} ms per request ({cpu_ms / saves:.1f} ms per saved "
+                f"response with its page): {2000 / per_request:.0f} requests/s = "
+                f"{2000 * saves / cpu_ms:.0f} saves/s if the server had both cores to itself"
+            )
             pairs = image_pairs(base, 20)
             low = Stats()
             asyncio.run(run_predict(base, pairs, captions(40, 1), 1, low, "predict 1 client"))
             # Raw encode measured now, in this process, while the (idle) server holds its
             # model: the same machine state the predict phase right after it sees.
-            raw_rate = raw_encode_rate(embedder)
+            raw_rate, raw_cpu = raw_encode_rate(embedder)
             texts = captions(args.predict, 2)
+            cpu0 = server_cpu_s(server.process.pid)  # type: ignore[union-attr]
             pwall = asyncio.run(run_predict(base, pairs, texts, args.clients, st, "POST predict"))
+            predict_cpu = (server_cpu_s(server.process.pid) - cpu0) * 1000 / len(texts)  # type: ignore[union-attr]
             rate = len(st.latency["POST predict"]) / pwall
             st.latency["predict 1 client"] = low.latency["predict 1 client"]
             st.errors_5xx += low.errors_5xx
@@ -332,6 +362,10 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             print(
                 f"predict at {args.clients} clients: {rate:.0f} captions/s = "
                 f"{rate / raw_rate:.2f} x raw batched encode ({raw_rate:.0f} captions/s)"
+            )
+            print(
+                f"by CPU time: raw encode {raw_cpu:.1f} ms per caption, predict {predict_cpu:.1f} "
+                f"ms per request (everything included) = {raw_cpu / predict_cpu:.2f} x raw"
             )
         finally:
             server.stop()
