@@ -65,16 +65,17 @@ LISTENER_GROUNDED = ("proto-bert", "proto-hand", "cont-bert", "onehot")
 class DirectConfig:
     """Settings of the direct trainer (not in the paper; the paper's values where they apply).
 
-    The defaults are the best mode found on the tuning caption split and seeds (see README).
+    The defaults are the best mode found on 6 holdouts (seed 0) and the tuning caption
+    split: soft targets from R, the listener loss on every training-class image, 300 steps.
     """
 
-    steps: int = 600
+    steps: int = 300
     """Gradient steps; each plays ``batch_size`` fresh self-play episodes."""
     batch_size: int = 1024
     """Episodes per step (the paper's MADDPG batch)."""
     lr: float = 0.003
     """Adam learning rate for both agents."""
-    objective: Objective = "reward"
+    objective: Objective = "soft"
     """"reward": minus the expected reward under R (sum over both candidates of
     p(choice) * R); "ce": cross-entropy on the target; "soft": cross-entropy to targets
     proportional to R's row."""
@@ -84,7 +85,7 @@ class DirectConfig:
     """Weight of the listener grounding loss (0 disables it)."""
     listener_sigma: float = 0.05
     """Std of the noise on label tokens in the listener grounding loss."""
-    listener_pool: Pool = "grounding"
+    listener_pool: Pool = "all"
     """Target images of the listener loss: "grounding" = the speaker's grounding pairs
     (the paper's 100 supervised examples); "all" = every image of the training classes."""
     listener_batch: int = 1024

@@ -31,7 +31,7 @@ import statistics
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cache
 from pathlib import Path
 from typing import Any
@@ -58,20 +58,29 @@ PAPER = {
 }
 """The paper's zero-shot table (AMT captions in its Caption columns), in percent."""
 
+FIRST = direct.DirectConfig(steps=600, objective="reward", listener_pool="grounding")
+"""The first candidate: expected reward, listener loss on the 100 grounding images."""
 VARIANTS: dict[str, direct.DirectConfig] = {
-    "e2e": direct.DirectConfig(listener_weight=0.0),
-    "e2e-ce": direct.DirectConfig(listener_weight=0.0, objective="ce"),
-    "e2e-schedule": direct.DirectConfig(listener_weight=0.0, sigma_start=0.3),
-    "listener": direct.DirectConfig(),
-    "listener-ce": direct.DirectConfig(objective="ce"),
-    "listener-soft": direct.DirectConfig(objective="soft"),
-    "listener-all": direct.DirectConfig(listener_pool="all"),
-    "listener-noise": direct.DirectConfig(listener_sigma=0.15),
-    "listener-schedule": direct.DirectConfig(sigma_start=0.3),
-    "listener-only": direct.DirectConfig(play_weight=0.0),
+    "e2e": replace(FIRST, listener_weight=0.0),
+    "e2e-ce": replace(FIRST, listener_weight=0.0, objective="ce"),
+    "e2e-schedule": replace(FIRST, listener_weight=0.0, sigma_start=0.3),
+    "listener": FIRST,
+    "listener-ce": replace(FIRST, objective="ce"),
+    "listener-soft": replace(FIRST, objective="soft"),
+    "listener-all": replace(FIRST, listener_pool="all"),
+    "listener-noise": replace(FIRST, listener_sigma=0.15),
+    "listener-schedule": replace(FIRST, sigma_start=0.3),
+    "listener-only": replace(FIRST, play_weight=0.0),
+    "listener-300": replace(FIRST, steps=300),
+    "soft-300": replace(FIRST, steps=300, objective="soft"),
+    "soft-all-300": direct.DirectConfig(),
+    "soft-noise-300": replace(FIRST, steps=300, objective="soft", listener_sigma=0.15),
+    "soft-only-300": replace(FIRST, steps=300, objective="soft", play_weight=0.0),
 }
-"""Trainer candidates; "listener" is DirectConfig's defaults."""
-BEST = "listener"
+"""Trainer candidates, in the order they were tried; "soft-all-300" is DirectConfig()."""
+BEST = "soft-all-300"
+MADDPG_GROUPS = ("Cont (BERT)", "Proto (BERT)", "Proto (Hand)", "One-hot")
+"""The main-table rows of ``protocomm sweep zero-shot`` (agents/sweep.py)."""
 
 # Extra stems for the larger language-PCA set: everyday phrasings of "a picture of X".
 # None of these sentences is a caption of either caption file (checked at run time).
@@ -349,6 +358,17 @@ def cmd_table(args: argparse.Namespace) -> None:
     ]
     rows = run(jobs, Path(args.out), args.workers)
     print(table(rows, ("trainer", "method"), paper=True))
+    if args.maddpg_csv and Path(args.maddpg_csv).exists():
+        theirs = [
+            r
+            for r in read(Path(args.maddpg_csv))
+            if r.get("group") in MADDPG_GROUPS
+            and (r.get("sigma"), r.get("reward"), r.get("examples")) == ("0.05", "paper", "100")
+        ]
+        for r in theirs:
+            r["trainer"], r["wall_s"] = "maddpg (sweep)", r["train_s"]
+        print(f"\nMADDPG rows from {args.maddpg_csv} (its own caption file):")
+        print(table(theirs, ("trainer", "method")))
 
 
 def cmd_variants(args: argparse.Namespace) -> None:
@@ -431,6 +451,7 @@ def main(argv: list[str] | None = None) -> None:
     common(t, "table.csv", 24, 5)
     t.add_argument("--trainer", default="direct", choices=direct.TRAINERS)
     t.add_argument("--methods", default=",".join(METHODS))
+    t.add_argument("--maddpg-csv", default=str(ROOT / "runs" / "zero-shot.csv"))
     t.set_defaults(func=cmd_table)
     v = sub.add_parser("variants", help="compare direct-trainer candidates")
     common(v, "variants.csv", 6, 1)

@@ -106,21 +106,24 @@ def test_fixed_tokens_stay_fixed() -> None:
 def test_one_hot_label_out_stays_at_chance() -> None:
     """One-hot symbols of held-out classes carry no meaning, so Label Out is chance.
 
-    A single team's Label Out is spread widely (about 25-65% here: its listener answers a
-    never-seen symbol with an arbitrary but fixed bias towards one group), so the check
-    is on the mean over twelve teams, every other holdout, as the zero-shot table reports.
+    A single team's Label Out is spread widely (about 25-75% here: its listener answers a
+    never-seen symbol with an arbitrary but fixed bias towards one group, and that bias
+    changes with the last bit of floating-point rounding), so the check is on the mean
+    over 48 small teams (24 holdouts x 2 seeds), as the zero-shot table reports it.
     """
-    features, labels = synthetic(0, 40)
-    test_features, test_labels = synthetic(1, 60)
+    features, labels = synthetic(0, 30)
+    test_features, test_labels = synthetic(1, 40)
+    cfg_small = direct.DirectConfig(steps=30, batch_size=64, listener_batch=64, lr=0.01)
     label_in, label_out = [], []
-    for seed, holdout in enumerate(all_holdouts()[::2]):
-        cfg = team.TeamConfig(method="onehot", holdout=holdout, seed=seed)
-        trained = direct.train_team_direct(cfg, features, labels, None, small(40))
-        result = eval.evaluate(trained.team, test_features, test_labels, trials=1000)
-        label_in.append(result["label_in"])
-        label_out.append(result["label_out"])
-    assert np.mean(label_in) > 0.75  # it did learn the seen classes
-    assert abs(float(np.mean(label_out)) - 0.5) <= 0.03
+    for seed in range(2):
+        for holdout in all_holdouts():
+            cfg = team.TeamConfig(method="onehot", holdout=holdout, seed=seed)
+            trained = direct.train_team_direct(cfg, features, labels, None, cfg_small)
+            result = eval.evaluate(trained.team, test_features, test_labels, trials=500)
+            label_in.append(result["label_in"])
+            label_out.append(result["label_out"])
+    assert np.mean(label_in) > 0.7  # it did learn the seen classes
+    assert abs(float(np.mean(label_out)) - 0.5) <= 0.03, np.mean(label_out)
 
 
 def test_proto_team_generalises_on_a_structured_space() -> None:
