@@ -42,6 +42,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from agents import direct, eval, features, language, team  # noqa: E402
+from agents.data import CLASSES  # noqa: E402
 from agents.envs.reference import all_holdouts  # noqa: E402
 
 DATA = Path(__file__).resolve().parent / "data"
@@ -341,7 +342,8 @@ def table(
 
 def holdouts(n: int) -> list[tuple[str, str]]:
     """The first ``n`` holdouts in an order that spreads animals and vehicles evenly."""
-    pairs = all_holdouts()  # 6 animals x 4 vehicles
+    # all_holdouts() iterates frozensets, so its order changes with PYTHONHASHSEED: sort.
+    pairs = sorted(all_holdouts(), key=lambda p: (CLASSES.index(p[0]), CLASSES.index(p[1])))
     order = sorted(range(len(pairs)), key=lambda i: ((i % 4 + i // 4) % 4, i))
     return [pairs[i] for i in order][:n]
 
