@@ -107,9 +107,9 @@ def test_one_hot_label_out_stays_at_chance() -> None:
     """One-hot symbols of held-out classes carry no meaning, so Label Out is chance.
 
     A single team's Label Out is spread widely (about 25-75% here: its listener answers a
-    never-seen symbol with an arbitrary but fixed bias towards one group, and that bias
-    changes with the last bit of floating-point rounding), so the check is on the mean
-    over 48 small teams (24 holdouts x 2 seeds), as the zero-shot table reports it.
+    never-seen symbol with an arbitrary but fixed bias towards one group), so the check
+    is on the mean over 48 small teams (24 holdouts x 2 seeds), as the zero-shot table
+    reports it.
     """
     features, labels = synthetic(0, 30)
     test_features, test_labels = synthetic(1, 40)
