@@ -462,12 +462,19 @@ def format_tables(cells: dict[tuple[str, str], Cell], rows: Sequence[str]) -> st
             parts = []
             for method in methods:
                 cell = cells.get((row.key, method))
-                ours = f"{cell.median:.1f} ({cell.stderr:.1f}) n={cell.teams}" if cell else "-"
+                ours = _format_cell(cell)
                 median, se = row.paper[method]
                 parts.append(f"{ours:<20s}{f'{median:g} ({se:g})':<14s}")
             lines.append(f"{row.label:22s}" + "".join(parts).rstrip())
         lines.append("")
     return "\n".join(lines).rstrip()
+
+
+def _format_cell(cell: Cell | None) -> str:
+    if cell is None:
+        return "-"
+    se = f"{cell.stderr:.1f}" if cell.teams > 1 else "-"  # one team has no standard error
+    return f"{cell.median:.1f} ({se}) n={cell.teams}"
 
 
 def time_team(row: Row, method: Method, seed: int = 0) -> tuple[float, float]:

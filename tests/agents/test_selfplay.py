@@ -103,6 +103,10 @@ def test_tables_print_ours_beside_the_paper() -> None:
     text = selfplay.format_tables(cells, ("tri-unif", "uniform"))
     assert "robustness" in text and "uniform" in text
     assert "-50.0 (3.0) n=5" in text and "-124 (12)" in text and "-97.8 (3.8)" in text
+    one = selfplay.format_tables(
+        {("uniform", "cont"): selfplay.Cell(-90.0, float("nan"), 1)}, ("uniform",)
+    )
+    assert "-90.0 (-) n=1" in one and "nan" not in one
 
 
 def test_bad_inputs_are_refused(tmp_path: Path) -> None:
