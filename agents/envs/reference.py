@@ -86,15 +86,21 @@ def check_holdout(holdout: Sequence[str] | None) -> tuple[str, str] | None:
             raise ValueError(f"unknown class {name!r}; expected one of {', '.join(data.CLASSES)}")
     if animal not in data.ANIMALS or vehicle not in data.VEHICLES:
         raise ValueError(
-            f"a holdout must be one animal ({', '.join(data.ANIMALS)}) then one vehicle "
-            f"({', '.join(data.VEHICLES)}), got {animal!r} and {vehicle!r}"
+            f"a holdout must be one animal ({', '.join(_in_order(data.ANIMALS))}) then one "
+            f"vehicle ({', '.join(_in_order(data.VEHICLES))}), got {animal!r} and {vehicle!r}"
         )
     return (animal, vehicle)
 
 
+def _in_order(names: frozenset[str]) -> list[str]:
+    """Class names in CIFAR-10 order."""
+    return [c for c in data.CLASSES if c in names]
+
+
 def all_holdouts() -> list[tuple[str, str]]:
     """The 24 (animal, vehicle) pairs, animals then vehicles in CIFAR-10 order."""
-    return [(a, v) for a in data.ANIMALS for v in data.VEHICLES]
+    # data.ANIMALS / VEHICLES are frozensets, whose order follows PYTHONHASHSEED.
+    return [(a, v) for a in _in_order(data.ANIMALS) for v in _in_order(data.VEHICLES)]
 
 
 def reward_matrix(kind: RewardKind = "paper") -> torch.Tensor:

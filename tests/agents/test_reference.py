@@ -60,6 +60,7 @@ def test_there_are_24_holdouts_of_one_animal_and_one_vehicle() -> None:
     pairs = all_holdouts()
     assert len(pairs) == 24 == len(set(pairs))
     assert all(a in data.ANIMALS and v in data.VEHICLES for a, v in pairs)
+    assert pairs[:2] == [("bird", "airplane"), ("bird", "automobile")]  # CIFAR-10 order
 
 
 @pytest.mark.parametrize(
