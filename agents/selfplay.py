@@ -648,16 +648,26 @@ def render_figures(
     teams: dict[str, tuple[list[nets.Actor], TeamScore]], out_dir: Path, seed: int = 0
 ) -> list[Path]:
     """Write prototypes.png, uniform_paths.png and interpolation.png into ``out_dir``."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    written = [render_prototypes(teams["prototypes"][0], out_dir / "prototypes.png")]
+    written.append(render_paths(teams["uniform"][0], out_dir / "uniform_paths.png", seed))
+    written.append(render_interpolation(teams["uniform"][0], out_dir / "interpolation.png", seed))
+    return written
+
+
+def _pyplot() -> Any:
     import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    out_dir.mkdir(parents=True, exist_ok=True)
-    written = []
-    colours = plt.get_cmap("tab10")
+    return plt
 
-    actors, _ = teams["prototypes"]
+
+def render_prototypes(actors: Sequence[nets.Actor], path: Path) -> Path:
+    """The speaker's 9 prototypes in the 3-D channel beside the 9-points landmarks."""
+    plt = _pyplot()
+    colours = plt.get_cmap("tab10")
     env9 = particle.TargetWorld(FIGURE_ROWS["prototypes"].world, channel_noise=False)
     chosen = prototype_landmarks(actors, env9)  # (9,)
     head = actors[0].head
@@ -680,19 +690,27 @@ def render_figures(
     ax2.scatter([0], [0], marker="x", color="black")
     ax2.set_aspect("equal")
     ax2.set_title("9-points landmarks (colour = landmark)")
-    written.append(_save(fig, out_dir / "prototypes.png"))
+    return _save(fig, path)
 
-    actors, _ = teams["uniform"]
+
+def render_paths(actors: Sequence[nets.Actor], path: Path, seed: int = 0) -> Path:
+    """Seeker paths (black) and end points (red) over 200 uniform-world episodes."""
+    plt = _pyplot()
     env_u = particle.UniformWorld(FIGURE_ROWS["uniform"].world, channel_noise=False)
     paths = seeker_paths(actors, env_u, 200, seed).numpy()  # (200, 101, 2)
     fig, ax = plt.subplots(figsize=(5, 5))
-    for path in paths:
-        ax.plot(path[:, 0], path[:, 1], color="black", linewidth=0.4, alpha=0.5)
+    for line in paths:
+        ax.plot(line[:, 0], line[:, 1], color="black", linewidth=0.4, alpha=0.5)
     ax.scatter(paths[:, -1, 0], paths[:, -1, 1], color="red", s=8, zorder=3)
     ax.set_aspect("equal")
     ax.set_title("uniform: seeker paths and end points (200 episodes)")
-    written.append(_save(fig, out_dir / "uniform_paths.png"))
+    return _save(fig, path)
 
+
+def render_interpolation(actors: Sequence[nets.Actor], path: Path, seed: int = 0) -> Path:
+    """Mean seeker destination for pairwise token interpolations at 10% steps (20 trials)."""
+    plt = _pyplot()
+    env_u = particle.UniformWorld(FIGURE_ROWS["uniform"].world, channel_noise=False)
     means = interpolated_destinations(actors, env_u, trials=20, steps=10, seed=seed)
     fig, ax = plt.subplots(figsize=(5, 5))
     ramp = plt.get_cmap("rainbow_r")
@@ -702,8 +720,7 @@ def render_figures(
         ax.scatter(line_np[:, 0], line_np[:, 1], c=[ramp(k / 10) for k in range(11)], s=14)
     ax.set_aspect("equal")
     ax.set_title("mean seeker destination, prototype interpolations\n0% (red) to 100% (purple)")
-    written.append(_save(fig, out_dir / "interpolation.png"))
-    return written
+    return _save(fig, path)
 
 
 def _save(fig: object, path: Path) -> Path:
