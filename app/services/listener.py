@@ -33,8 +33,22 @@ def reads_language(team: Any) -> bool:
     return team.lexicon is not None and team.embedder is not None
 
 
+def default_rank(team: Any) -> tuple[bool, bool, bool]:
+    """Why one team is a better default listener than another, most important first.
+
+    The direct trainer's teams understand unseen captions far better than MADDPG's
+    (README, "A second trainer"), a team trained on all ten classes has seen every class a
+    caption may name, and prototype tokens are the paper's method.
+    """
+    return (
+        team.config.get("trainer") == "direct",
+        team.holdout is None,
+        team.method == "proto-bert",
+    )
+
+
 def pick_team(res: Resources, team_id: str | None) -> Any:
-    """The named team, the configured default, or the first registered team with a lexicon."""
+    """The named team, the configured default, or the best-ranked team that reads language."""
     if team_id:
         team = res.team(team_id)
     elif res.settings.default_team:
@@ -46,7 +60,7 @@ def pick_team(res: Resources, team_id: str | None) -> Any:
                 "no registered team reads language (proto-bert, cont-bert): "
                 f"run `{TEAMS_FIX}` or name a team"
             )
-        team = readers[0]
+        team = max(readers, key=default_rank)
     if not reads_language(team):
         raise Invalid(
             f"team {team.id!r} ({team.method}) has no language channel; use a proto-bert, "
