@@ -35,14 +35,7 @@ from agents.envs.reference import all_holdouts
 log = logging.getLogger(__name__)
 
 KINDS: tuple[str, ...] = ("zero-shot", "ablation", "grounding1000", "binary", "human-study")
-COLUMNS: tuple[str, ...] = (
-    "label_in",
-    "label_out",
-    "self_in",
-    "self_out",
-    "caption_in",
-    "caption_out",
-)
+COLUMNS: tuple[str, ...] = evaluation.CONDITIONS  # the paper's six table columns
 LABEL_NAMES = {
     "cont-bert": "Cont (BERT)",
     "proto-bert": "Proto (BERT)",

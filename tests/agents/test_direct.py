@@ -3,7 +3,6 @@ chance for one-hot teams out of distribution, and saves/loads like a MADDPG team
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -14,15 +13,6 @@ from agents import comm, data, direct, eval, language, team
 from agents.envs.reference import ReferenceConfig, ReferenceGame, all_holdouts
 
 HOLDOUT = ("cat", "truck")
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    """Tiny networks run fastest on one thread, and CI's two cores are shared."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
 
 
 def synthetic(seed: int, per_class: int) -> tuple[np.ndarray, np.ndarray]:

@@ -2,26 +2,16 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 
 from agents import data
 from agents import eval as evaluation
 from agents import team as teams
 
 CAPTIONS = Path(__file__).resolve().parent.parent / "data" / "captions.csv"
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def synthetic(n: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:

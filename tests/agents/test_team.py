@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
 
@@ -16,14 +15,6 @@ from agents import team as teams
 from agents.language import HAND_TABLE, LABELS
 
 HAND = np.array([HAND_TABLE[label] for label in LABELS], dtype=np.float32)  # (10, 3)
-
-
-@pytest.fixture(autouse=True)
-def one_thread() -> Iterator[None]:
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
 
 
 def synthetic(n: int = 3000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
