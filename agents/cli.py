@@ -251,20 +251,39 @@ def _cmd_train(args: argparse.Namespace) -> None:
     cfg = team.TeamConfig(
         **{**asdict(cfg), **{k: v for k, v in overrides.items() if v is not None}}
     )
+    direct_cfg = _direct_config(args)
     captions = Path(args.captions).resolve() if args.captions else None
     context = sweep.load_context(registry.models_dir(), captions)
     metrics, trained = sweep.run_team(
-        cfg, context, args.trials, save=not args.no_save, trainer=args.trainer
+        cfg, context, args.trials, save=not args.no_save, trainer=args.trainer, direct=direct_cfg
     )
     print(json.dumps({"team": trained.id, **metrics}, indent=2))
     if not args.no_save:
         print(f"saved {trained.id} ({trained.sha256[:12]})")
 
 
+def _direct_config(args: argparse.Namespace) -> Any:
+    """The DirectConfig of ``--direct KEY=VALUE`` flags; None for MADDPG runs."""
+    from agents import direct
+
+    if args.trainer != "direct":
+        if args.direct:
+            raise ValueError("--direct settings need --trainer direct")
+        return None
+    if args.episodes is not None:
+        raise ValueError(
+            "--episodes sets MADDPG's length; the direct trainer's is --direct steps=N "
+            f"(each step plays {direct.DirectConfig().batch_size} episodes)"
+        )
+    return direct.DirectConfig.from_options(args.direct)
+
+
 def _cmd_sweep_reference(args: argparse.Namespace) -> None:
     from agents import sweep
 
     cfg = sweep.SweepConfig(
+        trainer=args.trainer,
+        direct=_direct_config(args),
         kind=args.action,
         seeds=args.seeds,
         holdouts=args.holdouts,
@@ -311,7 +330,6 @@ def _add_reference_commands(commands: Any, sweep: Any) -> None:
         help="the human-study recipe (proto-free, c=2, all classes, sigma 0.2)",
     )
     train.add_argument("--seed", type=int, default=0)
-    train.add_argument("--trainer", default="maddpg", choices=("maddpg", "direct"))
     train.add_argument("--episodes", type=int)
     train.add_argument("--sigma", type=float)
     train.add_argument("--reward", choices=("paper", "identity"))
@@ -320,6 +338,7 @@ def _add_reference_commands(commands: Any, sweep: Any) -> None:
     train.add_argument("--trials", type=int, default=500)
     train.add_argument("--threads", type=int, default=1)
     train.add_argument("--no-save", dest="no_save", action="store_true")
+    _add_trainer_flags(train)
     train.set_defaults(run=_cmd_train)
     for kind in sweeps.KINDS:
         cmd = sweep.add_parser(kind, help=f"the {kind} reference-game table (resumable)")
@@ -337,7 +356,18 @@ def _add_reference_commands(commands: Any, sweep: Any) -> None:
         )
         cmd.add_argument("--methods", help="comma-separated subset of the table's methods")
         cmd.add_argument("--out", help="CSV of teams (default runs/<kind>.csv)")
+        _add_trainer_flags(cmd)
         cmd.set_defaults(run=_cmd_sweep_reference)
+
+
+def _add_trainer_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--trainer", default="maddpg", choices=("maddpg", "direct"))
+    parser.add_argument(
+        "--direct",
+        action="append",
+        metavar="KEY=VALUE",
+        help="a direct-trainer setting (DirectConfig field), e.g. steps=600; repeatable",
+    )
 
 
 def _cmd_serve(args: argparse.Namespace) -> None:

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any, Literal
 
 import numpy as np
@@ -123,12 +123,47 @@ class DirectConfig:
         if self.sigma_start is not None and not self.sigma_start >= 0:
             raise ValueError(f"DirectConfig.sigma_start must be >= 0, got {self.sigma_start!r}")
 
+    @classmethod
+    def from_options(cls, options: list[str] | None) -> DirectConfig:
+        """The defaults with ``KEY=VALUE`` overrides (the CLI's ``--direct`` flags).
+
+        Raises ValueError naming the bad option, e.g. an unknown key or a value of the wrong type.
+        """
+        known = {f.name: f for f in fields(cls)}
+        overrides: dict[str, Any] = {}
+        for option in options or []:
+            key, sep, text = option.partition("=")
+            key = key.strip().replace("-", "_")
+            if not sep or key not in known:
+                raise ValueError(
+                    f"--direct takes KEY=VALUE with KEY one of {', '.join(known)}; got {option!r}"
+                )
+            overrides[key] = _parse_option(key, text.strip(), getattr(cls(), key))
+        return cls(**overrides)
+
     def sigma_at(self, step: int, sigma: float) -> float:
         """Channel noise at ``step`` (0-based) when the game's noise is ``sigma``."""
         if self.sigma_start is None:
             return sigma
         fraction = min(1.0, step / max(1.0, self.steps / 2))
         return self.sigma_start + (sigma - self.sigma_start) * fraction
+
+
+_TYPE_NAMES = {int: "an integer", float: "a number", bool: "true or false", str: "a word"}
+
+
+def _parse_option(key: str, text: str, default: Any) -> Any:
+    """Parse ``text`` as the type of the field's default; "none" where the default is None."""
+    if text.lower() == "none" and default is None:
+        return None
+    kind: type = float if default is None else type(default)
+    booleans = {"true": True, "false": False, "yes": True, "no": False, "1": True, "0": False}
+    try:
+        if kind is bool:
+            return booleans[text.lower()]
+        return kind(text)
+    except (KeyError, ValueError):
+        raise ValueError(f"--direct {key}= needs {_TYPE_NAMES[kind]}, got {text!r}") from None
 
 
 # --- the losses --------------------------------------------------------------------------

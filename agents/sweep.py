@@ -15,18 +15,21 @@ from __future__ import annotations
 
 import csv
 import functools
+import hashlib
+import json
 import logging
 import math
 import multiprocessing
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from agents import direct as directs
 from agents import eval as evaluation
 from agents import registry
 from agents import team as teams
@@ -80,12 +83,22 @@ class Job:
     team: teams.TeamConfig
     group: str
     """The table row this team counts towards."""
+    trainer: str = "maddpg"
+    """"maddpg" (the paper's) or "direct" (:mod:`agents.direct`)."""
+    direct: directs.DirectConfig | None = None
+    """The direct trainer's settings (None: its defaults)."""
 
     @property
     def key(self) -> str:
         """Unique within a sweep: recipe name plus the settings that vary."""
         t = self.team
-        return f"{t.name}-sigma{t.sigma:g}-{t.reward}-g{t.grounding_examples}-e{t.episodes}"
+        if self.trainer == "maddpg":
+            return f"{t.name}-sigma{t.sigma:g}-{t.reward}-g{t.grounding_examples}-e{t.episodes}"
+        key = f"{directs.direct_name(t)}-sigma{t.sigma:g}-{t.reward}-g{t.grounding_examples}"
+        if self.direct not in (None, directs.DirectConfig()):
+            settings = json.dumps(asdict(self.direct), sort_keys=True).encode()
+            key += "-d" + hashlib.sha256(settings).hexdigest()[:8]
+        return key
 
 
 @dataclass(frozen=True)
@@ -108,8 +121,18 @@ class SweepConfig:
     """Also save every seed-0 team (and every human-study team) to the models directory."""
     methods: tuple[str, ...] | None = None
     """Only these methods (None: all of the table's)."""
+    trainer: str = "maddpg"
+    """"maddpg" (the paper's) or "direct"."""
+    direct: directs.DirectConfig | None = None
+    """The direct trainer's settings (None: its defaults)."""
 
     def __post_init__(self) -> None:
+        if self.trainer not in directs.TRAINERS:
+            raise ValueError(
+                f"unknown trainer {self.trainer!r}; expected one of {', '.join(directs.TRAINERS)}"
+            )
+        if self.trainer == "direct" and self.episodes is not None:
+            raise ValueError("episodes apply to MADDPG; set the direct trainer's steps instead")
         if self.kind not in KINDS:
             raise ValueError(f"unknown sweep {self.kind!r}; expected one of {', '.join(KINDS)}")
         if not 1 <= self.holdouts <= 24:
@@ -137,14 +160,14 @@ def jobs(cfg: SweepConfig) -> list[Job]:
         team = teams.TeamConfig(**settings)
         if cfg.episodes is not None:
             team = replace(team, episodes=cfg.episodes)
-        out.append(Job(team, group))
+        out.append(Job(team, group, cfg.trainer, cfg.direct))
 
     if cfg.kind == "human-study":
         for seed in range(cfg.seeds):
             team = teams.human_study_config(seed)
             if cfg.episodes is not None:
                 team = replace(team, episodes=cfg.episodes)
-            out.append(Job(team, LABEL_NAMES["proto-free"]))
+            out.append(Job(team, LABEL_NAMES["proto-free"], cfg.trainer, cfg.direct))
         return out
     for seed in range(cfg.seeds):
         for pair in pairs:
@@ -221,14 +244,12 @@ def run_team(
     trials: int = evaluation.TRIALS,
     save: bool = False,
     trainer: str = "maddpg",
+    direct: directs.DirectConfig | None = None,
 ) -> tuple[dict[str, Any], teams.Team]:
     """Train (with "maddpg" or "direct"), evaluate and optionally save one team."""
-    from agents import direct
-
     embedder = teams.EMBEDDERS.get(cfg.method)
-    trained = direct.train(
-        cfg, *context.train, context.label_tokens[embedder] if embedder else None, trainer
-    )
+    tokens = context.label_tokens[embedder] if embedder else None
+    trained = directs.train(cfg, *context.train, tokens, trainer, direct)
     started = time.perf_counter()
     team = trained.team
     if cfg.method == "proto-free":
@@ -260,7 +281,8 @@ Task = tuple[Job, Path | None, Path | None, int, bool]
 def _work(args: Task) -> tuple[Job, dict[str, Any]]:
     job, models, captions, trials, save = args
     torch.set_num_threads(1)
-    metrics, _ = run_team(job.team, load_context(models, captions), trials, save)
+    context = load_context(models, captions)
+    metrics, _ = run_team(job.team, context, trials, save, job.trainer, job.direct)
     return job, metrics
 
 
@@ -279,6 +301,7 @@ ROW_FIELDS = (
     "key",
     "group",
     "method",
+    "trainer",
     "animal",
     "vehicle",
     "seed",
@@ -302,6 +325,7 @@ def _row(job: Job, metrics: dict[str, Any]) -> dict[str, Any]:
         "key": job.key,
         "group": job.group,
         "method": t.method,
+        "trainer": job.trainer,
         "animal": t.holdout[0] if t.holdout else "",
         "vehicle": t.holdout[1] if t.holdout else "",
         "seed": t.seed,
@@ -330,10 +354,13 @@ def run(
         progress: called as ``progress(done, total, row)`` after each team.
     """
     models = models or registry.models_dir()
+    _check_header(out)
     done = {row["key"] for row in read_rows(out)}
     todo = [job for job in jobs(cfg) if job.key not in done]
     log.info("%s: %d teams done, %d to train", cfg.kind, len(done), len(todo))
     out.parent.mkdir(parents=True, exist_ok=True)
+    config = {**asdict(cfg), "captions": str(captions) if captions else None}
+    out.with_suffix(".config.json").write_text(json.dumps(config, indent=2) + "\n")
     tasks: list[Task] = [
         (
             job,
@@ -355,6 +382,18 @@ def run(
         if progress is not None:
             progress(index, len(tasks), row)
     return read_rows(out)
+
+
+def _check_header(out: Path) -> None:
+    """Refuse to append to a CSV whose columns differ (rows would land under wrong headers)."""
+    if not out.exists() or out.stat().st_size == 0:
+        return
+    with out.open(newline="") as handle:
+        header = next(csv.reader(handle), [])
+    if tuple(header) != ROW_FIELDS:
+        raise ValueError(
+            f"{out} has other columns than this version writes; give a new --out or move it"
+        )
 
 
 def _results(tasks: list[Task], workers: int) -> Iterator[tuple[Job, dict[str, Any]]]:

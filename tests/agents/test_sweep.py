@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
+import json
 import shutil
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from agents import registry, sweep
+from agents import direct, registry, sweep
 from agents import team as teams
 from agents.cli import main
 from agents.envs.reference import all_holdouts
@@ -109,3 +111,70 @@ def test_cli_sweep_prints_the_table(
     assert f"teams recorded in {out}" in printed
     saved = teams.load_team("teams/proto-free-all-s0", models)
     assert saved.class_tokens is not None and len(saved.class_tokens) == 10
+
+
+def test_a_direct_sweep_records_its_trainer_and_settings(models: Path, tmp_path: Path) -> None:
+    quick = direct.DirectConfig(steps=5, batch_size=64, listener_batch=64)
+    cfg = sweep.SweepConfig(
+        holdouts=1, seeds=1, trials=20, workers=1, methods=("proto-bert",), trainer="direct"
+    )
+    out = tmp_path / "direct.csv"
+    rows = sweep.run(replace(cfg, direct=quick), out, models)
+    assert [(r["trainer"], r["method"]) for r in rows] == [("direct", "proto-bert")]
+    assert rows[0]["key"].startswith("proto-bert-direct-bird-airplane-s0-")
+    written = json.loads(out.with_suffix(".config.json").read_text())
+    assert written["trainer"] == "direct" and written["direct"]["steps"] == 5
+    # Other direct settings are other teams; the same settings resume.
+    assert len(sweep.run(replace(cfg, direct=replace(quick, steps=6)), out, models)) == 2
+    assert len(sweep.run(replace(cfg, direct=quick), out, models)) == 2
+
+
+def test_a_sweep_refuses_a_csv_with_other_columns(models: Path, tmp_path: Path) -> None:
+    out = tmp_path / "old.csv"
+    out.write_text("key,group,label_in\nx,y,0.5\n")
+    with pytest.raises(ValueError, match="other columns"):
+        sweep.run(sweep.SweepConfig(holdouts=1, seeds=1), out, models)
+    assert out.read_text() == "key,group,label_in\nx,y,0.5\n"
+
+
+def test_direct_settings_come_from_key_value_flags() -> None:
+    cfg = direct.DirectConfig.from_options(["steps=600", "objective=reward", "pretrain=false"])
+    assert (cfg.steps, cfg.objective, cfg.pretrain) == (600, "reward", False)
+    assert direct.DirectConfig.from_options(["sigma-start=0.3"]).sigma_start == 0.3
+    assert direct.DirectConfig.from_options(None) == direct.DirectConfig()
+    for bad, message in (
+        (["speed=1"], "KEY one of steps"),
+        (["steps"], "KEY=VALUE"),
+        (["steps=many"], "needs an integer"),
+        (["pretrain=maybe"], "true or false"),
+        (["objective=hinge"], "objective must be"),
+    ):
+        with pytest.raises(ValueError, match=message):
+            direct.DirectConfig.from_options(bad)
+
+
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["--trainer", "direct", "--episodes", "100"], "--direct steps=N"),
+        (["--trainer", "direct", "--direct", "steps=x"], "needs an integer"),
+        (["--direct", "steps=5"], "need --trainer direct"),
+    ],
+)
+def test_cli_refuses_mismatched_trainer_flags(
+    models: Path, capsys: pytest.CaptureFixture[str], argv: list[str], message: str
+) -> None:
+    assert main(["train", "--holdout", "cat", "truck", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+
+
+def test_cli_trains_a_direct_team_with_its_settings(
+    models: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = ["train", "--trainer", "direct", "--holdout", "cat", "truck", "--trials", "20"]
+    flags = ["--direct", "steps=4", "--direct", "batch_size=64", "--direct", "listener_batch=64"]
+    assert main([*argv, *flags]) == 0
+    assert "saved teams/proto-bert-direct-cat-truck-s0" in capsys.readouterr().out
+    saved = teams.load_team("teams/proto-bert-direct-cat-truck-s0", models)
+    assert saved.config["direct"]["steps"] == 4
