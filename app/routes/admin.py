@@ -201,16 +201,27 @@ def study_page(
     baseline: str | None = None,
     exclude: Annotated[list[str], Query()] = [],  # noqa: B006 - FastAPI query list default
     time_filter: str = "on",
+    drop_failed_checks: bool = False,
 ) -> Response:
     if not is_admin(request, secrets):
         return _login_redirect()
     study = studies.get_study(session, study_id)
     context = _study_context(request, session, res, study)
-    context.update(baseline=baseline, exclude=exclude, time_filter=time_filter)
+    context.update(
+        baseline=baseline,
+        exclude=exclude,
+        time_filter=time_filter,
+        drop_failed_checks=drop_failed_checks,
+    )
     if study.kind == "token" and baseline:
         try:
             result, cfg, chart = analyse_study(
-                session, study, baseline, tuple(exclude), 3.0 if time_filter == "on" else None
+                session,
+                study,
+                baseline,
+                tuple(exclude),
+                3.0 if time_filter == "on" else None,
+                drop_failed_checks=drop_failed_checks,
             )
             context.update(result=result, chart=chart, cfg=cfg)
         except ServiceError as exc:

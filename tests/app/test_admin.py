@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import csv
+import io
+
 from fastapi.testclient import TestClient
 from study_helpers import ADMIN_TOKEN, answer_token_trial, consent_and_start, create_study, enter
 
@@ -89,3 +92,36 @@ def test_unknown_links_are_404_pages(client: TestClient) -> None:
     assert client.get("/p/nope").status_code == 404
     response = client.get("/s/nope")
     assert response.status_code == 404 and "not valid" in response.text
+
+
+def test_analysis_page_can_drop_workers_who_failed_a_check(
+    client: TestClient, admin: dict[str, str]
+) -> None:
+    study = create_study(
+        client,
+        admin,
+        trials_per_participant=3,
+        attention_checks=1,
+        conditions=[{"name": "BERT", "baseline": True}, {"name": "BERT2", "baseline": True}],
+    )
+    for worker in "abcdef":
+        page = enter(client, study["slug"], participant=worker)
+        consent_and_start(client, page)
+        for _ in range(3):
+            answer_token_trial(client, page, pick=0)
+    export = client.get(f"/api/v1/studies/{study['id']}/export/responses.csv", headers=admin)
+    rows = list(csv.DictReader(io.StringIO(export.text)))
+    failed = {r["worker_id"] for r in rows if r["attention_check"] == "1" and r["correct"] == "0"}
+    assert failed, "no worker failed the check; pick another answering pattern"
+    scored_of_failed = sum(r["worker_id"] in failed and r["attention_check"] == "0" for r in rows)
+    client.post("/admin/login", data={"token": ADMIN_TOKEN})
+    url = f"/admin/studies/{study['id']}"
+    kept = client.get(url, params={"baseline": "BERT", "time_filter": "off"}).text
+    assert f"{len(failed)} worker(s) failed an attention check." in kept
+    assert 'id="drop-failed-checks" ' in kept and "checked" not in kept.split("drop-failed")[1][:40]
+    params = {"baseline": "BERT", "time_filter": "off", "drop_failed_checks": "true"}
+    dropped = client.get(url, params=params).text
+    assert f"their {scored_of_failed} trial(s) were dropped" in dropped
+    api = client.get(f"/api/v1/studies/{study['id']}/analysis", params=params, headers=admin)
+    assert api.json()["dropped_by_checks"] == scored_of_failed
+    assert f"kept {api.json()['kept']} trials" in dropped
