@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from synthetic_features import clustered
 
 from agents import data
 from agents import eval as evaluation
@@ -14,16 +15,9 @@ from agents import team as teams
 CAPTIONS = Path(__file__).resolve().parent.parent / "data" / "captions.csv"
 
 
-def synthetic(n: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    rng = np.random.default_rng(seed)
-    labels = np.arange(n) % 10
-    centroids = rng.normal(size=(10, 10)) * 2
-    return ((centroids[labels] + rng.normal(size=(n, 10))) * 3).astype(np.float32), labels
-
-
 @pytest.fixture(scope="module")
 def onehot_team() -> teams.Team:
-    features, labels = synthetic()
+    features, labels = clustered()
     cfg = teams.TeamConfig(method="onehot", holdout=("dog", "ship"), episodes=200)
     return teams.train_team(cfg, features, labels).team
 
@@ -52,7 +46,7 @@ def test_bad_caption_files_are_refused(tmp_path: Path, content: str, message: st
 
 
 def test_out_trials_use_only_the_held_out_classes() -> None:
-    _, labels = synthetic()
+    _, labels = clustered()
     held = (data.CLASSES.index("dog"), data.CLASSES.index("ship"))
     trials = evaluation.draw_trials(labels, held, 500, seed=0)
     assert set(labels[trials.target]) | set(labels[trials.distractor]) == set(held)
@@ -63,7 +57,7 @@ def test_out_trials_use_only_the_held_out_classes() -> None:
 
 
 def test_onehot_teams_get_label_and_self_rows_only(onehot_team: teams.Team) -> None:
-    features, labels = synthetic(seed=1)
+    features, labels = clustered(seed=1)
     results = evaluation.evaluate(onehot_team, features, labels, trials=100)
     accuracies = {k for k in results if not k.endswith("_reward")}
     assert accuracies == {"label_in", "label_out", "self_in", "self_out"}
@@ -73,7 +67,7 @@ def test_onehot_teams_get_label_and_self_rows_only(onehot_team: teams.Team) -> N
 
 
 def test_interactions_record_the_trial(onehot_team: teams.Team) -> None:
-    features, labels = synthetic(seed=2)
+    features, labels = clustered(seed=2)
     trials = evaluation.draw_trials(labels, tuple(range(10)), 50, seed=3)
     messages = onehot_team.speak(features[trials.target])
     records = evaluation.play(onehot_team, features, labels, trials, messages, noise=0.1)
@@ -91,7 +85,7 @@ def test_bert_teams_read_labels_captions_and_binary_words() -> None:
     from agents import language
 
     embedder = language.load_embedder("bert")
-    features, labels = synthetic()
+    features, labels = clustered()
     cfg = teams.TeamConfig(method="proto-bert", holdout=("cat", "truck"), episodes=200)
     team = teams.train_team(cfg, features, labels, language.label_tokens(embedder)).team
     captions = evaluation.load_captions(CAPTIONS)

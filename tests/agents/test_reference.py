@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from synthetic_features import clustered
 
 from agents import data
 from agents.envs.base import check_env
@@ -18,11 +19,7 @@ from agents.envs.reference import (
 
 
 def synthetic(n: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Class-clustered 10-D features: (n, 10) float32 and (n,) labels."""
-    rng = np.random.default_rng(seed)
-    labels = np.arange(n) % 10
-    centroids = rng.normal(size=(10, 10)) * 2
-    return (centroids[labels] + rng.normal(size=(n, 10))).astype(np.float32), labels
+    return clustered(n, seed, scale=1.0)
 
 
 def test_reward_matrix_has_the_papers_values() -> None:

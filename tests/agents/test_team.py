@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from synthetic_features import clustered
 
 from agents import data, registry
 from agents import eval as evaluation
@@ -18,11 +19,7 @@ HAND = np.array([HAND_TABLE[label] for label in LABELS], dtype=np.float32)  # (1
 
 
 def synthetic(n: int = 3000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
-    """Class-clustered 10-D features (n, 10) and labels (n,), on the real features' scale."""
-    rng = np.random.default_rng(seed)
-    labels = np.arange(n) % 10
-    centroids = rng.normal(size=(10, 10)) * 2
-    return ((centroids[labels] + rng.normal(size=(n, 10))) * 3).astype(np.float32), labels
+    return clustered(n, seed)
 
 
 @pytest.fixture(scope="module")
