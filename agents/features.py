@@ -41,9 +41,9 @@ STD = (0.2470, 0.2435, 0.2616)
 class FeatureConfig:
     """How the feature extractor is trained."""
 
-    width: int = 16
+    width: int = 32
     """Channels of the first block; the blocks have width, 2w, 4w, 8w (ResNet-9 uses 64)."""
-    epochs: int = 24
+    epochs: int = 14
     """Training epochs (one-cycle schedule over all of them)."""
     batch_size: int = 512
     """Training batch size."""

@@ -1,18 +1,17 @@
-"""Zero-shot benchmarks of the direct trainer (issue 7): variants, the table, ablations, speed.
+"""Zero-shot benchmarks of the direct trainer (issue 7): variants, ablations, speed.
 
 Every subcommand trains teams on the real 10-D CIFAR-10 features (``protocomm features
 build`` must have run), evaluates each with the paper's protocol (500 trials per
 condition, test split, no channel noise) and appends one CSV row per team, so an
 interrupted run resumes where it stopped. It then prints a Markdown table: mean and
-standard error (sample std / sqrt(n)) over teams, in percent, beside the paper's row.
+standard error (sample std / sqrt(n)) over teams, in percent. The zero-shot table itself
+is ``protocomm sweep zero-shot --trainer direct``.
 
 Captions: ``bench/data/captions-tune.csv`` may be used to choose settings;
 ``bench/data/captions-test.csv`` is the held-out caption split, reported as Caption
 In/Out and never used for tuning. Neither file is in any language-PCA sentence set.
 
     python bench/direct.py variants --holdouts 6 --seeds 1      # compare trainer candidates
-    python bench/direct.py table --holdouts 24 --seeds 5        # the zero-shot table
-    python bench/direct.py table --trainer maddpg --holdouts 4  # MADDPG rows, same protocol
     python bench/direct.py ablate-c --dims 2,3,5,8              # communication dimension
     python bench/direct.py ablate-pca                           # 68 vs the larger set
     python bench/direct.py speed                                # seconds per team
@@ -51,13 +50,6 @@ TEST_CAPTIONS = DATA / "captions-test.csv"
 OUT = ROOT / "runs" / "direct"
 METHODS = ("cont-bert", "proto-bert", "proto-hand", "onehot")
 CONDITIONS = ("label_in", "label_out", "self_in", "self_out", "caption_in", "caption_out")
-PAPER = {
-    "cont-bert": (91, 55, 91, 68, 73, 53),
-    "proto-bert": (93, 58, 93, 66, 70, 56),
-    "proto-hand": (75, 62, 80, 58, None, None),
-    "onehot": (96, 50, 96, 69, None, None),
-}
-"""The paper's zero-shot table (AMT captions in its Caption columns), in percent."""
 
 FIRST = direct.DirectConfig(steps=600, objective="reward", listener_pool="grounding")
 """The first candidate: expected reward, listener loss on the 100 grounding images."""
@@ -74,14 +66,13 @@ VARIANTS: dict[str, direct.DirectConfig] = {
     "listener-only": replace(FIRST, play_weight=0.0),
     "listener-300": replace(FIRST, steps=300),
     "soft-300": replace(FIRST, steps=300, objective="soft"),
-    "soft-all-300": direct.DirectConfig(),
+    "soft-all-300": replace(direct.DirectConfig(), steps=300),
+    "soft-all-500": direct.DirectConfig(),
     "soft-noise-300": replace(FIRST, steps=300, objective="soft", listener_sigma=0.15),
     "soft-only-300": replace(FIRST, steps=300, objective="soft", play_weight=0.0),
 }
-"""Trainer candidates, in the order they were tried; "soft-all-300" is DirectConfig()."""
-BEST = "soft-all-300"
-MADDPG_GROUPS = ("Cont (BERT)", "Proto (BERT)", "Proto (Hand)", "One-hot")
-"""The main-table rows of ``protocomm sweep zero-shot`` (agents/sweep.py)."""
+"""Trainer candidates, in the order they were tried; "soft-all-500" is DirectConfig()."""
+BEST = "soft-all-500"
 
 # Extra stems for the larger language-PCA set: everyday phrasings of "a picture of X".
 # None of these sentences is a caption of either caption file (checked at run time).
@@ -311,10 +302,7 @@ def cell(values: Sequence[str | float]) -> str:
 
 
 def table(
-    rows: list[dict[str, Any]],
-    group: Sequence[str],
-    columns: Sequence[str] = CONDITIONS,
-    paper: bool = False,
+    rows: list[dict[str, Any]], group: Sequence[str], columns: Sequence[str] = CONDITIONS
 ) -> str:
     """Markdown: one row per distinct value of the ``group`` fields."""
     head = [*group, "teams", *columns, "s/team"]
@@ -326,17 +314,6 @@ def table(
         wall = statistics.fmean(float(m["wall_s"]) for m in members)
         cells = [cell([m[c] for m in members]) for c in columns]
         lines.append("| " + " | ".join([*values, str(len(members)), *cells, f"{wall:.1f}"]) + " |")
-        method = dict(zip(group, values)).get("method")
-        if paper and method in PAPER and list(columns) == list(CONDITIONS):
-            ref = ["–" if v is None else str(v) for v in PAPER[method]]
-            lines.append(
-                "| "
-                + " | ".join(
-                    ["paper" if g == "trainer" else values[i] for i, g in enumerate(group)]
-                    + ["120", *ref, "90 (GPU)"]
-                )
-                + " |"
-            )
     return "\n".join(lines)
 
 
@@ -349,28 +326,6 @@ def holdouts(n: int) -> list[tuple[str, str]]:
 
 
 # --- subcommands -------------------------------------------------------------------------
-
-
-def cmd_table(args: argparse.Namespace) -> None:
-    jobs = [
-        Job(args.trainer, m, h, s, args.variant)
-        for s in range(args.seeds)
-        for h in holdouts(args.holdouts)
-        for m in args.methods.split(",")
-    ]
-    rows = run(jobs, Path(args.out), args.workers)
-    print(table(rows, ("trainer", "method"), paper=True))
-    if args.maddpg_csv and Path(args.maddpg_csv).exists():
-        theirs = [
-            r
-            for r in read(Path(args.maddpg_csv))
-            if r.get("group") in MADDPG_GROUPS
-            and (r.get("sigma"), r.get("reward"), r.get("examples")) == ("0.05", "paper", "100")
-        ]
-        for r in theirs:
-            r["trainer"], r["wall_s"] = "maddpg (sweep)", r["train_s"]
-        print(f"\nMADDPG rows from {args.maddpg_csv} (its own caption file):")
-        print(table(theirs, ("trainer", "method")))
 
 
 def cmd_variants(args: argparse.Namespace) -> None:
@@ -449,12 +404,6 @@ def main(argv: list[str] | None = None) -> None:
             "--variant", default=BEST, choices=sorted(VARIANTS), help="direct-trainer settings"
         )
 
-    t = sub.add_parser("table", help="the zero-shot table")
-    common(t, "table.csv", 24, 5)
-    t.add_argument("--trainer", default="direct", choices=direct.TRAINERS)
-    t.add_argument("--methods", default=",".join(METHODS))
-    t.add_argument("--maddpg-csv", default=str(ROOT / "runs" / "zero-shot.csv"))
-    t.set_defaults(func=cmd_table)
     v = sub.add_parser("variants", help="compare direct-trainer candidates")
     common(v, "variants.csv", 6, 1)
     v.add_argument("--method", default="proto-bert", choices=METHODS)

@@ -1,7 +1,7 @@
 """Feature-extractor training speed on this machine, and the committed classifier's accuracy.
 
 Prints seconds per epoch (estimated from timed batches) for a few widths and memory
-formats, each as a ratio against the default (width 16, channels_last), measured in
+formats, each as a ratio against the default (FeatureConfig.width, channels_last), measured in
 this run; then the committed classifier's test accuracy and training wall time.
 
     .venv/bin/python bench/features_speed.py [--batches 8]
@@ -46,11 +46,13 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--batches", type=int, default=8)
     args = parser.parse_args()
-    base = seconds_per_epoch(16, True, args.batches)
+    default = features.FeatureConfig().width
+    base = seconds_per_epoch(default, True, args.batches)
     print(f"{'setting':32s} {'s/epoch':>8s} {'ratio':>6s}")
-    print(f"{'width 16, channels_last (default)':32s} {base:8.1f} {1.0:6.2f}")
+    print(f"{f'width {default}, channels_last (default)':32s} {base:8.1f} {1.0:6.2f}")
     for label, width, cl in (
-        ("width 16, contiguous", 16, False),
+        (f"width {default}, contiguous", default, False),
+        ("width 16, channels_last", 16, True),
         ("width 24, channels_last", 24, True),
     ):
         value = seconds_per_epoch(width, cl, args.batches)
