@@ -92,12 +92,13 @@ class Job:
     def key(self) -> str:
         """Unique within a sweep: recipe name plus the settings that vary."""
         t = self.team
+        settings = f"sigma{t.sigma:g}-{t.reward}-g{t.grounding_examples}"
         if self.trainer == "maddpg":
-            return f"{t.name}-sigma{t.sigma:g}-{t.reward}-g{t.grounding_examples}-e{t.episodes}"
-        key = f"{directs.direct_name(t)}-sigma{t.sigma:g}-{t.reward}-g{t.grounding_examples}"
+            return f"{t.name}-{settings}-e{t.episodes}"
+        key = f"{directs.direct_name(t)}-{settings}"
         if self.direct not in (None, directs.DirectConfig()):
-            settings = json.dumps(asdict(self.direct), sort_keys=True).encode()
-            key += "-d" + hashlib.sha256(settings).hexdigest()[:8]
+            chosen = json.dumps(asdict(self.direct), sort_keys=True).encode()
+            key += "-d" + hashlib.sha256(chosen).hexdigest()[:8]
         return key
 
 
