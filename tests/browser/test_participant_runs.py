@@ -14,9 +14,9 @@ import time
 
 import httpx
 import pytest
+from selenium.common.exceptions import WebDriverException
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
-from selenium.webdriver.support import expected_conditions
 from selenium.webdriver.support.ui import WebDriverWait
 
 from agents import data
@@ -32,11 +32,16 @@ def api(server, admin: dict[str, str]) -> httpx.Client:  # type: ignore[no-untyp
 
 def click(browser: WebDriver, css: str) -> None:
     """Click and wait until the next page has loaded (every click here submits or navigates)."""
-    old = browser.find_element(By.TAG_NAME, "html")
+    # A flag on the old page's window object, not a stale element reference: Chromium can
+    # answer a staleness probe with an inspector error while the document is being replaced.
+    browser.execute_script("window.__beforeClick = true")
     browser.find_element(By.CSS_SELECTOR, css).click()
-    wait = WebDriverWait(browser, 20)
-    wait.until(expected_conditions.staleness_of(old))
-    wait.until(lambda b: b.execute_script("return document.readyState") == "complete")
+    # Script calls made while the page is being swapped may fail; the wait retries them.
+    WebDriverWait(browser, 20, ignored_exceptions=(WebDriverException,)).until(
+        lambda b: b.execute_script(
+            "return window.__beforeClick !== true && document.readyState === 'complete'"
+        )
+    )
 
 
 def fits_phone(browser: WebDriver) -> bool:
