@@ -8,9 +8,12 @@ from __future__ import annotations
 
 import fcntl
 import logging
+import sqlite3
+import threading
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, Self
 
 from alembic import command
 from alembic.config import Config
@@ -29,7 +32,14 @@ def make_engine(url: str) -> Engine:
         path = url.split("///", 1)[-1]
         if path and path != ":memory:":
             Path(path).parent.mkdir(parents=True, exist_ok=True)
-        engine = create_engine(url, connect_args={"check_same_thread": False, "timeout": 30})
+        engine = create_engine(
+            url,
+            connect_args={
+                "check_same_thread": False,
+                "timeout": SQLITE_BUSY_TIMEOUT_S,
+                "factory": WriterQueueConnection,
+            },
+        )
 
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_connection, _record):
@@ -40,6 +50,74 @@ def make_engine(url: str) -> Engine:
 
         return engine
     return create_engine(url, pool_pre_ping=True)
+
+
+SQLITE_BUSY_TIMEOUT_S = 30.0
+"""How long a SQLite write waits for another writer before the request fails with 503."""
+_WRITE_PREFIXES = ("INSERT", "UPDATE", "DELETE", "REPLACE")
+_sqlite_writer = threading.Lock()
+
+
+class WriterQueueConnection(sqlite3.Connection):
+    """A SQLite connection whose write transactions queue on one lock per process.
+
+    SQLite admits one writer at a time; a thread that finds the file locked sleeps in
+    SQLite's busy handler with growing back-off (up to 100 ms a try), which under load
+    turns into second-long tail latencies. Waiting on a process-wide lock instead hands the
+    write over the moment the previous transaction commits. Other processes (a second
+    worker) still meet the busy handler, as before.
+    """
+
+    _holds_writer = False
+
+    def cursor(self, factory: Any = None) -> Any:
+        return super().cursor(factory or _WriterQueueCursor)
+
+    def commit(self) -> None:
+        try:
+            super().commit()
+        finally:
+            self._release_writer()
+
+    def rollback(self) -> None:
+        try:
+            super().rollback()
+        finally:
+            self._release_writer()
+
+    def close(self) -> None:
+        try:
+            super().close()
+        finally:
+            self._release_writer()
+
+    def _take_writer(self) -> None:
+        if self._holds_writer:
+            return
+        if not _sqlite_writer.acquire(timeout=SQLITE_BUSY_TIMEOUT_S):
+            raise sqlite3.OperationalError("database is locked")
+        self._holds_writer = True
+
+    def _release_writer(self) -> None:
+        if self._holds_writer:
+            self._holds_writer = False
+            _sqlite_writer.release()
+
+
+class _WriterQueueCursor(sqlite3.Cursor):
+    def execute(self, sql: str, parameters: Any = (), /) -> Self:
+        self._queue_if_write(sql)
+        return super().execute(sql, parameters)
+
+    def executemany(self, sql: str, parameters: Any, /) -> Self:
+        self._queue_if_write(sql)
+        return super().executemany(sql, parameters)
+
+    def _queue_if_write(self, sql: str) -> None:
+        if sql.lstrip()[:7].upper().startswith(_WRITE_PREFIXES):
+            connection = self.connection
+            assert isinstance(connection, WriterQueueConnection)
+            connection._take_writer()
 
 
 def alembic_config(url: str) -> Config:

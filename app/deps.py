@@ -2,31 +2,42 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import AsyncIterator
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
+from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
 from app.config import Settings
 from app.services.auth import COOKIE, Secrets
 from app.services.resources import Resources
 
+# The dependencies are ``async`` although they do no I/O of their own: FastAPI runs a
+# plain ``def`` dependency in the thread pool, a hop per dependency per request. A session
+# opens its connection lazily, in the route's thread, on its first query.
 
-def get_session(request: Request) -> Iterator[Session]:
-    with request.app.state.sessions() as session:
+
+async def get_session(request: Request) -> AsyncIterator[Session]:
+    session = request.app.state.sessions()
+    try:
         yield session
+    finally:
+        if session.in_transaction():  # a rollback may talk to the database: not on the loop
+            await run_in_threadpool(session.close)
+        else:
+            session.close()
 
 
-def get_resources(request: Request) -> Resources:
+async def get_resources(request: Request) -> Resources:
     return request.app.state.resources
 
 
-def get_settings(request: Request) -> Settings:
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
-def get_secrets(request: Request) -> Secrets:
+async def get_secrets(request: Request) -> Secrets:
     return request.app.state.secrets
 
 
@@ -45,7 +56,7 @@ def is_admin(request: Request, secrets: Secrets) -> bool:
     return bool(cookie and secrets.valid_cookie(cookie))
 
 
-def require_admin(request: Request, secrets: SecretsDep) -> None:
+async def require_admin(request: Request, secrets: SecretsDep) -> None:
     if not is_admin(request, secrets):
         raise HTTPException(
             status_code=401,

@@ -1,10 +1,12 @@
 """Sentence-BERT micro-batching across concurrent requests, with an LRU cache of captions.
 
 The service's routes run in a thread pool; each request that needs caption tokens hands its
-texts to one ``EncodeBatcher``. A single worker thread takes everything waiting (after at
-most ``max_wait_s`` for more to arrive, or as soon as ``max_batch`` texts wait), encodes it
+texts to one ``EncodeBatcher``. A single worker thread takes everything waiting (under
+load after at most ``max_wait_s`` for more to arrive, or as soon as ``max_batch`` texts
+wait), encodes it
 in one call, and wakes the callers. While it encodes, new requests queue up, so under load
-batches grow by themselves; at low load a request waits at most ``max_wait_s`` extra.
+batches grow by themselves; a lone request (the previous batch held one text) is encoded
+at once, without waiting for company.
 Repeated captions are answered from the cache without encoding.
 """
 
@@ -30,7 +32,8 @@ class BatchingConfig:
     max_batch: int = 64
     """Most texts in one encode call (MiniLM's CPU throughput flattens out around here)."""
     max_wait_s: float = 0.002
-    """Longest a text waits for company before its batch is encoded."""
+    """Longest a text waits for company before its batch is encoded; only under load (the
+    previous batch held several texts), so a lone client never waits."""
     cache_size: int = 4096
     """Captions remembered (each costs a (3,) float32 token and the text)."""
     warmup_batch: int = 32
@@ -63,6 +66,7 @@ class EncodeBatcher:
         self._queue: list[_Pending] = []
         self._cond = threading.Condition()
         self._worker: threading.Thread | None = None
+        self._last_batch_size = 0
         self.encode_calls = 0
         """Encode calls made so far (a batch of many requests counts once)."""
         self.cache_hits = 0
@@ -121,20 +125,24 @@ class EncodeBatcher:
             self._run(batch)
 
     def _next_batch(self) -> list[_Pending]:
-        """Wait for work, then up to ``max_wait_s`` more for company; take up to max_batch."""
+        """Wait for work, then (under load) up to ``max_wait_s`` more for company; take up to
+        max_batch."""
         cfg = self.config
         with self._cond:
             while not self._queue:
                 self._cond.wait()
-            self._cond.wait_for(
-                lambda: sum(len(p.texts) for p in self._queue) >= cfg.max_batch, cfg.max_wait_s
-            )
+            if self._last_batch_size > 1:
+                self._cond.wait_for(
+                    lambda: sum(len(p.texts) for p in self._queue) >= cfg.max_batch,
+                    cfg.max_wait_s,
+                )
             batch: list[_Pending] = []
             size = 0
             while self._queue and (not batch or size + len(self._queue[0].texts) <= cfg.max_batch):
                 item = self._queue.pop(0)
                 batch.append(item)
                 size += len(item.texts)
+            self._last_batch_size = size
             return batch
 
     def _run(self, batch: list[_Pending]) -> None:

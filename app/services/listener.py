@@ -8,6 +8,7 @@ lexicon maps it into its channel, and its listener scores the two candidate imag
 from __future__ import annotations
 
 import logging
+import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -19,6 +20,11 @@ from app.services.resources import TEAMS_FIX, Resources
 from app.services.text import plain_text
 
 log = logging.getLogger(__name__)
+
+# A listener call is a few tiny torch ops; dozens of request threads running them at once
+# spend most of their time fighting over the GIL and torch's thread pool, and starve the
+# caption encoder. One at a time they take microseconds each.
+_LISTEN_ONE_AT_A_TIME = threading.Lock()
 
 
 @dataclass(frozen=True)
@@ -119,8 +125,9 @@ def predict(res: Resources, items: list[tuple[str, list[str], str | None]]) -> l
     for team_id in {t.id for t in teams}:
         rows = [i for i, t in enumerate(teams) if t.id == team_id]
         team = res.team(team_id)
-        messages = team.language_messages(tokens[rows])  # (k, comm_dim)
-        probs[rows] = np.asarray(team.listen(messages, candidates[rows]), dtype=np.float64)
+        with _LISTEN_ONE_AT_A_TIME:
+            messages = team.language_messages(tokens[rows])  # (k, comm_dim)
+            probs[rows] = np.asarray(team.listen(messages, candidates[rows]), dtype=np.float64)
     return [
         Prediction(
             choice=items[i][1][int(np.argmax(probs[i]))],

@@ -178,6 +178,7 @@ def start(session: Session, participant: Participant, res: Resources) -> None:
     participant.condition_id = condition.id
     participant.state = "task"
     participant.started_at = utcnow()
+    participant.trials[0].shown_at = participant.started_at  # the redirect shows it next
     try:
         session.commit()
     except IntegrityError:  # a second, simultaneous start of the same run won the race
@@ -186,7 +187,12 @@ def start(session: Session, participant: Participant, res: Resources) -> None:
 
 
 def current_trial(session: Session, participant: Participant) -> Trial | None:
-    """The first unanswered trial, its shown time recorded on first display (committed)."""
+    """The first unanswered trial.
+
+    Its shown time is normally set by the commit that sends the participant on to it
+    (``start`` or the previous answer), so showing a page writes nothing; a trial without
+    one (rows from before that rule) gets it here, on first display (committed).
+    """
     trial = next((t for t in participant.trials if t.submitted_at is None), None)
     if trial is not None and trial.shown_at is None:
         trial.shown_at = utcnow()
@@ -268,9 +274,14 @@ def _finish_trial(session: Session, participant: Participant, trial: Trial) -> N
         session.rollback()
         return
     set_committed_value(trial, "submitted_at", now)
-    if all(t.submitted_at is not None for t in participant.trials):
+    following = next((t for t in participant.trials if t.submitted_at is None), None)
+    if following is None:
         participant.state = "done"
         participant.completed_at = now
+    elif following.shown_at is None:
+        # The answer's redirect shows the next trial at once; recording that here spares
+        # the page view a second write (and fsync) of its own.
+        following.shown_at = now
     session.commit()
 
 

@@ -55,6 +55,14 @@ def test_concurrent_requests_share_encode_calls(embedder: object) -> None:
     np.testing.assert_allclose(tokens, np.asarray(embedder.embed(CAPTIONS)), atol=1e-5)  # type: ignore[attr-defined]
 
 
+def test_a_lone_request_does_not_wait_for_company(embedder: object) -> None:
+    # A wait of a minute would only be spent if the batcher waited for company at low load.
+    batcher = EncodeBatcher(Counting(embedder), BatchingConfig(max_wait_s=60.0))
+    for caption in CAPTIONS[:3]:  # one at a time, as a single client sends them
+        with ThreadPoolExecutor(1) as pool:
+            assert pool.submit(batcher.embed, [caption]).result(timeout=30).shape == (1, 3)
+
+
 def test_lru_cache_hits_and_eviction(embedder: object) -> None:
     encode = Counting(embedder)
     batcher = EncodeBatcher(encode, BatchingConfig(cache_size=3))

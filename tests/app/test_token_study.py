@@ -155,3 +155,38 @@ def test_baseline_tokens_are_the_label_tokens_first_two_dims(
         assert abs(point[0] - tokens[data.CLASSES.index(cls)][0]) < 1e-5
     target = tokens[data.CLASSES.index(row["target_class"])]
     assert abs(json.loads(row["token"])[1] - target[1]) < 1e-5
+
+
+def test_showing_a_trial_writes_nothing_and_times_run_from_the_previous_answer(
+    client: TestClient, admin: dict[str, str]
+) -> None:
+    from sqlalchemy import event, select
+    from sqlalchemy.orm import Session
+
+    from app.models import Participant, Trial
+
+    engine = client.app.state.engine  # type: ignore[attr-defined]
+    study = create_study(client, admin, trials_per_participant=3)
+    page = enter(client, study["slug"], participant="timed")
+    consent_and_start(client, page)
+    commits: list[object] = []
+
+    def count(connection: object) -> None:
+        commits.append(connection)
+
+    event.listen(engine, "commit", count)
+    try:
+        for _ in range(3):
+            before = len(commits)
+            client.get(page)
+            assert len(commits) == before  # a page view commits nothing
+            answer_token_trial(client, page)
+    finally:
+        event.remove(engine, "commit", count)
+    with Session(engine) as session:
+        token = page.rsplit("/", 1)[1]
+        participant = session.scalars(select(Participant).where(Participant.token == token)).one()
+        trials = sorted(participant.trials, key=lambda t: t.index)
+        assert all(t.shown_at is not None and t.submitted_at is not None for t in trials)
+        for earlier, later in zip(trials, trials[1:], strict=False):
+            assert later.shown_at == earlier.submitted_at

@@ -1,0 +1,87 @@
+"""SQLite writes queue on one lock per process (app.db.WriterQueueConnection)."""
+
+from __future__ import annotations
+
+import threading
+import time
+from pathlib import Path
+
+from sqlalchemy import text
+
+from app import db
+
+
+def _engine(tmp_path: Path):  # type: ignore[no-untyped-def]
+    engine = db.make_engine(f"sqlite:///{tmp_path / 'w.db'}")
+    with engine.begin() as conn:
+        conn.execute(text("CREATE TABLE log (who TEXT)"))
+    return engine
+
+
+def test_a_second_writer_waits_for_the_first_commit_then_both_are_stored(tmp_path: Path) -> None:
+    engine = _engine(tmp_path)
+    first_wrote, order = threading.Event(), []
+
+    def first() -> None:
+        with engine.begin() as conn:
+            conn.execute(text("INSERT INTO log VALUES ('first')"))
+            assert db._sqlite_writer.locked()  # the write holds the process's queue
+            first_wrote.set()
+            time.sleep(0.3)  # holds the write transaction
+            order.append("first commits")
+
+    def second() -> None:
+        first_wrote.wait()
+        with engine.begin() as conn:
+            conn.execute(text("INSERT INTO log VALUES ('second')"))
+            order.append("second wrote")
+
+    threads = [threading.Thread(target=first), threading.Thread(target=second)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(10)
+    assert order == ["first commits", "second wrote"]
+    assert not db._sqlite_writer.locked()
+    with engine.connect() as conn:
+        assert sorted(conn.scalars(text("SELECT who FROM log"))) == ["first", "second"]
+    engine.dispose()
+
+
+def test_a_rolled_back_write_releases_the_queue(tmp_path: Path) -> None:
+    engine = _engine(tmp_path)
+    try:
+        with engine.begin() as conn:
+            conn.execute(text("INSERT INTO log VALUES ('undone')"))
+            raise RuntimeError("the request failed")
+    except RuntimeError:
+        pass
+    assert not db._sqlite_writer.locked()
+    done = threading.Event()
+
+    def write() -> None:
+        with engine.begin() as conn:
+            conn.execute(text("INSERT INTO log VALUES ('next')"))
+        done.set()
+
+    threading.Thread(target=write).start()
+    assert done.wait(5), "the lock was not released by the rollback"
+    with engine.connect() as conn:
+        assert list(conn.scalars(text("SELECT who FROM log"))) == ["next"]
+    engine.dispose()
+
+
+def test_reads_do_not_wait_for_a_writer(tmp_path: Path) -> None:
+    engine = _engine(tmp_path)
+    with engine.begin() as writer:
+        writer.execute(text("INSERT INTO log VALUES ('pending')"))
+        result: list[int] = []
+        reader = threading.Thread(
+            target=lambda: result.append(
+                engine.connect().execute(text("SELECT COUNT(*) FROM log")).scalar_one()
+            )
+        )
+        reader.start()
+        reader.join(5)
+        assert result == [0]  # WAL: the reader sees the last commit, without waiting
+    engine.dispose()
