@@ -163,7 +163,7 @@ def test_showing_a_trial_writes_nothing_and_times_run_from_the_previous_answer(
     from sqlalchemy import event, select
     from sqlalchemy.orm import Session
 
-    from app.models import Participant, Trial
+    from app.models import Participant
 
     engine = client.app.state.engine  # type: ignore[attr-defined]
     study = create_study(client, admin, trials_per_participant=3)
