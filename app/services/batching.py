@@ -3,11 +3,10 @@
 The service's routes run in a thread pool; each request that needs caption tokens hands its
 texts to one ``EncodeBatcher``. A single worker thread takes everything waiting (under
 load after at most ``max_wait_s`` for more to arrive, or as soon as ``max_batch`` texts
-wait), encodes it
-in one call, and wakes the callers. While it encodes, new requests queue up, so under load
-batches grow by themselves; a lone request (the previous batch held one text) is encoded
-at once, without waiting for company.
-Repeated captions are answered from the cache without encoding.
+wait), encodes it in one call, and wakes the callers. While it encodes, new requests queue
+up, so under load batches grow by themselves; a lone request (the previous batch held one
+text) is encoded at once, without waiting for company. Repeated captions are answered from
+the cache without encoding.
 """
 
 from __future__ import annotations

@@ -178,7 +178,8 @@ def start(session: Session, participant: Participant, res: Resources) -> None:
     participant.condition_id = condition.id
     participant.state = "task"
     participant.started_at = utcnow()
-    participant.trials[0].shown_at = participant.started_at  # the redirect shows it next
+    if participant.trials:
+        participant.trials[0].shown_at = participant.started_at  # the redirect shows it next
     try:
         session.commit()
     except IntegrityError:  # a second, simultaneous start of the same run won the race
@@ -193,11 +194,15 @@ def current_trial(session: Session, participant: Participant) -> Trial | None:
     (``start`` or the previous answer), so showing a page writes nothing; a trial without
     one (rows from before that rule) gets it here, on first display (committed).
     """
-    trial = next((t for t in participant.trials if t.submitted_at is None), None)
+    trial = _first_unanswered(participant)
     if trial is not None and trial.shown_at is None:
         trial.shown_at = utcnow()
         session.commit()
     return trial
+
+
+def _first_unanswered(participant: Participant) -> Trial | None:
+    return next((t for t in participant.trials if t.submitted_at is None), None)
 
 
 def _answerable(participant: Participant, trial_id: str) -> Trial | None:
@@ -209,8 +214,7 @@ def _answerable(participant: Participant, trial_id: str) -> Trial | None:
         raise NotFound("that trial does not belong to this participant")
     if trial.submitted_at is not None:
         return None
-    pending = next(t for t in participant.trials if t.submitted_at is None)
-    if pending.id != trial.id:
+    if _first_unanswered(participant) is not trial:
         raise Conflict("answer the trials in order; reload the page to see the current one")
     return trial
 
@@ -274,7 +278,7 @@ def _finish_trial(session: Session, participant: Participant, trial: Trial) -> N
         session.rollback()
         return
     set_committed_value(trial, "submitted_at", now)
-    following = next((t for t in participant.trials if t.submitted_at is None), None)
+    following = _first_unanswered(participant)
     if following is None:
         participant.state = "done"
         participant.completed_at = now
