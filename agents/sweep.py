@@ -356,11 +356,17 @@ def run(
     """
     models = models or registry.models_dir()
     _check_header(out)
+    features_sha256 = registry.find("features/cifar10", models).sha256
+    _check_features(out, features_sha256)
     done = {row["key"] for row in read_rows(out)}
     todo = [job for job in jobs(cfg) if job.key not in done]
     log.info("%s: %d teams done, %d to train", cfg.kind, len(done), len(todo))
     out.parent.mkdir(parents=True, exist_ok=True)
-    config = {**asdict(cfg), "captions": str(captions) if captions else None}
+    config = {
+        **asdict(cfg),
+        "captions": str(captions) if captions else None,
+        "features_sha256": features_sha256,
+    }
     out.with_suffix(".config.json").write_text(json.dumps(config, indent=2) + "\n")
     tasks: list[Task] = [
         (
@@ -394,6 +400,20 @@ def _check_header(out: Path) -> None:
     if tuple(header) != ROW_FIELDS:
         raise ValueError(
             f"{out} has other columns than this version writes; give a new --out or move it"
+        )
+
+
+def _check_features(out: Path, features_sha256: str) -> None:
+    """Refuse to extend a CSV whose teams were trained on other image features: its means
+    would mix two feature sets (configs written before this check carry no hash)."""
+    config = out.with_suffix(".config.json")
+    if not read_rows(out) or not config.exists():
+        return
+    recorded = json.loads(config.read_text()).get("features_sha256")
+    if recorded not in (None, features_sha256):
+        raise ValueError(
+            f"{out} holds teams trained on other image features ({recorded[:12]}, now "
+            f"{features_sha256[:12]}); give a new --out or move it"
         )
 
 

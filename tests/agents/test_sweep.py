@@ -137,6 +137,20 @@ def test_a_sweep_refuses_a_csv_with_other_columns(models: Path, tmp_path: Path) 
     assert out.read_text() == "key,group,label_in\nx,y,0.5\n"
 
 
+def test_a_sweep_records_its_features_and_refuses_to_mix_them(models: Path, tmp_path: Path) -> None:
+    cfg = sweep.SweepConfig(kind="human-study", seeds=1, episodes=50, trials=20, workers=1)
+    out = tmp_path / "human.csv"
+    sweep.run(cfg, out, models)
+    config = out.with_suffix(".config.json")
+    written = json.loads(config.read_text())
+    assert written["features_sha256"] == registry.find("features/cifar10", models).sha256
+    before = out.read_text()
+    config.write_text(json.dumps({**written, "features_sha256": "0" * 64}))
+    with pytest.raises(ValueError, match="other image features"):
+        sweep.run(replace(cfg, seeds=2), out, models)
+    assert out.read_text() == before
+
+
 def test_direct_settings_come_from_key_value_flags() -> None:
     cfg = direct.DirectConfig.from_options(["steps=600", "objective=reward", "pretrain=false"])
     assert (cfg.steps, cfg.objective, cfg.pretrain) == (600, "reward", False)
