@@ -43,7 +43,7 @@ class FeatureConfig:
 
     width: int = 32
     """Channels of the first block; the blocks have width, 2w, 4w, 8w (ResNet-9 uses 64)."""
-    epochs: int = 14
+    epochs: int = 24
     """Training epochs (one-cycle schedule over all of them)."""
     batch_size: int = 512
     """Training batch size."""
@@ -159,11 +159,16 @@ def evaluate(model: ResNet9, images: np.ndarray, labels: np.ndarray, tta: bool =
 
 @torch.no_grad()
 def extract(model: ResNet9, images: np.ndarray, batch: int = 1000) -> np.ndarray:
-    """Penultimate-layer features, (n, 8 * width) float32."""
+    """Penultimate-layer features, (n, 8 * width) float32: the mean over each image and its mirror.
+
+    The head is linear, so the classifier's flip-TTA accuracy is exactly its accuracy on
+    these features, and an image and its mirror (the same object) get the same features.
+    """
     model.eval()
-    chunks = [
-        model.features(to_input(images[lo : lo + batch])) for lo in range(0, len(images), batch)
-    ]
+    chunks = []
+    for lo in range(0, len(images), batch):
+        x = to_input(images[lo : lo + batch])
+        chunks.append((model.features(x) + model.features(x.flip(3))) / 2)
     return torch.cat(chunks).numpy().astype(np.float32)
 
 

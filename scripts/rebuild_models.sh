@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Rebuild every committed artifact under models/ that depends on the image features,
 # in dependency order: features, then the seed-0 teams trained on them.
-# Needs the CIFAR-10 cache (`protocomm data import ...`); about 1.5 h on 2 CPU cores.
+# Needs the CIFAR-10 cache (`protocomm data import ...`); about 2 h on 2 CPU cores (the features 90-95 min).
 #   scripts/rebuild_models.sh            # everything
 #   scripts/rebuild_models.sh teams      # keep the features, retrain the teams
 set -euo pipefail
