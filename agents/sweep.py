@@ -407,7 +407,7 @@ def _check_features(out: Path, features_sha256: str) -> None:
     """Refuse to extend a CSV whose teams were trained on other image features: its means
     would mix two feature sets (configs written before this check carry no hash)."""
     config = out.with_suffix(".config.json")
-    if not read_rows(out) or not config.exists():
+    if not out.exists() or out.stat().st_size == 0 or not config.exists():
         return
     recorded = json.loads(config.read_text()).get("features_sha256")
     if recorded not in (None, features_sha256):
