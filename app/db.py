@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import fcntl
 import logging
+import os
 import sqlite3
 import threading
 from collections.abc import Iterator
@@ -41,11 +42,16 @@ def make_engine(url: str) -> Engine:
             },
         )
 
+        group = group_commit(f"{path}-wal") if path and path != ":memory:" else None
+
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_connection, _record):
             cursor = dbapi_connection.cursor()
             cursor.execute("PRAGMA foreign_keys=ON")
             cursor.execute("PRAGMA journal_mode=WAL")  # readers do not block the writer
+            if group is not None:  # commits return unsynced; GroupCommit makes them durable
+                cursor.execute("PRAGMA synchronous=NORMAL")
+                dbapi_connection.group_commit = group
             cursor.close()
 
         return engine
@@ -56,6 +62,71 @@ SQLITE_BUSY_TIMEOUT_S = 30.0
 """How long a SQLite write waits for another writer before the request fails with 503."""
 _WRITE_PREFIXES = ("INSERT", "UPDATE", "DELETE", "REPLACE")
 _sqlite_writer = threading.Lock()
+
+
+class GroupCommit:
+    """Durable SQLite commits at one fsync of the write-ahead log for many of them.
+
+    With ``synchronous=FULL`` every commit fsyncs the WAL while holding the file's write
+    lock, so a file takes at most one commit per fsync (about 340/s on this disk). Here
+    connections run ``synchronous=NORMAL`` (a commit writes the WAL without syncing it) and
+    each committing thread then waits, outside the write lock, until an fsync that began
+    after its commit has finished. Whoever finds no fsync running starts one for every
+    commit made so far; the others wait for it. An acknowledged answer is on disk either
+    way; a power cut loses nothing that was acknowledged.
+    """
+
+    def __init__(self, wal: str) -> None:
+        self.wal = wal
+        self._changed = threading.Condition()
+        self._committed = 0  # commits this process has made to the file
+        self._synced = 0  # of which are known to be on disk
+        self._syncing = False
+        self.fsyncs = 0
+
+    def committed(self) -> int:
+        """Count a finished commit; returns its ticket for ``wait_durable``."""
+        with self._changed:
+            self._committed += 1
+            return self._committed
+
+    def wait_durable(self, ticket: int) -> None:
+        with self._changed:
+            while self._synced < ticket:
+                if self._syncing:
+                    self._changed.wait()
+                    continue
+                self._syncing, target = True, self._committed
+                self._changed.release()
+                try:
+                    self._fsync()
+                finally:
+                    self._changed.acquire()
+                    self._syncing = False
+                    self._changed.notify_all()
+                self._synced = max(self._synced, target)
+
+    def _fsync(self) -> None:
+        try:
+            fd = os.open(self.wal, os.O_RDONLY)
+        except FileNotFoundError:  # the last connection checkpointed (synced) and removed it
+            return
+        try:
+            os.fsync(fd)
+            self.fsyncs += 1
+        finally:
+            os.close(fd)
+
+
+_group_commits: dict[str, GroupCommit] = {}
+_group_commits_lock = threading.Lock()
+
+
+def group_commit(wal: str) -> GroupCommit:
+    """The process's one GroupCommit for a WAL file (engines on the same file share it)."""
+    key = os.path.realpath(wal)
+    with _group_commits_lock:
+        return _group_commits.setdefault(key, GroupCommit(key))
 
 
 class WriterQueueConnection(sqlite3.Connection):
@@ -69,15 +140,20 @@ class WriterQueueConnection(sqlite3.Connection):
     """
 
     _holds_writer = False
+    group_commit: GroupCommit | None = None
 
     def cursor(self, factory: Any = None) -> Any:
         return super().cursor(factory or _WriterQueueCursor)
 
     def commit(self) -> None:
+        wrote = self._holds_writer
         try:
             super().commit()
+            ticket = self.group_commit.committed() if wrote and self.group_commit else 0
         finally:
             self._release_writer()
+        if ticket:
+            self.group_commit.wait_durable(ticket)  # type: ignore[union-attr]
 
     def rollback(self) -> None:
         try:

@@ -45,6 +45,7 @@ from app.models import Participant, Trial  # noqa: E402
 PG_ADMIN_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 TOKEN = "bench-admin-token-0123456789"
 ADMIN = {"Authorization": f"Bearer {TOKEN}"}
+INLINE = {"X-Next-Page": "inline"}  # what static/study.js sends: the next page, not a redirect
 TRIAL_FORM = re.compile(r'action="(/p/[^"]+/trial/[^"]+)"')
 CHOICE = re.compile(r'name="choice" value="([^"]+)"')
 CHECK = re.compile(r"type the word <strong>(\w+)</strong>")
@@ -110,16 +111,18 @@ class Stats:
 async def participant(
     http: httpx.AsyncClient, slug: str, worker: str, kind: str, st: Stats
 ) -> None:
-    """One whole run: entry, consent, instructions, every trial (page + save), done."""
+    """One whole run as the browser's study.js makes it: entry, then one request per form
+    (consent, start, each answer), each answered with the next page."""
     rng = np.random.default_rng(zlib.crc32(worker.encode()))
     entry = await st.call(http, "GET /s/{slug}", "GET", f"/s/{slug}", params={"workerId": worker})
     if entry is None or entry.status_code != 303:
         return
     page = entry.headers["location"]
-    await st.call(http, "POST consent", "POST", f"{page}/consent", data={"agree": "yes"})
-    await st.call(http, "POST start", "POST", f"{page}/start")
+    await st.call(
+        http, "POST consent", "POST", f"{page}/consent", data={"agree": "yes"}, headers=INLINE
+    )
+    shown = await st.call(http, "POST start", "POST", f"{page}/start", headers=INLINE)
     for _ in range(500):
-        shown = await st.call(http, "GET /p/{token}", "GET", page)
         if shown is None or shown.status_code != 200:
             return
         form = TRIAL_FORM.search(shown.text)
@@ -135,8 +138,9 @@ async def participant(
                 words[0] = check.group(1)
             key = "|".join(words)
             body = {f"label_{i + 1}": w for i, w in enumerate(words)}
-        saved = await st.call(http, f"POST save ({kind})", "POST", form.group(1), data=body)
-        if saved is not None and saved.status_code == 303:
+        name = f"POST save ({kind})"
+        shown = await st.call(http, name, "POST", form.group(1), data=body, headers=INLINE)
+        if shown is not None and shown.status_code == 200:
             st.acked[form.group(1).rsplit("/", 1)[1]] = (kind, key)
 
 
@@ -324,9 +328,10 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             server.start(timeout_s=300)
             base = server.url
             studies = setup_studies(base, args.trials)
-            cpu0 = server_cpu_s(server.process.pid)  # type: ignore[union-attr]
+            cpu0, client0 = server_cpu_s(server.process.pid), time.process_time()  # type: ignore[union-attr]
             wall = asyncio.run(run_participants(base, studies, args.participants, args.clients, st))
             cpu_ms = (server_cpu_s(server.process.pid) - cpu0) * 1000  # type: ignore[union-attr]
+            client_ms = (time.process_time() - client0) * 1000
             saves = sum(len(v) for k, v in st.latency.items() if k.startswith("POST save"))
             print(
                 f"\n== {db}, {workers} worker(s): {args.participants} participants "
@@ -335,14 +340,18 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             print(
                 f"whole studies: {saves} saved responses in {wall:.1f} s = "
                 f"{saves / wall:.0f} saves/s ({sum(map(len, st.latency.values())) / wall:.0f}"
-                " requests/s, every page and save included)"
+                " requests/s, entry, consent and start included)"
             )
             requests = sum(map(len, st.latency.values()))
             per_request = cpu_ms / requests
             print(
                 f"server CPU: {per_request:.1f} ms per request ({cpu_ms / saves:.1f} ms per saved "
-                f"response with its page): {2000 / per_request:.0f} requests/s = "
+                f"response and the next page): {2000 / per_request:.0f} requests/s = "
                 f"{2000 * saves / cpu_ms:.0f} saves/s if the server had both cores to itself"
+            )
+            print(
+                f"client CPU (this process, sharing the cores): {client_ms / requests:.1f} ms "
+                f"per request; server + client {(cpu_ms + client_ms) / saves:.1f} ms per save"
             )
             pairs = image_pairs(base, 20)
             low = Stats()

@@ -11,7 +11,9 @@ from typing import Annotated, Any
 import numpy as np
 from fastapi import APIRouter, Form, Request
 from fastapi.responses import RedirectResponse, Response
+from sqlalchemy.orm import Session
 
+from app.config import Settings
 from app.deps import ResourcesDep, SecretsDep, SessionDep, SettingsDep
 from app.models import Participant, Study, Trial
 from app.services import design, images, participants, plot, studies
@@ -20,6 +22,8 @@ from app.services.errors import Invalid, NotFound
 router = APIRouter(tags=["participant"], include_in_schema=False)
 
 NO_STORE = {"Cache-Control": "no-store"}
+INLINE = "x-next-page"
+"""Header set by static/study.js: answer a form post with the next page itself, not a redirect."""
 
 
 def _page(request: Request, name: str, context: dict[str, Any], status: int = 200) -> Response:
@@ -87,9 +91,13 @@ def participant_page(
     token: str, request: Request, session: SessionDep, settings: SettingsDep
 ) -> Response:
     """Whatever this participant should see now; a reload resumes where they left."""
-    p = participants.by_token(session, token)
-    study = p.study
-    base: dict[str, Any] = {"study": study, "p": p, "hashed": settings.hash_worker_ids}
+    return _current_page(request, session, participants.by_token(session, token), settings)
+
+
+def _current_page(
+    request: Request, session: Session, p: Participant, settings: Settings
+) -> Response:
+    base: dict[str, Any] = {"study": p.study, "p": p, "hashed": settings.hash_worker_ids}
     if p.state == "consent":
         return _page(request, "consent.html", base)
     if p.state == "instructions":
@@ -102,6 +110,13 @@ def participant_page(
     if trial is None:  # all answered between requests
         return _page(request, "done.html", base)
     return _trial_page(request, p, trial, settings.max_label_chars)
+
+
+def _after_post(request: Request, session: Session, p: Participant, settings: Settings) -> Response:
+    """Post/redirect/get for plain forms; the page itself, in one round trip, for study.js."""
+    if request.headers.get(INLINE) == "inline":
+        return _current_page(request, session, p, settings)
+    return RedirectResponse(f"/p/{p.token}", status_code=303)
 
 
 def _trial_page(
@@ -134,17 +149,25 @@ def _trial_page(
 
 
 @router.post("/p/{token}/consent")
-def give_consent(token: str, session: SessionDep, agree: Annotated[str, Form()] = "no") -> Response:
+def give_consent(
+    token: str,
+    request: Request,
+    session: SessionDep,
+    settings: SettingsDep,
+    agree: Annotated[str, Form()] = "no",
+) -> Response:
     p = participants.by_token(session, token)
     participants.consent(session, p, agree == "yes")
-    return RedirectResponse(f"/p/{token}", status_code=303)
+    return _after_post(request, session, p, settings)
 
 
 @router.post("/p/{token}/start")
-def start_task(token: str, session: SessionDep, res: ResourcesDep) -> Response:
+def start_task(
+    token: str, request: Request, session: SessionDep, res: ResourcesDep, settings: SettingsDep
+) -> Response:
     p = participants.by_token(session, token)
     participants.start(session, p, res)
-    return RedirectResponse(f"/p/{token}", status_code=303)
+    return _after_post(request, session, p, settings)
 
 
 @router.post("/p/{token}/trial/{trial_id}")
@@ -174,7 +197,7 @@ def answer(
             if trial is None or trial.public_id != trial_id:
                 raise
             return _trial_page(request, p, trial, settings.max_label_chars, str(exc), labels, 422)
-    return RedirectResponse(f"/p/{token}", status_code=303)
+    return _after_post(request, session, p, settings)
 
 
 @router.get("/p/{token}/img/{key}.png")

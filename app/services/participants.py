@@ -12,10 +12,11 @@ import logging
 import secrets
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 from sqlalchemy import select, update
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 from sqlalchemy.orm.attributes import set_committed_value
 
 from app.models import Participant, Study, Trial, utcnow
@@ -129,7 +130,13 @@ def _find(session: Session, study: Study, key: str) -> Participant | None:
 
 
 def by_token(session: Session, token: str) -> Participant:
-    participant = session.scalar(select(Participant).where(Participant.token == token))
+    """The participant with their study and trials in one query (every page needs all three)."""
+    query = (
+        select(Participant)
+        .where(Participant.token == token)
+        .options(joinedload(Participant.study), joinedload(Participant.trials))
+    )
+    participant = session.scalar(query)
     if participant is None:
         raise NotFound("this participant link is not valid; open the study from its entry link")
     return participant
@@ -229,9 +236,9 @@ def submit_choice(session: Session, participant: Participant, trial_id: str, key
     if key not in trial.image_keys:
         raise Invalid("choose one of the two images shown")
     chosen = trial.image_ids[trial.image_keys.index(key)]
-    trial.chosen_image = chosen
-    trial.correct = chosen == trial.target_image
-    _finish_trial(session, participant, trial)
+    _finish_trial(
+        session, participant, trial, chosen_image=chosen, correct=chosen == trial.target_image
+    )
 
 
 def clean_labels(labels: list[str], max_chars: int) -> list[str]:
@@ -256,34 +263,35 @@ def submit_labels(
         return
     if participant.study.kind != "caption":
         raise Invalid("this study asks for a choice, not labels")
-    trial.labels = clean_labels(labels, max_chars)
-    if trial.check_word is not None:
-        trial.correct = trial.labels[0].lower() == trial.check_word
-    _finish_trial(session, participant, trial)
+    cleaned = clean_labels(labels, max_chars)
+    passed = None if trial.check_word is None else cleaned[0].lower() == trial.check_word
+    _finish_trial(session, participant, trial, labels=cleaned, correct=passed)
 
 
-def _finish_trial(session: Session, participant: Participant, trial: Trial) -> None:
+def _finish_trial(session: Session, participant: Participant, trial: Trial, **answer: Any) -> None:
+    """Store ``answer`` (Trial columns) and move the participant on, in one commit."""
     now = utcnow()
-    if trial.shown_at is None:  # answered without the page being fetched: count from now
-        trial.shown_at = now
+    values = {**answer, "submitted_at": now, "shown_at": trial.shown_at or now}
     # Claim the trial in the database: of two simultaneous submissions (double click, two
     # tabs, two workers) only the first is recorded; the other rolls back, changing nothing.
+    # One UPDATE claims and stores; the loaded row is told what it now holds.
     claim = (
         update(Trial)
         .where(Trial.id == trial.id, Trial.submitted_at.is_(None))
-        .values(submitted_at=now)
+        .values(**values)
         .execution_options(synchronize_session=False)
     )
     if session.execute(claim).rowcount != 1:  # type: ignore[attr-defined]
         session.rollback()
         return
-    set_committed_value(trial, "submitted_at", now)
+    for column, value in values.items():
+        set_committed_value(trial, column, value)
     following = _first_unanswered(participant)
     if following is None:
         participant.state = "done"
         participant.completed_at = now
     elif following.shown_at is None:
-        # The answer's redirect shows the next trial at once; recording that here spares
+        # The answer's response shows the next trial at once; recording that here spares
         # the page view a second write (and fsync) of its own.
         following.shown_at = now
     session.commit()

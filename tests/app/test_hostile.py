@@ -27,6 +27,7 @@ from app.models import Participant
 from app.services.export import FORMULA_START
 
 SCRIPT = '<script>alert("x")</script><img src=x onerror=alert(1)>'
+OUR_SCRIPT = '<script src="/static/study.js" defer>'
 ODD_TEXTS = [
     "\u202egnp.exe",  # right-to-left override
     "ze\u200bro\u200dwidth\ufeff",
@@ -155,7 +156,8 @@ def test_captions_with_markup_and_formulas_are_stored_verbatim_and_exported_safe
 
 def _assert_escaped(html: str) -> None:
     """SCRIPT is on the page only as text: escaped, never as a tag or attribute."""
-    assert SCRIPT not in html and "<script" not in html and "<img src=x" not in html
+    assert SCRIPT not in html and "<img src=x" not in html
+    assert re.findall(r"<script[^>]*>", html) == [OUR_SCRIPT]  # the page's own, nothing else
     assert str(escape(SCRIPT)) in html
 
 

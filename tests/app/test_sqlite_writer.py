@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 from pathlib import Path
 
+import pytest
 from sqlalchemy import text
 
 from app import db
@@ -84,4 +86,49 @@ def test_reads_do_not_wait_for_a_writer(tmp_path: Path) -> None:
         reader.start()
         reader.join(5)
         assert result == [0]  # WAL: the reader sees the last commit, without waiting
+    engine.dispose()
+
+
+def test_a_commit_returns_after_an_fsync_of_the_wal(tmp_path: Path) -> None:
+    engine = _engine(tmp_path)
+    group = db.group_commit(f"{tmp_path / 'w.db'}-wal")
+    with engine.connect() as conn:
+        assert conn.scalar(text("PRAGMA synchronous")) == 1  # NORMAL: GroupCommit syncs
+    before = group.fsyncs
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO log VALUES ('alone')"))
+    assert group.fsyncs == before + 1
+    with engine.connect() as conn:  # reads need no fsync
+        assert list(conn.scalars(text("SELECT who FROM log"))) == ["alone"]
+    assert group.fsyncs == before + 1
+    engine.dispose()
+
+
+def test_concurrent_commits_share_fsyncs_and_every_one_is_stored(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    engine = _engine(tmp_path)
+    group = db.group_commit(f"{tmp_path / 'w.db'}-wal")
+    real_fsync = os.fsync
+
+    def slow_disk_fsync(fd: int) -> None:  # a real fsync, on a disk as slow as a cheap one
+        time.sleep(0.01)
+        real_fsync(fd)
+
+    monkeypatch.setattr(db.os, "fsync", slow_disk_fsync)
+    before = group.fsyncs
+
+    def writer(n: int) -> None:
+        for i in range(10):
+            with engine.begin() as conn:
+                conn.execute(text("INSERT INTO log VALUES (:who)"), {"who": f"{n}-{i}"})
+
+    threads = [threading.Thread(target=writer, args=(n,)) for n in range(16)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(30)
+    with engine.connect() as conn:
+        assert conn.scalar(text("SELECT COUNT(DISTINCT who) FROM log")) == 160
+    assert 0 < group.fsyncs - before < 160 / 4  # many commits per fsync
     engine.dispose()

@@ -31,15 +31,18 @@ def api(server, admin: dict[str, str]) -> httpx.Client:  # type: ignore[no-untyp
 
 
 def click(browser: WebDriver, css: str) -> None:
-    """Click and wait until the next page has loaded (every click here submits or navigates)."""
-    # A flag on the old page's window object, not a stale element reference: Chromium can
-    # answer a staleness probe with an inspector error while the document is being replaced.
-    browser.execute_script("window.__beforeClick = true")
+    """Click and wait until the next page shows (every click here submits or navigates).
+
+    The next page is a new document (links, plain forms) or a new ``<main>`` that
+    static/study.js swapped in; either way the marked old ``<main>`` is gone.
+    """
+    browser.execute_script("document.querySelector('main').dataset.old = 'yes'")
     browser.find_element(By.CSS_SELECTOR, css).click()
-    # Script calls made while the page is being swapped may fail; the wait retries them.
+    # Script calls made while a document is being replaced may fail; the wait retries them.
     WebDriverWait(browser, 20, ignored_exceptions=(WebDriverException,)).until(
         lambda b: b.execute_script(
-            "return window.__beforeClick !== true && document.readyState === 'complete'"
+            "const main = document.querySelector('main');"
+            "return document.readyState === 'complete' && main !== null && !main.dataset.old"
         )
     )
 
@@ -69,6 +72,7 @@ def test_token_interpretation_run(live_server, browser, shot, admin, teams) -> N
     browser.get(f"{entry}?workerId=BROWSERW&assignmentId=A1&hitId=H1")
     assert "Consent to take part" in browser.page_source
     shot("consent")
+    browser.execute_script("window.sameDocument = true")
     click(browser, "#agree")
     shot("instructions")
     click(browser, "#start")
@@ -85,6 +89,8 @@ def test_token_interpretation_run(live_server, browser, shot, admin, teams) -> N
         click(browser, "#pick-1")
     assert browser.find_element(By.ID, "completion-code").text == "PC-2021"
     shot("done")
+    # study.js sent every form in the background: no page load from consent to the code.
+    assert browser.execute_script("return window.sameDocument === true")
     browser.refresh()  # a reload after finishing shows the code again, records nothing new
     assert "PC-2021" in browser.page_source
     with api(live_server, admin) as client:
