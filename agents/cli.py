@@ -248,6 +248,7 @@ def _cmd_train(args: argparse.Namespace) -> None:
         cfg = team.TeamConfig(method=args.method, holdout=holdout, seed=args.seed)
     overrides = {"episodes": args.episodes, "sigma": args.sigma, "reward": args.reward}
     overrides["grounding_examples"] = args.examples
+    overrides["listener_grounding"] = args.listener_grounding
     cfg = team.TeamConfig(
         **{**asdict(cfg), **{k: v for k, v in overrides.items() if v is not None}}
     )
@@ -334,6 +335,12 @@ def _add_reference_commands(commands: Any, sweep: Any) -> None:
     train.add_argument("--sigma", type=float)
     train.add_argument("--reward", choices=("paper", "identity"))
     train.add_argument("--examples", type=int, help="supervised grounding pairs (paper: 100)")
+    train.add_argument(
+        "--listener-grounding",
+        dest="listener_grounding",
+        type=float,
+        help="MADDPG: weight of the listener's loss on the grounding pairs (default 1; 0: none)",
+    )
     train.add_argument("--captions", help="class,text CSV for the Caption rows")
     train.add_argument("--trials", type=int, default=500)
     train.add_argument("--threads", type=int, default=1)

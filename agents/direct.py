@@ -46,19 +46,16 @@ from typing import Any, Literal
 import numpy as np
 import torch
 from torch import nn
-from torch.nn import functional as F
 
-from agents import comm, data, grounding, team
-from agents.envs.reference import ReferenceGame, listener_observation
+from agents import comm, grounding, listening, team
+from agents.envs.reference import ReferenceGame
+from agents.listening import GroundingPool, Objective, choice_loss, draw_episodes, listen
 from agents.nets import Actor
 
 log = logging.getLogger(__name__)
 
 TRAINERS: tuple[str, ...] = ("maddpg", "direct")
-Objective = Literal["reward", "ce", "soft"]
 Pool = Literal["grounding", "all"]
-LISTENER_GROUNDED = ("proto-bert", "proto-hand", "cont-bert", "onehot")
-"""Methods whose class messages are fixed label tokens the listener can be grounded on."""
 
 
 @dataclass(frozen=True)
@@ -168,76 +165,6 @@ def _parse_option(key: str, text: str, default: Any) -> Any:
 
 
 # --- the losses --------------------------------------------------------------------------
-
-
-def choice_loss(logits: torch.Tensor, rewards: torch.Tensor, objective: Objective) -> torch.Tensor:
-    """The listener's loss for (batch, 2) choice logits and (batch, 2) rewards of each pick.
-
-    ``rewards[b, k]`` is ``R[target class, class of candidate k]``; the target's entry is 1.
-    """
-    if objective == "reward":
-        return -(torch.softmax(logits, dim=-1) * rewards).sum(dim=-1).mean()
-    if objective == "soft":
-        targets = rewards / rewards.sum(dim=-1, keepdim=True)  # (batch, 2)
-    else:
-        targets = (rewards == rewards.max(dim=-1, keepdim=True).values).float()
-    return -(targets * F.log_softmax(logits, dim=-1)).sum(dim=-1).mean()
-
-
-@dataclass(frozen=True)
-class Episodes:
-    """A batch of reference-game trials, as rows of the game's (scaled) features."""
-
-    target: torch.Tensor  # (batch,) image rows
-    slots: torch.Tensor  # (batch, 2) image rows in the order the listener sees them
-    rewards: torch.Tensor  # (batch, 2) R[target class, class in slot k]
-
-
-def draw_episodes(
-    game: ReferenceGame, target: torch.Tensor, distractor: torch.Tensor, generator: torch.Generator
-) -> Episodes:
-    """Shuffle (batch,) target and distractor rows into slots and score each slot."""
-    slot = torch.randint(2, target.shape, generator=generator)  # (batch,) where the target is
-    first = torch.where(slot == 0, target, distractor)
-    second = torch.where(slot == 0, distractor, target)
-    slots = torch.stack([first, second], dim=1)  # (batch, 2)
-    rewards = game.rewards[game.labels[target][:, None], game.labels[slots]]  # (batch, 2)
-    return Episodes(target, slots, rewards)
-
-
-def listen(
-    listener: Actor, game: ReferenceGame, episodes: Episodes, messages: torch.Tensor
-) -> torch.Tensor:
-    """(batch, c) received messages -> (batch, 2) choice logits of the listener."""
-    obs = listener_observation(game.features[episodes.slots], messages)  # (batch, 2*10+c+1)
-    logits = listener.policy(obs).action_raw
-    assert logits is not None  # the listener acts
-    return logits
-
-
-class GroundingPool:
-    """Targets for the listener grounding loss: images of training classes with a label.
-
-    Args:
-        game: the reference game (its sampler draws distractors of other training classes).
-        rows: (n,) image rows that may be targets; all from the game's training classes.
-    """
-
-    def __init__(self, game: ReferenceGame, rows: torch.Tensor) -> None:
-        classes = set(game.labels[rows].tolist())
-        if not classes <= set(game.classes):
-            raise ValueError("grounding targets must come from the training classes")
-        self.game, self.rows = game, rows
-        self.class_row = torch.full((len(data.CLASSES),), -1, dtype=torch.long)
-        self.class_row[torch.tensor(game.classes)] = torch.arange(len(game.classes))
-
-    def draw(self, n: int, generator: torch.Generator) -> Episodes:
-        """``n`` trials: a pool target and an image of another training class."""
-        target = self.rows[torch.randint(len(self.rows), (n,), generator=generator)]
-        row = self.class_row[self.game.labels[target]]  # (n,) sampler row of the class
-        offset = torch.randint(1, len(self.game.classes), (n,), generator=generator)
-        distractor = self.game.sampler.image((row + offset) % len(self.game.classes), generator)
-        return draw_episodes(self.game, target, distractor, generator)
 
 
 # --- training ------------------------------------------------------------------------------
@@ -407,20 +334,13 @@ def listener_grounding(
     cfg: DirectConfig,
 ) -> tuple[GroundingPool | None, torch.Tensor | None]:
     """The listener loss's target pool and (10, c) label messages, or (None, None)."""
-    if method not in LISTENER_GROUNDED or cfg.listener_weight == 0:
+    if method not in listening.GROUNDED_METHODS or cfg.listener_weight == 0:
         return None, None
     if cfg.listener_pool == "all":
         rows = torch.nonzero(torch.isin(game.labels, torch.tensor(game.classes))).flatten()
     else:
-        rows = _rows_of(game, gset.inputs)
+        rows = listening.rows_of(game, gset.inputs)
     return GroundingPool(game, rows), class_messages.float()
-
-
-def _rows_of(game: ReferenceGame, inputs: torch.Tensor) -> torch.Tensor:
-    """(n,) row index in the game's features of each of the (n, 10) grounding inputs."""
-    rows = torch.nonzero(torch.isin(game.labels, torch.tensor(game.classes))).flatten()
-    distance = torch.cdist(inputs, game.features[rows])  # (n, training images)
-    return rows[distance.argmin(dim=1)]
 
 
 def direct_name(cfg: team.TeamConfig) -> str:

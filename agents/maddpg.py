@@ -45,6 +45,18 @@ log = logging.getLogger(__name__)
 
 ExtraLoss = Callable[[int, Actor, torch.Generator], torch.Tensor | None]
 """``hook(agent_index, actor, generator) -> loss or None``, added to that agent's policy loss."""
+
+
+def combine(*hooks: ExtraLoss) -> ExtraLoss:
+    """One ``extra_loss`` adding up every hook's loss for an agent (None when none has one)."""
+
+    def extra(index: int, actor: Actor, generator: torch.Generator) -> torch.Tensor | None:
+        losses = [loss for h in hooks if (loss := h(index, actor, generator)) is not None]
+        return torch.stack(losses).sum() if losses else None
+
+    return extra
+
+
 RoundCallback = Callable[[int, float], None]
 """``callback(round_index, mean_episode_return)`` after every rollout round."""
 

@@ -310,6 +310,7 @@ ROW_FIELDS = (
     "reward",
     "examples",
     "episodes",
+    "listener_grounding",
     *COLUMNS,
     "binary_in",
     "binary_out",
@@ -334,6 +335,7 @@ def _row(job: Job, metrics: dict[str, Any]) -> dict[str, Any]:
         "reward": t.reward,
         "examples": t.grounding_examples,
         "episodes": t.episodes,
+        "listener_grounding": t.listener_grounding if job.trainer == "maddpg" else "",
     }
     row.update({k: metrics.get(k, "") for k in ROW_FIELDS if k not in row})
     return row

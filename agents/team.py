@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents import comm, data, grounding, maddpg, registry
+from agents import comm, data, grounding, listening, maddpg, registry
 from agents.envs.reference import (
     ReferenceConfig,
     ReferenceGame,
@@ -76,6 +76,10 @@ class TeamConfig:
     """MADDPG updates after every 50 episodes."""
     critic_target: str = "td"
     """MADDPG critic target: "td" (the paper's, through target networks) or "monte-carlo"."""
+    listener_grounding: float = 1.0
+    """MADDPG only: weight of the listener's loss on the grounding pairs (each pair's label
+    message, through the noisy channel, must pick its image against another training
+    class; :mod:`agents.listening`); 0 grounds the speaker alone."""
 
     def __post_init__(self) -> None:
         if self.method not in METHODS:
@@ -94,6 +98,8 @@ class TeamConfig:
             raise ValueError(f"{self.method} uses 3-D label embeddings, so comm_dim must be 3")
         if self.method in ("proto-bert", "proto-hand") and self.z != len(data.CLASSES):
             raise ValueError(f"{self.method} fixes one token per class label, so z must be 10")
+        if not self.listener_grounding >= 0:
+            raise ValueError(f"listener_grounding must be >= 0, got {self.listener_grounding!r}")
         object.__setattr__(self, "holdout", check_holdout(self.holdout))
         _ = self.game  # validates sigma and reward
 
@@ -282,9 +288,12 @@ def train_team(
     )
     gcfg = grounding.GroundingConfig(examples=cfg.grounding_examples)
     pre = grounding.pretrain(speaker, gset, gcfg, generator)
-    result = maddpg.train(
-        env, [speaker, listener], cfg.trainer, generator, grounding.hook(gset, gcfg.weight)
-    )
+    hooks = [grounding.hook(gset, gcfg.weight)]
+    if cfg.listener_grounding > 0 and cfg.method in listening.GROUNDED_METHODS:
+        pool = listening.GroundingPool(env, listening.rows_of(env, gset.inputs))
+        messages = class_messages.float()
+        hooks.append(listening.hook(env, pool, messages, cfg.listener_grounding))
+    result = maddpg.train(env, [speaker, listener], cfg.trainer, generator, maddpg.combine(*hooks))
     team = Team(
         id=f"{KIND}/{cfg.name}",
         sha256="",

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from agents import comm, data, direct, eval, language, team
+from agents import comm, data, direct, eval, language, listening, team
 from agents.envs.reference import ReferenceConfig, ReferenceGame, all_holdouts
 
 HOLDOUT = ("cat", "truck")
@@ -48,7 +48,7 @@ def test_loss_decreases_on_a_tiny_game() -> None:
     gset = direct.grounding.make_set(
         game.features, game.labels, game.classes, messages, 100, generator, kind
     )
-    pool = direct.GroundingPool(game, direct._rows_of(game, gset.inputs))
+    pool = listening.GroundingPool(game, listening.rows_of(game, gset.inputs))
     result = direct.fit(speaker, listener, game, small(80), generator, gset, messages, pool)
     assert np.mean(result.losses[-10:]) < np.mean(result.losses[:10]) - 0.2
     assert np.mean(result.rewards[-10:]) > 0.8
@@ -77,7 +77,7 @@ def test_listener_pool_refuses_held_out_images() -> None:
     game = ReferenceGame(features, labels, ReferenceConfig(holdout=HOLDOUT))
     cat = torch.tensor(np.flatnonzero(labels == data.CLASSES.index("cat"))[:3])
     with pytest.raises(ValueError, match="training classes"):
-        direct.GroundingPool(game, cat)
+        listening.GroundingPool(game, cat)
 
 
 def test_fixed_tokens_stay_fixed() -> None:
@@ -170,10 +170,10 @@ def test_choice_loss_objectives() -> None:
     rewards = torch.tensor([[1.0, 0.75], [0.0, 1.0]])
     p = torch.softmax(logits, dim=-1)
     expected = -((p * rewards).sum(-1)).mean()
-    assert torch.allclose(direct.choice_loss(logits, rewards, "reward"), expected)
+    assert torch.allclose(listening.choice_loss(logits, rewards, "reward"), expected)
     ce = torch.nn.functional.cross_entropy(logits, torch.tensor([0, 1]))
-    assert torch.allclose(direct.choice_loss(logits, rewards, "ce"), ce)
-    soft = direct.choice_loss(logits, rewards, "soft")
+    assert torch.allclose(listening.choice_loss(logits, rewards, "ce"), ce)
+    soft = listening.choice_loss(logits, rewards, "soft")
     assert float(soft) > float(ce) - 1e-6  # the soft target is less peaked on row 0
 
 

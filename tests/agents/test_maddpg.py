@@ -125,3 +125,16 @@ def test_soft_update_moves_targets_by_tau() -> None:
     before = target.weight.detach().clone()
     maddpg.soft_update(target, source, 0.25)
     assert torch.allclose(target.weight, 0.75 * before + 0.25 * source.weight)
+
+
+def test_combined_hooks_add_up_per_agent() -> None:
+    actor = Actor(4, None, 2, "discrete")
+    generator = torch.Generator().manual_seed(0)
+
+    def only(agent: int, value: float):  # type: ignore[no-untyped-def]
+        return lambda i, a, g: torch.tensor(value) if i == agent else None
+
+    extra = maddpg.combine(only(0, 1.0), only(0, 2.0), only(1, 5.0))
+    assert float(extra(0, actor, generator)) == 3.0  # type: ignore[arg-type]
+    assert float(extra(1, actor, generator)) == 5.0  # type: ignore[arg-type]
+    assert extra(2, actor, generator) is None

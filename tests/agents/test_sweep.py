@@ -98,6 +98,8 @@ def test_cli_refuses_bad_configs_in_one_sentence(
     assert main(["train", "--holdout", "cat", "dog", "--episodes", "10"]) == 2
     err = capsys.readouterr().err
     assert "one animal" in err and err.count("\n") == 1
+    assert main(["train", "--listener-grounding", "-1", "--episodes", "10"]) == 2
+    assert "listener_grounding must be >= 0" in capsys.readouterr().err
 
 
 def test_cli_sweep_prints_the_table(

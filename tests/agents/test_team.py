@@ -10,7 +10,7 @@ import pytest
 import torch
 from synthetic_features import clustered
 
-from agents import data, registry
+from agents import data, language, registry
 from agents import eval as evaluation
 from agents import team as teams
 from agents.language import HAND_TABLE, LABELS
@@ -22,6 +22,12 @@ def synthetic(n: int = 3000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return clustered(n, seed)
 
 
+def unseen_images() -> tuple[np.ndarray, np.ndarray]:
+    """3,000 more images of the same clusters as ``synthetic()`` (which are the first 3,000)."""
+    features, labels = clustered(6000, 0)
+    return features[3000:], labels[3000:]
+
+
 @pytest.fixture(scope="module")
 def trained() -> teams.TrainedTeam:
     features, labels = synthetic()
@@ -30,12 +36,25 @@ def trained() -> teams.TrainedTeam:
 
 
 def test_a_short_reference_game_run_beats_chance(trained: teams.TrainedTeam) -> None:
-    features, labels = synthetic(seed=1)
-    results = evaluation.evaluate(trained.team, features, labels, trials=400)
+    results = evaluation.evaluate(trained.team, *unseen_images(), trials=400)
     # Chance is 0.5 (standard error 0.025 over 400 trials); the hand-crafted lexicon packs
-    # its tokens closely, so a short run lands around 0.6 (seeded, so reproducible).
-    assert results["self_in"] > 0.57
+    # its tokens closely, so a short run lands near 0.78 (seeded, so reproducible).
+    assert results["self_in"] > 0.7
     assert trained.pretrain["loss"] < 0.01  # the speaker has learned the lexicon of the 100 pairs
+
+
+def test_listener_grounding_teaches_the_listener_the_label_tokens(
+    trained: teams.TrainedTeam,
+) -> None:
+    features, labels = synthetic()
+    cfg = teams.TeamConfig(
+        method="proto-hand", holdout=("cat", "truck"), episodes=8000, listener_grounding=0.0
+    )
+    speaker_only = teams.train_team(cfg, features, labels, HAND)
+    test = (*unseen_images(), None, language.load_embedder("hand").embed)
+    grounded = evaluation.evaluate(trained.team, *test, trials=400)
+    ungrounded = evaluation.evaluate(speaker_only.team, *test, trials=400)
+    assert grounded["label_in"] > ungrounded["label_in"] + 0.05
 
 
 def test_lexicon_tokens_are_the_mapped_label_embeddings(trained: teams.TrainedTeam) -> None:
@@ -97,6 +116,7 @@ def test_human_study_team_exports_a_token_per_class(tmp_path: Path) -> None:
         ({"method": "onehot", "comm_dim": 3}, "comm_dim is 10"),
         ({"method": "proto-bert", "comm_dim": 2}, "comm_dim must be 3"),
         ({"sigma": -1.0}, "sigma"),
+        ({"listener_grounding": -1.0}, "listener_grounding must be >= 0"),
     ],
 )
 def test_bad_team_configs_are_refused(settings: dict[str, object], message: str) -> None:
