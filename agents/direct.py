@@ -211,13 +211,17 @@ def fit(
         if gset is not None and cfg.grounding_weight > 0:
             loss = loss + cfg.grounding_weight * grounding.supervised_loss(speaker, gset, generator)
         if pool is not None and class_messages is not None and cfg.listener_weight > 0:
-            trials = pool.draw(cfg.listener_batch, generator)
-            heard = class_messages[game.labels[trials.target]]  # (n, c)
-            heard = heard + cfg.listener_sigma * torch.randn(heard.shape, generator=generator)
-            label_logits = listen(listener, game, trials, heard)
-            loss = loss + cfg.listener_weight * choice_loss(
-                label_logits, trials.rewards, cfg.objective
+            label = listening.label_loss(
+                listener,
+                game,
+                pool,
+                class_messages,
+                cfg.listener_batch,
+                cfg.listener_sigma,
+                cfg.objective,
+                generator,
             )
+            loss = loss + cfg.listener_weight * label
         optimiser.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(params, cfg.grad_clip)

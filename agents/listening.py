@@ -104,6 +104,24 @@ def rows_of(game: ReferenceGame, inputs: torch.Tensor) -> torch.Tensor:
     return rows[distance.argmin(dim=1)]
 
 
+def label_loss(
+    listener: Actor,
+    game: ReferenceGame,
+    pool: GroundingPool,
+    class_messages: torch.Tensor,
+    batch: int,
+    sigma: float,
+    objective: Objective,
+    generator: torch.Generator,
+) -> torch.Tensor:
+    """The choice loss of ``batch`` pool trials whose message is the target class's label
+    message (``class_messages``, (10, c)) plus Gaussian noise of std ``sigma``."""
+    trials = pool.draw(batch, generator)
+    heard = class_messages[game.labels[trials.target]]  # (batch, c)
+    heard = heard + sigma * torch.randn(heard.shape, generator=generator)
+    return choice_loss(listen(listener, game, trials, heard), trials.rewards, objective)
+
+
 def hook(
     game: ReferenceGame,
     pool: GroundingPool,
@@ -112,17 +130,16 @@ def hook(
     batch: int = 1024,
     listener: int = 1,
 ) -> ExtraLoss:
-    """An ``extra_loss`` for :func:`agents.maddpg.train`: ``weight`` times the soft choice
-    loss of ``batch`` pool trials whose message is the target class's label message sent
-    through the game's noisy channel (std ``game.cfg.sigma``)."""
+    """An ``extra_loss`` for :func:`agents.maddpg.train`: ``weight`` times the soft
+    :func:`label_loss` of ``batch`` trials, the label messages sent through the game's
+    noisy channel (std ``game.cfg.sigma``)."""
 
     def extra(index: int, actor: Actor, generator: torch.Generator) -> torch.Tensor | None:
         if index != listener:
             return None
-        trials = pool.draw(batch, generator)
-        heard = class_messages[game.labels[trials.target]]  # (batch, c)
-        heard = heard + game.cfg.sigma * torch.randn(heard.shape, generator=generator)
-        logits = listen(actor, game, trials, heard)
-        return weight * choice_loss(logits, trials.rewards, "soft")
+        sigma = game.cfg.sigma
+        return weight * label_loss(
+            actor, game, pool, class_messages, batch, sigma, "soft", generator
+        )
 
     return extra
