@@ -31,7 +31,8 @@ def make_engine(url: str) -> Engine:
     """An engine for ``url``; SQLite gets foreign keys and a busy timeout for several workers."""
     if url.startswith("sqlite"):
         path = url.split("///", 1)[-1]
-        if path and path != ":memory:":
+        on_disk = bool(path) and path != ":memory:"
+        if on_disk:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
         engine = create_engine(
             url,
@@ -42,7 +43,7 @@ def make_engine(url: str) -> Engine:
             },
         )
 
-        group = group_commit(f"{path}-wal") if path and path != ":memory:" else None
+        group = group_commit(f"{path}-wal") if on_disk else None
 
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_connection, _record):
