@@ -44,6 +44,8 @@ class Settings(BaseSettings):
     """Longest single label a participant may type in caption collection."""
     max_batch: int = 256
     """Most items in one batch listener request."""
+    threads: int = Field(default=40, ge=1)
+    """Threads per worker running the routes' database work (requests beyond wait in order)."""
     templates_dir: Path = REPO_ROOT / "templates"
     """The Jinja2 pages (the checkout's templates/; the Docker image sets its own)."""
     static_dir: Path = REPO_ROOT / "static"

@@ -44,9 +44,11 @@ def make_engine(url: str) -> Engine:
         )
 
         group = group_commit(f"{path}-wal") if on_disk else None
+        writers = writer_queue(path if on_disk else None)
 
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_connection, _record):
+            dbapi_connection.writers = writers
             cursor = dbapi_connection.cursor()
             cursor.execute("PRAGMA foreign_keys=ON")
             cursor.execute("PRAGMA journal_mode=WAL")  # readers do not block the writer
@@ -62,7 +64,53 @@ def make_engine(url: str) -> Engine:
 SQLITE_BUSY_TIMEOUT_S = 30.0
 """How long a SQLite write waits for another writer before the request fails with 503."""
 _WRITE_PREFIXES = ("INSERT", "UPDATE", "DELETE", "REPLACE")
-_sqlite_writer = threading.Lock()
+_per_file = threading.Lock()  # guards the per-file registries below
+
+
+class WriterQueue:
+    """One SQLite file's writers, in line: threads of this process on a lock, processes (the
+    other workers) on an ``flock`` of a file beside the database.
+
+    SQLite admits one writer at a time; a writer that finds the file locked sleeps in
+    SQLite's busy handler with growing back-off (up to 100 ms a try), which under load
+    turns into second-long tail latencies. Waiting here instead hands the write over the
+    moment the previous transaction ends. A writer holds the queue from its first write to
+    its commit or rollback; a process that dies holding it lets go with its file.
+    """
+
+    def __init__(self, lock_path: str | None) -> None:
+        self._threads = threading.Lock()
+        self._fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o600) if lock_path else None
+
+    def acquire(self) -> None:
+        if not self._threads.acquire(timeout=SQLITE_BUSY_TIMEOUT_S):
+            raise sqlite3.OperationalError("database is locked")
+        if self._fd is not None:
+            try:
+                fcntl.flock(self._fd, fcntl.LOCK_EX)
+            except BaseException:
+                self._threads.release()
+                raise
+
+    def release(self) -> None:
+        if self._fd is not None:
+            fcntl.flock(self._fd, fcntl.LOCK_UN)
+        self._threads.release()
+
+    def locked(self) -> bool:
+        return self._threads.locked()
+
+
+_writer_queues: dict[str | None, WriterQueue] = {}
+
+
+def writer_queue(path: str | None) -> WriterQueue:
+    """The process's WriterQueue for a database file (None: in-memory databases)."""
+    key = os.path.realpath(path) if path else None
+    with _per_file:
+        if key not in _writer_queues:
+            _writer_queues[key] = WriterQueue(f"{key}-writer.lock" if key else None)
+        return _writer_queues[key]
 
 
 class GroupCommit:
@@ -120,27 +168,20 @@ class GroupCommit:
 
 
 _group_commits: dict[str, GroupCommit] = {}
-_group_commits_lock = threading.Lock()
 
 
 def group_commit(wal: str) -> GroupCommit:
     """The process's one GroupCommit for a WAL file (engines on the same file share it)."""
     key = os.path.realpath(wal)
-    with _group_commits_lock:
+    with _per_file:
         return _group_commits.setdefault(key, GroupCommit(key))
 
 
 class WriterQueueConnection(sqlite3.Connection):
-    """A SQLite connection whose write transactions queue on one lock per process.
-
-    SQLite admits one writer at a time; a thread that finds the file locked sleeps in
-    SQLite's busy handler with growing back-off (up to 100 ms a try), which under load
-    turns into second-long tail latencies. Waiting on a process-wide lock instead hands the
-    write over the moment the previous transaction commits. Other processes (a second
-    worker) still meet the busy handler, as before.
-    """
+    """A SQLite connection whose write transactions wait in their file's WriterQueue."""
 
     _holds_writer = False
+    writers: WriterQueue
     group_commit: GroupCommit | None = None
 
     def cursor(self, factory: Any = None) -> Any:
@@ -169,16 +210,14 @@ class WriterQueueConnection(sqlite3.Connection):
             self._release_writer()
 
     def _take_writer(self) -> None:
-        if self._holds_writer:
-            return
-        if not _sqlite_writer.acquire(timeout=SQLITE_BUSY_TIMEOUT_S):
-            raise sqlite3.OperationalError("database is locked")
-        self._holds_writer = True
+        if not self._holds_writer:
+            self.writers.acquire()
+            self._holds_writer = True
 
     def _release_writer(self) -> None:
         if self._holds_writer:
             self._holds_writer = False
-            _sqlite_writer.release()
+            self.writers.release()
 
 
 class _WriterQueueCursor(sqlite3.Cursor):

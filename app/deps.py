@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import AsyncIterator
+from concurrent.futures import ThreadPoolExecutor
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request
-from fastapi.concurrency import run_in_threadpool
 from sqlalchemy.orm import Session
 
 from app.config import Settings
@@ -17,6 +18,10 @@ from app.services.resources import Resources
 # plain ``def`` dependency in the thread pool, a hop per dependency per request. A session
 # opens its connection lazily, in the route's thread, on its first query.
 
+_closer = ThreadPoolExecutor(max_workers=4, thread_name_prefix="session-close")
+"""Threads that end sessions left in a transaction. Not the routes' thread pool: when every
+route thread waits for a pooled connection, the sessions holding them must still close."""
+
 
 async def get_session(request: Request) -> AsyncIterator[Session]:
     session = request.app.state.sessions()
@@ -24,7 +29,7 @@ async def get_session(request: Request) -> AsyncIterator[Session]:
         yield session
     finally:
         if session.in_transaction():  # a rollback may talk to the database: not on the loop
-            await run_in_threadpool(session.close)
+            await asyncio.get_running_loop().run_in_executor(_closer, session.close)
         else:
             session.close()
 

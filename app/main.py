@@ -8,7 +8,10 @@ whatever is missing is logged with the command that fixes it and shown on /healt
 from __future__ import annotations
 
 import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 
+import anyio.to_thread
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
@@ -33,7 +36,14 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     if settings.auto_migrate:
         db.migrate(engine)
     sessions = db.session_factory(engine)
+
+    @asynccontextmanager
+    async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
+        anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
+        yield
+
     app = FastAPI(
+        lifespan=lifespan,
         title="protocomm study service",
         description="Human-agent reference-game studies (caption collection, token "
         "interpretation) and a zero-shot listener API.",

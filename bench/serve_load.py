@@ -41,6 +41,7 @@ from live_server import LiveServer, server_env  # noqa: E402
 
 from agents import data  # noqa: E402
 from app.models import Participant, Trial  # noqa: E402
+from bench.http1 import Connection, Reply  # noqa: E402
 
 PG_ADMIN_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 TOKEN = "bench-admin-token-0123456789"
@@ -94,12 +95,12 @@ class Stats:
     acked: dict[str, tuple[str, str]] = field(default_factory=dict)  # trial id -> (kind, key)
 
     async def call(
-        self, http: httpx.AsyncClient, name: str, method: str, url: str, **kw: object
-    ) -> httpx.Response | None:
+        self, conn: Connection, name: str, method: str, url: str, **kw: object
+    ) -> Reply | None:
         start = time.perf_counter()
         try:
-            response = await http.request(method, url, **kw)  # type: ignore[arg-type]
-        except httpx.HTTPError:
+            response = await conn.request(method, url, **kw)  # type: ignore[arg-type]
+        except (OSError, asyncio.IncompleteReadError, TimeoutError):
             self.failures += 1
             return None
         self.latency[name].append(time.perf_counter() - start)
@@ -108,20 +109,18 @@ class Stats:
         return response
 
 
-async def participant(
-    http: httpx.AsyncClient, slug: str, worker: str, kind: str, st: Stats
-) -> None:
+async def participant(conn: Connection, slug: str, worker: str, kind: str, st: Stats) -> None:
     """One whole run as the browser's study.js makes it: entry, then one request per form
     (consent, start, each answer), each answered with the next page."""
     rng = np.random.default_rng(zlib.crc32(worker.encode()))
-    entry = await st.call(http, "GET /s/{slug}", "GET", f"/s/{slug}", params={"workerId": worker})
+    entry = await st.call(conn, "GET /s/{slug}", "GET", f"/s/{slug}?workerId={worker}")
     if entry is None or entry.status_code != 303:
         return
     page = entry.headers["location"]
     await st.call(
-        http, "POST consent", "POST", f"{page}/consent", data={"agree": "yes"}, headers=INLINE
+        conn, "POST consent", "POST", f"{page}/consent", data={"agree": "yes"}, headers=INLINE
     )
-    shown = await st.call(http, "POST start", "POST", f"{page}/start", headers=INLINE)
+    shown = await st.call(conn, "POST start", "POST", f"{page}/start", headers=INLINE)
     for _ in range(500):
         if shown is None or shown.status_code != 200:
             return
@@ -139,24 +138,33 @@ async def participant(
             key = "|".join(words)
             body = {f"label_{i + 1}": w for i, w in enumerate(words)}
         name = f"POST save ({kind})"
-        shown = await st.call(http, name, "POST", form.group(1), data=body, headers=INLINE)
+        shown = await st.call(conn, name, "POST", form.group(1), data=body, headers=INLINE)
         if shown is not None and shown.status_code == 200:
             st.acked[form.group(1).rsplit("/", 1)[1]] = (kind, key)
 
 
-async def run_participants(base: str, studies: dict[str, str], n: int, clients: int, st: Stats):
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
-    sem = asyncio.Semaphore(clients)
-    async with httpx.AsyncClient(base_url=base, timeout=60, limits=limits) as http:
+async def run_participants(
+    port: int, studies: dict[str, str], n: int, clients: int, st: Stats
+) -> float:
+    """``n`` participants, at most ``clients`` at once, each slot on its keep-alive connection."""
+    pool: asyncio.Queue[Connection] = asyncio.Queue()
+    for _ in range(clients):
+        pool.put_nowait(Connection("127.0.0.1", port))
 
-        async def one(i: int) -> None:
-            kind = "token" if i % 2 == 0 else "caption"
-            async with sem:
-                await participant(http, studies[kind], f"bench-{kind}-{i}", kind, st)
+    async def one(i: int) -> None:
+        kind = "token" if i % 2 == 0 else "caption"
+        conn = await pool.get()
+        try:
+            await participant(conn, studies[kind], f"bench-{kind}-{i}", kind, st)
+        finally:
+            pool.put_nowait(conn)
 
-        start = time.perf_counter()
-        await asyncio.gather(*(one(i) for i in range(n)))
-        return time.perf_counter() - start
+    start = time.perf_counter()
+    await asyncio.gather(*(one(i) for i in range(n)))
+    wall = time.perf_counter() - start
+    while not pool.empty():
+        pool.get_nowait().close()
+    return wall
 
 
 def captions(n: int, seed: int) -> list[str]:
@@ -169,21 +177,21 @@ def captions(n: int, seed: int) -> list[str]:
 
 
 async def run_predict(
-    base: str, pairs: list[list[str]], texts: list[str], clients: int, st: Stats, name: str
+    port: int, pairs: list[list[str]], texts: list[str], clients: int, st: Stats, name: str
 ) -> float:
-    limits = httpx.Limits(max_connections=clients, max_keepalive_connections=clients)
     queue = list(enumerate(texts))
-    async with httpx.AsyncClient(base_url=base, timeout=60, limits=limits) as http:
 
-        async def worker() -> None:
-            while queue:
-                i, caption = queue.pop()
-                body = {"caption": caption, "image_ids": pairs[i % len(pairs)]}
-                await st.call(http, name, "POST", "/api/v1/listener/predict", json=body)
+    async def worker() -> None:
+        conn = Connection("127.0.0.1", port)
+        while queue:
+            i, caption = queue.pop()
+            body = {"caption": caption, "image_ids": pairs[i % len(pairs)]}
+            await st.call(conn, name, "POST", "/api/v1/listener/predict", json_body=body)
+        conn.close()
 
-        start = time.perf_counter()
-        await asyncio.gather(*(worker() for _ in range(clients)))
-        return time.perf_counter() - start
+    start = time.perf_counter()
+    await asyncio.gather(*(worker() for _ in range(clients)))
+    return time.perf_counter() - start
 
 
 def server_cpu_s(root: int) -> float:
@@ -329,7 +337,9 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             base = server.url
             studies = setup_studies(base, args.trials)
             cpu0, client0 = server_cpu_s(server.process.pid), time.process_time()  # type: ignore[union-attr]
-            wall = asyncio.run(run_participants(base, studies, args.participants, args.clients, st))
+            wall = asyncio.run(
+                run_participants(server.port, studies, args.participants, args.clients, st)
+            )
             cpu_ms = (server_cpu_s(server.process.pid) - cpu0) * 1000  # type: ignore[union-attr]
             client_ms = (time.process_time() - client0) * 1000
             saves = sum(len(v) for k, v in st.latency.items() if k.startswith("POST save"))
@@ -355,13 +365,17 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             )
             pairs = image_pairs(base, 20)
             low = Stats()
-            asyncio.run(run_predict(base, pairs, captions(40, 1), 1, low, "predict 1 client"))
+            asyncio.run(
+                run_predict(server.port, pairs, captions(40, 1), 1, low, "predict 1 client")
+            )
             # Raw encode measured now, in this process, while the (idle) server holds its
             # model: the same machine state the predict phase right after it sees.
             raw_rate, raw_cpu = raw_encode_rate(embedder)
             texts = captions(args.predict, 2)
             cpu0 = server_cpu_s(server.process.pid)  # type: ignore[union-attr]
-            pwall = asyncio.run(run_predict(base, pairs, texts, args.clients, st, "POST predict"))
+            pwall = asyncio.run(
+                run_predict(server.port, pairs, texts, args.clients, st, "POST predict")
+            )
             predict_cpu = (server_cpu_s(server.process.pid) - cpu0) * 1000 / len(texts)  # type: ignore[union-attr]
             rate = len(st.latency["POST predict"]) / pwall
             st.latency["predict 1 client"] = low.latency["predict 1 client"]

@@ -15,9 +15,10 @@ from sqlalchemy.orm import Session
 
 from app.config import Settings
 from app.deps import ResourcesDep, SecretsDep, SessionDep, SettingsDep
-from app.models import Participant, Study, Trial
+from app.models import Study
 from app.services import design, images, participants, plot, studies
 from app.services.errors import Invalid, NotFound
+from app.services.participants import Run, TrialContent
 
 router = APIRouter(tags=["participant"], include_in_schema=False)
 
@@ -94,9 +95,7 @@ def participant_page(
     return _current_page(request, session, participants.by_token(session, token), settings)
 
 
-def _current_page(
-    request: Request, session: Session, p: Participant, settings: Settings
-) -> Response:
+def _current_page(request: Request, session: Session, p: Run, settings: Settings) -> Response:
     base: dict[str, Any] = {"study": p.study, "p": p, "hashed": settings.hash_worker_ids}
     if p.state == "consent":
         return _page(request, "consent.html", base)
@@ -112,7 +111,7 @@ def _current_page(
     return _trial_page(request, p, trial, settings.max_label_chars)
 
 
-def _after_post(request: Request, session: Session, p: Participant, settings: Settings) -> Response:
+def _after_post(request: Request, session: Session, p: Run, settings: Settings) -> Response:
     """Post/redirect/get for plain forms; the page itself, in one round trip, for study.js."""
     if request.headers.get(INLINE) == "inline":
         return _current_page(request, session, p, settings)
@@ -121,8 +120,8 @@ def _after_post(request: Request, session: Session, p: Participant, settings: Se
 
 def _trial_page(
     request: Request,
-    p: Participant,
-    trial: Trial,
+    p: Run,
+    trial: TrialContent,
     max_chars: int,
     error: str | None = None,
     values: list[str] | None = None,

@@ -7,17 +7,19 @@ route acknowledges it; a repeated submission of an answered trial changes nothin
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import logging
 import secrets
+import threading
+from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import select, update
+from sqlalchemy import Table, Update, bindparam, func, select, update
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session, joinedload
-from sqlalchemy.orm.attributes import set_committed_value
+from sqlalchemy.orm import Session
 
 from app.models import Participant, Study, Trial, utcnow
 from app.services import design
@@ -129,34 +131,190 @@ def _find(session: Session, study: Study, key: str) -> Participant | None:
     )
 
 
-def by_token(session: Session, token: str) -> Participant:
-    """The participant with their study and trials in one query (every page needs all three)."""
-    query = (
-        select(Participant)
-        .where(Participant.token == token)
-        .options(joinedload(Participant.study), joinedload(Participant.trials))
+@dataclass(frozen=True)
+class StudyView:
+    """What the participant pages show of a study, read with the participant each request."""
+
+    id: int
+    name: str
+    kind: str
+    status: str
+    trials_per_participant: int
+    attention_checks: int
+    completion_code: str | None
+    redirect_url: str | None
+
+
+@dataclass(frozen=True)
+class TrialContent:
+    """A trial as ``start`` drew it. It never changes afterwards, so workers cache it."""
+
+    id: int
+    public_id: str
+    attention: bool
+    image_ids: list[str]
+    image_keys: list[str]
+    target_image: str | None
+    target_class: str | None
+    check_word: str | None
+    labelled_tokens: dict[str, list[float]] | None
+    token: list[float] | None
+
+
+@dataclass
+class Run:
+    """A participant's run as the pages need it: its state now and its trials in order.
+
+    Functions below that write keep it in step with what they wrote.
+    """
+
+    id: int
+    token: str
+    state: str
+    study: StudyView
+    trials: tuple[TrialContent, ...]
+    answered: list[bool]
+    unshown: list[bool]  # no shown time recorded yet
+
+
+_P: Table = Participant.__table__  # type: ignore[assignment]
+_S: Table = Study.__table__  # type: ignore[assignment]
+_T: Table = Trial.__table__  # type: ignore[assignment]
+_NOW = bindparam("now", type_=_T.c.submitted_at.type)
+# The participant pages run on prebuilt Core statements: the ORM's loading, flushing and
+# per-query cache keys cost several times the SQL itself on every answer.
+_STATE = (
+    select(
+        _P.c.id,
+        _P.c.state,
+        *(_S.c[name].label(f"study_{name}") for name in StudyView.__dataclass_fields__),
+        _T.c.id.label("trial_id"),
+        _T.c.submitted_at.is_not(None).label("answered"),
+        _T.c.shown_at.is_(None).label("unshown"),
     )
-    participant = session.scalar(query)
-    if participant is None:
+    .select_from(
+        _P.join(_S, _S.c.id == _P.c.study_id).outerjoin(_T, _T.c.participant_id == _P.c.id)
+    )
+    .where(_P.c.token == bindparam("token"))
+    .order_by(_T.c.index)
+)
+_CONTENT = (
+    select(*(_T.c[name] for name in TrialContent.__dataclass_fields__))
+    .where(_T.c.participant_id == bindparam("participant"))
+    .order_by(_T.c.index)
+)
+_CONSENT = (
+    update(_P)
+    .where(_P.c.id == bindparam("participant"), _P.c.state == "consent")
+    .values(state=bindparam("new_state"), consented_at=bindparam("when", type_=_NOW.type))
+)
+_SHOWN = (
+    update(_T).where(_T.c.id == bindparam("trial"), _T.c.shown_at.is_(None)).values(shown_at=_NOW)
+)
+# Of two simultaneous submissions (double click, two tabs, two workers) only the first
+# matches ``submitted_at IS NULL``; the other changes nothing.
+_CLAIM = update(_T).where(_T.c.id == bindparam("trial"), _T.c.submitted_at.is_(None))
+_STORE = {"submitted_at": _NOW, "shown_at": func.coalesce(_T.c.shown_at, _NOW)}
+_CLAIM_CHOICE = _CLAIM.values(
+    **_STORE, chosen_image=bindparam("chosen"), correct=bindparam("right")
+)
+_CLAIM_LABELS = _CLAIM.values(
+    **_STORE, labels=bindparam("said", type_=_T.c.labels.type), correct=bindparam("right")
+)
+_DONE = (
+    update(_P).where(_P.c.id == bindparam("participant")).values(state="done", completed_at=_NOW)
+)
+
+
+class _ContentCache:
+    """The last ``size`` runs' trial contents by participant token (a thread-safe LRU)."""
+
+    def __init__(self, size: int = 2048) -> None:
+        self.size = size
+        self._runs: OrderedDict[str, tuple[TrialContent, ...]] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, token: str) -> tuple[TrialContent, ...] | None:
+        with self._lock:
+            contents = self._runs.get(token)
+            if contents is not None:
+                self._runs.move_to_end(token)
+            return contents
+
+    def put(self, token: str, contents: tuple[TrialContent, ...]) -> None:
+        with self._lock:
+            self._runs[token] = contents
+            while len(self._runs) > self.size:
+                self._runs.popitem(last=False)
+
+
+_contents = _ContentCache()
+
+
+def by_token(session: Session, token: str) -> Run:
+    """The participant with their study and trials: one query for what changes, the
+    trials' contents from the cache (or one more query, the first time)."""
+    rows = session.connection().execute(_STATE, {"token": token}).all()
+    if not rows:
         raise NotFound("this participant link is not valid; open the study from its entry link")
-    return participant
+    first = rows[0]
+    ids = [row.trial_id for row in rows if row.trial_id is not None]
+    trials = _trial_contents(session, token, first.id, ids)
+    return Run(
+        id=first.id,
+        token=token,
+        state=first.state,
+        study=StudyView(
+            **{name: first._mapping[f"study_{name}"] for name in StudyView.__dataclass_fields__}
+        ),
+        trials=trials,
+        answered=[bool(row.answered) for row in rows if row.trial_id is not None],
+        unshown=[bool(row.unshown) for row in rows if row.trial_id is not None],
+    )
 
 
-def consent(session: Session, participant: Participant, agree: bool) -> None:
-    if participant.state != "consent":
+def _trial_contents(
+    session: Session, token: str, participant_id: int, ids: list[int]
+) -> tuple[TrialContent, ...]:
+    if not ids:  # not started yet
+        return ()
+    cached = _contents.get(token)
+    if cached is not None and [t.id for t in cached] == ids:
+        return cached
+    rows = session.connection().execute(_CONTENT, {"participant": participant_id})
+    loaded = {row.id: TrialContent(**row._mapping) for row in rows}
+    contents = tuple(loaded[i] for i in ids)
+    _contents.put(token, contents)
+    return contents
+
+
+def _reload(session: Session, run: Run) -> None:
+    """Read ``run`` afresh, after another request changed it first."""
+    session.rollback()
+    vars(run).update(vars(by_token(session, run.token)))
+
+
+def consent(session: Session, run: Run, agree: bool) -> None:
+    if run.state != "consent":
         return  # a repeated form post: nothing changes
-    participant.state = "instructions" if agree else "declined"
-    participant.consented_at = utcnow() if agree else None
-    session.commit()
-
-
-def start(session: Session, participant: Participant, res: Resources) -> None:
-    """Assign a group and draw the trials (idempotent once started)."""
-    if participant.state != "instructions":
+    state = "instructions" if agree else "declined"
+    params = {"participant": run.id, "new_state": state, "when": utcnow() if agree else None}
+    if session.connection().execute(_CONSENT, params).rowcount != 1:
+        _reload(session, run)
         return
-    study = participant.study
-    if study.status == "closed":
+    session.commit()
+    run.state = state
+
+
+def start(session: Session, run: Run, res: Resources) -> None:
+    """Assign a group and draw the trials (idempotent once started)."""
+    if run.state != "instructions":
+        return
+    if run.study.status == "closed":
         raise Conflict("this study is closed and no longer accepts responses; thank you")
+    participant = session.get(Participant, run.id, populate_existing=True)
+    assert participant is not None
+    study = participant.study
     condition = assign_group(session, study, participant.pilot)
     rng = design.rng_for(study, participant.id)
     if study.kind == "caption":
@@ -187,58 +345,59 @@ def start(session: Session, participant: Participant, res: Resources) -> None:
     participant.started_at = utcnow()
     if participant.trials:
         participant.trials[0].shown_at = participant.started_at  # the redirect shows it next
-    try:
+    with contextlib.suppress(IntegrityError):  # a simultaneous start of the run won the race
         session.commit()
-    except IntegrityError:  # a second, simultaneous start of the same run won the race
-        session.rollback()
-        session.refresh(participant)
+    _reload(session, run)
 
 
-def current_trial(session: Session, participant: Participant) -> Trial | None:
+def current_trial(session: Session, run: Run) -> TrialContent | None:
     """The first unanswered trial.
 
     Its shown time is normally set by the commit that sends the participant on to it
     (``start`` or the previous answer), so showing a page writes nothing; a trial without
     one (rows from before that rule) gets it here, on first display (committed).
     """
-    trial = _first_unanswered(participant)
-    if trial is not None and trial.shown_at is None:
-        trial.shown_at = utcnow()
+    index = _first_unanswered(run)
+    if index is None:
+        return None
+    if run.unshown[index]:
+        session.connection().execute(_SHOWN, {"trial": run.trials[index].id, "now": utcnow()})
         session.commit()
-    return trial
+        run.unshown[index] = False
+    return run.trials[index]
 
 
-def _first_unanswered(participant: Participant) -> Trial | None:
-    return next((t for t in participant.trials if t.submitted_at is None), None)
+def _first_unanswered(run: Run) -> int | None:
+    return next((i for i, answered in enumerate(run.answered) if not answered), None)
 
 
-def _answerable(participant: Participant, trial_id: str) -> Trial | None:
-    """The trial to record, or None when it was already answered (a resubmission)."""
-    if participant.state != "task":
+def _answerable(run: Run, trial_id: str) -> int | None:
+    """The position of the trial to record, or None when it was already answered."""
+    if run.state != "task":
         return None
-    trial = next((t for t in participant.trials if t.public_id == trial_id), None)
-    if trial is None:
+    index = next((i for i, t in enumerate(run.trials) if t.public_id == trial_id), None)
+    if index is None:
         raise NotFound("that trial does not belong to this participant")
-    if trial.submitted_at is not None:
+    if run.answered[index]:
         return None
-    if _first_unanswered(participant) is not trial:
+    if _first_unanswered(run) != index:
         raise Conflict("answer the trials in order; reload the page to see the current one")
-    return trial
+    return index
 
 
-def submit_choice(session: Session, participant: Participant, trial_id: str, key: str) -> None:
+def submit_choice(session: Session, run: Run, trial_id: str, key: str) -> None:
     """Record a token-interpretation answer (``key`` is one of the trial's opaque image keys)."""
-    trial = _answerable(participant, trial_id)
-    if trial is None:
+    index = _answerable(run, trial_id)
+    if index is None:
         return
-    if participant.study.kind != "token":
+    if run.study.kind != "token":
         raise Invalid("this study asks for labels, not a choice")
+    trial = run.trials[index]
     if key not in trial.image_keys:
         raise Invalid("choose one of the two images shown")
     chosen = trial.image_ids[trial.image_keys.index(key)]
-    _finish_trial(
-        session, participant, trial, chosen_image=chosen, correct=chosen == trial.target_image
-    )
+    answer = {"chosen": chosen, "right": chosen == trial.target_image}
+    _finish_trial(session, run, index, _CLAIM_CHOICE, answer)
 
 
 def clean_labels(labels: list[str], max_chars: int) -> list[str]:
@@ -255,49 +414,43 @@ def clean_labels(labels: list[str], max_chars: int) -> list[str]:
 
 
 def submit_labels(
-    session: Session, participant: Participant, trial_id: str, labels: list[str], max_chars: int
+    session: Session, run: Run, trial_id: str, labels: list[str], max_chars: int
 ) -> None:
     """Record a caption trial's three labels (validated and trimmed)."""
-    trial = _answerable(participant, trial_id)
-    if trial is None:
+    index = _answerable(run, trial_id)
+    if index is None:
         return
-    if participant.study.kind != "caption":
+    if run.study.kind != "caption":
         raise Invalid("this study asks for a choice, not labels")
     cleaned = clean_labels(labels, max_chars)
-    passed = None if trial.check_word is None else cleaned[0].lower() == trial.check_word
-    _finish_trial(session, participant, trial, labels=cleaned, correct=passed)
+    check = run.trials[index].check_word
+    passed = None if check is None else cleaned[0].lower() == check
+    _finish_trial(session, run, index, _CLAIM_LABELS, {"said": cleaned, "right": passed})
 
 
-def _finish_trial(session: Session, participant: Participant, trial: Trial, **answer: Any) -> None:
-    """Store ``answer`` (Trial columns) and move the participant on, in one commit."""
+def _finish_trial(
+    session: Session, run: Run, index: int, claim: Update, answer: dict[str, Any]
+) -> None:
+    """Claim and store the answer and move the participant on, in one commit."""
     now = utcnow()
-    values = {**answer, "submitted_at": now, "shown_at": trial.shown_at or now}
-    # Claim the trial in the database: of two simultaneous submissions (double click, two
-    # tabs, two workers) only the first is recorded; the other rolls back, changing nothing.
-    # One UPDATE claims and stores; the loaded row is told what it now holds.
-    claim = (
-        update(Trial)
-        .where(Trial.id == trial.id, Trial.submitted_at.is_(None))
-        .values(**values)
-        .execution_options(synchronize_session=False)
-    )
-    if session.execute(claim).rowcount != 1:  # type: ignore[attr-defined]
-        session.rollback()
+    connection = session.connection()
+    params = {**answer, "trial": run.trials[index].id, "now": now}
+    if connection.execute(claim, params).rowcount != 1:
+        _reload(session, run)  # another request recorded this trial first
         return
-    for column, value in values.items():
-        set_committed_value(trial, column, value)
-    following = _first_unanswered(participant)
+    run.answered[index] = True
+    following = _first_unanswered(run)
     if following is None:
-        participant.state = "done"
-        participant.completed_at = now
-    elif following.shown_at is None:
+        connection.execute(_DONE, {"participant": run.id, "now": now})
+        run.state = "done"
+    elif run.unshown[following]:
         # The answer's response shows the next trial at once; recording that here spares
         # the page view a second write (and fsync) of its own.
-        following.shown_at = now
+        connection.execute(_SHOWN, {"trial": run.trials[following].id, "now": now})
+        run.unshown[following] = False
     session.commit()
 
 
-def progress(participant: Participant) -> tuple[int, int]:
+def progress(run: Run) -> tuple[int, int]:
     """(answered, total) trials."""
-    done = sum(t.submitted_at is not None for t in participant.trials)
-    return done, len(participant.trials)
+    return sum(run.answered), len(run.trials)

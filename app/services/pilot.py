@@ -84,21 +84,23 @@ def run_pilot(
         raise Invalid("a listener team can only answer token-interpretation studies")
     rng = np.random.default_rng(seed)
     report = PilotReport(study.id)
-    run = uuid.uuid4().hex[:8]
+    batch = uuid.uuid4().hex[:8]
     for i in range(n):
-        ids = participants.PlatformIds("pilot", f"pilot-{run}-{i:03d}")
+        ids = participants.PlatformIds("pilot", f"pilot-{batch}-{i:03d}")
         p = participants.enter(session, study, ids, salt=None, pilot=True)
-        participants.consent(session, p, agree=True)
-        participants.start(session, p, res)
-        while (trial := participants.current_trial(session, p)) is not None:
+        run = participants.by_token(session, p.token)
+        participants.consent(session, run, agree=True)
+        participants.start(session, run, res)
+        while (trial := participants.current_trial(session, run)) is not None:
             if study.kind == "token":
                 participants.submit_choice(
-                    session, p, trial.public_id, _choose(trial, res, team, rng)
+                    session, run, trial.public_id, _choose(trial, res, team, rng)
                 )
             else:
                 labels = _pilot_labels(trial, rng)
                 limit = res.settings.max_label_chars
-                participants.submit_labels(session, p, trial.public_id, labels, limit)
+                participants.submit_labels(session, run, trial.public_id, labels, limit)
+        session.refresh(p)  # the answers were written past the ORM
         _tally(report, p)
     return report
 

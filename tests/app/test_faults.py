@@ -5,6 +5,7 @@ Every test runs on its own throwaway database (SQLite file or a fresh PostgreSQL
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import random
 import re
@@ -128,6 +129,36 @@ def _run_all(walkers: list[Walker], stop_after: int | None = None) -> list[BaseE
     with ThreadPoolExecutor(len(walkers)) as pool:
         list(pool.map(one, walkers))
     return errors
+
+
+def test_more_page_views_than_threads_and_pooled_connections_are_all_answered(
+    client: TestClient,
+    admin: dict[str, str],
+    teams: dict[str, str],
+    installed: tuple[Path, Path],
+    database_url: str,
+    tmp_path: Path,
+) -> None:
+    """A page view leaves its session in a read transaction; ending it must not need one of
+    the route threads, which may all be waiting for a pooled connection those sessions hold
+    (2 threads, 15 pooled connections, 48 views at once: before, a 30 s stall and 503s)."""
+    study = _team_study(client, admin, teams, 2)
+    page = enter(client, study["slug"], participant="crowd")
+    consent_and_start(client, page)
+    client.app.state.engine.dispose()  # type: ignore[attr-defined]
+    env = {**server_env(*installed, database_url, ADMIN_TOKEN), "PROTOCOMM_THREADS": "2"}
+    server = LiveServer(env, log_path=tmp_path / "server.log").start()
+
+    async def crowd() -> list[httpx.Response]:
+        async with httpx.AsyncClient(base_url=server.url, timeout=20) as http:
+            return await asyncio.gather(*(http.get(page) for _ in range(48)))
+
+    try:
+        replies = asyncio.run(crowd())
+    finally:
+        server.stop()
+    assert [r.status_code for r in replies] == [200] * 48
+    assert all(TRIAL_FORM.search(r.text) for r in replies)
 
 
 def _kill_after(server: LiveServer, walkers: list[Walker], acks: int) -> None:

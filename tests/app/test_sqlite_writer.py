@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import os
 import threading
 import time
@@ -27,7 +28,9 @@ def test_a_second_writer_waits_for_the_first_commit_then_both_are_stored(tmp_pat
     def first() -> None:
         with engine.begin() as conn:
             conn.execute(text("INSERT INTO log VALUES ('first')"))
-            assert db._sqlite_writer.locked()  # the write holds the process's queue
+            assert db.writer_queue(
+                str(tmp_path / "w.db")
+            ).locked()  # the write holds the process's queue
             first_wrote.set()
             time.sleep(0.3)  # holds the write transaction
             order.append("first commits")
@@ -44,7 +47,7 @@ def test_a_second_writer_waits_for_the_first_commit_then_both_are_stored(tmp_pat
     for t in threads:
         t.join(10)
     assert order == ["first commits", "second wrote"]
-    assert not db._sqlite_writer.locked()
+    assert not db.writer_queue(str(tmp_path / "w.db")).locked()
     with engine.connect() as conn:
         assert sorted(conn.scalars(text("SELECT who FROM log"))) == ["first", "second"]
     engine.dispose()
@@ -58,7 +61,7 @@ def test_a_rolled_back_write_releases_the_queue(tmp_path: Path) -> None:
             raise RuntimeError("the request failed")
     except RuntimeError:
         pass
-    assert not db._sqlite_writer.locked()
+    assert not db.writer_queue(str(tmp_path / "w.db")).locked()
     done = threading.Event()
 
     def write() -> None:
@@ -131,4 +134,20 @@ def test_concurrent_commits_share_fsyncs_and_every_one_is_stored(
     with engine.connect() as conn:
         assert conn.scalar(text("SELECT COUNT(DISTINCT who) FROM log")) == 160
     assert 0 < group.fsyncs - before < 160 / 4  # many commits per fsync
+    engine.dispose()
+
+
+def test_a_write_holds_the_lock_file_that_other_processes_queue_on(tmp_path: Path) -> None:
+    """Workers are separate processes: between its first write and its commit a writer holds
+    an flock on ``<db>-writer.lock``, so another worker waits there, not in SQLite's
+    sleeping busy handler. (A second open file conflicts as another process would.)"""
+    engine = _engine(tmp_path)
+    lock_file = f"{tmp_path / 'w.db'}-writer.lock"
+    with engine.begin() as conn:
+        conn.execute(text("INSERT INTO log VALUES ('holder')"))
+        with open(lock_file) as other, pytest.raises(BlockingIOError):
+            fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    with open(lock_file) as other:
+        fcntl.flock(other, fcntl.LOCK_EX | fcntl.LOCK_NB)  # free once committed
+        fcntl.flock(other, fcntl.LOCK_UN)
     engine.dispose()
