@@ -7,7 +7,6 @@ route acknowledges it; a repeated submission of an answered trial changes nothin
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import logging
 import secrets
@@ -17,9 +16,9 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
-from sqlalchemy import Table, Update, bindparam, func, select, update
+from sqlalchemy import Table, Update, bindparam, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 
 from app.models import Participant, Study, Trial, utcnow
 from app.services import design
@@ -171,6 +170,7 @@ class Run:
     id: int
     token: str
     state: str
+    pilot: bool
     study: StudyView
     trials: tuple[TrialContent, ...]
     answered: list[bool]
@@ -187,6 +187,7 @@ _STATE = (
     select(
         _P.c.id,
         _P.c.state,
+        _P.c.pilot,
         *(_S.c[name].label(f"study_{name}") for name in StudyView.__dataclass_fields__),
         _T.c.id.label("trial_id"),
         _T.c.submitted_at.is_not(None).label("answered"),
@@ -207,6 +208,11 @@ _CONSENT = (
     update(_P)
     .where(_P.c.id == bindparam("participant"), _P.c.state == "consent")
     .values(state=bindparam("new_state"), consented_at=bindparam("when", type_=_NOW.type))
+)
+_START = (
+    update(_P)
+    .where(_P.c.id == bindparam("participant"), _P.c.state == "instructions")
+    .values(state="task", condition_id=bindparam("condition"), started_at=_NOW)
 )
 _SHOWN = (
     update(_T).where(_T.c.id == bindparam("trial"), _T.c.shown_at.is_(None)).values(shown_at=_NOW)
@@ -264,6 +270,7 @@ def by_token(session: Session, token: str) -> Run:
         id=first.id,
         token=token,
         state=first.state,
+        pilot=bool(first.pilot),
         study=StudyView(
             **{name: first._mapping[f"study_{name}"] for name in StudyView.__dataclass_fields__}
         ),
@@ -312,41 +319,33 @@ def start(session: Session, run: Run, res: Resources) -> None:
         return
     if run.study.status == "closed":
         raise Conflict("this study is closed and no longer accepts responses; thank you")
-    participant = session.get(Participant, run.id, populate_existing=True)
-    assert participant is not None
-    study = participant.study
-    condition = assign_group(session, study, participant.pilot)
-    rng = design.rng_for(study, participant.id)
+    study = session.get(Study, run.study.id, options=[joinedload(Study.conditions)])
+    assert study is not None
+    condition = assign_group(session, study, run.pilot)
+    rng = design.rng_for(study, run.id)
     if study.kind == "caption":
         specs = design.caption_trials(study, res, rng)
     else:
         specs = design.token_trials(study, condition, res, rng)
-    for index, spec in enumerate(specs):
-        participant.trials.append(
-            Trial(
-                index=index,
-                public_id=secrets.token_urlsafe(12),
-                attention=spec.attention,
-                image_ids=spec.image_ids,
-                image_keys=spec.image_keys,
-                target_image=spec.target_image,
-                target_class=spec.target_class,
-                distractor_class=spec.distractor_class,
-                team_id=spec.team_id,
-                team_sha256=spec.team_sha256,
-                pca_version=spec.pca_version,
-                labelled_tokens=spec.labelled_tokens,
-                token=spec.token,
-                check_word=spec.check_word,
-            )
-        )
-    participant.condition_id = condition.id
-    participant.state = "task"
-    participant.started_at = utcnow()
-    if participant.trials:
-        participant.trials[0].shown_at = participant.started_at  # the redirect shows it next
-    with contextlib.suppress(IntegrityError):  # a simultaneous start of the run won the race
-        session.commit()
+    now = utcnow()
+    connection = session.connection()
+    started = {"participant": run.id, "condition": condition.id, "now": now}
+    if connection.execute(_START, started).rowcount != 1:
+        _reload(session, run)  # a simultaneous start of the same run won the race
+        return
+    rows = [
+        {
+            **vars(spec),
+            "participant_id": run.id,
+            "index": index,
+            "public_id": secrets.token_urlsafe(12),
+            "shown_at": now if index == 0 else None,  # the response shows the first at once
+        }
+        for index, spec in enumerate(specs)
+    ]
+    if rows:
+        connection.execute(insert(_T), rows)
+    session.commit()
     _reload(session, run)
 
 
