@@ -9,6 +9,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, fields
@@ -380,6 +381,7 @@ def _add_trainer_flags(parser: argparse.ArgumentParser) -> None:
 def _cmd_serve(args: argparse.Namespace) -> None:
     import uvicorn
 
+    os.environ["WEB_CONCURRENCY"] = str(args.workers)  # each worker sizes its torch threads by it
     uvicorn.run(
         "app.main:create_app",
         factory=True,

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Literal
 
@@ -46,6 +47,10 @@ class Settings(BaseSettings):
     """Most items in one batch listener request."""
     threads: int = Field(default=40, ge=1)
     """Threads per worker running the routes' database work (requests beyond wait in order)."""
+    torch_threads: int = Field(default=0, ge=0)
+    """Torch threads per worker for Sentence-BERT; 0: the cores shared among the
+    ``WEB_CONCURRENCY`` workers (uvicorn's variable for ``--workers``; `protocomm serve`
+    sets it)."""
     templates_dir: Path = REPO_ROOT / "templates"
     """The Jinja2 pages (the checkout's templates/; the Docker image sets its own)."""
     static_dir: Path = REPO_ROOT / "static"
@@ -63,6 +68,14 @@ class Settings(BaseSettings):
                     "set PROTOCOMM_DATABASE_URL in production (SQLite is for development)"
                 )
         return self
+
+    @property
+    def resolved_torch_threads(self) -> int:
+        """Threads for torch: more than the cores across all workers only fight for them."""
+        if self.torch_threads:
+            return self.torch_threads
+        workers = int(os.environ.get("WEB_CONCURRENCY") or 1)
+        return max(1, (os.cpu_count() or 1) // max(1, workers))
 
     @property
     def resolved_database_url(self) -> str:

@@ -12,6 +12,7 @@ from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 
 import anyio.to_thread
+import torch
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse, Response
@@ -32,6 +33,7 @@ log = logging.getLogger(__name__)
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the service for ``settings`` (default: read from ``PROTOCOMM_*`` variables)."""
     settings = settings or Settings()
+    torch.set_num_threads(settings.resolved_torch_threads)
     engine = db.make_engine(settings.resolved_database_url)
     if settings.auto_migrate:
         db.migrate(engine)

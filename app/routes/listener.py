@@ -34,9 +34,9 @@ def health(res: ResourcesDep) -> dict[str, object]:
 
 
 @router.post("/api/v1/listener/predict")
-def predict(body: ListenerRequest, res: ResourcesDep) -> ListenerResponse:
+async def predict(body: ListenerRequest, res: ResourcesDep) -> ListenerResponse:
     """Which of two images a caption refers to, according to a team's listener."""
-    (result,) = listener.predict(res, [(body.caption, body.image_ids, body.team)])
+    (result,) = await listener.predict_async(res, [(body.caption, body.image_ids, body.team)])
     return ListenerResponse(**vars(result))
 
 

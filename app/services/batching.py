@@ -11,17 +11,20 @@ the cache without encoding.
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
 from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
 log = logging.getLogger(__name__)
 
 Encode = Callable[[list[str]], np.ndarray]
+Then = Callable[[np.ndarray], Any]
 
 
 @dataclass(frozen=True)
@@ -42,13 +45,30 @@ class BatchingConfig:
 @dataclass
 class _Pending:
     texts: list[str]
+    found: list[np.ndarray | None]  # cached rows; None where the text must be encoded
+    then: Then | None = None
+    tell: Callable[[], object] | None = None  # besides ``done``: wakes an asyncio caller
     done: threading.Event = field(default_factory=threading.Event)
-    tokens: np.ndarray | None = None
+    result: Any = None
     error: BaseException | None = None
+
+    @property
+    def to_encode(self) -> int:
+        return sum(row is None for row in self.found)
+
+    def finish(self) -> None:
+        self.done.set()
+        if self.tell is not None:
+            self.tell()
 
 
 class EncodeBatcher:
     """One encode call for many waiting requests; thread-safe.
+
+    Every call into the model runs on the batcher's one worker thread: the encode, and
+    ``then``, a caller's follow-up on its tokens (the listener). Torch run from many
+    threads is slow here (each thread keeps its own pool of intra-op threads, and they
+    compete for two cores), and a follow-up in the same turn costs the caller no second wait.
 
     Args:
         encode: texts -> tokens, (n, d); called only from the batcher's worker thread.
@@ -74,42 +94,57 @@ class EncodeBatcher:
 
     def embed(self, texts: Sequence[str]) -> np.ndarray:
         """Tokens of ``texts``, (n, d) float32, in order; raises what ``encode`` raised."""
+        pending = self._pending(texts, None)
+        if pending.to_encode == 0:  # all cached and nothing to run: no trip to the worker
+            return _stack(pending.found)
+        return self._wait(self._submit(pending))
+
+    def embed_then(self, texts: Sequence[str], then: Then) -> Any:
+        """``then(tokens)`` of ``texts``, computed on the worker thread; raises what
+        ``encode`` or ``then`` raised."""
+        return self._wait(self._submit(self._pending(texts, then)))
+
+    async def embed_then_async(self, texts: Sequence[str], then: Then) -> Any:
+        """``embed_then`` for an asyncio caller: the event loop waits, no thread does."""
+        loop = asyncio.get_running_loop()
+        woken = asyncio.Event()
+        pending = self._pending(texts, then)
+        pending.tell = lambda: loop.call_soon_threadsafe(woken.set)
+        self._submit(pending)
+        await woken.wait()
+        return _result(pending)
+
+    def warm_up(self) -> None:
+        """Encode a batch of the configured size once, on the worker thread."""
+        n = self.config.warmup_batch
+        texts = [f"warm up sentence number {i}" for i in range(n)]
+        self._wait(self._submit(_Pending(texts, [None] * n)))
+
+    def _pending(self, texts: Sequence[str], then: Then | None) -> _Pending:
         texts = list(texts)
         if not texts:
             raise ValueError("no texts to embed")
-        found = self._cached(texts)
-        missing = sorted({t for t, row in zip(texts, found, strict=True) if row is None})
-        fresh = dict(zip(missing, self._submit(missing), strict=True)) if missing else {}
-        rows = [row if row is not None else fresh[t] for t, row in zip(texts, found, strict=True)]
-        return np.stack(rows).astype(np.float32)  # (n, d)
-
-    def warm_up(self) -> None:
-        """Encode a batch of the configured size once, outside the cache."""
-        n = self.config.warmup_batch
-        self.encode([f"warm up sentence number {i}" for i in range(n)])
-
-    def _cached(self, texts: list[str]) -> list[np.ndarray | None]:
         with self._cond:
-            rows = []
+            found = []
             for text in texts:
                 row = self._cache.get(text)
                 if row is not None:
                     self._cache.move_to_end(text)
                     self.cache_hits += 1
-                rows.append(row)
-            return rows
+                found.append(row)
+        return _Pending(texts, found, then)
 
-    def _submit(self, texts: list[str]) -> np.ndarray:
-        pending = _Pending(texts)
+    def _submit(self, pending: _Pending) -> _Pending:
         with self._cond:
             self._ensure_worker()
             self._queue.append(pending)
             self._cond.notify()
+        return pending
+
+    @staticmethod
+    def _wait(pending: _Pending) -> Any:
         pending.done.wait()
-        if pending.error is not None:
-            raise pending.error
-        assert pending.tokens is not None
-        return pending.tokens  # (len(texts), d)
+        return _result(pending)
 
     # --- the worker -----------------------------------------------------------------------
 
@@ -125,44 +160,70 @@ class EncodeBatcher:
 
     def _next_batch(self) -> list[_Pending]:
         """Wait for work, then (under load) up to ``max_wait_s`` more for company; take up to
-        max_batch."""
+        max_batch texts to encode."""
         cfg = self.config
         with self._cond:
             while not self._queue:
                 self._cond.wait()
             if self._last_batch_size > 1:
                 self._cond.wait_for(
-                    lambda: sum(len(p.texts) for p in self._queue) >= cfg.max_batch,
+                    lambda: sum(p.to_encode for p in self._queue) >= cfg.max_batch,
                     cfg.max_wait_s,
                 )
             batch: list[_Pending] = []
             size = 0
-            while self._queue and (not batch or size + len(self._queue[0].texts) <= cfg.max_batch):
+            while self._queue and (not batch or size + self._queue[0].to_encode <= cfg.max_batch):
                 item = self._queue.pop(0)
                 batch.append(item)
-                size += len(item.texts)
+                size += item.to_encode
             self._last_batch_size = size
             return batch
 
     def _run(self, batch: list[_Pending]) -> None:
-        unique = sorted({t for p in batch for t in p.texts})
+        unique = sorted(
+            {t for p in batch for t, row in zip(p.texts, p.found, strict=True) if row is None}
+        )
         try:
-            tokens = np.asarray(self.encode(unique), dtype=np.float32)  # (u, d)
-            if tokens.ndim != 2 or len(tokens) != len(unique):
-                raise ValueError(f"encode must return ({len(unique)}, d), got {tokens.shape}")
+            fresh = self._encode(unique)
         except Exception as exc:  # handed to every caller of this batch, the loop goes on
             for p in batch:
                 p.error = exc
-                p.done.set()
+                p.finish()
             return
+        for p in batch:
+            try:
+                tokens = _stack(
+                    [
+                        fresh[t] if row is None else row
+                        for t, row in zip(p.texts, p.found, strict=True)
+                    ]
+                )
+                p.result = tokens if p.then is None else p.then(tokens)
+            except Exception as exc:
+                p.error = exc
+            p.finish()
+
+    def _encode(self, texts: list[str]) -> dict[str, np.ndarray]:
+        if not texts:
+            return {}
+        tokens = np.asarray(self.encode(texts), dtype=np.float32)  # (u, d)
+        if tokens.ndim != 2 or len(tokens) != len(texts):
+            raise ValueError(f"encode must return ({len(texts)}, d), got {tokens.shape}")
         self.encode_calls += 1
-        index = {t: i for i, t in enumerate(unique)}
         with self._cond:
-            for text, row in zip(unique, tokens, strict=True):
+            for text, row in zip(texts, tokens, strict=True):
                 self._cache[text] = row
                 self._cache.move_to_end(text)
             while len(self._cache) > self.config.cache_size:
                 self._cache.popitem(last=False)
-        for p in batch:
-            p.tokens = tokens[[index[t] for t in p.texts]]
-            p.done.set()
+        return dict(zip(texts, tokens, strict=True))
+
+
+def _stack(rows: Sequence[np.ndarray | None]) -> np.ndarray:
+    return np.stack(rows).astype(np.float32)  # type: ignore[arg-type]  # (n, d)
+
+
+def _result(pending: _Pending) -> Any:
+    if pending.error is not None:
+        raise pending.error
+    return pending.result

@@ -10,9 +10,11 @@ from __future__ import annotations
 import logging
 import threading
 from dataclasses import dataclass
+from functools import partial
 from typing import Any
 
 import numpy as np
+from fastapi.concurrency import run_in_threadpool
 
 from agents import data
 from app.services.errors import Invalid, NotFound, Unavailable
@@ -23,7 +25,8 @@ log = logging.getLogger(__name__)
 
 # A listener call is a few tiny torch ops; dozens of request threads running them at once
 # spend most of their time fighting over the GIL and torch's thread pool, and starve the
-# caption encoder. One at a time they take microseconds each.
+# caption encoder. Sentence-BERT teams listen on the caption batcher's thread; the others
+# one at a time.
 _LISTEN_ONE_AT_A_TIME = threading.Lock()
 
 
@@ -95,45 +98,94 @@ def check_pair(res: Resources, image_ids: list[str]) -> None:
     res.image_features(image_ids)  # raises NotFound for ids past the end of a split
 
 
-def _embed(res: Resources, embedder: str, texts: list[str]) -> np.ndarray:
-    from agents import language
-
-    try:
-        if embedder == "bert":  # shared across concurrent requests: one encode for many
-            return res.caption_batcher().embed(texts)  # (n, 3)
-        return np.asarray(res.language_embedder(embedder).embed(texts), dtype=np.float32)
-    except language.LanguageError as exc:
-        raise Invalid(str(exc)) from exc
+Item = tuple[str, list[str], str | None]
+"""(caption, [image a, image b], team or None)."""
 
 
-def predict(res: Resources, items: list[tuple[str, list[str], str | None]]) -> list[Prediction]:
-    """Batch prediction: (caption, [image a, image b], team or None) per item.
+@dataclass(frozen=True)
+class _Checked:
+    """A batch of predictions, validated: captions, their teams and candidate images."""
 
-    Captions are embedded in one batch per embedder; each team listens in one call.
-    """
+    items: list[Item]
+    captions: list[str]
+    teams: list[Any]
+    candidates: np.ndarray  # (n, 2, 10)
+
+    def listen(self, rows: list[int], tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(tokens, probabilities (k, 2)) of ``rows`` from their (k, 3) language tokens;
+        one listener call per team."""
+        probs = np.zeros((len(rows), 2), dtype=np.float64)  # (k, 2)
+        for team_id in {self.teams[i].id for i in rows}:
+            mine = [k for k, i in enumerate(rows) if self.teams[i].id == team_id]
+            team = self.teams[rows[mine[0]]]
+            messages = team.language_messages(tokens[mine])  # (m, comm_dim)
+            chosen = self.candidates[[rows[k] for k in mine]]  # (m, 2, 10)
+            probs[mine] = np.asarray(team.listen(messages, chosen), dtype=np.float64)
+        return tokens, probs
+
+    def predictions(self, tokens: np.ndarray, probs: np.ndarray) -> list[Prediction]:
+        return [
+            Prediction(
+                choice=image_ids[int(np.argmax(probs[i]))],
+                probabilities=[round(float(p), 6) for p in probs[i]],
+                token=[round(float(v), 6) for v in tokens[i]],
+                team=self.teams[i].id,
+            )
+            for i, (_, image_ids, _) in enumerate(self.items)
+        ]
+
+
+def _check(res: Resources, items: list[Item]) -> _Checked:
     max_chars = res.settings.max_caption_chars
     captions = [check_caption(caption, max_chars) for caption, _, _ in items]
     teams = [pick_team(res, team_id) for _, _, team_id in items]
     for _, image_ids, _ in items:
         check_pair(res, image_ids)
-    tokens = np.zeros((len(items), 3), dtype=np.float32)  # (n, 3)
-    for embedder in {t.embedder for t in teams}:
-        rows = [i for i, t in enumerate(teams) if t.embedder == embedder]
-        tokens[rows] = _embed(res, embedder, [captions[i] for i in rows])
     candidates = np.stack([res.image_features(ids) for _, ids, _ in items])  # (n, 2, 10)
+    return _Checked(items, captions, teams, candidates)
+
+
+def predict(res: Resources, items: list[Item]) -> list[Prediction]:
+    """Batch prediction: (caption, [image a, image b], team or None) per item.
+
+    Sentence-BERT captions go to the shared batcher, whose worker thread also runs their
+    listeners; each team listens in one call per embedder.
+    """
+    from agents import language
+
+    checked = _check(res, items)
+    tokens = np.zeros((len(items), 3), dtype=np.float32)  # (n, 3)
     probs = np.zeros((len(items), 2), dtype=np.float64)  # (n, 2)
-    for team_id in {t.id for t in teams}:
-        rows = [i for i, t in enumerate(teams) if t.id == team_id]
-        team = res.team(team_id)
-        with _LISTEN_ONE_AT_A_TIME:
-            messages = team.language_messages(tokens[rows])  # (k, comm_dim)
-            probs[rows] = np.asarray(team.listen(messages, candidates[rows]), dtype=np.float64)
-    return [
-        Prediction(
-            choice=items[i][1][int(np.argmax(probs[i]))],
-            probabilities=[round(float(p), 6) for p in probs[i]],
-            token=[round(float(v), 6) for v in tokens[i]],
-            team=teams[i].id,
+    for embedder in {t.embedder for t in checked.teams}:
+        rows = [i for i, t in enumerate(checked.teams) if t.embedder == embedder]
+        texts = [checked.captions[i] for i in rows]
+        try:
+            if embedder == "bert":  # shared across concurrent requests: one encode for many
+                done = res.caption_batcher().embed_then(texts, partial(checked.listen, rows))
+            else:
+                found = np.asarray(res.language_embedder(embedder).embed(texts), np.float32)
+                with _LISTEN_ONE_AT_A_TIME:
+                    done = checked.listen(rows, found)
+        except language.LanguageError as exc:
+            raise Invalid(str(exc)) from exc
+        tokens[rows], probs[rows] = done
+    return checked.predictions(tokens, probs)
+
+
+async def predict_async(res: Resources, items: list[Item]) -> list[Prediction]:
+    """``predict`` for the event loop: Sentence-BERT teams wait for the batcher without
+    holding a thread; anything else (or a batcher not loaded yet) runs in the thread pool."""
+    from agents import language
+
+    checked = _check(res, items)
+    batcher = res.loaded_caption_batcher()
+    if batcher is None or any(t.embedder != "bert" for t in checked.teams):
+        return await run_in_threadpool(predict, res, items)
+    rows = list(range(len(items)))
+    try:
+        tokens, probs = await batcher.embed_then_async(
+            checked.captions, partial(checked.listen, rows)
         )
-        for i in range(len(items))
-    ]
+    except language.LanguageError as exc:
+        raise Invalid(str(exc)) from exc
+    return checked.predictions(tokens, probs)

@@ -67,7 +67,13 @@ class Resources:
         res = cls(settings)
         res._load_data()
         res._load_features()
-        res._load_teams()
+        # On a thread that then ends: a thread that ran torch keeps its own pool of OpenMP
+        # threads, and with a second pool alive beside the caption batcher's, libgomp (which
+        # then manages more threads than cores) stops spinning for work: encodes here ran a
+        # quarter slower.
+        loader = threading.Thread(target=res._load_teams, name="load-teams")
+        loader.start()
+        loader.join()
         if settings.preload_embedder:
             with contextlib.suppress(Unavailable):  # recorded in res.missing
                 res.caption_batcher().warm_up()
@@ -180,7 +186,8 @@ class Resources:
 
                 try:
                     embedder = language.load_embedder("bert", self.settings.models_dir)
-                    embedder.embed(["warm up"])  # loads the MiniLM weights now, not mid-request
+                    assert isinstance(embedder, language.BertEmbedder)
+                    embedder.encoder.model  # noqa: B018 - loads the weights now, not mid-request
                 except (registry.ArtifactError, language.LanguageError, OSError) as exc:
                     self.missing["language"] = Missing(
                         "language embedder", "protocomm language build", str(exc)
@@ -196,6 +203,11 @@ class Resources:
         with self._lock:
             if self._batcher is None or self._batcher.encode != embedder.embed:
                 self._batcher = EncodeBatcher(embedder.embed)
+            return self._batcher
+
+    def loaded_caption_batcher(self) -> EncodeBatcher | None:
+        """The caption batcher if it is ready, without loading anything (for the event loop)."""
+        with self._lock:
             return self._batcher
 
     def language_embedder(self, name: str) -> Any:

@@ -40,6 +40,7 @@ class LiveServer:
     def start(self, timeout_s: float = 180.0) -> LiveServer:
         """Start and wait until /health answers; raises with the server's log when it does not."""
         env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", **self.env}
+        env["WEB_CONCURRENCY"] = str(self.workers)  # as `protocomm serve --workers` sets it
         args = [sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory"]
         args += ["--host", "127.0.0.1", "--port", str(self.port), "--workers", str(self.workers)]
         args += ["--log-level", "warning", "--no-access-log"]

@@ -3,6 +3,7 @@ concurrency, an LRU cache of captions, errors handed to the callers of the faile
 
 from __future__ import annotations
 
+import asyncio
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
@@ -93,3 +94,36 @@ def test_errors_reach_the_callers_and_the_batcher_goes_on() -> None:
     bad = EncodeBatcher(lambda texts: np.ones((1, 3)))
     with pytest.raises(ValueError, match="encode must return"):
         bad.embed(["a", "b"])
+
+
+def test_then_runs_on_the_worker_thread_even_for_cached_captions(embedder: object) -> None:
+    """Every model call (encode and the listener after it) runs on the batcher's thread."""
+    batcher = EncodeBatcher(Counting(embedder))
+    seen: list[str] = []
+
+    def then(tokens: np.ndarray) -> float:
+        seen.append(threading.current_thread().name)
+        return float(tokens.sum())
+
+    direct = np.asarray(embedder.embed(CAPTIONS[:2]))  # type: ignore[attr-defined]
+    assert batcher.embed_then(CAPTIONS[:2], then) == pytest.approx(float(direct.sum()), abs=1e-4)
+    calls = batcher.encode.calls  # type: ignore[attr-defined]
+    batcher.embed_then(CAPTIONS[:2], then)  # cached: no encode, still on the worker
+    assert batcher.encode.calls == calls  # type: ignore[attr-defined]
+    assert seen == ["encode-batcher", "encode-batcher"]
+    with pytest.raises(ZeroDivisionError):
+        batcher.embed_then(CAPTIONS[:1], lambda tokens: 1 / 0)
+    assert batcher.embed(CAPTIONS[2:3]).shape == (1, 3)  # the worker goes on
+
+
+def test_the_event_loop_waits_for_many_callers_without_threads(embedder: object) -> None:
+    encode = Counting(embedder)
+    batcher = EncodeBatcher(encode, BatchingConfig(max_batch=64, max_wait_s=0.02))
+
+    async def many() -> list[np.ndarray]:
+        jobs = [batcher.embed_then_async([c], lambda tokens: tokens[0]) for c in CAPTIONS]
+        return await asyncio.gather(*jobs)
+
+    tokens = np.stack(asyncio.run(many()))  # (32, 3)
+    assert encode.calls < len(CAPTIONS) / 2, encode.sizes
+    np.testing.assert_allclose(tokens, np.asarray(embedder.embed(CAPTIONS)), atol=1e-5)  # type: ignore[attr-defined]

@@ -52,6 +52,19 @@ def test_production_refuses_weak_settings() -> None:
         Settings(environment="production")
 
 
+def test_torch_threads_share_the_cores_among_the_workers(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setattr("os.cpu_count", lambda: 8)
+    monkeypatch.delenv("WEB_CONCURRENCY", raising=False)
+    assert Settings().resolved_torch_threads == 8
+    monkeypatch.setenv("WEB_CONCURRENCY", "3")  # what `protocomm serve --workers 3` sets
+    assert Settings().resolved_torch_threads == 2
+    monkeypatch.setenv("WEB_CONCURRENCY", "16")
+    assert Settings().resolved_torch_threads == 1
+    assert Settings(torch_threads=4).resolved_torch_threads == 4  # PROTOCOMM_TORCH_THREADS
+
+
 def test_migrations_upgrade_and_downgrade(tmp_path: Path) -> None:
     url = f"sqlite:///{tmp_path / 'm.db'}"
     engine = db.make_engine(url)
