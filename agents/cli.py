@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import json
 import logging
-import os
 import sys
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, fields
@@ -379,17 +378,9 @@ def _add_trainer_flags(parser: argparse.ArgumentParser) -> None:
 
 
 def _cmd_serve(args: argparse.Namespace) -> None:
-    import uvicorn
+    from app.serve import ServeOptions, serve  # the service's own entry point
 
-    os.environ["WEB_CONCURRENCY"] = str(args.workers)  # each worker sizes its torch threads by it
-    uvicorn.run(
-        "app.main:create_app",
-        factory=True,
-        host=args.host,
-        port=args.port,
-        workers=args.workers,
-        log_level="info",
-    )
+    serve(ServeOptions(args.host, args.port, args.workers, args.log_level, not args.no_access_log))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -492,7 +483,9 @@ def build_parser() -> argparse.ArgumentParser:
     serve = commands.add_parser("serve", help="run the web service")
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
-    serve.add_argument("--workers", type=int, default=1)
+    serve.add_argument("--workers", type=int, default=1, help="processes, each on its own socket")
+    serve.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    serve.add_argument("--no-access-log", action="store_true", help="no line per request")
     serve.set_defaults(run=_cmd_serve)
 
     analyze = commands.add_parser("analyze", help="analyse a study's responses.csv export")

@@ -8,7 +8,7 @@ the predict endpoint's throughput as a ratio of it), and checks in the database 
 acknowledged response is stored exactly once. Bounded in count and time.
 
     PROTOCOMM_DATA_DIR=/work/data .venv/bin/python bench/serve_load.py \\
-        [--db sqlite postgres] [--workers 1 2] [--clients 32] [--participants 64]
+        [--db sqlite postgres] [--workers 1 2] [--clients 32] [--participants 256]
 
 The last line is ``lost: N, duplicated: M, 5xx: K`` summed over every configuration.
 """
@@ -19,14 +19,18 @@ import argparse
 import asyncio
 import os
 import re
+import subprocess
 import sys
 import tempfile
+import threading
 import time
 import uuid
 import zlib
-from collections import defaultdict
+from collections import Counter, defaultdict
+from collections.abc import Coroutine
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
@@ -212,6 +216,32 @@ def server_cpu_s(root: int) -> float:
     return total
 
 
+def connections_per_worker(port: int) -> str:
+    """How the kernel spread the open keep-alive connections over the workers ("25/7"):
+    uvicorn's workers share one listening socket, and the split is often uneven."""
+    try:
+        out = subprocess.run(
+            ["ss", "-tnpH", "state", "established", f"( sport = :{port} )"],
+            capture_output=True,
+            text=True,
+            timeout=10,
+        ).stdout
+    except (OSError, subprocess.SubprocessError):
+        return "unknown (no ss)"
+    counts = Counter(re.findall(r"pid=(\d+)", out))
+    return "/".join(str(n) for _, n in counts.most_common()) or "unknown"
+
+
+def run_watching_spread(port: int, phase: Coroutine[Any, Any, float]) -> tuple[float, str]:
+    """Run ``phase`` (returns its wall time) and note the connection spread half a second in."""
+    spread = ["unknown"]
+    timer = threading.Timer(0.5, lambda: spread.__setitem__(0, connections_per_worker(port)))
+    timer.start()
+    wall = asyncio.run(phase)
+    timer.join()
+    return wall, spread[0]
+
+
 def load_embedder() -> object:
     """The service's own Sentence-BERT + PCA embedder, loaded in this process."""
     from agents import language
@@ -337,8 +367,9 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             base = server.url
             studies = setup_studies(base, args.trials)
             cpu0, client0 = server_cpu_s(server.process.pid), time.process_time()  # type: ignore[union-attr]
-            wall = asyncio.run(
-                run_participants(server.port, studies, args.participants, args.clients, st)
+            wall, spread = run_watching_spread(
+                server.port,
+                run_participants(server.port, studies, args.participants, args.clients, st),
             )
             cpu_ms = (server_cpu_s(server.process.pid) - cpu0) * 1000  # type: ignore[union-attr]
             client_ms = (time.process_time() - client0) * 1000
@@ -350,7 +381,7 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             print(
                 f"whole studies: {saves} saved responses in {wall:.1f} s = "
                 f"{saves / wall:.0f} saves/s ({sum(map(len, st.latency.values())) / wall:.0f}"
-                " requests/s, entry, consent and start included)"
+                f" requests/s, entry, consent and start included); connections per worker {spread}"
             )
             requests = sum(map(len, st.latency.values()))
             per_request = cpu_ms / requests
@@ -373,8 +404,9 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             raw_rate, raw_cpu = raw_encode_rate(embedder)
             texts = captions(args.predict, 2)
             cpu0 = server_cpu_s(server.process.pid)  # type: ignore[union-attr]
-            pwall = asyncio.run(
-                run_predict(server.port, pairs, texts, args.clients, st, "POST predict")
+            pwall, pspread = run_watching_spread(
+                server.port,
+                run_predict(server.port, pairs, texts, args.clients, st, "POST predict"),
             )
             predict_cpu = (server_cpu_s(server.process.pid) - cpu0) * 1000 / len(texts)  # type: ignore[union-attr]
             rate = len(st.latency["POST predict"]) / pwall
@@ -384,7 +416,8 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
                 print(f"  {name:22s} n={len(values):5d}  {percentiles(values)}")
             print(
                 f"predict at {args.clients} clients: {rate:.0f} captions/s = "
-                f"{rate / raw_rate:.2f} x raw batched encode ({raw_rate:.0f} captions/s)"
+                f"{rate / raw_rate:.2f} x raw batched encode ({raw_rate:.0f} captions/s); "
+                f"connections per worker {pspread}"
             )
             print(
                 f"by CPU time: raw encode {raw_cpu:.1f} ms per caption, predict {predict_cpu:.1f} "
@@ -408,9 +441,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--workers", nargs="+", type=int, default=[1, 2])
     parser.add_argument("--clients", type=int, default=32)
-    parser.add_argument("--participants", type=int, default=64)
+    parser.add_argument("--participants", type=int, default=256)
     parser.add_argument("--trials", type=int, default=10, help="trials per participant (+1 check)")
-    parser.add_argument("--predict", type=int, default=512, help="predict requests per config")
+    parser.add_argument("--predict", type=int, default=1024, help="predict requests per config")
     args = parser.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     print(f"load: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at start")

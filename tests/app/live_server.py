@@ -17,6 +17,21 @@ import httpx
 REPO = Path(__file__).resolve().parents[2]
 
 
+ESTABLISHED, LISTEN = "01", "0A"
+"""TCP states as /proc/net/tcp writes them."""
+
+
+def tcp_sockets(port: int, state: str) -> set[str]:
+    """Inodes of this machine's TCP sockets on local ``port`` in ``state`` (from /proc)."""
+    inodes = set()
+    for table in ("/proc/net/tcp", "/proc/net/tcp6"):
+        for line in Path(table).read_text().splitlines()[1:]:
+            fields = line.split()
+            if int(fields[1].rsplit(":", 1)[1], 16) == port and fields[3] == state:
+                inodes.add(fields[9])
+    return inodes
+
+
 def free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))
@@ -25,7 +40,7 @@ def free_port() -> int:
 
 @dataclass
 class LiveServer:
-    """``uvicorn app.main:create_app --factory`` on 127.0.0.1 with ``PROTOCOMM_*`` from ``env``."""
+    """``protocomm serve`` on 127.0.0.1 with ``PROTOCOMM_*`` from ``env``."""
 
     env: dict[str, str]
     workers: int = 1
@@ -40,9 +55,8 @@ class LiveServer:
     def start(self, timeout_s: float = 180.0) -> LiveServer:
         """Start and wait until /health answers; raises with the server's log when it does not."""
         env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", **self.env}
-        env["WEB_CONCURRENCY"] = str(self.workers)  # as `protocomm serve --workers` sets it
-        args = [sys.executable, "-m", "uvicorn", "app.main:create_app", "--factory"]
-        args += ["--host", "127.0.0.1", "--port", str(self.port), "--workers", str(self.workers)]
+        args = [sys.executable, "-m", "agents.cli", "serve", "--host", "127.0.0.1"]
+        args += ["--port", str(self.port), "--workers", str(self.workers)]
         args += ["--log-level", "warning", "--no-access-log"]
         log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL  # noqa: SIM115
         self.process = subprocess.Popen(  # noqa: S603 - our own interpreter and arguments
@@ -55,10 +69,12 @@ class LiveServer:
                     f"the server exited with {self.process.returncode}: {self.log()}"
                 )
             try:
-                if httpx.get(f"{self.url}/health", timeout=2).status_code == 200:
-                    return self
+                up = httpx.get(f"{self.url}/health", timeout=2).status_code == 200
             except httpx.HTTPError:
-                pass
+                up = False
+            # Every worker listens on its own socket once it has loaded; wait for all of them.
+            if up and len(tcp_sockets(self.port, LISTEN)) >= self.workers:
+                return self
             time.sleep(0.2)
         self.stop()
         raise RuntimeError(f"the server did not answer /health in {timeout_s} s: {self.log()}")

@@ -1,0 +1,91 @@
+"""``protocomm serve --workers N``: workers on sockets of their own, restarted when they die."""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import time
+from collections import Counter
+from pathlib import Path
+
+import httpx
+import pytest
+from live_server import ESTABLISHED, LiveServer, server_env, tcp_sockets
+from study_helpers import ADMIN_TOKEN
+
+
+def _workers(parent: int) -> set[int]:
+    """The server's worker processes (children running app.serve, not the resource tracker)."""
+    found = set()
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+            cmdline = (stat.parent / "cmdline").read_bytes()
+        except (OSError, ValueError):
+            continue
+        if ppid == parent and b"resource_tracker" not in cmdline:
+            found.add(int(stat.parent.name))
+    return found
+
+
+def _connections_per_process(port: int, pids: set[int]) -> Counter[int]:
+    """Established connections on ``port`` held by each of ``pids``."""
+    inodes = tcp_sockets(port, ESTABLISHED)
+    counts: Counter[int] = Counter()
+    for pid in pids:
+        for fd in Path(f"/proc/{pid}/fd").iterdir():
+            try:
+                target = os.readlink(fd)
+            except OSError:
+                continue
+            if target.startswith("socket:[") and target[8:-1] in inodes:
+                counts[pid] += 1
+    return counts
+
+
+@pytest.mark.slow
+def test_two_workers_share_connections_and_a_dead_one_is_replaced(
+    installed: tuple[Path, Path], database_url: str, tmp_path: Path
+) -> None:
+    if not database_url.startswith("sqlite"):
+        pytest.skip("the process handling does not depend on the database")
+    env = server_env(*installed, database_url, ADMIN_TOKEN)
+    server = LiveServer(env, workers=2, log_path=tmp_path / "server.log").start()
+    assert server.process is not None
+    try:
+        workers = _workers(server.process.pid)
+        assert len(workers) == 2, workers
+        held = [socket.create_connection(("127.0.0.1", server.port)) for _ in range(40)]
+        time.sleep(0.5)
+        spread = _connections_per_process(server.port, workers)
+        for sock in held:
+            sock.close()
+        # Each worker listens on its own SO_REUSEPORT socket: both get connections (with
+        # one shared socket, all 40 often land on one worker).
+        assert len(spread) == 2 and sum(spread.values()) == 40, spread
+        victim = min(workers)
+        os.kill(victim, signal.SIGKILL)
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline:
+            now = _workers(server.process.pid)
+            if len(now) == 2 and victim not in now:
+                break
+            time.sleep(0.2)
+        else:
+            pytest.fail(f"the killed worker was not replaced: {server.log()}")
+        deadline = time.monotonic() + 120
+        answers = []
+        while time.monotonic() < deadline and len(answers) < 20:
+            try:  # fresh connections, so both sockets are tried
+                answers.append(httpx.get(f"{server.url}/health", timeout=5).status_code)
+            except httpx.HTTPError:
+                time.sleep(0.2)
+        assert answers == [200] * 20
+        workers = _workers(server.process.pid)
+    finally:
+        server.stop()
+    deadline = time.monotonic() + 30
+    while any(Path(f"/proc/{pid}").exists() for pid in workers) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    assert not any(Path(f"/proc/{pid}").exists() for pid in workers)  # stopped with the server
