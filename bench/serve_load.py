@@ -1,4 +1,4 @@
-"""Load benchmark of the study service: uvicorn with 1 and 2 workers on SQLite and PostgreSQL.
+"""Load benchmark of the study service: `protocomm serve`, 1 and 2 workers, SQLite and PostgreSQL.
 
 For each configuration it starts the server itself (loopback only), creates a token study
 and a caption study, drives concurrent simulated participants through whole studies, then
