@@ -42,6 +42,8 @@ class ServeOptions:
 
 def serve(options: ServeOptions) -> None:
     """Serve until stopped; each worker sizes its torch threads by ``WEB_CONCURRENCY``."""
+    if options.workers < 1:
+        raise ValueError(f"--workers must be at least 1, got {options.workers}")
     os.environ["WEB_CONCURRENCY"] = str(options.workers)
     if options.workers == 1:
         uvicorn.run(APP, host=options.host, port=options.port, **options.uvicorn_kwargs())
@@ -75,7 +77,11 @@ def _listening_socket(host: str, port: int) -> socket.socket:
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
-    sock.bind((host, port))
+    try:
+        sock.bind((host, port))
+    except OSError as exc:
+        sock.close()
+        raise ValueError(f"cannot listen on {host}:{port}: {exc.strerror}") from exc
     sock.set_inheritable(True)
     return sock
 

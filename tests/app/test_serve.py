@@ -89,3 +89,19 @@ def test_two_workers_share_connections_and_a_dead_one_is_replaced(
     while any(Path(f"/proc/{pid}").exists() for pid in workers) and time.monotonic() < deadline:
         time.sleep(0.2)
     assert not any(Path(f"/proc/{pid}").exists() for pid in workers)  # stopped with the server
+
+
+def test_serve_refuses_no_workers_and_a_taken_port(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from agents import cli
+
+    monkeypatch.setenv("WEB_CONCURRENCY", "1")  # restored afterwards: serve sets it
+    assert cli.main(["serve", "--workers", "0"]) == 2
+    assert "--workers must be at least 1" in capsys.readouterr().err
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = str(taken.getsockname()[1])
+        assert cli.main(["serve", "--port", port, "--workers", "2"]) == 2
+    assert "cannot listen on 127.0.0.1" in capsys.readouterr().err
