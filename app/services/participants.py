@@ -296,7 +296,7 @@ def _trial_contents(
 
 
 def _reload(session: Session, run: Run) -> None:
-    """Read ``run`` afresh, after another request changed it first."""
+    """Read ``run`` afresh (after a start, or when another request changed it first)."""
     session.rollback()
     vars(run).update(vars(by_token(session, run.token)))
 
