@@ -7,6 +7,7 @@ whatever is missing is logged with the command that fixes it and shown on /healt
 
 from __future__ import annotations
 
+import gc
 import logging
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
@@ -63,6 +64,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     _install_error_handlers(app)
     app.state.login_throttle = LoginThrottle()
     middleware.install(app)
+    # Everything loaded so far (models, teams, features: millions of objects) lives as long
+    # as the process; left to the collector, each full collection walked all of it and
+    # stalled every request for hundreds of milliseconds (the load benchmark's p99).
+    gc.freeze()
     return app
 
 

@@ -15,7 +15,7 @@ import asyncio
 import logging
 import threading
 from collections import OrderedDict
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -24,7 +24,17 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 Encode = Callable[[list[str]], np.ndarray]
-Then = Callable[[np.ndarray], Any]
+
+
+@dataclass(frozen=True)
+class FollowUp:
+    """Work on a caller's tokens, done on the worker thread right after the encode (the
+    listener). The follow-ups of one batch with the same ``run`` and ``key`` are done in one
+    call: ``run(key, [(arg, tokens (n_i, d)), ...])`` returns one result per pair."""
+
+    run: Callable[[Hashable, list[tuple[Any, np.ndarray]]], list[Any]]
+    key: Hashable
+    arg: Any
 
 
 @dataclass(frozen=True)
@@ -46,7 +56,7 @@ class BatchingConfig:
 class _Pending:
     texts: list[str]
     found: list[np.ndarray | None]  # cached rows; None where the text must be encoded
-    then: Then | None = None
+    then: FollowUp | None = None
     tell: Callable[[], object] | None = None  # besides ``done``: wakes an asyncio caller
     done: threading.Event = field(default_factory=threading.Event)
     result: Any = None
@@ -65,10 +75,10 @@ class _Pending:
 class EncodeBatcher:
     """One encode call for many waiting requests; thread-safe.
 
-    Every call into the model runs on the batcher's one worker thread: the encode, and
-    ``then``, a caller's follow-up on its tokens (the listener). Torch run from many
-    threads is slow here (each thread keeps its own pool of intra-op threads, and they
-    compete for two cores), and a follow-up in the same turn costs the caller no second wait.
+    Every call into the model runs on the batcher's one worker thread: the encode, and a
+    caller's ``FollowUp`` on its tokens (the listener), batched like the encode. Torch run
+    from many threads is slow here (each thread keeps its own pool of intra-op threads, and
+    they compete for two cores), and a follow-up in the same turn costs no second wait.
 
     Args:
         encode: texts -> tokens, (n, d); called only from the batcher's worker thread.
@@ -99,12 +109,12 @@ class EncodeBatcher:
             return _stack(pending.found)
         return self._wait(self._submit(pending))
 
-    def embed_then(self, texts: Sequence[str], then: Then) -> Any:
-        """``then(tokens)`` of ``texts``, computed on the worker thread; raises what
-        ``encode`` or ``then`` raised."""
+    def embed_then(self, texts: Sequence[str], then: FollowUp) -> Any:
+        """The result of ``then`` on the tokens of ``texts``, done on the worker thread;
+        raises what ``encode`` or ``then.run`` raised."""
         return self._wait(self._submit(self._pending(texts, then)))
 
-    async def embed_then_async(self, texts: Sequence[str], then: Then) -> Any:
+    async def embed_then_async(self, texts: Sequence[str], then: FollowUp) -> Any:
         """``embed_then`` for an asyncio caller: the event loop waits, no thread does."""
         loop = asyncio.get_running_loop()
         woken = asyncio.Event()
@@ -120,7 +130,7 @@ class EncodeBatcher:
         texts = [f"warm up sentence number {i}" for i in range(n)]
         self._wait(self._submit(_Pending(texts, [None] * n)))
 
-    def _pending(self, texts: Sequence[str], then: Then | None) -> _Pending:
+    def _pending(self, texts: Sequence[str], then: FollowUp | None) -> _Pending:
         texts = list(texts)
         if not texts:
             raise ValueError("no texts to embed")
@@ -190,17 +200,26 @@ class EncodeBatcher:
                 p.error = exc
                 p.finish()
             return
+        follow: dict[tuple[object, Hashable], list[tuple[_Pending, FollowUp]]] = {}
         for p in batch:
             try:
-                tokens = _stack(
-                    [
-                        fresh[t] if row is None else row
-                        for t, row in zip(p.texts, p.found, strict=True)
-                    ]
-                )
-                p.result = tokens if p.then is None else p.then(tokens)
+                rows = zip(p.texts, p.found, strict=True)
+                p.result = _stack([fresh[t] if row is None else row for t, row in rows])
             except Exception as exc:
                 p.error = exc
+                continue
+            if p.then is not None:
+                follow.setdefault((p.then.run, p.then.key), []).append((p, p.then))
+        for group in follow.values():
+            then = group[0][1]
+            try:
+                results = then.run(then.key, [(job.arg, p.result) for p, job in group])
+                for (p, _), result in zip(group, results, strict=True):
+                    p.result = result
+            except Exception as exc:  # every caller of the failed follow-up hears of it
+                for p, _ in group:
+                    p.error = exc
+        for p in batch:
             p.finish()
 
     def _encode(self, texts: list[str]) -> dict[str, np.ndarray]:

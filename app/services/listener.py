@@ -7,16 +7,18 @@ lexicon maps it into its channel, and its listener scores the two candidate imag
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
+from collections.abc import Hashable
 from dataclasses import dataclass
-from functools import partial
 from typing import Any
 
 import numpy as np
 from fastapi.concurrency import run_in_threadpool
 
 from agents import data
+from app.services.batching import FollowUp
 from app.services.errors import Invalid, NotFound, Unavailable
 from app.services.resources import TEAMS_FIX, Resources
 from app.services.text import plain_text
@@ -111,17 +113,16 @@ class _Checked:
     teams: list[Any]
     candidates: np.ndarray  # (n, 2, 10)
 
-    def listen(self, rows: list[int], tokens: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(tokens, probabilities (k, 2)) of ``rows`` from their (k, 3) language tokens;
-        one listener call per team."""
-        probs = np.zeros((len(rows), 2), dtype=np.float64)  # (k, 2)
-        for team_id in {self.teams[i].id for i in rows}:
-            mine = [k for k, i in enumerate(rows) if self.teams[i].id == team_id]
-            team = self.teams[rows[mine[0]]]
-            messages = team.language_messages(tokens[mine])  # (m, comm_dim)
-            chosen = self.candidates[[rows[k] for k in mine]]  # (m, 2, 10)
-            probs[mine] = np.asarray(team.listen(messages, chosen), dtype=np.float64)
-        return tokens, probs
+    def by_team(self) -> list[tuple[Any, list[int]]]:
+        """(team, the rows it listens to), one entry per team."""
+        rows: dict[str, list[int]] = {}
+        for i, team in enumerate(self.teams):
+            rows.setdefault(team.id, []).append(i)
+        return [(self.teams[mine[0]], mine) for mine in rows.values()]
+
+    def follow_up(self, team: Any, rows: list[int]) -> FollowUp:
+        """The listening the caption batcher does for ``rows`` once their tokens exist."""
+        return FollowUp(listen_many, team.id, (team, self.candidates[rows]))
 
     def predictions(self, tokens: np.ndarray, probs: np.ndarray) -> list[Prediction]:
         return [
@@ -133,6 +134,19 @@ class _Checked:
             )
             for i, (_, image_ids, _) in enumerate(self.items)
         ]
+
+
+def listen_many(
+    _team_id: Hashable, jobs: list[tuple[tuple[Any, np.ndarray], np.ndarray]]
+) -> list[tuple[np.ndarray, np.ndarray]]:
+    """One team listens to many requests at once: ((team, candidates (k_i, 2, 10)), language
+    tokens (k_i, 3)) per request -> (tokens, probabilities (k_i, 2)) per request."""
+    team = jobs[0][0][0]
+    tokens = np.concatenate([found for _, found in jobs])  # (k, 3)
+    candidates = np.concatenate([cands for (_, cands), _ in jobs])  # (k, 2, 10)
+    probs = np.asarray(team.listen(team.language_messages(tokens), candidates), np.float64)
+    ends = np.cumsum([len(found) for _, found in jobs])[:-1]
+    return list(zip(np.split(tokens, ends), np.split(probs, ends), strict=True))
 
 
 def _check(res: Resources, items: list[Item]) -> _Checked:
@@ -149,23 +163,22 @@ def predict(res: Resources, items: list[Item]) -> list[Prediction]:
     """Batch prediction: (caption, [image a, image b], team or None) per item.
 
     Sentence-BERT captions go to the shared batcher, whose worker thread also runs their
-    listeners; each team listens in one call per embedder.
+    listeners, batched with other requests'; each team listens in one call.
     """
     from agents import language
 
     checked = _check(res, items)
     tokens = np.zeros((len(items), 3), dtype=np.float32)  # (n, 3)
     probs = np.zeros((len(items), 2), dtype=np.float64)  # (n, 2)
-    for embedder in {t.embedder for t in checked.teams}:
-        rows = [i for i, t in enumerate(checked.teams) if t.embedder == embedder]
+    for team, rows in checked.by_team():
         texts = [checked.captions[i] for i in rows]
         try:
-            if embedder == "bert":  # shared across concurrent requests: one encode for many
-                done = res.caption_batcher().embed_then(texts, partial(checked.listen, rows))
+            if team.embedder == "bert":  # shared across concurrent requests: one encode for many
+                done = res.caption_batcher().embed_then(texts, checked.follow_up(team, rows))
             else:
-                found = np.asarray(res.language_embedder(embedder).embed(texts), np.float32)
+                found = np.asarray(res.language_embedder(team.embedder).embed(texts), np.float32)
                 with _LISTEN_ONE_AT_A_TIME:
-                    done = checked.listen(rows, found)
+                    (done,) = listen_many(team.id, [((team, checked.candidates[rows]), found)])
         except language.LanguageError as exc:
             raise Invalid(str(exc)) from exc
         tokens[rows], probs[rows] = done
@@ -181,11 +194,20 @@ async def predict_async(res: Resources, items: list[Item]) -> list[Prediction]:
     batcher = res.loaded_caption_batcher()
     if batcher is None or any(t.embedder != "bert" for t in checked.teams):
         return await run_in_threadpool(predict, res, items)
-    rows = list(range(len(items)))
+    groups = checked.by_team()
     try:
-        tokens, probs = await batcher.embed_then_async(
-            checked.captions, partial(checked.listen, rows)
+        done = await asyncio.gather(
+            *(
+                batcher.embed_then_async(
+                    [checked.captions[i] for i in rows], checked.follow_up(team, rows)
+                )
+                for team, rows in groups
+            )
         )
     except language.LanguageError as exc:
         raise Invalid(str(exc)) from exc
+    tokens = np.zeros((len(items), 3), dtype=np.float32)  # (n, 3)
+    probs = np.zeros((len(items), 2), dtype=np.float64)  # (n, 2)
+    for (_, rows), (found, chosen) in zip(groups, done, strict=True):
+        tokens[rows], probs[rows] = found, chosen
     return checked.predictions(tokens, probs)

@@ -10,7 +10,7 @@ from concurrent.futures import ThreadPoolExecutor
 import numpy as np
 import pytest
 
-from app.services.batching import BatchingConfig, EncodeBatcher
+from app.services.batching import BatchingConfig, EncodeBatcher, FollowUp
 
 
 class Counting:
@@ -96,15 +96,16 @@ def test_errors_reach_the_callers_and_the_batcher_goes_on() -> None:
         bad.embed(["a", "b"])
 
 
-def test_then_runs_on_the_worker_thread_even_for_cached_captions(embedder: object) -> None:
+def test_follow_ups_run_on_the_worker_thread_even_for_cached_captions(embedder: object) -> None:
     """Every model call (encode and the listener after it) runs on the batcher's thread."""
     batcher = EncodeBatcher(Counting(embedder))
     seen: list[str] = []
 
-    def then(tokens: np.ndarray) -> float:
+    def total(_key: object, jobs: list[tuple[object, np.ndarray]]) -> list[float]:
         seen.append(threading.current_thread().name)
-        return float(tokens.sum())
+        return [float(tokens.sum()) for _, tokens in jobs]
 
+    then = FollowUp(total, "sum", None)
     direct = np.asarray(embedder.embed(CAPTIONS[:2]))  # type: ignore[attr-defined]
     assert batcher.embed_then(CAPTIONS[:2], then) == pytest.approx(float(direct.sum()), abs=1e-4)
     calls = batcher.encode.calls  # type: ignore[attr-defined]
@@ -112,18 +113,31 @@ def test_then_runs_on_the_worker_thread_even_for_cached_captions(embedder: objec
     assert batcher.encode.calls == calls  # type: ignore[attr-defined]
     assert seen == ["encode-batcher", "encode-batcher"]
     with pytest.raises(ZeroDivisionError):
-        batcher.embed_then(CAPTIONS[:1], lambda tokens: 1 / 0)
+        batcher.embed_then(CAPTIONS[:1], FollowUp(lambda key, jobs: [1 / 0], "boom", None))
     assert batcher.embed(CAPTIONS[2:3]).shape == (1, 3)  # the worker goes on
 
 
-def test_the_event_loop_waits_for_many_callers_without_threads(embedder: object) -> None:
+def test_the_event_loop_waits_and_follow_ups_are_batched_too(embedder: object) -> None:
     encode = Counting(embedder)
     batcher = EncodeBatcher(encode, BatchingConfig(max_batch=64, max_wait_s=0.02))
+    follow_calls: list[int] = []
 
-    async def many() -> list[np.ndarray]:
-        jobs = [batcher.embed_then_async([c], lambda tokens: tokens[0]) for c in CAPTIONS]
+    def first_rows(
+        _key: object, jobs: list[tuple[int, np.ndarray]]
+    ) -> list[tuple[int, np.ndarray]]:
+        follow_calls.append(len(jobs))
+        return [(number, tokens[0]) for number, tokens in jobs]
+
+    async def many() -> list[tuple[int, np.ndarray]]:
+        jobs = [
+            batcher.embed_then_async([c], FollowUp(first_rows, "rows", i))
+            for i, c in enumerate(CAPTIONS)
+        ]
         return await asyncio.gather(*jobs)
 
-    tokens = np.stack(asyncio.run(many()))  # (32, 3)
-    assert encode.calls < len(CAPTIONS) / 2, encode.sizes
+    results = asyncio.run(many())
+    assert [number for number, _ in results] == list(range(len(CAPTIONS)))  # each its own
+    tokens = np.stack([row for _, row in results])  # (32, 3)
     np.testing.assert_allclose(tokens, np.asarray(embedder.embed(CAPTIONS)), atol=1e-5)  # type: ignore[attr-defined]
+    assert encode.calls < len(CAPTIONS) / 2, encode.sizes
+    assert len(follow_calls) == encode.calls and sum(follow_calls) == len(CAPTIONS)

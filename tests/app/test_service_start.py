@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gc
 import logging
 from pathlib import Path
 
@@ -50,6 +51,20 @@ def test_production_refuses_weak_settings() -> None:
         Settings(environment="production", admin_token="short", database_url="sqlite://")
     with pytest.raises(ValueError, match="DATABASE_URL"):
         Settings(environment="production")
+
+
+def test_what_start_up_loaded_is_left_out_of_garbage_collection(tmp_path: Path) -> None:
+    """Full collections walking the loaded models stalled requests; start-up freezes them."""
+    gc.unfreeze()
+    settings = Settings(
+        data_dir=tmp_path / "data",
+        models_dir=tmp_path / "models",
+        database_url=f"sqlite:///{tmp_path / 'db.sqlite'}",
+        preload_embedder=False,
+    )
+    app = create_app(settings)
+    assert gc.get_freeze_count() > 0
+    app.state.engine.dispose()
 
 
 def test_torch_threads_share_the_cores_among_the_workers(
