@@ -1,9 +1,10 @@
 """Sentence-BERT micro-batching across concurrent requests, with an LRU cache of captions.
 
-The service's routes run in a thread pool; each request that needs caption tokens hands its
-texts to one ``EncodeBatcher``. A single worker thread takes everything waiting (under
-load after at most ``max_wait_s`` for more to arrive, or as soon as ``max_batch`` texts
-wait), encodes it in one call, and wakes the callers. While it encodes, new requests queue
+Each request that needs caption tokens (from a route thread, or awaiting on the event loop)
+hands its texts, and what to do with their tokens, to one ``EncodeBatcher``. A single
+worker thread takes everything waiting (under load after at most ``max_wait_s`` for more
+to arrive, or as soon as ``max_batch`` texts wait), encodes it in one call, runs the
+follow-ups, and wakes the callers. While it encodes, new requests queue
 up, so under load batches grow by themselves; a lone request (the previous batch held one
 text) is encoded at once, without waiting for company. Repeated captions are answered from
 the cache without encoding.
@@ -14,12 +15,13 @@ from __future__ import annotations
 import asyncio
 import logging
 import threading
-from collections import OrderedDict
 from collections.abc import Callable, Hashable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+
+from app.services.lru import LruCache
 
 log = logging.getLogger(__name__)
 
@@ -62,9 +64,10 @@ class _Pending:
     result: Any = None
     error: BaseException | None = None
 
-    @property
-    def to_encode(self) -> int:
-        return sum(row is None for row in self.found)
+    to_encode: int = field(init=False)  # texts missing from the cache
+
+    def __post_init__(self) -> None:
+        self.to_encode = sum(row is None for row in self.found)
 
     def finish(self) -> None:
         self.done.set()
@@ -91,7 +94,7 @@ class EncodeBatcher:
 
     def __init__(self, encode: Encode, config: BatchingConfig | None = None) -> None:
         self.encode, self.config = encode, config or BatchingConfig()
-        self._cache: OrderedDict[str, np.ndarray] = OrderedDict()
+        self._cache: LruCache[str, np.ndarray] = LruCache(self.config.cache_size)
         self._queue: list[_Pending] = []
         self._cond = threading.Condition()
         self._worker: threading.Thread | None = None
@@ -134,14 +137,9 @@ class EncodeBatcher:
         texts = list(texts)
         if not texts:
             raise ValueError("no texts to embed")
+        found = [self._cache.get(text) for text in texts]
         with self._cond:
-            found = []
-            for text in texts:
-                row = self._cache.get(text)
-                if row is not None:
-                    self._cache.move_to_end(text)
-                    self.cache_hits += 1
-                found.append(row)
+            self.cache_hits += sum(row is not None for row in found)
         return _Pending(texts, found, then)
 
     def _submit(self, pending: _Pending) -> _Pending:
@@ -229,12 +227,8 @@ class EncodeBatcher:
         if tokens.ndim != 2 or len(tokens) != len(texts):
             raise ValueError(f"encode must return ({len(texts)}, d), got {tokens.shape}")
         self.encode_calls += 1
-        with self._cond:
-            for text, row in zip(texts, tokens, strict=True):
-                self._cache[text] = row
-                self._cache.move_to_end(text)
-            while len(self._cache) > self.config.cache_size:
-                self._cache.popitem(last=False)
+        for text, row in zip(texts, tokens, strict=True):
+            self._cache.put(text, row)
         return dict(zip(texts, tokens, strict=True))
 
 

@@ -10,8 +10,6 @@ from __future__ import annotations
 import hashlib
 import logging
 import secrets
-import threading
-from collections import OrderedDict
 from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
@@ -24,6 +22,7 @@ from app.models import Participant, Study, Trial, utcnow
 from app.services import design
 from app.services.assignment import assign_group
 from app.services.errors import Conflict, Invalid, NotFound
+from app.services.lru import LruCache
 from app.services.resources import Resources
 from app.services.text import plain_text
 
@@ -232,29 +231,8 @@ _DONE = (
 )
 
 
-class _ContentCache:
-    """The last ``size`` runs' trial contents by participant token (a thread-safe LRU)."""
-
-    def __init__(self, size: int = 2048) -> None:
-        self.size = size
-        self._runs: OrderedDict[str, tuple[TrialContent, ...]] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def get(self, token: str) -> tuple[TrialContent, ...] | None:
-        with self._lock:
-            contents = self._runs.get(token)
-            if contents is not None:
-                self._runs.move_to_end(token)
-            return contents
-
-    def put(self, token: str, contents: tuple[TrialContent, ...]) -> None:
-        with self._lock:
-            self._runs[token] = contents
-            while len(self._runs) > self.size:
-                self._runs.popitem(last=False)
-
-
-_contents = _ContentCache()
+_contents: LruCache[str, tuple[TrialContent, ...]] = LruCache(2048)
+"""The last runs' trial contents by participant token."""
 
 
 def by_token(session: Session, token: str) -> Run:
@@ -264,7 +242,8 @@ def by_token(session: Session, token: str) -> Run:
     if not rows:
         raise NotFound("this participant link is not valid; open the study from its entry link")
     first = rows[0]
-    ids = [row.trial_id for row in rows if row.trial_id is not None]
+    trial_rows = [row for row in rows if row.trial_id is not None]  # none before the start
+    ids = [row.trial_id for row in trial_rows]
     trials = _trial_contents(session, token, first.id, ids)
     return Run(
         id=first.id,
@@ -275,8 +254,8 @@ def by_token(session: Session, token: str) -> Run:
             **{name: first._mapping[f"study_{name}"] for name in StudyView.__dataclass_fields__}
         ),
         trials=trials,
-        answered=[bool(row.answered) for row in rows if row.trial_id is not None],
-        unshown=[bool(row.unshown) for row in rows if row.trial_id is not None],
+        answered=[bool(row.answered) for row in trial_rows],
+        unshown=[bool(row.unshown) for row in trial_rows],
     )
 
 
