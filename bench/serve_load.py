@@ -19,14 +19,13 @@ import argparse
 import asyncio
 import os
 import re
-import subprocess
 import sys
 import tempfile
 import threading
 import time
 import uuid
 import zlib
-from collections import Counter, defaultdict
+from collections import defaultdict
 from collections.abc import Coroutine
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +40,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "app"))
 sys.path.insert(0, str(REPO))
 
-from live_server import LiveServer, server_env  # noqa: E402
+from live_server import LiveServer, connections_per_process, server_env  # noqa: E402
 
 from agents import data  # noqa: E402
 from app.models import Participant, Trial  # noqa: E402
@@ -216,26 +215,16 @@ def server_cpu_s(root: int) -> float:
     return total
 
 
-def connections_per_worker(port: int) -> str:
-    """How the kernel spread the open keep-alive connections over the workers ("25/7"):
-    uvicorn's workers share one listening socket, and the split is often uneven."""
-    try:
-        out = subprocess.run(
-            ["ss", "-tnpH", "state", "established", f"( sport = :{port} )"],
-            capture_output=True,
-            text=True,
-            timeout=10,
-        ).stdout
-    except (OSError, subprocess.SubprocessError):
-        return "unknown (no ss)"
-    counts = Counter(re.findall(r"pid=(\d+)", out))
-    return "/".join(str(n) for _, n in counts.most_common()) or "unknown"
+def connections_per_worker(server: LiveServer) -> str:
+    """How the kernel spread the open keep-alive connections over the workers ("17/15")."""
+    counts = connections_per_process(server.port, server.worker_pids())
+    return "/".join(str(n) for _, n in counts.most_common()) or "none"
 
 
-def run_watching_spread(port: int, phase: Coroutine[Any, Any, float]) -> tuple[float, str]:
+def run_watching_spread(server: LiveServer, phase: Coroutine[Any, Any, float]) -> tuple[float, str]:
     """Run ``phase`` (returns its wall time) and note the connection spread half a second in."""
     spread = ["unknown"]
-    timer = threading.Timer(0.5, lambda: spread.__setitem__(0, connections_per_worker(port)))
+    timer = threading.Timer(0.5, lambda: spread.__setitem__(0, connections_per_worker(server)))
     timer.start()
     wall = asyncio.run(phase)
     timer.join()
@@ -368,7 +357,7 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             studies = setup_studies(base, args.trials)
             cpu0, client0 = server_cpu_s(server.process.pid), time.process_time()  # type: ignore[union-attr]
             wall, spread = run_watching_spread(
-                server.port,
+                server,
                 run_participants(server.port, studies, args.participants, args.clients, st),
             )
             cpu_ms = (server_cpu_s(server.process.pid) - cpu0) * 1000  # type: ignore[union-attr]
@@ -405,7 +394,7 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             texts = captions(args.predict, 2)
             cpu0 = server_cpu_s(server.process.pid)  # type: ignore[union-attr]
             pwall, pspread = run_watching_spread(
-                server.port,
+                server,
                 run_predict(server.port, pairs, texts, args.clients, st, "POST predict"),
             )
             predict_cpu = (server_cpu_s(server.process.pid) - cpu0) * 1000 / len(texts)  # type: ignore[union-attr]

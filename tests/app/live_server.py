@@ -9,6 +9,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -30,6 +31,21 @@ def tcp_sockets(port: int, state: str) -> set[str]:
             if int(fields[1].rsplit(":", 1)[1], 16) == port and fields[3] == state:
                 inodes.add(fields[9])
     return inodes
+
+
+def connections_per_process(port: int, pids: set[int]) -> Counter[int]:
+    """Established connections on local ``port`` held by each of ``pids``."""
+    inodes = tcp_sockets(port, ESTABLISHED)
+    counts: Counter[int] = Counter()
+    for pid in pids:
+        for fd in Path(f"/proc/{pid}/fd").iterdir():
+            try:
+                target = os.readlink(fd)
+            except OSError:
+                continue
+            if target.startswith("socket:[") and target[8:-1] in inodes:
+                counts[pid] += 1
+    return counts
 
 
 def free_port() -> int:
@@ -81,6 +97,23 @@ class LiveServer:
 
     def log(self) -> str:
         return self.log_path.read_text(errors="replace")[-4000:] if self.log_path else ""
+
+    def worker_pids(self) -> set[int]:
+        """The processes serving requests: the server itself with one worker, else its
+        children (not multiprocessing's resource tracker)."""
+        assert self.process is not None
+        if self.workers == 1:
+            return {self.process.pid}
+        found = set()
+        for stat in Path("/proc").glob("[0-9]*/stat"):
+            try:
+                ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
+                cmdline = (stat.parent / "cmdline").read_bytes()
+            except (OSError, ValueError):
+                continue
+            if ppid == self.process.pid and b"resource_tracker" not in cmdline:
+                found.add(int(stat.parent.name))
+        return found
 
     def kill9(self) -> None:
         """SIGKILL the whole process group (the uvicorn supervisor and its workers)."""

@@ -6,42 +6,12 @@ import os
 import signal
 import socket
 import time
-from collections import Counter
 from pathlib import Path
 
 import httpx
 import pytest
-from live_server import ESTABLISHED, LiveServer, server_env, tcp_sockets
+from live_server import LiveServer, connections_per_process, server_env
 from study_helpers import ADMIN_TOKEN
-
-
-def _workers(parent: int) -> set[int]:
-    """The server's worker processes (children running app.serve, not the resource tracker)."""
-    found = set()
-    for stat in Path("/proc").glob("[0-9]*/stat"):
-        try:
-            ppid = int(stat.read_text().rsplit(")", 1)[1].split()[1])
-            cmdline = (stat.parent / "cmdline").read_bytes()
-        except (OSError, ValueError):
-            continue
-        if ppid == parent and b"resource_tracker" not in cmdline:
-            found.add(int(stat.parent.name))
-    return found
-
-
-def _connections_per_process(port: int, pids: set[int]) -> Counter[int]:
-    """Established connections on ``port`` held by each of ``pids``."""
-    inodes = tcp_sockets(port, ESTABLISHED)
-    counts: Counter[int] = Counter()
-    for pid in pids:
-        for fd in Path(f"/proc/{pid}/fd").iterdir():
-            try:
-                target = os.readlink(fd)
-            except OSError:
-                continue
-            if target.startswith("socket:[") and target[8:-1] in inodes:
-                counts[pid] += 1
-    return counts
 
 
 @pytest.mark.slow
@@ -54,11 +24,11 @@ def test_two_workers_share_connections_and_a_dead_one_is_replaced(
     server = LiveServer(env, workers=2, log_path=tmp_path / "server.log").start()
     assert server.process is not None
     try:
-        workers = _workers(server.process.pid)
+        workers = server.worker_pids()
         assert len(workers) == 2, workers
         held = [socket.create_connection(("127.0.0.1", server.port)) for _ in range(40)]
         time.sleep(0.5)
-        spread = _connections_per_process(server.port, workers)
+        spread = connections_per_process(server.port, workers)
         for sock in held:
             sock.close()
         # Each worker listens on its own SO_REUSEPORT socket: both get connections (with
@@ -68,7 +38,7 @@ def test_two_workers_share_connections_and_a_dead_one_is_replaced(
         os.kill(victim, signal.SIGKILL)
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline:
-            now = _workers(server.process.pid)
+            now = server.worker_pids()
             if len(now) == 2 and victim not in now:
                 break
             time.sleep(0.2)
@@ -82,7 +52,7 @@ def test_two_workers_share_connections_and_a_dead_one_is_replaced(
             except httpx.HTTPError:
                 time.sleep(0.2)
         assert answers == [200] * 20
-        workers = _workers(server.process.pid)
+        workers = server.worker_pids()
     finally:
         server.stop()
     deadline = time.monotonic() + 30
