@@ -102,6 +102,8 @@ def check_pair(res: Resources, image_ids: list[str]) -> None:
 
 Item = tuple[str, list[str], str | None]
 """(caption, [image a, image b], team or None)."""
+Listened = tuple[np.ndarray, np.ndarray]
+"""(language tokens (k, 3), probabilities (k, 2)) of k requests."""
 
 
 @dataclass(frozen=True)
@@ -124,7 +126,12 @@ class _Checked:
         """The listening the caption batcher does for ``rows`` once their tokens exist."""
         return FollowUp(listen_many, team.id, (team, self.candidates[rows]))
 
-    def predictions(self, tokens: np.ndarray, probs: np.ndarray) -> list[Prediction]:
+    def predictions(self, done: list[tuple[list[int], Listened]]) -> list[Prediction]:
+        """The answers from each team's (rows, (tokens, probabilities))."""
+        tokens = np.zeros((len(self.items), 3), dtype=np.float32)  # (n, 3)
+        probs = np.zeros((len(self.items), 2), dtype=np.float64)  # (n, 2)
+        for rows, (found, chosen) in done:
+            tokens[rows], probs[rows] = found, chosen
         return [
             Prediction(
                 choice=image_ids[int(np.argmax(probs[i]))],
@@ -138,7 +145,7 @@ class _Checked:
 
 def listen_many(
     _team_id: Hashable, jobs: list[tuple[tuple[Any, np.ndarray], np.ndarray]]
-) -> list[tuple[np.ndarray, np.ndarray]]:
+) -> list[Listened]:
     """One team listens to many requests at once: ((team, candidates (k_i, 2, 10)), language
     tokens (k_i, 3)) per request -> (tokens, probabilities (k_i, 2)) per request."""
     team = jobs[0][0][0]
@@ -165,24 +172,26 @@ def predict(res: Resources, items: list[Item]) -> list[Prediction]:
     Sentence-BERT captions go to the shared batcher, whose worker thread also runs their
     listeners, batched with other requests'; each team listens in one call.
     """
+    return _predict_checked(res, _check(res, items))
+
+
+def _predict_checked(res: Resources, checked: _Checked) -> list[Prediction]:
     from agents import language
 
-    checked = _check(res, items)
-    tokens = np.zeros((len(items), 3), dtype=np.float32)  # (n, 3)
-    probs = np.zeros((len(items), 2), dtype=np.float64)  # (n, 2)
+    done = []
     for team, rows in checked.by_team():
         texts = [checked.captions[i] for i in rows]
         try:
             if team.embedder == "bert":  # shared across concurrent requests: one encode for many
-                done = res.caption_batcher().embed_then(texts, checked.follow_up(team, rows))
+                listened = res.caption_batcher().embed_then(texts, checked.follow_up(team, rows))
             else:
                 found = np.asarray(res.language_embedder(team.embedder).embed(texts), np.float32)
                 with _LISTEN_ONE_AT_A_TIME:
-                    (done,) = listen_many(team.id, [((team, checked.candidates[rows]), found)])
+                    (listened,) = listen_many(team.id, [((team, checked.candidates[rows]), found)])
         except language.LanguageError as exc:
             raise Invalid(str(exc)) from exc
-        tokens[rows], probs[rows] = done
-    return checked.predictions(tokens, probs)
+        done.append((rows, listened))
+    return checked.predictions(done)
 
 
 async def predict_async(res: Resources, items: list[Item]) -> list[Prediction]:
@@ -193,10 +202,10 @@ async def predict_async(res: Resources, items: list[Item]) -> list[Prediction]:
     checked = _check(res, items)
     batcher = res.loaded_caption_batcher()
     if batcher is None or any(t.embedder != "bert" for t in checked.teams):
-        return await run_in_threadpool(predict, res, items)
+        return await run_in_threadpool(_predict_checked, res, checked)
     groups = checked.by_team()
     try:
-        done = await asyncio.gather(
+        listened = await asyncio.gather(
             *(
                 batcher.embed_then_async(
                     [checked.captions[i] for i in rows], checked.follow_up(team, rows)
@@ -206,8 +215,6 @@ async def predict_async(res: Resources, items: list[Item]) -> list[Prediction]:
         )
     except language.LanguageError as exc:
         raise Invalid(str(exc)) from exc
-    tokens = np.zeros((len(items), 3), dtype=np.float32)  # (n, 3)
-    probs = np.zeros((len(items), 2), dtype=np.float64)  # (n, 2)
-    for (_, rows), (found, chosen) in zip(groups, done, strict=True):
-        tokens[rows], probs[rows] = found, chosen
-    return checked.predictions(tokens, probs)
+    return checked.predictions(
+        [(rows, out) for (_, rows), out in zip(groups, listened, strict=True)]
+    )
