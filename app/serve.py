@@ -48,6 +48,7 @@ def serve(options: ServeOptions) -> None:
     if options.workers == 1:
         uvicorn.run(APP, host=options.host, port=options.port, **options.uvicorn_kwargs())
         return
+    _refuse_a_taken_port(options.host, options.port)
     sockets = [_listening_socket(options.host, options.port) for _ in range(options.workers)]
     stopping = False
 
@@ -72,17 +73,33 @@ def serve(options: ServeOptions) -> None:
         worker.join(timeout=30)
 
 
+def _refuse_a_taken_port(host: str, port: int) -> None:
+    """Refuse a port another server listens on.
+
+    ``SO_REUSEPORT`` binds succeed beside any other ``SO_REUSEPORT`` listener of the same
+    user, so a second ``protocomm serve --workers N`` on a busy port would start and
+    silently take part of the first one's connections; a plain bind fails there.
+    """
+    _bind(host, port, share=False).close()
+
+
 def _listening_socket(host: str, port: int) -> socket.socket:
+    sock = _bind(host, port, share=True)
+    sock.set_inheritable(True)
+    return sock
+
+
+def _bind(host: str, port: int, share: bool) -> socket.socket:
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     sock = socket.socket(family, socket.SOCK_STREAM)
     sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+    if share:
+        sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
     try:
         sock.bind((host, port))
     except OSError as exc:
         sock.close()
         raise ValueError(f"cannot listen on {host}:{port}: {exc.strerror}") from exc
-    sock.set_inheritable(True)
     return sock
 
 

@@ -75,3 +75,10 @@ def test_serve_refuses_no_workers_and_a_taken_port(
         port = str(taken.getsockname()[1])
         assert cli.main(["serve", "--port", port, "--workers", "2"]) == 2
     assert "cannot listen on 127.0.0.1" in capsys.readouterr().err
+    with socket.socket() as shared:  # what each worker of another `protocomm serve` holds
+        shared.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEPORT, 1)
+        shared.bind(("127.0.0.1", 0))
+        shared.listen()
+        port = str(shared.getsockname()[1])
+        assert cli.main(["serve", "--port", port, "--workers", "2"]) == 2
+    assert "cannot listen on 127.0.0.1" in capsys.readouterr().err
