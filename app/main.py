@@ -63,6 +63,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         app.include_router(module.router)
     _install_error_handlers(app)
     app.state.login_throttle = LoginThrottle()
+    app.add_middleware(listener.PredictFastPath, resources=lambda: app.state.resources)
     middleware.install(app)
     # Everything loaded so far (models, teams, features: millions of objects) lives as long
     # as the process; left to the collector, each full collection walked all of it and

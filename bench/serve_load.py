@@ -250,6 +250,45 @@ def raw_encode_rate(embedder: object, seconds: float = 3.0, batch: int = 64) -> 
     return done / (time.perf_counter() - start), (time.process_time() - cpu) * 1000 / done
 
 
+def predict_rounds(
+    server: LiveServer,
+    pairs: list[list[str]],
+    args: argparse.Namespace,
+    embedder: object,
+    st: Stats,
+) -> list[str]:
+    """Raw encode, then the predict endpoint at ``args.clients`` clients, ``args.rounds``
+    times; the lines to print, the median ratio last.
+
+    Raw encode is measured in this process while the (idle) server holds its model: the
+    machine state the predict phase right after it sees. The shared host's speed drifts by
+    a third within minutes, so each ratio compares neighbours and the median is reported.
+    """
+    lines, ratios = [], []
+    texts = captions(args.predict * args.rounds, 2)  # distinct across rounds too
+    for r in range(args.rounds):
+        raw_rate, raw_cpu = raw_encode_rate(embedder)
+        mine = texts[r :: args.rounds]
+        cpu0 = server_cpu_s(server.process.pid)  # type: ignore[union-attr]
+        wall, spread = run_watching_spread(
+            server, run_predict(server.port, pairs, mine, args.clients, st, "POST predict")
+        )
+        cpu = (server_cpu_s(server.process.pid) - cpu0) * 1000 / len(mine)  # type: ignore[union-attr]
+        rate = len(mine) / wall
+        ratios.append(rate / raw_rate)
+        lines.append(
+            f"  round {r + 1}: predict {rate:.0f} captions/s = {rate / raw_rate:.2f} x raw "
+            f"batched encode ({raw_rate:.0f} captions/s); by CPU time: raw {raw_cpu:.1f} ms per "
+            f"caption, predict {cpu:.1f} ms per request (everything included) = "
+            f"{raw_cpu / cpu:.2f} x raw; connections per worker {spread}"
+        )
+    lines.append(
+        f"predict at {args.clients} clients: {float(np.median(ratios)):.2f} x raw batched encode "
+        f"(median of {args.rounds} rounds: {', '.join(f'{x:.2f}' for x in ratios)})"
+    )
+    return lines
+
+
 def percentiles(values: list[float]) -> str:
     ms = np.asarray(values) * 1000
     p50, p95, p99 = np.percentile(ms, [50, 95, 99])
@@ -388,30 +427,13 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             asyncio.run(
                 run_predict(server.port, pairs, captions(40, 1), 1, low, "predict 1 client")
             )
-            # Raw encode measured now, in this process, while the (idle) server holds its
-            # model: the same machine state the predict phase right after it sees.
-            raw_rate, raw_cpu = raw_encode_rate(embedder)
-            texts = captions(args.predict, 2)
-            cpu0 = server_cpu_s(server.process.pid)  # type: ignore[union-attr]
-            pwall, pspread = run_watching_spread(
-                server,
-                run_predict(server.port, pairs, texts, args.clients, st, "POST predict"),
-            )
-            predict_cpu = (server_cpu_s(server.process.pid) - cpu0) * 1000 / len(texts)  # type: ignore[union-attr]
-            rate = len(st.latency["POST predict"]) / pwall
+            rounds = predict_rounds(server, pairs, args, embedder, st)
             st.latency["predict 1 client"] = low.latency["predict 1 client"]
             st.errors_5xx += low.errors_5xx
             for name, values in sorted(st.latency.items()):
                 print(f"  {name:22s} n={len(values):5d}  {percentiles(values)}")
-            print(
-                f"predict at {args.clients} clients: {rate:.0f} captions/s = "
-                f"{rate / raw_rate:.2f} x raw batched encode ({raw_rate:.0f} captions/s); "
-                f"connections per worker {pspread}"
-            )
-            print(
-                f"by CPU time: raw encode {raw_cpu:.1f} ms per caption, predict {predict_cpu:.1f} "
-                f"ms per request (everything included) = {raw_cpu / predict_cpu:.2f} x raw"
-            )
+            for line in rounds:
+                print(line)
         finally:
             server.stop()
         st.lost, st.duplicated = verify(url, st)
@@ -432,7 +454,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--clients", type=int, default=32)
     parser.add_argument("--participants", type=int, default=256)
     parser.add_argument("--trials", type=int, default=10, help="trials per participant (+1 check)")
-    parser.add_argument("--predict", type=int, default=1024, help="predict requests per config")
+    parser.add_argument("--predict", type=int, default=1024, help="predict requests per round")
+    parser.add_argument("--rounds", type=int, default=3, help="raw encode + predict rounds")
     args = parser.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     print(f"load: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at start")

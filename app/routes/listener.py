@@ -2,14 +2,17 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Annotated
 
 import numpy as np
 from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response
+from pydantic import ValidationError
 
 from agents import data
 from app.deps import ResourcesDep
+from app.middleware import ASGIApp, Message, Receive, Scope, Send
 from app.schemas import (
     EmbedRequest,
     EmbedResponse,
@@ -22,7 +25,8 @@ from app.schemas import (
     TeamInfo,
 )
 from app.services import images, listener
-from app.services.errors import Invalid, NotFound
+from app.services.errors import Invalid, NotFound, ServiceError
+from app.services.resources import Resources
 
 router = APIRouter(tags=["listener"])
 
@@ -33,9 +37,19 @@ def health(res: ResourcesDep) -> dict[str, object]:
     return res.health()
 
 
-@router.post("/api/v1/listener/predict")
+PREDICT_PATH = "/api/v1/listener/predict"
+
+
+@router.post(PREDICT_PATH)
 async def predict(body: ListenerRequest, res: ResourcesDep) -> ListenerResponse:
-    """Which of two images a caption refers to, according to a team's listener."""
+    """Which of two images a caption refers to, according to a team's listener.
+
+    ``PredictFastPath`` answers the requests that succeed; this route, the others.
+    """
+    return await predict_one(res, body)
+
+
+async def predict_one(res: Resources, body: ListenerRequest) -> ListenerResponse:
     (result,) = await listener.predict_async(res, [(body.caption, body.image_ids, body.team)])
     return ListenerResponse(**vars(result))
 
@@ -117,3 +131,68 @@ def teams(res: ResourcesDep) -> list[TeamInfo]:
         )
         for t in res.teams.values()
     ]
+
+
+class PredictFastPath:
+    """Answers ``POST /api/v1/listener/predict`` without FastAPI's per-request machinery.
+
+    FastAPI's routing through every route, dependency solving, validation and response
+    serialization cost 0.3 ms of CPU per request here (a cached caption's whole request
+    went from 0.65 to 0.3-0.45 ms; an encoded one costs about 3), paid on every request
+    of the busiest API route. This takes only the requests it can answer: a JSON body that
+    validates and predicts. Anything else (another content type, an invalid body, an
+    unknown team or image) is replayed to the app, whose ``predict`` route answers it as
+    usual, so errors and the OpenAPI schema keep one source.
+    """
+
+    def __init__(self, app: ASGIApp, resources: Callable[[], Resources]) -> None:
+        self.app, self.resources = app, resources
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if not (
+            scope["type"] == "http"
+            and scope["path"] == PREDICT_PATH
+            and scope["method"] == "POST"
+            and _is_json(scope["headers"])
+        ):
+            await self.app(scope, receive, send)
+            return
+        messages, body = await _read_body(receive)
+        try:
+            answer = await predict_one(self.resources(), ListenerRequest.model_validate_json(body))
+        except (ValidationError, ServiceError):
+            await self.app(scope, _replay(messages, receive), send)
+            return
+        payload = answer.model_dump_json().encode()
+        headers = [
+            (b"content-type", b"application/json"),
+            (b"content-length", b"%d" % len(payload)),
+        ]
+        await send({"type": "http.response.start", "status": 200, "headers": headers})
+        await send({"type": "http.response.body", "body": payload})
+
+
+def _is_json(headers: list[tuple[bytes, bytes]]) -> bool:
+    for name, value in headers:
+        if name == b"content-type":
+            return value.split(b";", 1)[0].strip().lower() == b"application/json"
+    return False
+
+
+async def _read_body(receive: Receive) -> tuple[list[Message], bytes]:
+    messages = []
+    while True:
+        message = await receive()
+        messages.append(message)
+        if message["type"] != "http.request" or not message.get("more_body", False):
+            break
+    return messages, b"".join(m.get("body", b"") for m in messages)
+
+
+def _replay(messages: list[Message], receive: Receive) -> Receive:
+    pending = list(messages)
+
+    async def replayed() -> Message:
+        return pending.pop(0) if pending else await receive()
+
+    return replayed

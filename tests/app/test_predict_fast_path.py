@@ -1,0 +1,91 @@
+"""The predict fast path: it answers valid requests itself and hands every other request,
+body intact, to the app's route."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import httpx
+import numpy as np
+from fastapi.testclient import TestClient
+
+from app.middleware import Message, Receive, Scope, Send
+from app.routes.listener import PREDICT_PATH, PredictFastPath
+from app.services import listener
+
+PAIR = ["test-00001", "test-00012"]
+
+
+class RouteStandIn:
+    """Where the fast path sends what it does not answer: records each request's body."""
+
+    def __init__(self) -> None:
+        self.bodies: list[bytes] = []
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        body, more = b"", True
+        while more:
+            message: Message = await receive()
+            body, more = body + message.get("body", b""), message.get("more_body", False)
+        self.bodies.append(body)
+        await send({"type": "http.response.start", "status": 418, "headers": []})
+        await send({"type": "http.response.body", "body": b"route"})
+
+
+def _post_all(app: PredictFastPath, requests: list[tuple[bytes, str]]) -> list[httpx.Response]:
+    async def post_all() -> list[httpx.Response]:
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as http:
+            return [
+                await http.post(PREDICT_PATH, content=body, headers={"content-type": kind})
+                for body, kind in requests
+            ]
+
+    return asyncio.run(post_all())
+
+
+def test_valid_requests_never_reach_the_route_and_others_arrive_intact(
+    client: TestClient, teams: dict[str, str]
+) -> None:
+    resources = client.app.state.resources  # type: ignore[attr-defined]
+    route = RouteStandIn()
+    fast = PredictFastPath(route, resources=lambda: resources)
+    valid = json.dumps({"caption": "a fluffy kitten", "image_ids": PAIR}).encode()
+    refused = [
+        (b'{"caption": "a cat", "image_ids": ', "application/json"),  # not JSON
+        (json.dumps({"caption": "a cat", "image_ids": PAIR, "x": 1}).encode(), "application/json"),
+        (
+            json.dumps({"caption": "a cat", "image_ids": PAIR, "team": "nope"}).encode(),
+            "application/json",
+        ),
+        (valid, "text/plain"),  # not read at all: the route decides
+    ]
+    answers = _post_all(fast, [(valid, "application/json; charset=utf-8"), *refused])
+    assert answers[0].status_code == 200
+    (expected,) = listener.predict(resources, [("a fluffy kitten", PAIR, None)])
+    assert answers[0].json() == vars(expected)
+    assert [a.status_code for a in answers[1:]] == [418] * len(refused)
+    assert route.bodies == [body for body, _ in refused]
+
+
+def test_the_whole_app_answers_the_same_either_way(
+    client: TestClient, teams: dict[str, str]
+) -> None:
+    body = {"caption": "a big red truck", "image_ids": PAIR, "team": teams["zero-shot"]}
+    installed = [m.cls for m in client.app.user_middleware]  # type: ignore[attr-defined]
+    assert PredictFastPath in installed
+    fast = client.post(PREDICT_PATH, json=body)
+    assert fast.status_code == 200
+    assert fast.headers["x-content-type-options"] == "nosniff"  # inside the protective layers
+    # Not declared as JSON: the fast path steps aside and FastAPI's route refuses it.
+    routed = client.post(
+        PREDICT_PATH, content=json.dumps(body), headers={"content-type": "text/plain"}
+    )
+    assert routed.status_code == 422
+    # The token and the choice are the listener's, whichever way the request went.
+    (expected,) = listener.predict(
+        client.app.state.resources, [(body["caption"], PAIR, body["team"])]
+    )  # type: ignore[attr-defined]
+    assert fast.json()["choice"] == expected.choice
+    np.testing.assert_allclose(fast.json()["token"], expected.token, atol=1e-6)
