@@ -8,7 +8,8 @@ the predict endpoint's throughput as a ratio of it), and checks in the database 
 acknowledged response is stored exactly once. Bounded in count and time.
 
     PROTOCOMM_DATA_DIR=/work/data .venv/bin/python bench/serve_load.py \\
-        [--db sqlite postgres] [--workers 1 2] [--clients 32] [--participants 256]
+        [--db sqlite postgres] [--workers 1 2] [--clients 32] [--participants 256] \\
+        [--predict 1024] [--rounds 3] [--predict-clients 32 64]
 
 The last line is ``lost: N, duplicated: M, 5xx: K`` summed over every configuration.
 """
@@ -242,11 +243,12 @@ def load_embedder() -> object:
 
 def raw_encode_rate(embedder: object, seconds: float = 3.0, batch: int = 64) -> tuple[float, float]:
     """(captions/s, CPU ms per caption) of the embedder called directly with batches of
-    ``batch`` distinct texts."""
-    done, start, cpu, seed = 0, time.perf_counter(), time.process_time(), 0
+    ``batch`` distinct texts (made before the clock starts)."""
+    batches = [captions(batch, seed) for seed in range(100)]
+    done, start, cpu = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - start < seconds:
-        embedder.embed(captions(batch, seed))  # type: ignore[attr-defined]
-        done, seed = done + batch, seed + 1
+        embedder.embed(batches[done // batch % len(batches)])  # type: ignore[attr-defined]
+        done += batch
     return done / (time.perf_counter() - start), (time.process_time() - cpu) * 1000 / done
 
 
@@ -257,35 +259,40 @@ def predict_rounds(
     embedder: object,
     st: Stats,
 ) -> list[str]:
-    """Raw encode, then the predict endpoint at ``args.clients`` clients, ``args.rounds``
-    times; the lines to print, the median ratio last.
+    """Raw encode, then the predict endpoint at each of ``args.predict_clients``, ``args.rounds``
+    times; the lines to print, a median ratio per client count last.
 
     Raw encode is measured in this process while the (idle) server holds its model: the
     machine state the predict phase right after it sees. The shared host's speed drifts by
     a third within minutes, so each ratio compares neighbours and the median is reported.
     """
-    lines, ratios = [], []
-    texts = captions(args.predict * args.rounds, 2)  # distinct across rounds too
+    lines: list[str] = []
+    ratios: dict[int, list[float]] = defaultdict(list)
+    texts = iter(captions(args.predict * args.rounds * len(args.predict_clients), 2))
     for r in range(args.rounds):
         raw_rate, raw_cpu = raw_encode_rate(embedder)
-        mine = texts[r :: args.rounds]
-        cpu0 = server_cpu_s(server.process.pid)  # type: ignore[union-attr]
-        wall, spread = run_watching_spread(
-            server, run_predict(server.port, pairs, mine, args.clients, st, "POST predict")
-        )
-        cpu = (server_cpu_s(server.process.pid) - cpu0) * 1000 / len(mine)  # type: ignore[union-attr]
-        rate = len(mine) / wall
-        ratios.append(rate / raw_rate)
+        for clients in args.predict_clients:
+            mine = [next(texts) for _ in range(args.predict)]  # never seen before: no cache hits
+            cpu0 = server_cpu_s(server.process.pid)  # type: ignore[union-attr]
+            name = f"POST predict ({clients} clients)"
+            wall, spread = run_watching_spread(
+                server, run_predict(server.port, pairs, mine, clients, st, name)
+            )
+            cpu = (server_cpu_s(server.process.pid) - cpu0) * 1000 / len(mine)  # type: ignore[union-attr]
+            rate = len(mine) / wall
+            ratios[clients].append(rate / raw_rate)
+            lines.append(
+                f"  round {r + 1}, {clients} clients: predict {rate:.0f} captions/s = "
+                f"{rate / raw_rate:.2f} x raw batched encode ({raw_rate:.0f} captions/s); by CPU "
+                f"time: raw {raw_cpu:.1f} ms per caption, predict {cpu:.1f} ms per request "
+                f"(everything included) = {raw_cpu / cpu:.2f} x raw; connections per worker "
+                f"{spread}"
+            )
+    for clients, mine in ratios.items():
         lines.append(
-            f"  round {r + 1}: predict {rate:.0f} captions/s = {rate / raw_rate:.2f} x raw "
-            f"batched encode ({raw_rate:.0f} captions/s); by CPU time: raw {raw_cpu:.1f} ms per "
-            f"caption, predict {cpu:.1f} ms per request (everything included) = "
-            f"{raw_cpu / cpu:.2f} x raw; connections per worker {spread}"
+            f"predict at {clients} clients: {float(np.median(mine)):.2f} x raw batched encode "
+            f"(median of {args.rounds} rounds: {', '.join(f'{x:.2f}' for x in mine)})"
         )
-    lines.append(
-        f"predict at {args.clients} clients: {float(np.median(ratios)):.2f} x raw batched encode "
-        f"(median of {args.rounds} rounds: {', '.join(f'{x:.2f}' for x in ratios)})"
-    )
     return lines
 
 
@@ -431,7 +438,7 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             st.latency["predict 1 client"] = low.latency["predict 1 client"]
             st.errors_5xx += low.errors_5xx
             for name, values in sorted(st.latency.items()):
-                print(f"  {name:22s} n={len(values):5d}  {percentiles(values)}")
+                print(f"  {name:26s} n={len(values):5d}  {percentiles(values)}")
             for line in rounds:
                 print(line)
         finally:
@@ -451,11 +458,14 @@ def main(argv: list[str] | None = None) -> int:
         "--db", nargs="+", default=["sqlite", "postgres"], choices=["sqlite", "postgres"]
     )
     parser.add_argument("--workers", nargs="+", type=int, default=[1, 2])
-    parser.add_argument("--clients", type=int, default=32)
+    parser.add_argument("--clients", type=int, default=32, help="concurrent participants")
     parser.add_argument("--participants", type=int, default=256)
     parser.add_argument("--trials", type=int, default=10, help="trials per participant (+1 check)")
     parser.add_argument("--predict", type=int, default=1024, help="predict requests per round")
     parser.add_argument("--rounds", type=int, default=3, help="raw encode + predict rounds")
+    parser.add_argument(
+        "--predict-clients", nargs="+", type=int, default=[32, 64], help="concurrent API clients"
+    )
     args = parser.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     print(f"load: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at start")
