@@ -39,13 +39,21 @@ SECURITY_HEADERS = [
 ]
 
 
-async def _send_json(
+async def send_json(
+    send: Send, status: int, body: bytes, extra: list[tuple[bytes, bytes]] | None = None
+) -> None:
+    """Answer with ``body``, already JSON, straight on the ASGI ``send``."""
+    headers = [(b"content-type", b"application/json"), (b"content-length", b"%d" % len(body))]
+    await send(
+        {"type": "http.response.start", "status": status, "headers": headers + (extra or [])}
+    )
+    await send({"type": "http.response.body", "body": body})
+
+
+async def _send_detail(
     send: Send, status: int, detail: str, extra: list[tuple[bytes, bytes]]
 ) -> None:
-    body = json.dumps({"detail": detail}).encode()
-    headers = [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode())]
-    await send({"type": "http.response.start", "status": status, "headers": headers + extra})
-    await send({"type": "http.response.body", "body": body})
+    await send_json(send, status, json.dumps({"detail": detail}).encode(), extra)
 
 
 class BodyLimit:
@@ -61,7 +69,7 @@ class BodyLimit:
         length = dict(scope["headers"]).get(b"content-length")
         too_big = f"request body is larger than {self.limit} bytes"
         if length is not None and (not length.isdigit() or int(length) > self.limit):
-            await _send_json(send, 413, too_big, [(b"connection", b"close")])
+            await _send_detail(send, 413, too_big, [(b"connection", b"close")])
             return
         seen = 0
         started = refused = False
@@ -77,7 +85,7 @@ class BodyLimit:
                 if seen > self.limit and not refused:
                     refused = True
                     if not started:
-                        await _send_json(send, 413, too_big, [(b"connection", b"close")])
+                        await _send_detail(send, 413, too_big, [(b"connection", b"close")])
                     raise _TooBig
             return message
 
@@ -119,7 +127,7 @@ class CrossSiteGuard:
         if scope["type"] == "http" and scope["method"] in UNSAFE and self._guarded(scope):
             headers = {k.decode("latin-1"): v.decode("latin-1") for k, v in scope["headers"]}
             if self._cross_site(headers):
-                await _send_json(send, 403, "cross-site request refused (CSRF protection)", [])
+                await _send_detail(send, 403, "cross-site request refused (CSRF protection)", [])
                 return
         await self.app(scope, receive, send)
 

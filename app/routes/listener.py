@@ -12,7 +12,7 @@ from pydantic import ValidationError
 
 from agents import data
 from app.deps import ResourcesDep
-from app.middleware import ASGIApp, Message, Receive, Scope, Send
+from app.middleware import ASGIApp, Message, Receive, Scope, Send, send_json
 from app.schemas import (
     EmbedRequest,
     EmbedResponse,
@@ -163,13 +163,7 @@ class PredictFastPath:
         except (ValidationError, ServiceError):
             await self.app(scope, _replay(messages, receive), send)
             return
-        payload = answer.model_dump_json().encode()
-        headers = [
-            (b"content-type", b"application/json"),
-            (b"content-length", b"%d" % len(payload)),
-        ]
-        await send({"type": "http.response.start", "status": 200, "headers": headers})
-        await send({"type": "http.response.body", "body": payload})
+        await send_json(send, 200, answer.model_dump_json().encode())
 
 
 def _is_json(headers: list[tuple[bytes, bytes]]) -> bool:

@@ -8,6 +8,7 @@ import json
 
 import httpx
 import numpy as np
+from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
 from app.middleware import Message, Receive, Scope, Send
@@ -72,8 +73,10 @@ def test_valid_requests_never_reach_the_route_and_others_arrive_intact(
 def test_the_whole_app_answers_the_same_either_way(
     client: TestClient, teams: dict[str, str]
 ) -> None:
+    app = client.app
+    assert isinstance(app, FastAPI)
     body = {"caption": "a big red truck", "image_ids": PAIR, "team": teams["zero-shot"]}
-    installed = [m.cls for m in client.app.user_middleware]  # type: ignore[attr-defined]
+    installed = [m.cls for m in app.user_middleware]
     assert PredictFastPath in installed
     fast = client.post(PREDICT_PATH, json=body)
     assert fast.status_code == 200
@@ -84,8 +87,6 @@ def test_the_whole_app_answers_the_same_either_way(
     )
     assert routed.status_code == 422
     # The token and the choice are the listener's, whichever way the request went.
-    (expected,) = listener.predict(
-        client.app.state.resources, [(body["caption"], PAIR, body["team"])]
-    )  # type: ignore[attr-defined]
+    (expected,) = listener.predict(app.state.resources, [(body["caption"], PAIR, body["team"])])
     assert fast.json()["choice"] == expected.choice
     np.testing.assert_allclose(fast.json()["token"], expected.token, atol=1e-6)
