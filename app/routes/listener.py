@@ -50,34 +50,29 @@ async def predict(body: ListenerRequest, res: ResourcesDep) -> ListenerResponse:
 
 
 async def predict_one(res: Resources, body: ListenerRequest) -> ListenerResponse:
-    (result,) = await listener.predict_async(res, [(body.caption, body.image_ids, body.team)])
+    (result,) = await listener.predict(res, [(body.caption, body.image_ids, body.team)])
     return ListenerResponse(**vars(result))
 
 
 @router.post("/api/v1/listener/predict/batch")
-def predict_batch(body: ListenerBatchRequest, res: ResourcesDep) -> ListenerBatchResponse:
+async def predict_batch(body: ListenerBatchRequest, res: ResourcesDep) -> ListenerBatchResponse:
     """Many predictions at once (one embedding batch, one listener call per team)."""
     if len(body.items) > res.settings.max_batch:
         raise Invalid(
             f"a batch holds at most {res.settings.max_batch} items, got {len(body.items)}"
         )
-    results = listener.predict(res, [(i.caption, i.image_ids, i.team) for i in body.items])
+    items = [(i.caption, i.image_ids, i.team) for i in body.items]
+    results = await listener.predict(res, items)
     return ListenerBatchResponse(results=[ListenerResponse(**vars(r)) for r in results])
 
 
 @router.post("/api/v1/embed")
-def embed(body: EmbedRequest, res: ResourcesDep) -> EmbedResponse:
+async def embed(body: EmbedRequest, res: ResourcesDep) -> EmbedResponse:
     """Texts -> 3-D tokens (Sentence-BERT + the fixed PCA)."""
-    from agents import language
-
     texts = [listener.check_caption(t, res.settings.max_caption_chars) for t in body.texts]
-    embedder = res.embedder()
-    try:
-        tokens = res.caption_batcher().embed(texts)  # (n, 3), batched with other requests
-    except language.LanguageError as exc:
-        raise Invalid(str(exc)) from exc
+    tokens, version = await listener.embed(res, texts)  # (n, 3), batched with others
     return EmbedResponse(
-        tokens=[[round(float(v), 6) for v in row] for row in tokens], pca_version=embedder.version
+        tokens=[[round(float(v), 6) for v in row] for row in tokens], pca_version=version
     )
 
 

@@ -117,15 +117,17 @@ class EncodeBatcher:
         raises what ``encode`` or ``then.run`` raised."""
         return self._wait(self._submit(self._pending(texts, then)))
 
+    async def embed_async(self, texts: Sequence[str]) -> np.ndarray:
+        """``embed`` for an asyncio caller: the event loop waits, no thread does."""
+        pending = self._pending(texts, None)
+        if pending.to_encode == 0:
+            return _stack(pending.found)
+        result: np.ndarray = await self._wait_async(pending)
+        return result
+
     async def embed_then_async(self, texts: Sequence[str], then: FollowUp) -> Any:
         """``embed_then`` for an asyncio caller: the event loop waits, no thread does."""
-        loop = asyncio.get_running_loop()
-        woken = asyncio.Event()
-        pending = self._pending(texts, then)
-        pending.tell = lambda: loop.call_soon_threadsafe(woken.set)
-        self._submit(pending)
-        await woken.wait()
-        return _result(pending)
+        return await self._wait_async(self._pending(texts, then))
 
     def warm_up(self) -> None:
         """Encode a batch of the configured size once, on the worker thread."""
@@ -152,6 +154,14 @@ class EncodeBatcher:
     @staticmethod
     def _wait(pending: _Pending) -> Any:
         pending.done.wait()
+        return _result(pending)
+
+    async def _wait_async(self, pending: _Pending) -> Any:
+        loop = asyncio.get_running_loop()
+        woken = asyncio.Event()
+        pending.tell = lambda: loop.call_soon_threadsafe(woken.set)  # before the worker sees it
+        self._submit(pending)
+        await woken.wait()
         return _result(pending)
 
     # --- the worker -----------------------------------------------------------------------

@@ -166,15 +166,6 @@ def _check(res: Resources, items: list[Item]) -> _Checked:
     return _Checked(items, captions, teams, candidates)
 
 
-def predict(res: Resources, items: list[Item]) -> list[Prediction]:
-    """Batch prediction: (caption, [image a, image b], team or None) per item.
-
-    Sentence-BERT captions go to the shared batcher, whose worker thread also runs their
-    listeners, batched with other requests'; each team listens in one call.
-    """
-    return _predict_checked(res, _check(res, items))
-
-
 def _predict_checked(res: Resources, checked: _Checked) -> list[Prediction]:
     from agents import language
 
@@ -194,9 +185,14 @@ def _predict_checked(res: Resources, checked: _Checked) -> list[Prediction]:
     return checked.predictions(done)
 
 
-async def predict_async(res: Resources, items: list[Item]) -> list[Prediction]:
-    """``predict`` for the event loop: Sentence-BERT teams wait for the batcher without
-    holding a thread; anything else (or a batcher not loaded yet) runs in the thread pool."""
+async def predict(res: Resources, items: list[Item]) -> list[Prediction]:
+    """Batch prediction: (caption, [image a, image b], team or None) per item.
+
+    Sentence-BERT captions go to the shared batcher, whose worker thread also runs their
+    listeners, batched with other requests'; each team listens in one call. The event loop
+    waits for it, holding no thread; other teams (or a batcher not loaded yet) run in the
+    thread pool.
+    """
     from agents import language
 
     checked = _check(res, items)
@@ -218,3 +214,31 @@ async def predict_async(res: Resources, items: list[Item]) -> list[Prediction]:
     return checked.predictions(
         [(rows, out) for (_, rows), out in zip(groups, listened, strict=True)]
     )
+
+
+def _embed(res: Resources, texts: list[str]) -> tuple[np.ndarray, str]:
+    from agents import language
+
+    try:
+        tokens = res.caption_batcher().embed(texts)
+    except language.LanguageError as exc:
+        raise Invalid(str(exc)) from exc
+    return tokens, res.embedder().version
+
+
+async def embed(res: Resources, texts: list[str]) -> tuple[np.ndarray, str]:
+    """(tokens (n, 3), the PCA version) of checked captions, batched with other requests'.
+
+    The event loop waits for the batcher, holding no thread; the model's first load runs
+    in the thread pool.
+    """
+    from agents import language
+
+    batcher = res.loaded_caption_batcher()
+    if batcher is None:
+        return await run_in_threadpool(_embed, res, texts)
+    try:
+        tokens = await batcher.embed_async(texts)
+    except language.LanguageError as exc:
+        raise Invalid(str(exc)) from exc
+    return tokens, res.embedder().version

@@ -7,8 +7,12 @@ import asyncio
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
+import anyio.to_thread
+import httpx
 import numpy as np
 import pytest
+from fastapi import FastAPI
+from fastapi.testclient import TestClient
 
 from app.services.batching import BatchingConfig, EncodeBatcher, FollowUp
 
@@ -141,3 +145,37 @@ def test_the_event_loop_waits_and_follow_ups_are_batched_too(embedder: object) -
     np.testing.assert_allclose(tokens, np.asarray(embedder.embed(CAPTIONS)), atol=1e-5)  # type: ignore[attr-defined]
     assert encode.calls < len(CAPTIONS) / 2, encode.sizes
     assert len(follow_calls) == encode.calls and sum(follow_calls) == len(CAPTIONS)
+
+
+def test_api_clients_wait_for_the_batcher_without_holding_route_threads(
+    client: TestClient, teams: dict[str, str]
+) -> None:
+    """With one route thread, 16 concurrent embed and batch-predict requests still share
+    encode calls: none of them holds the thread while its captions wait (a route that did
+    would make them one encode each, in turn)."""
+    app = client.app
+    assert isinstance(app, FastAPI)
+    batcher = app.state.resources.caption_batcher()
+    pair = ["test-00001", "test-00012"]
+
+    async def many() -> list[httpx.Response]:
+        anyio.to_thread.current_default_thread_limiter().total_tokens = 1
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://test") as http:
+            embeds = [
+                http.post("/api/v1/embed", json={"texts": [f"a lone heron {i}"]}) for i in range(8)
+            ]
+            item = {"image_ids": pair, "team": teams["zero-shot"]}
+            batches = [
+                http.post(
+                    "/api/v1/listener/predict/batch",
+                    json={"items": [{**item, "caption": f"a rusty tractor {i}"}]},
+                )
+                for i in range(8)
+            ]
+            return await asyncio.gather(*embeds, *batches)
+
+    before = batcher.encode_calls
+    answers = asyncio.run(many())
+    assert [a.status_code for a in answers] == [200] * 16, [a.text for a in answers]
+    assert batcher.encode_calls - before < 8
