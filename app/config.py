@@ -45,8 +45,12 @@ class Settings(BaseSettings):
     """Longest single label a participant may type in caption collection."""
     max_batch: int = 256
     """Most items in one batch listener request."""
-    threads: int = Field(default=40, ge=1)
-    """Threads per worker running the routes' database work (requests beyond wait in order)."""
+    threads: int = Field(default=4, ge=1)
+    """Threads per worker running the routes' database work (requests beyond wait in order).
+
+    Few: every thread contends for the one GIL of its worker, and in the load benchmark
+    (2 workers, 32 clients) 4 threads saved 427-501 answers/s on SQLite and 296-324 on
+    PostgreSQL where anyio's default 40 saved 312-356 and 218-235 (interleaved runs)."""
     torch_threads: int = Field(default=0, ge=0)
     """Torch threads per worker for Sentence-BERT; 0: the cores shared among the
     ``WEB_CONCURRENCY`` workers (uvicorn's variable for ``--workers``; `protocomm serve`
