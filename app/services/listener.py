@@ -10,7 +10,8 @@ from __future__ import annotations
 import asyncio
 import logging
 import threading
-from collections.abc import Hashable
+from collections.abc import Hashable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Any
 
@@ -167,20 +168,16 @@ def _check(res: Resources, items: list[Item]) -> _Checked:
 
 
 def _predict_checked(res: Resources, checked: _Checked) -> list[Prediction]:
-    from agents import language
-
     done = []
     for team, rows in checked.by_team():
         texts = [checked.captions[i] for i in rows]
-        try:
+        with _refused_text_is_invalid():
             if team.embedder == "bert":  # shared across concurrent requests: one encode for many
                 listened = res.caption_batcher().embed_then(texts, checked.follow_up(team, rows))
             else:
                 found = np.asarray(res.language_embedder(team.embedder).embed(texts), np.float32)
                 with _LISTEN_ONE_AT_A_TIME:
                     (listened,) = listen_many(team.id, [((team, checked.candidates[rows]), found)])
-        except language.LanguageError as exc:
-            raise Invalid(str(exc)) from exc
         done.append((rows, listened))
     return checked.predictions(done)
 
@@ -193,14 +190,12 @@ async def predict(res: Resources, items: list[Item]) -> list[Prediction]:
     waits for it, holding no thread; other teams (or a batcher not loaded yet) run in the
     thread pool.
     """
-    from agents import language
-
     checked = _check(res, items)
     batcher = res.loaded_caption_batcher()
     if batcher is None or any(t.embedder != "bert" for t in checked.teams):
         return await run_in_threadpool(_predict_checked, res, checked)
     groups = checked.by_team()
-    try:
+    with _refused_text_is_invalid():
         listened = await asyncio.gather(
             *(
                 batcher.embed_then_async(
@@ -209,21 +204,9 @@ async def predict(res: Resources, items: list[Item]) -> list[Prediction]:
                 for team, rows in groups
             )
         )
-    except language.LanguageError as exc:
-        raise Invalid(str(exc)) from exc
     return checked.predictions(
         [(rows, out) for (_, rows), out in zip(groups, listened, strict=True)]
     )
-
-
-def _embed(res: Resources, texts: list[str]) -> tuple[np.ndarray, str]:
-    from agents import language
-
-    try:
-        tokens = res.caption_batcher().embed(texts)
-    except language.LanguageError as exc:
-        raise Invalid(str(exc)) from exc
-    return tokens, res.embedder().version
 
 
 async def embed(res: Resources, texts: list[str]) -> tuple[np.ndarray, str]:
@@ -232,13 +215,20 @@ async def embed(res: Resources, texts: list[str]) -> tuple[np.ndarray, str]:
     The event loop waits for the batcher, holding no thread; the model's first load runs
     in the thread pool.
     """
-    from agents import language
-
     batcher = res.loaded_caption_batcher()
     if batcher is None:
-        return await run_in_threadpool(_embed, res, texts)
-    try:
+        batcher = await run_in_threadpool(res.caption_batcher)
+    with _refused_text_is_invalid():
         tokens = await batcher.embed_async(texts)
+    return tokens, res.embedder().version
+
+
+@contextmanager
+def _refused_text_is_invalid() -> Iterator[None]:
+    """Text the language embedder refuses is the client's error (422), not the server's."""
+    from agents import language
+
+    try:
+        yield
     except language.LanguageError as exc:
         raise Invalid(str(exc)) from exc
-    return tokens, res.embedder().version
