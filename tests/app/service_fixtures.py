@@ -86,7 +86,8 @@ def teams(installed: tuple[Path, Path], embedder: object) -> dict[str, str]:
     ``human``: proto-free, c = 2, all classes, with per-class most frequent tokens (the
     paper's human-study recipe, a few episodes); ``human-spoken``: the same team without
     class tokens (the service must ask its speaker); ``zero-shot``: proto-bert holding out
-    cat and truck (reads captions).
+    cat and truck (reads captions); ``hand``: proto-hand (reads only the paper's label
+    words).
     """
     from dataclasses import replace
 
@@ -112,7 +113,17 @@ def teams(installed: tuple[Path, Path], embedder: object) -> dict[str, str]:
     zero = team_module.save_team(
         team_module.train_team(bert_cfg, train_x, train_y, labels).team, {}, models
     )
-    return {"human": saved.id, "human-spoken": spoken.id, "zero-shot": zero.id}
+    hand_cfg = team_module.TeamConfig(method="proto-hand", episodes=100, grounding_examples=20)
+    hand_labels = np.asarray(language.label_tokens(language.HandEmbedder()))
+    hand = team_module.save_team(
+        team_module.train_team(hand_cfg, train_x, train_y, hand_labels).team, {}, models
+    )
+    return {
+        "human": saved.id,
+        "human-spoken": spoken.id,
+        "zero-shot": zero.id,
+        "hand": hand.id,
+    }
 
 
 def _postgres_database() -> Iterator[str]:

@@ -117,6 +117,22 @@ def test_listener_predict(client: TestClient, teams: dict[str, str], embedder) -
     assert np.allclose(embedded["tokens"][0], out["token"], atol=1e-5)
 
 
+def test_a_hand_team_reads_its_label_words_and_refuses_other_captions(
+    client: TestClient, teams: dict[str, str]
+) -> None:
+    body = {"caption": "cat", "image_ids": ["test-00000", "test-00010"], "team": teams["hand"]}
+    answer = client.post("/api/v1/listener/predict", json=body)
+    assert answer.status_code == 200 and answer.json()["team"] == teams["hand"], answer.text
+    kitten = {**body, "caption": "a fluffy kitten"}
+    for path, payload in [
+        ("/api/v1/listener/predict", kitten),
+        ("/api/v1/listener/predict/batch", {"items": [body, kitten]}),
+    ]:
+        refused = client.post(path, json=payload)
+        assert refused.status_code == 422, refused.text
+        assert "knows only" in refused.json()["detail"]
+
+
 def test_listener_errors_are_4xx(client: TestClient, teams: dict[str, str]) -> None:
     pair = ["test-00000", "test-00010"]
     cases = [
