@@ -241,15 +241,25 @@ def load_embedder() -> object:
     return embedder
 
 
-def raw_encode_rate(embedder: object, seconds: float = 3.0, batch: int = 64) -> tuple[float, float]:
+def raw_encode_rate(
+    embedder: object, texts: list[str], seconds: float = 3.0, batch: int = 64
+) -> tuple[float, float]:
     """(captions/s, CPU ms per caption) of the embedder called directly with batches of
-    ``batch`` distinct texts (made before the clock starts)."""
-    batches = [captions(batch, seed) for seed in range(100)]
+    ``batch`` of ``texts`` (cycled; made before the clock starts)."""
+    batches = [texts[i : i + batch] for i in range(0, len(texts) - batch + 1, batch)]
     done, start, cpu = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - start < seconds:
         embedder.embed(batches[done // batch % len(batches)])  # type: ignore[attr-defined]
         done += batch
     return done / (time.perf_counter() - start), (time.process_time() - cpu) * 1000 / done
+
+
+def caption_pool(n: int, seed: int) -> list[str]:
+    """``captions(n, seed)`` in random order, so that any slice holds the same mix of
+    lengths (sorted, a slice of "number 1234" captions is shorter than one of "number 12345")."""
+    pool = captions(n, seed)
+    np.random.default_rng(seed).shuffle(pool)
+    return pool
 
 
 def predict_rounds(
@@ -265,12 +275,16 @@ def predict_rounds(
     Raw encode is measured in this process while the (idle) server holds its model: the
     machine state the predict phase right after it sees. The shared host's speed drifts by
     a third within minutes, so each ratio compares neighbours and the median is reported.
+    Both encode texts from one shuffled pool: the same mix of lengths, so the same padding
+    (a batch is padded to its longest text).
     """
     lines: list[str] = []
     ratios: dict[int, list[float]] = defaultdict(list)
-    texts = iter(captions(args.predict * args.rounds * len(args.predict_clients), 2))
+    raw_texts = 6400  # 100 batches of 64
+    pool = caption_pool(args.predict * args.rounds * len(args.predict_clients) + raw_texts, 2)
+    raw_pool, texts = pool[:raw_texts], iter(pool[raw_texts:])
     for r in range(args.rounds):
-        raw_rate, raw_cpu = raw_encode_rate(embedder)
+        raw_rate, raw_cpu = raw_encode_rate(embedder, raw_pool)
         for clients in args.predict_clients:
             mine = [next(texts) for _ in range(args.predict)]  # never seen before: no cache hits
             cpu0 = server_cpu_s(server.process.pid)  # type: ignore[union-attr]
