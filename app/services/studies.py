@@ -13,6 +13,14 @@ from app.services.errors import Invalid, NotFound
 from app.services.resources import Resources
 
 
+def new_slug() -> str:
+    """A study's public id: 12 URL-safe characters, never "-" first (a command line such as
+    ``protocomm pilot SLUG`` would take it for an option)."""
+    while (slug := secrets.token_urlsafe(9)).startswith("-"):
+        pass
+    return slug
+
+
 def create_study(session: Session, spec: StudyCreate, resources: Resources) -> Study:
     """Validate the design against what is installed, store the study and commit.
 
@@ -20,7 +28,7 @@ def create_study(session: Session, spec: StudyCreate, resources: Resources) -> S
         Unavailable when the baseline's embedder is not installed.
     """
     study = Study(
-        slug=secrets.token_urlsafe(9),
+        slug=new_slug(),
         name=spec.name.strip(),
         kind=spec.kind,
         status="open",

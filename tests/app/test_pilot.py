@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import re
 
 import pytest
 from fastapi.testclient import TestClient
@@ -12,6 +13,7 @@ from study_helpers import create_study
 
 from agents import cli
 from app.config import Settings
+from app.services.studies import new_slug
 
 
 def test_pilot_runs_participants_end_to_end(
@@ -55,3 +57,11 @@ def test_pilot_unknown_study_is_one_sentence(
     monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(settings.models_dir))
     assert cli.main(["pilot", "no-such-study"]) == 2
     assert "no study 'no-such-study'" in capsys.readouterr().err
+
+
+def test_study_slugs_never_start_with_a_dash() -> None:
+    # One in 64 did, and `protocomm pilot -Xy...` then read the slug as an unknown option.
+    slugs = {new_slug() for _ in range(2000)}
+    assert len(slugs) == 2000
+    assert not any(slug.startswith("-") for slug in slugs)
+    assert all(len(slug) == 12 and re.fullmatch(r"[A-Za-z0-9_-]+", slug) for slug in slugs)
