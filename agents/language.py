@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import os
+import warnings
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -90,7 +91,16 @@ def model_path() -> Path:
 
 
 class SentenceEncoder:
-    """MiniLM sentence embeddings (384-D, normalised), loaded offline on first use."""
+    """MiniLM sentence embeddings (384-D, normalised), loaded offline on first use.
+
+    ``encode`` gives what ``SentenceTransformer.encode`` gives (the same tokenizer, weights,
+    kernels, mean pooling and normalisation: identical numbers, tested), but runs the
+    transformer as a TorchScript trace made on first use. The Python around Hugging Face's
+    layers cost 13% of the CPU per caption at a batch of 16 and 31% for a lone caption
+    (one torch thread, alternating calls, measured here); the trace runs the same kernels
+    without it. A trace that does not reproduce the model (another library version) is
+    dropped with a warning and ``SentenceTransformer.encode`` used instead.
+    """
 
     @cached_property
     def model(self) -> Any:
@@ -100,14 +110,91 @@ class SentenceEncoder:
         from transformers.utils import logging as transformers_logging
 
         transformers_logging.disable_progress_bar()  # no "Loading weights" bars in CLI output
-        return SentenceTransformer(str(model_path()), device="cpu")
+        return SentenceTransformer(str(model_path()), device="cpu").eval()
+
+    @cached_property
+    def traced(self) -> torch.jit.ScriptModule | None:
+        """The transformer as a trace (tensors in, last hidden state out), or None."""
+        return _trace_transformer(self.model)
 
     def encode(self, texts: list[str], batch_size: int = 64) -> np.ndarray:
         """(n,) texts -> (n, 384) float32 embeddings."""
-        vectors = self.model.encode(
-            list(texts), batch_size=batch_size, convert_to_numpy=True, show_progress_bar=False
+        texts = list(texts)
+        if self.traced is None:
+            vectors = self.model.encode(
+                texts, batch_size=batch_size, convert_to_numpy=True, show_progress_bar=False
+            )
+            return np.asarray(vectors, dtype=np.float32)
+        out = np.zeros((len(texts), EMBEDDING_DIM), dtype=np.float32)
+        # Longest first, as SentenceTransformer.encode does, so that each batch pads little.
+        order = sorted(range(len(texts)), key=lambda i: -len(texts[i]))
+        for start in range(0, len(texts), batch_size):
+            rows = order[start : start + batch_size]
+            out[rows] = self._encode_batch(self.traced, [texts[i] for i in rows])
+        return out
+
+    def _encode_batch(self, traced: torch.jit.ScriptModule, texts: list[str]) -> np.ndarray:
+        features = self.model.preprocess(texts)
+        with torch.inference_mode():
+            hidden = traced(*_bert_inputs(features))  # (n, length, 384)
+            pooled = self.model[1]({"token_embeddings": hidden, **features})  # mean pooling
+            return self.model[2](pooled)["sentence_embedding"].numpy()  # normalised, (n, 384)
+
+
+EMBEDDING_DIM = 384
+
+
+class _LastHidden(torch.nn.Module):
+    """BertModel from positional tensors to its last hidden state: what a trace records."""
+
+    def __init__(self, bert: torch.nn.Module) -> None:
+        super().__init__()
+        self.bert = bert
+
+    def forward(
+        self, input_ids: torch.Tensor, attention_mask: torch.Tensor, token_type_ids: torch.Tensor
+    ) -> torch.Tensor:
+        out = self.bert(
+            input_ids=input_ids, attention_mask=attention_mask, token_type_ids=token_type_ids
         )
-        return np.asarray(vectors, dtype=np.float32)
+        return out.last_hidden_state
+
+
+def _bert_inputs(features: dict[str, Any]) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    return features["input_ids"], features["attention_mask"], features["token_type_ids"]
+
+
+TRACE_EXAMPLE = ["a cat", "the red truck on the far left of the picture"]
+"""Of two lengths: traced on a padded batch, the attention mask stays in the graph."""
+TRACE_PROBES = (["one"], ["a bird", "two small birds flying over a wooden boat at sea"] * 3)
+"""Batches the trace must reproduce exactly: unpadded, and padded at another size."""
+
+
+def _trace_transformer(model: Any) -> torch.jit.ScriptModule | None:
+    from transformers.utils import logging as transformers_logging
+
+    bert = _LastHidden(model[0].auto_model).eval()
+    verbosity = transformers_logging.get_verbosity()
+    # Tracing reads every attribute of the model, its unused loss function too, which logs
+    # a warning about the config's loss type.
+    transformers_logging.set_verbosity_error()
+    try:
+        with torch.inference_mode(), warnings.catch_warnings():
+            # torch.jit.trace is deprecated in favour of torch.compile, which compiles for tens
+            # of seconds per process here; its TracerWarnings are what the probes check.
+            warnings.simplefilter("ignore")
+            example = _bert_inputs(model.preprocess(TRACE_EXAMPLE))
+            traced = torch.jit.trace(bert, example, check_trace=False)
+            for probe in TRACE_PROBES:
+                inputs = _bert_inputs(model.preprocess(probe))
+                if not torch.equal(traced(*inputs), bert(*inputs)):
+                    raise ValueError(f"the trace differs from the model on {probe!r}")
+    except Exception as exc:  # any failure to trace only costs speed
+        log.warning("MiniLM runs untraced, through SentenceTransformer.encode: %s", exc)
+        return None
+    finally:
+        transformers_logging.set_verbosity(verbosity)
+    return traced
 
 
 class Embedder(Protocol):

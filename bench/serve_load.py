@@ -3,8 +3,9 @@
 For each configuration it starts the server itself (loopback only), creates a token study
 and a caption study, drives concurrent simulated participants through whole studies, then
 API clients posting captions to the zero-shot listener; prints requests/s and p50/p95/p99
-per endpoint, raw batched Sentence-BERT encode throughput measured in the same run (with
-the predict endpoint's throughput as a ratio of it), and checks in the database that every
+per endpoint, raw batched ``SentenceTransformer.encode`` throughput, and the service's own
+encoder's, measured in the same run (with the predict endpoint's throughput as a ratio of
+each), and checks in the database that every
 acknowledged response is stored exactly once. Bounded in count and time.
 
     PROTOCOMM_DATA_DIR=/work/data .venv/bin/python bench/serve_load.py \\
@@ -27,7 +28,7 @@ import time
 import uuid
 import zlib
 from collections import defaultdict
-from collections.abc import Coroutine
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -237,20 +238,37 @@ def load_embedder() -> object:
     from agents import language
 
     embedder = language.load_embedder("bert", REPO / "models")
-    embedder.embed(captions(64, 99))  # warm-up
+    for encode in raw_encoders(embedder).values():
+        encode(captions(RAW_BATCH, 99))  # warm-up
     return embedder
 
 
+RAW_BATCH = 64
+
+
+def raw_encoders(embedder: Any) -> dict[str, Callable[[list[str]], object]]:
+    """The baselines, called directly with batches of ``RAW_BATCH``: the library call the
+    target names, and the service's own encoder (a trace of the same model, plus the PCA)."""
+    model = embedder.encoder.model
+    return {
+        "SentenceTransformer.encode": lambda texts: model.encode(
+            texts, batch_size=RAW_BATCH, convert_to_numpy=True, show_progress_bar=False
+        ),
+        "the service's encoder": embedder.embed,
+    }
+
+
 def raw_encode_rate(
-    embedder: object, texts: list[str], seconds: float = 3.0, batch: int = 64
+    encode: Callable[[list[str]], object], texts: list[str], seconds: float = 3.0
 ) -> tuple[float, float]:
-    """(captions/s, CPU ms per caption) of the embedder called directly with batches of
-    ``batch`` of ``texts`` (cycled; made before the clock starts)."""
-    batches = [texts[i : i + batch] for i in range(0, len(texts) - batch + 1, batch)]
+    """(captions/s, CPU ms per caption) of ``encode`` called with batches of ``RAW_BATCH``
+    of ``texts`` (cycled; made before the clock starts)."""
+    n = RAW_BATCH
+    batches = [texts[i : i + n] for i in range(0, len(texts) - n + 1, n)]
     done, start, cpu = 0, time.perf_counter(), time.process_time()
     while time.perf_counter() - start < seconds:
-        embedder.embed(batches[done // batch % len(batches)])  # type: ignore[attr-defined]
-        done += batch
+        encode(batches[done // n % len(batches)])
+        done += n
     return done / (time.perf_counter() - start), (time.process_time() - cpu) * 1000 / done
 
 
@@ -279,12 +297,13 @@ def predict_rounds(
     (a batch is padded to its longest text).
     """
     lines: list[str] = []
-    ratios: dict[int, list[float]] = defaultdict(list)
-    raw_texts = 6400  # 100 batches of 64
+    encoders = raw_encoders(embedder)
+    ratios: dict[tuple[int, str], list[float]] = defaultdict(list)
+    raw_texts = 100 * RAW_BATCH
     pool = caption_pool(args.predict * args.rounds * len(args.predict_clients) + raw_texts, 2)
     raw_pool, texts = pool[:raw_texts], iter(pool[raw_texts:])
     for r in range(args.rounds):
-        raw_rate, raw_cpu = raw_encode_rate(embedder, raw_pool)
+        raw = {name: raw_encode_rate(encode, raw_pool) for name, encode in encoders.items()}
         for clients in args.predict_clients:
             mine = [next(texts) for _ in range(args.predict)]  # never seen before: no cache hits
             cpu0 = server_cpu_s(server.process.pid)  # type: ignore[union-attr]
@@ -294,18 +313,22 @@ def predict_rounds(
             )
             cpu = (server_cpu_s(server.process.pid) - cpu0) * 1000 / len(mine)  # type: ignore[union-attr]
             rate = len(mine) / wall
-            ratios[clients].append(rate / raw_rate)
-            lines.append(
-                f"  round {r + 1}, {clients} clients: predict {rate:.0f} captions/s = "
-                f"{rate / raw_rate:.2f} x raw batched encode ({raw_rate:.0f} captions/s); by CPU "
-                f"time: raw {raw_cpu:.1f} ms per caption, predict {cpu:.1f} ms per request "
-                f"(everything included) = {raw_cpu / cpu:.2f} x raw; connections per worker "
-                f"{spread}"
+            for base, (base_rate, _) in raw.items():
+                ratios[clients, base].append(rate / base_rate)
+            against = "; ".join(
+                f"{rate / base_rate:.2f} x {base} ({base_rate:.0f}/s, {base_cpu:.1f} ms CPU per "
+                "caption)"
+                for base, (base_rate, base_cpu) in raw.items()
             )
-    for clients, mine in ratios.items():
+            lines.append(
+                f"  round {r + 1}, {clients} clients: predict {rate:.0f} captions/s, {cpu:.1f} ms "
+                f"server CPU per request (everything included) = {against}; connections per "
+                f"worker {spread}"
+            )
+    for (clients, base), values in ratios.items():
         lines.append(
-            f"predict at {clients} clients: {float(np.median(mine)):.2f} x raw batched encode "
-            f"(median of {args.rounds} rounds: {', '.join(f'{x:.2f}' for x in mine)})"
+            f"predict at {clients} clients: {float(np.median(values)):.2f} x raw batched {base} "
+            f"(median of {args.rounds} rounds: {', '.join(f'{x:.2f}' for x in values)})"
         )
     return lines
 

@@ -27,6 +27,31 @@ def test_minilm_loads_offline_and_ranks_puppy_near_dog(encoder, monkeypatch):
     assert float(raw[0] @ raw[1]) > float(raw[0] @ raw[2])
 
 
+def test_traced_encode_gives_what_sentence_transformers_gives(encoder):
+    rng = np.random.default_rng(0)
+    words = ["cat", "a", "very", "small", "grey", "kitten", "über", "🚚", "on", "the", "left"]
+    texts = [" ".join(rng.choice(words, rng.integers(1, 40))) for _ in range(150)] + ["x"]
+    assert encoder.traced is not None
+    mine = encoder.encode(texts)  # three batches of 64, longest first, back in order
+    theirs = encoder.model.encode(texts, batch_size=64, convert_to_numpy=True)
+    np.testing.assert_array_equal(mine, theirs)
+    np.testing.assert_array_equal(encoder.encode(texts[7:8]), theirs[7:8])
+    assert encoder.encode([]).shape == (0, 384)
+
+
+def test_a_failed_trace_falls_back_to_sentence_transformers(encoder, monkeypatch, caplog):
+    def refuse(*args, **kwargs):
+        raise RuntimeError("tracing is not supported here")
+
+    untraced = language.SentenceEncoder()
+    untraced.__dict__["model"] = encoder.model  # the loaded model, without loading it again
+    monkeypatch.setattr(language.torch.jit, "trace", refuse)
+    assert untraced.traced is None
+    assert "MiniLM runs untraced" in caplog.text and "not supported" in caplog.text
+    texts = ["puppy", "a dog on the grass"]
+    np.testing.assert_array_equal(untraced.encode(texts), encoder.encode(texts))
+
+
 def test_committed_pca_keeps_the_ranking_in_3d(encoder):
     embedder = language.load_embedder("bert", encoder=encoder)
     puppy, dog, ship = embedder.embed(["puppy", "dog", "ship"])
