@@ -7,7 +7,6 @@ Screenshots of every page go to test-artifacts/browser/.
 from __future__ import annotations
 
 import shutil
-import socket
 import sys
 import threading
 import time
@@ -19,6 +18,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "app"))
 
+from live_server import free_port  # noqa: E402
 from service_fixtures import (  # noqa: E402,F401 - fixtures are found by name
     admin,
     embedder,
@@ -46,12 +46,6 @@ class LiveServer:
     app: object
 
 
-def _free_port() -> int:
-    with socket.socket() as sock:
-        sock.bind(("127.0.0.1", 0))
-        return int(sock.getsockname()[1])
-
-
 @pytest.fixture
 def live_server(
     installed: tuple[Path, Path],  # noqa: F811 - the imported fixtures, by name
@@ -66,7 +60,7 @@ def live_server(
 
     app = create_app(make_settings(installed, f"sqlite:///{tmp_path / 'browser.db'}"))
     app.state.resources._embedder = embedder
-    port = _free_port()
+    port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
