@@ -70,6 +70,8 @@ NAMES: dict[str, tuple[str, ...]] = {
 STEMS: tuple[str, ...] = ("", "The ", "A ", "Pick the ")
 PCA_ARTIFACT = "language/pca"
 MAX_TEXT_CHARS = 1000
+EMBEDDING_DIM = 384
+"""MiniLM's sentence embedding size."""
 
 
 class LanguageError(ValueError):
@@ -139,9 +141,6 @@ class SentenceEncoder:
             hidden = traced(*_bert_inputs(features))  # (n, length, 384)
             pooled = self.model[1]({"token_embeddings": hidden, **features})  # mean pooling
             return self.model[2](pooled)["sentence_embedding"].numpy()  # normalised, (n, 384)
-
-
-EMBEDDING_DIM = 384
 
 
 class _LastHidden(torch.nn.Module):
@@ -288,7 +287,7 @@ def load_embedder(
         raise LanguageError(f"unknown embedder {name!r}; expected 'bert' or 'hand'")
     try:
         meta, tensors = registry.load(
-            PCA_ARTIFACT, {"mean": (384,), "components": (3, 384)}, models
+            PCA_ARTIFACT, {"mean": (EMBEDDING_DIM,), "components": (3, EMBEDDING_DIM)}, models
         )
     except registry.ArtifactError as exc:
         raise registry.ArtifactError(f"{exc}; fit it with `protocomm language build`") from exc
