@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 serve: $(STAMP)
-	$(BIN)/protocomm serve --host $${HOST:-127.0.0.1} --port $${PORT:-8000}
+	$(BIN)/protocomm serve --host $${HOST:-127.0.0.1} --port $${PORT:-8000} --workers $${WORKERS:-1}
 
 lint: $(STAMP)
 	$(BIN)/ruff check agents app tests bench
