@@ -123,10 +123,7 @@ class SentenceEncoder:
         """(n,) texts -> (n, 384) float32 embeddings."""
         texts = list(texts)
         if self.traced is None:
-            vectors = self.model.encode(
-                texts, batch_size=batch_size, convert_to_numpy=True, show_progress_bar=False
-            )
-            return np.asarray(vectors, dtype=np.float32)
+            return self.library_encode(texts, batch_size)
         out = np.zeros((len(texts), EMBEDDING_DIM), dtype=np.float32)
         # Longest first, as SentenceTransformer.encode does, so that each batch pads little.
         order = sorted(range(len(texts)), key=lambda i: -len(texts[i]))
@@ -134,6 +131,14 @@ class SentenceEncoder:
             rows = order[start : start + batch_size]
             out[rows] = self._encode_batch(self.traced, [texts[i] for i in rows])
         return out
+
+    def library_encode(self, texts: list[str], batch_size: int = 64) -> np.ndarray:
+        """``SentenceTransformer.encode`` itself: the fallback, and the load benchmark's
+        baseline."""
+        vectors = self.model.encode(
+            list(texts), batch_size=batch_size, convert_to_numpy=True, show_progress_bar=False
+        )
+        return np.asarray(vectors, dtype=np.float32)
 
     def _encode_batch(self, traced: torch.jit.ScriptModule, texts: list[str]) -> np.ndarray:
         features = self.model.preprocess(texts)

@@ -249,10 +249,9 @@ RAW_BATCH = 64
 def raw_encoders(embedder: Any) -> dict[str, Callable[[list[str]], object]]:
     """The baselines, called directly with batches of ``RAW_BATCH``: the library call the
     target names, and the service's own encoder (a trace of the same model, plus the PCA)."""
-    model = embedder.encoder.model
     return {
-        "SentenceTransformer.encode": lambda texts: model.encode(
-            texts, batch_size=RAW_BATCH, convert_to_numpy=True, show_progress_bar=False
+        "SentenceTransformer.encode": lambda texts: embedder.encoder.library_encode(
+            texts, RAW_BATCH
         ),
         "the service's encoder": embedder.embed,
     }
