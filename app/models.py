@@ -78,7 +78,14 @@ class Participant(Base):
     """One worker's run through one study. ``token`` is the opaque key in their URLs."""
 
     __tablename__ = "participants"
-    __table_args__ = (UniqueConstraint("study_id", "worker_key"),)
+    __table_args__ = (
+        UniqueConstraint("study_id", "worker_key"),
+        # One design slot per group (real and pilot runs apart): the slot picks the
+        # participant's row of the counterbalanced design (app.services.design).
+        UniqueConstraint(
+            "condition_id", "pilot", "slot", name="uq_participants_condition_pilot_slot"
+        ),
+    )
 
     id: Mapped[int] = mapped_column(Integer, primary_key=True)
     study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
@@ -87,10 +94,14 @@ class Participant(Base):
     platform: Mapped[str] = mapped_column(String(16))  # "mturk" | "prolific" | "direct" | "pilot"
     assignment_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
     hit_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    turk_submit_to: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    """MTurk's ``turkSubmitTo`` (sandbox or live host) where the finished assignment is posted."""
     condition_id: Mapped[int | None] = mapped_column(
         ForeignKey("conditions.id", ondelete="SET NULL"), nullable=True, index=True
     )
     state: Mapped[str] = mapped_column(String(16), default="consent")
+    slot: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    """The participant's row in their group's design: 0, 1, 2, ... in order of starting."""
     pilot: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     consented_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)

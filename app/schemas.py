@@ -53,6 +53,17 @@ class StudyCreate(BaseModel):
     pairs: list[tuple[str, str]] = Field(default_factory=lambda: list(DEFAULT_PAIRS))
     """Token interpretation: held-out (animal, vehicle) pairs for teams trained on all classes."""
     seed: int = Field(default=0, ge=0)
+    completion_codes: Literal["per-participant", "fixed"] = "per-participant"
+    """``per-participant``: each finisher gets their own verifiable code (an HMAC of study and
+    worker); ``fixed``: everyone is shown ``completion_code``."""
+    consent_text: str | None = Field(default=None, max_length=20_000)
+    """The consent page's text (Markdown, sanitised); empty: the service's default text."""
+    instructions_text: str | None = Field(default=None, max_length=20_000)
+    """The instructions page's text (Markdown, sanitised); empty: the default for the kind."""
+    researcher_contact: str | None = Field(default=None, max_length=500)
+    """Who participants contact with questions (shown on the consent page)."""
+    ethics_approval: str | None = Field(default=None, max_length=500)
+    """The ethics board and approval number (shown on the consent page)."""
 
     @field_validator("redirect_url")
     @classmethod
@@ -95,6 +106,23 @@ class StudyCreate(BaseModel):
     @property
     def resolved_split(self) -> str:
         return self.split or ("train" if self.kind == "caption" else "test")
+
+    def study_config(self) -> dict[str, object]:
+        """The settings kept in ``Study.config`` (everything that is not a column of its own)."""
+        config = self.model_dump(mode="json", exclude=set(STUDY_COLUMNS) | {"conditions"})
+        config["split"] = self.resolved_split
+        return config
+
+
+STUDY_COLUMNS = (
+    "name",
+    "kind",
+    "trials_per_participant",
+    "attention_checks",
+    "completion_code",
+    "redirect_url",
+)
+"""The StudyCreate fields stored in columns of ``studies``; the others go to ``Study.config``."""
 
 
 class ConditionPublic(BaseModel):

@@ -36,12 +36,7 @@ def create_study(session: Session, spec: StudyCreate, resources: Resources) -> S
         attention_checks=spec.attention_checks,
         completion_code=spec.completion_code,
         redirect_url=spec.redirect_url,
-        config={
-            "split": spec.resolved_split,
-            "classes": spec.classes,
-            "pairs": [list(p) for p in spec.pairs],
-            "seed": spec.seed,
-        },
+        config=spec.study_config(),
     )
     conditions = spec.conditions or []
     if spec.kind == "caption" and not conditions:
