@@ -8,6 +8,7 @@ from typing import Literal
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from agents import data
+from app.services.richtext import clean_source
 
 DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (
     ("cat", "truck"),
@@ -37,7 +38,8 @@ class ConditionCreate(BaseModel):
 class StudyCreate(BaseModel):
     """What an experimenter fills in to create a study."""
 
-    model_config = ConfigDict(extra="forbid")
+    # The docstrings under the fields become their descriptions (the admin forms' hints).
+    model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
 
     name: str = Field(min_length=1, max_length=200)
     kind: Literal["caption", "token"]
@@ -55,7 +57,7 @@ class StudyCreate(BaseModel):
     seed: int = Field(default=0, ge=0)
     completion_codes: Literal["per-participant", "fixed"] = "per-participant"
     """``per-participant``: each finisher gets their own verifiable code (an HMAC of study and
-    worker); ``fixed``: everyone is shown ``completion_code``."""
+    worker); ``fixed``: everyone is shown ``completion_code`` (the default when one is given)."""
     consent_text: str | None = Field(default=None, max_length=20_000)
     """The consent page's text (Markdown, sanitised); empty: the service's default text."""
     instructions_text: str | None = Field(default=None, max_length=20_000)
@@ -71,6 +73,11 @@ class StudyCreate(BaseModel):
         if value and not value.startswith(("https://", "http://")):
             raise ValueError("redirect_url must start with https:// or http://")
         return value or None
+
+    @field_validator("consent_text", "instructions_text", "researcher_contact", "ethics_approval")
+    @classmethod
+    def _page_text(cls, value: str | None) -> str | None:
+        return clean_source(value)
 
     @field_validator("classes")
     @classmethod
@@ -99,8 +106,15 @@ class StudyCreate(BaseModel):
             raise ValueError("a token-interpretation study needs at least one condition")
         if self.kind == "caption" and any(c.baseline or c.team for c in self.conditions):
             raise ValueError("caption-collection studies have no teams or baseline conditions")
-        if not self.completion_code and not self.redirect_url:
-            raise ValueError("give a completion_code, a redirect_url (Prolific), or both")
+        if self.completion_code and "completion_codes" not in self.model_fields_set:
+            self.completion_codes = "fixed"  # naming one code meant everyone's, as before
+        if self.completion_codes == "fixed" and not self.completion_code:
+            raise ValueError('completion_codes "fixed" needs the completion_code to show everyone')
+        if self.completion_codes == "per-participant" and self.completion_code:
+            raise ValueError(
+                'completion_code is for completion_codes "fixed"; leave it empty for '
+                "per-participant codes"
+            )
         return self
 
     @property

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Annotated
+from typing import Annotated, Any
 
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Body, Query, Request
 from fastapi.responses import Response
 
 from app.deps import AdminDep, ResourcesDep, SessionDep
@@ -66,6 +66,27 @@ def get_one(study_id: int, request: Request, session: SessionDep, _: AdminDep) -
     return study_public(studies.get_study(session, study_id), request)
 
 
+@router.patch("/{study_id}")
+def edit(
+    study_id: int,
+    changes: Annotated[
+        dict[str, Any],
+        Body(
+            description="StudyCreate fields to change; the others keep their values",
+            examples=[{"trials_per_participant": 12, "completion_codes": "fixed"}],
+        ),
+    ],
+    request: Request,
+    session: SessionDep,
+    res: ResourcesDep,
+    _: AdminDep,
+) -> StudyPublic:
+    """Change a study's settings, validated as for a new study; 409 once a participant
+    started (pilot runs aside: an edit deletes them, they followed the old design)."""
+    study = studies.update_study(session, studies.get_study(session, study_id), changes, res)
+    return study_public(study, request)
+
+
 @router.post("/{study_id}/status")
 def change_status(
     study_id: int, change: StatusChange, request: Request, session: SessionDep, _: AdminDep
@@ -84,16 +105,26 @@ def live_counts(
 
 @router.get("/{study_id}/export/{what}.csv", response_class=Response)
 def export_csv(
-    study_id: int, what: str, session: SessionDep, _: AdminDep, include_pilot: bool = False
+    study_id: int,
+    what: str,
+    session: SessionDep,
+    _: AdminDep,
+    include_pilot: bool = False,
+    include_failed_checks: bool = False,
+    include_partial: bool = False,
 ) -> Response:
     """CSV of ``responses`` (one row per answered trial), ``captions`` (one row per image),
-    or ``caption-texts`` (``class,text``, one row per label: the file agents.eval reads)."""
+    or ``caption-texts`` (``class,text``, one row per label, as typed: the training file
+    ``protocomm train --captions`` reads; workers who failed an attention check are left
+    out unless ``include_failed_checks``). All three hold completed participants only (responses
+    and captions with their completion codes) unless ``include_partial``."""
     study = studies.get_study(session, study_id)
     if what == "caption-texts":
-        rows = loop.caption_text_rows(session, study, include_pilot)
-        body = export.to_csv(iter(rows), ("class", "text"))
+        body = loop.caption_texts_csv(
+            session, study, include_pilot, include_failed_checks, include_partial
+        )
     elif what in ("responses", "captions"):
-        body = export.export_csv(session, study, what, include_pilot)
+        body = export.export_csv(session, study, what, include_pilot, include_partial)
     else:
         raise NotFound("exports are responses.csv, captions.csv and caption-texts.csv")
     filename = f"study-{study.id}-{what}.csv"
@@ -109,13 +140,16 @@ def analysis_json(
     study_id: int,
     session: SessionDep,
     _: AdminDep,
-    baseline: str,
+    baseline: str | None = None,
     exclude: Annotated[list[str], Query()] = [],  # noqa: B006 - FastAPI query list default
     time_filter: bool = True,
     include_pilot: bool = False,
     drop_failed_checks: bool = False,
+    include_partial: bool = False,
 ) -> dict[str, object]:
-    """The same analysis as `protocomm analyze --json` on this study's responses."""
+    """The same analysis as `protocomm analyze --json` on this study's responses (completed
+    participants, or every run with ``include_partial``); without ``baseline``, each group
+    is only tested against chance (binomial)."""
     result, _cfg, _chart = analyse_study(
         session,
         studies.get_study(session, study_id),
@@ -124,6 +158,7 @@ def analysis_json(
         3.0 if time_filter else None,
         include_pilot,
         drop_failed_checks,
+        include_partial,
     )
     return result.to_json()
 

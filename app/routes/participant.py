@@ -8,7 +8,6 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-import numpy as np
 from fastapi import APIRouter, Form, Request
 from fastapi.responses import RedirectResponse, Response
 from sqlalchemy.orm import Session
@@ -16,7 +15,7 @@ from sqlalchemy.orm import Session
 from app.config import Settings
 from app.deps import ResourcesDep, SecretsDep, SessionDep, SettingsDep
 from app.models import Study
-from app.services import design, images, participants, plot, studies
+from app.services import completion, design, images, participants, plot, richtext, studies
 from app.services.errors import Invalid, NotFound
 from app.services.participants import Run, TrialContent
 
@@ -44,7 +43,7 @@ def entry(
 ) -> Response:
     """The link a platform opens; MTurk's preview shows the task and records nothing."""
     study = studies.get_study_by_slug(session, slug)
-    ids = participants.parse_entry(dict(request.query_params))
+    ids = participants.parse_entry(dict(request.query_params), settings.turk_submit_origins)
     if ids is None or ids.preview:
         return _preview(request, study, res, secrets.signing_key)
     salt = secrets.worker_salt if settings.hash_worker_ids else None
@@ -55,23 +54,17 @@ def entry(
 def _preview(request: Request, study: Study, res: ResourcesDep, key: str) -> Response:
     split = str(study.config["split"])
     pool = images.preview_pool(res, split)
-    rng = np.random.default_rng(0)
-    context: dict[str, Any] = {"study": study, "preview": True}
-    if study.kind == "token":
-        source = design.token_source(study, study.conditions[0], res)
-        hidden = source.pairs[0]
-        labelled = {
-            c: [float(v) for v in t] for c, t in source.class_tokens.items() if c not in hidden
-        }
-        shown = [c for c in labelled]
-        example = shown[int(rng.integers(len(shown)))]
-        context["svg"] = plot.communication_plot(
-            labelled, [float(v) for v in source.class_tokens[example]]
-        )
+    context: dict[str, Any] = {
+        "study": study,
+        "preview": True,
+        "texts": richtext.study_texts(study.config),
+    }
+    if study.kind == "token":  # a made-up example map: it helps in no trial
+        context["svg"] = plot.communication_plot(*design.preview_map(study))
     by_class = {res.image_class(i): i for i in pool}
     ids = list(by_class.values())[:2]
     context["image_urls"] = [
-        f"/s/{study.slug}/preview/{images.preview_key(key, i)}.png" for i in ids
+        f"/s/{study.slug}/preview/{images.preview_key(key, study.slug, i)}.png" for i in ids
     ]
     return _page(request, "preview.html", context)
 
@@ -82,8 +75,9 @@ def preview_image(
 ) -> Response:
     study = studies.get_study_by_slug(session, slug)
     for image_id in images.preview_pool(res, str(study.config["split"])):
-        if images.preview_key(secrets.signing_key, image_id) == key:
-            return Response(images.png_bytes(res.image(image_id)), media_type="image/png")
+        if images.preview_key(secrets.signing_key, slug, image_id) == key:
+            picture = images.keyed_png_bytes(res.image(image_id), key)
+            return Response(picture, media_type="image/png")
     raise NotFound("no such image")
 
 
@@ -97,18 +91,25 @@ def participant_page(
 
 def _current_page(request: Request, session: Session, p: Run, settings: Settings) -> Response:
     base: dict[str, Any] = {"study": p.study, "p": p, "hashed": settings.hash_worker_ids}
-    if p.state == "consent":
-        return _page(request, "consent.html", base)
-    if p.state == "instructions":
-        return _page(request, "instructions.html", base)
+    if p.state == "done":
+        return _done_page(request, session, p, base)
+    if p.study.status == "closed" and p.state != "declined":  # say so rather than ask
+        return _page(request, "closed.html", base, 409)
+    if p.state in ("consent", "instructions"):
+        texts = richtext.study_texts(studies.get_study(session, p.study.id).config)
+        return _page(request, f"{p.state}.html", {**base, "texts": texts})
     if p.state == "declined":
         return _page(request, "declined.html", base)
-    if p.state == "done":
-        return _page(request, "done.html", base)
     trial = participants.current_trial(session, p)
     if trial is None:  # all answered between requests
-        return _page(request, "done.html", base)
+        return _done_page(request, session, p, base)
     return _trial_page(request, p, trial, settings.max_label_chars)
+
+
+def _done_page(request: Request, session: Session, p: Run, base: dict[str, Any]) -> Response:
+    """The completion code and the way back: MTurk's submit form or Prolific's redirect."""
+    finish = completion.completion(session, p.id)
+    return _page(request, "done.html", {**base, "finish": finish})
 
 
 def _after_post(request: Request, session: Session, p: Run, settings: Settings) -> Response:
@@ -207,7 +208,7 @@ def trial_image(token: str, key: str, session: SessionDep, res: ResourcesDep) ->
         if key in trial.image_keys:
             image_id = trial.image_ids[trial.image_keys.index(key)]
             return Response(
-                images.png_bytes(res.image(image_id)),
+                images.keyed_png_bytes(res.image(image_id), key),
                 media_type="image/png",
                 headers={"Cache-Control": "private, max-age=3600"},
             )

@@ -1,9 +1,12 @@
-"""Between-subjects assignment: the emptiest group, counting completed participants."""
+"""Between-subjects assignment: the emptiest group, counting completed participants, and
+the participant's slot in it (their row of the counterbalanced design)."""
 
 from __future__ import annotations
 
-from sqlalchemy import func, select
-from sqlalchemy.orm import Session
+from typing import Any
+
+from sqlalchemy import ScalarSelect, func, select
+from sqlalchemy.orm import Session, aliased
 
 from app.models import Condition, Participant, Study
 
@@ -36,3 +39,26 @@ def _per_condition(session: Session, study: Study, pilot: bool, done: bool) -> d
         .group_by(Participant.condition_id)
     )
     return {int(cid): int(n) for cid, n in rows if cid is not None}
+
+
+def next_slot(condition_id: Any, pilot: Any) -> ScalarSelect[int]:
+    """The next free design slot of a group, as a subquery: 0 for its first participant,
+    then 1, 2, ... Pilot runs count their own slots.
+
+    Evaluated inside the statement that stores the slot, after ``lock_group``, so two
+    participants starting at once never read the same number.
+    """
+    other = aliased(Participant)
+    return (
+        select(func.coalesce(func.max(other.slot) + 1, 0))
+        .where(other.condition_id == condition_id, other.pilot == pilot)
+        .scalar_subquery()
+    )
+
+
+def lock_group(session: Session, condition: Condition) -> None:
+    """Hold the group's row until the transaction ends, so its starters take slots in turn.
+
+    PostgreSQL locks the row; SQLite admits one writer at a time anyway (no-op there).
+    """
+    session.execute(select(Condition.id).where(Condition.id == condition.id).with_for_update())

@@ -1,15 +1,34 @@
-"""Trial generation: which images, tokens and answers each participant's trials hold.
+"""The counterbalanced design: which classes, pairs, images and tokens each participant's
+trials hold.
 
-Trials are drawn when a participant starts, from a ``np.random.Generator`` seeded by
-the study's seed and the participant's row id, and stored whole; a reload shows the
-same trial, and a study can be re-derived from its seed.
+A participant's trials are a pure function of the study's settings and seed, their group
+and their slot in it (0, 1, 2, ... in order of starting, see
+``app.services.assignment.next_slot``), so the design can be listed before anyone starts
+(``plan``) and re-derived from the seed. They are drawn when the participant starts and
+stored whole; a reload shows the same trial.
+
+Balance comes from rotation over slots, not from chance:
+
+- Caption studies deal the study's classes (permuted once by the seed) out as one long
+  cycle, ``trials_per_participant`` consecutive classes per slot: any number of
+  consecutive participants of a group sees every class equally often (at most one apart),
+  and each participant sees each class at most once more than any other.
+- Token studies give each participant ONE held-out pair (the study's pairs, permuted once
+  by the seed, rotated over slots; a team trained with a holdout has only its own pair).
+  Their maps label every class but that pair, so nothing on their pages shows where a
+  class they must interpret lies. Target class (the pair's animal or vehicle) and the
+  target's screen position are crossed and balanced within each participant (at most one
+  apart) and over slots.
+
+The presentation order and the images are drawn per participant from the same seed.
 """
 
 from __future__ import annotations
 
 import secrets
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -22,6 +41,14 @@ CHECK_WORDS: tuple[str, ...] = ("apple", "river", "piano", "yellow", "window", "
 """Words an attention-check caption trial asks the participant to type."""
 SPEAK_SAMPLE = 200
 """Images per class averaged when a team without class_tokens needs a class's token."""
+PREVIEW_LABELS = 8
+"""Labelled points on the preview's made-up example map (as many as a trial's map)."""
+
+# Independent random streams drawn from one study seed.
+_SHARED, _ORDER, _IMAGES, _CHECKS, _PREVIEW = range(5)
+
+T = TypeVar("T")
+Pair = tuple[str, str]
 
 
 @dataclass
@@ -46,8 +73,42 @@ class TrialSpec:
             self.image_keys = [secrets.token_urlsafe(12) for _ in self.image_ids]
 
 
-def rng_for(study: Study, participant_id: int) -> np.random.Generator:
-    return np.random.default_rng([int(study.config.get("seed", 0)), study.id, participant_id])
+@dataclass(frozen=True)
+class PlanRow:
+    """One participant slot of the design, as the admin page lists it."""
+
+    group: str
+    """The condition's name."""
+    slot: int
+    """The participant's slot within that group (0 for the first to start)."""
+    pair: Pair | None
+    """The held-out (animal, vehicle) pair this slot interprets; None for caption studies."""
+    classes: list[str]
+    """The target class of each non-attention trial, in presentation order."""
+
+
+@dataclass(frozen=True)
+class PairTrial:
+    """A token trial's design: which class of the pair is the answer, and where it sits."""
+
+    target: str
+    distractor: str
+    target_first: bool
+    """True when the target is the first of the two pictures."""
+
+
+def study_seed(study: Study) -> int:
+    return int(study.config.get("seed", 0))
+
+
+def design_rng(seed: int, group: int, slot: int, stream: int) -> np.random.Generator:
+    """The random stream ``stream`` of one participant slot of one group."""
+    return np.random.default_rng([seed, group, slot, stream])
+
+
+def seeded_order(items: Sequence[T], seed: int) -> list[T]:
+    """``items`` permuted once by the study seed: the same for every group and slot."""
+    return _shuffled(list(items), np.random.default_rng([seed, _SHARED]))
 
 
 def attention_slots(n_trials: int, n_checks: int, rng: np.random.Generator) -> set[int]:
@@ -58,31 +119,156 @@ def attention_slots(n_trials: int, n_checks: int, rng: np.random.Generator) -> s
     return {int(i) for i in rng.choice(np.arange(1, total), size=n_checks, replace=False)}
 
 
-def _random_image(res: Resources, split: str, cls: str, rng: np.random.Generator) -> str:
+# --- the pure design: classes, pairs, targets and positions per slot -------------------
+
+
+def caption_classes(classes: Sequence[str], trials: int, slot: int, seed: int) -> list[str]:
+    """The classes of a slot's non-attention caption trials, before shuffling.
+
+    Slot ``s`` takes items ``s * trials ... s * trials + trials - 1`` of the endless cycle
+    through the seeded class order.
+    """
+    order = seeded_order(classes, seed)
+    start = slot * trials
+    return [order[(start + j) % len(order)] for j in range(trials)]
+
+
+def held_out_pair(pairs: Sequence[Pair], slot: int, seed: int) -> Pair:
+    """The one pair a slot interprets: the seeded pair order, rotated over slots."""
+    order = seeded_order(pairs, seed)
+    return order[slot % len(order)]
+
+
+def pair_trials(pair: Pair, trials: int, slot: int, n_pairs: int) -> list[PairTrial]:
+    """A slot's token trials before shuffling: target class and position crossed.
+
+    Trial ``k`` takes the pair's classes in turn (``c0`` at even ``k``) and the target's
+    positions in the pattern p, not p, not p, p (p = ``first_at_start``), so every prefix,
+    and the whole, is balanced in class, in position and in their combination (at most
+    one apart). When ``trials`` is odd one class and one position get the extra trial;
+    which alternates over slots: the class so that every run of consecutive slots, and
+    every pair's own participants, stay balanced; the position in the pattern 0, 1, 1, 0.
+    """
+    rotation, index = divmod(slot, n_pairs)
+    animal_extra = (rotation + index) % 2 == 0
+    first_extra = (slot + slot // 2) % 2 == 0
+    # With trials % 4 == 3 the odd trial's position is the opposite of p0's.
+    first_at_start = first_extra != (trials % 4 == 3)
+    animal, vehicle = pair
+    c0, c1 = (animal, vehicle) if animal_extra else (vehicle, animal)
+    planned = []
+    for k in range(trials):
+        target, distractor = (c0, c1) if k % 2 == 0 else (c1, c0)
+        flipped = (k % 2) != ((k // 2) % 2)
+        planned.append(PairTrial(target, distractor, first_at_start != flipped))
+    return planned
+
+
+def caption_order(study: Study, group: int, slot: int) -> list[str]:
+    """A slot's non-attention caption classes in presentation order."""
+    seed = study_seed(study)
+    classes = caption_classes(
+        list(study.config["classes"]), study.trials_per_participant, slot, seed
+    )
+    return _shuffled(classes, design_rng(seed, group, slot, _ORDER))
+
+
+def token_order(
+    study: Study, group: int, slot: int, pairs: Sequence[Pair]
+) -> tuple[Pair, list[PairTrial]]:
+    """A slot's held-out pair and its non-attention token trials in presentation order."""
+    seed = study_seed(study)
+    pair = held_out_pair(pairs, slot, seed)
+    planned = pair_trials(pair, study.trials_per_participant, slot, len(pairs))
+    return pair, _shuffled(planned, design_rng(seed, group, slot, _ORDER))
+
+
+def _shuffled(items: list[T], rng: np.random.Generator) -> list[T]:
+    return [items[int(i)] for i in rng.permutation(len(items))]
+
+
+def condition_pairs(study: Study, cond: Condition, res: Resources) -> list[Pair]:
+    """The pairs a condition's participants interpret: the study's, or the team's holdout.
+
+    Raises: NotFound when the condition's team is not installed.
+    """
+    if cond.source == "team" and cond.team_id is not None:
+        holdout = res.team(cond.team_id).holdout
+        if holdout is not None:
+            return [(str(holdout[0]), str(holdout[1]))]
+    return [(str(a), str(v)) for a, v in study.config["pairs"]]
+
+
+def plan(study: Study, res: Resources, slots: int = 12) -> list[PlanRow]:
+    """The first ``slots`` participant slots of every group, as they will be drawn.
+
+    Raises: NotFound when a condition's team is not installed.
+    """
+    rows = []
+    for cond in study.conditions:
+        pairs = condition_pairs(study, cond, res) if study.kind == "token" else []
+        for slot in range(slots):
+            if study.kind == "caption":
+                rows.append(
+                    PlanRow(cond.name, slot, None, caption_order(study, cond.position, slot))
+                )
+            else:
+                pair, planned = token_order(study, cond.position, slot, pairs)
+                rows.append(PlanRow(cond.name, slot, pair, [t.target for t in planned]))
+    return rows
+
+
+# --- drawing a participant's trials -----------------------------------------------------
+
+
+def participant_trials(study: Study, cond: Condition, slot: int, res: Resources) -> list[TrialSpec]:
+    """Every trial of the participant in ``slot`` of group ``cond``, in presentation order."""
+    if study.kind == "caption":
+        return caption_trials(study, cond, slot, res)
+    return token_trials(study, cond, slot, res)
+
+
+def _image_drawer(res: Resources, split: str, rng: np.random.Generator) -> Callable[[str], str]:
+    """Draws images of a class without repeats within a participant (until the class runs out)."""
     labels = res.split(split).labels
-    (indices,) = np.nonzero(labels == data.CLASSES.index(cls))
-    return f"{split}-{int(rng.choice(indices)):05d}"
+    pools: dict[str, list[int]] = {}
+
+    def draw(cls: str) -> str:
+        if not pools.get(cls):
+            (indices,) = np.nonzero(labels == data.CLASSES.index(cls))
+            pools[cls] = [int(i) for i in rng.permutation(indices)]
+        return f"{split}-{pools[cls].pop():05d}"
+
+    return draw
+
+
+def _with_checks(planned: list[T], n_checks: int, rng: np.random.Generator) -> list[T | None]:
+    """The planned trials with None at the attention checks' positions."""
+    checks = attention_slots(len(planned), n_checks, rng)
+    queue = iter(planned)
+    return [None if i in checks else next(queue) for i in range(len(planned) + n_checks)]
 
 
 # --- caption collection ------------------------------------------------------------------
 
 
-def caption_trials(study: Study, res: Resources, rng: np.random.Generator) -> list[TrialSpec]:
-    """Images of the study's classes, balanced (shuffled round-robin), plus attention checks."""
+def caption_trials(study: Study, cond: Condition, slot: int, res: Resources) -> list[TrialSpec]:
+    """The slot's balanced classes in its own order, plus attention checks."""
+    seed = study_seed(study)
     split = str(study.config["split"])
     classes = list(study.config["classes"])
-    checks = attention_slots(study.trials_per_participant, study.attention_checks, rng)
-    order = [classes[i % len(classes)] for i in rng.permutation(study.trials_per_participant)]
+    draw = _image_drawer(res, split, design_rng(seed, cond.position, slot, _IMAGES))
+    rng = design_rng(seed, cond.position, slot, _CHECKS)
     trials: list[TrialSpec] = []
-    for position in range(study.trials_per_participant + study.attention_checks):
-        if position in checks:
-            cls = classes[int(rng.integers(len(classes)))]
+    for cls in _with_checks(caption_order(study, cond.position, slot), study.attention_checks, rng):
+        if cls is None:
+            check = classes[int(rng.integers(len(classes)))]
             word = CHECK_WORDS[int(rng.integers(len(CHECK_WORDS)))]
-            image = _random_image(res, split, cls, rng)
-            trials.append(TrialSpec([image], attention=True, target_class=cls, check_word=word))
+            trials.append(
+                TrialSpec([draw(check)], attention=True, target_class=check, check_word=word)
+            )
         else:
-            cls = order.pop()
-            trials.append(TrialSpec([_random_image(res, split, cls, rng)], target_class=cls))
+            trials.append(TrialSpec([draw(cls)], target_class=cls))
     return trials
 
 
@@ -98,7 +284,7 @@ class TokenSource:
     team_id: str | None
     team_sha256: str | None
     pca_version: str
-    pairs: list[tuple[str, str]]
+    pairs: list[Pair]
     speak_target: bool = False
     """True when the team has no per-class tokens: its speaker talks about the target image."""
 
@@ -110,10 +296,18 @@ class TokenSource:
         spoken = self.team.speak(res.image_features([image_id]))  # (1, comm_dim)
         return np.asarray(spoken, dtype=np.float64)[0, :2]
 
+    def labelled(self, hidden: Pair) -> dict[str, list[float]]:
+        """The labelled nodes of a map for a participant who interprets ``hidden``."""
+        return {
+            c: _rounded(self.class_tokens[c])
+            for c in data.CLASSES
+            if c not in hidden and c in self.class_tokens
+        }
+
 
 def token_source(study: Study, cond: Condition, res: Resources) -> TokenSource:
     """Resolve a condition into per-class tokens (the baseline or a registered team)."""
-    pairs = [(str(a), str(v)) for a, v in study.config["pairs"]]
+    pairs = condition_pairs(study, cond, res)
     if cond.source == "baseline":
         base = res.baseline_tokens()
         tokens = {c: base.tokens[i] for i, c in enumerate(data.CLASSES)}
@@ -126,8 +320,6 @@ def token_source(study: Study, cond: Condition, res: Resources) -> TokenSource:
             f"team {team.id} changed since the study was created (checkpoint {team.sha256[:12]} "
             f"is not {str(cond.team_sha256)[:12]}); restore it or create a new study"
         )
-    if team.holdout is not None:
-        pairs = [(str(team.holdout[0]), str(team.holdout[1]))]
     tokens = {c: np.asarray(v, dtype=np.float64)[:2] for c, v in (team.class_tokens or {}).items()}
     never_seen = set(team.holdout or ())
     for cls in data.CLASSES:
@@ -146,82 +338,85 @@ def _mean_spoken_token(team: Any, res: Resources, cls: str, study: Study) -> np.
     return spoken[:, :2].mean(axis=0)  # (2,)
 
 
-def token_trials(
-    study: Study, cond: Condition, res: Resources, rng: np.random.Generator
-) -> list[TrialSpec]:
-    """Held-out pairs in balanced order; the target is either class of the pair at random."""
+def _rounded(vector: Sequence[float] | np.ndarray) -> list[float]:
+    return [round(float(x), 6) for x in vector[:2]]
+
+
+def token_trials(study: Study, cond: Condition, slot: int, res: Resources) -> list[TrialSpec]:
+    """The slot's held-out pair, target classes and positions as planned, plus attention
+    checks; every map labels all classes but the held-out pair."""
     source = token_source(study, cond, res)
-    split = str(study.config["split"])
-    checks = attention_slots(study.trials_per_participant, study.attention_checks, rng)
-    pair_order = [
-        source.pairs[i % len(source.pairs)] for i in rng.permutation(study.trials_per_participant)
-    ]
+    seed = study_seed(study)
+    pair, planned = token_order(study, cond.position, slot, source.pairs)
+    labelled = source.labelled(pair)
+    draw = _image_drawer(
+        res, str(study.config["split"]), design_rng(seed, cond.position, slot, _IMAGES)
+    )
+    rng = design_rng(seed, cond.position, slot, _CHECKS)
+    first_check = bool(rng.integers(2))
     trials = []
-    for position in range(study.trials_per_participant + study.attention_checks):
-        if position in checks:
-            hidden = source.pairs[int(rng.integers(len(source.pairs)))]
-            trials.append(_attention_trial(source, hidden, res, split, rng))
-            continue
-        pair = pair_order.pop()
-        target_cls, distractor_cls = (
-            (pair[0], pair[1]) if rng.random() < 0.5 else (pair[1], pair[0])
-        )
-        target = _random_image(res, split, target_cls, rng)
-        distractor = _random_image(res, split, distractor_cls, rng)
-        token = source.target_token(res, target_cls, target)
-        trials.append(
-            _pair_trial(source, pair, target, distractor, target_cls, distractor_cls, token, rng)
-        )
+    for planned_trial in _with_checks(planned, study.attention_checks, rng):
+        if planned_trial is None:
+            check = _attention_pair(labelled, rng, target_first=first_check)
+            first_check = not first_check
+            trials.append(_token_spec(source, labelled, check, draw, res, attention=True))
+        else:
+            trials.append(_token_spec(source, labelled, planned_trial, draw, res))
     return trials
 
 
-def _pair_trial(
+def _attention_pair(
+    labelled: dict[str, list[float]], rng: np.random.Generator, target_first: bool
+) -> PairTrial:
+    """A labelled class and one of the other group (animal vs vehicle), both labelled on the
+    map: the "?" will sit exactly on the target's point, an obvious answer."""
+    shown = list(labelled)
+    target = shown[int(rng.integers(len(shown)))]
+    other = [c for c in shown if (c in data.VEHICLES) != (target in data.VEHICLES)]
+    if not other:
+        raise Invalid("an attention check needs labelled animals and vehicles on the map")
+    return PairTrial(target, other[int(rng.integers(len(other)))], target_first)
+
+
+def _token_spec(
     source: TokenSource,
-    hidden: tuple[str, str],
-    target: str,
-    distractor: str,
-    target_cls: str,
-    distractor_cls: str,
-    token: np.ndarray,
-    rng: np.random.Generator,
+    labelled: dict[str, list[float]],
+    planned: PairTrial,
+    draw: Callable[[str], str],
+    res: Resources,
     attention: bool = False,
 ) -> TrialSpec:
-    labelled = {
-        c: [round(float(x), 6) for x in source.class_tokens[c]]
-        for c in data.CLASSES
-        if c not in hidden and c in source.class_tokens
-    }
-    images = [target, distractor] if rng.random() < 0.5 else [distractor, target]
+    target, distractor = draw(planned.target), draw(planned.distractor)
+    if attention:
+        token = labelled[planned.target]
+    else:
+        token = _rounded(source.target_token(res, planned.target, target))
     return TrialSpec(
-        images,
+        [target, distractor] if planned.target_first else [distractor, target],
         attention=attention,
         target_image=target,
-        target_class=target_cls,
-        distractor_class=distractor_cls,
+        target_class=planned.target,
+        distractor_class=planned.distractor,
         team_id=source.team_id,
         team_sha256=source.team_sha256,
         pca_version=source.pca_version,
         labelled_tokens=labelled,
-        token=[round(float(x), 6) for x in token[:2]],
+        token=token,
     )
 
 
-def _attention_trial(
-    source: TokenSource,
-    hidden: tuple[str, str],
-    res: Resources,
-    split: str,
-    rng: np.random.Generator,
-) -> TrialSpec:
-    """The unlabelled node sits exactly on a labelled node; the images are that class and one
-    from the other group (animal vs vehicle): an obvious answer."""
-    shown = [c for c in data.CLASSES if c not in hidden and c in source.class_tokens]
-    target_cls = shown[int(rng.integers(len(shown)))]
-    other = [c for c in shown if (c in data.VEHICLES) != (target_cls in data.VEHICLES)]
-    distractor_cls = other[int(rng.integers(len(other)))]
-    target = _random_image(res, split, target_cls, rng)
-    distractor = _random_image(res, split, distractor_cls, rng)
-    token = source.class_tokens[target_cls]
-    return _pair_trial(
-        source, hidden, target, distractor, target_cls, distractor_cls, token, rng, attention=True
-    )
+# --- the MTurk preview ---------------------------------------------------------------------
+
+
+def preview_map(study: Study) -> tuple[dict[str, list[float]], list[float]]:
+    """A made-up example map for the preview page: classes at random positions (seeded by
+    the study), so it matches no map of the study and nothing read from it helps in a trial.
+
+    Returns: (labelled, token) for ``plot.communication_plot``.
+    """
+    rng = np.random.default_rng([study_seed(study), study.id, _PREVIEW])
+    chosen = set(rng.choice(len(data.CLASSES), size=PREVIEW_LABELS, replace=False).tolist())
+    labelled = {
+        c: _rounded(rng.uniform(-1, 1, 2)) for i, c in enumerate(data.CLASSES) if i in chosen
+    }
+    return labelled, _rounded(rng.uniform(-1, 1, 2))

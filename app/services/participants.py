@@ -10,26 +10,30 @@ from __future__ import annotations
 import hashlib
 import logging
 import secrets
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
+from datetime import datetime
 from typing import Any
 
 from sqlalchemy import Table, Update, bindparam, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, joinedload
 
+from app.config import MTURK_SUBMIT_ORIGINS
 from app.models import Participant, Study, Trial, utcnow
 from app.services import design
-from app.services.assignment import assign_group
+from app.services.assignment import assign_group, lock_group, next_slot
+from app.services.completion import turk_submit_origin
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.lru import LruCache
 from app.services.resources import Resources
-from app.services.text import plain_text
+from app.services.text import visible_text
 
 log = logging.getLogger(__name__)
 
 MTURK_PREVIEW = "ASSIGNMENT_ID_NOT_AVAILABLE"
 MAX_ID_CHARS = 200
+STUDY_CLOSED = "this study is closed and no longer accepts responses; nothing was recorded"
 
 
 @dataclass(frozen=True)
@@ -40,17 +44,24 @@ class PlatformIds:
     worker: str
     assignment: str | None = None
     hit: str | None = None
+    submit_to: str | None = None
+    """MTurk's ``turkSubmitTo`` origin, where the finished assignment is posted."""
 
     @property
     def preview(self) -> bool:
         return self.platform == "mturk" and self.assignment == MTURK_PREVIEW
 
 
-def parse_entry(params: Mapping[str, str]) -> PlatformIds | None:
-    """Read MTurk (workerId, assignmentId, hitId), Prolific (PROLIFIC_PID, STUDY_ID,
-    SESSION_ID) or direct (participant) ids from the query string.
+def parse_entry(
+    params: Mapping[str, str], submit_origins: Collection[str] = MTURK_SUBMIT_ORIGINS
+) -> PlatformIds | None:
+    """Read MTurk (workerId, assignmentId, hitId, turkSubmitTo), Prolific (PROLIFIC_PID,
+    STUDY_ID, SESSION_ID) or direct (participant) ids from the query string.
 
-    Returns None for an MTurk preview without a worker id. Raises Invalid when no id is given.
+    Args:
+        submit_origins: the origins accepted as ``turkSubmitTo``.
+    Returns None for an MTurk preview without a worker id. Raises Invalid when no id is
+    given, or for a ``turkSubmitTo`` outside ``submit_origins``.
     """
 
     def get(name: str) -> str | None:
@@ -59,10 +70,13 @@ def parse_entry(params: Mapping[str, str]) -> PlatformIds | None:
             raise Invalid(f"{name} is longer than {MAX_ID_CHARS} characters")
         return value or None
 
+    submit_to = get("turkSubmitTo")
+    if submit_to is not None:
+        submit_to = turk_submit_origin(submit_to, submit_origins)
     if get("assignmentId") == MTURK_PREVIEW:
-        return PlatformIds("mturk", get("workerId") or "", MTURK_PREVIEW, get("hitId"))
+        return PlatformIds("mturk", get("workerId") or "", MTURK_PREVIEW, get("hitId"), submit_to)
     if worker := get("workerId"):
-        return PlatformIds("mturk", worker, get("assignmentId"), get("hitId"))
+        return PlatformIds("mturk", worker, get("assignmentId"), get("hitId"), submit_to)
     if worker := get("PROLIFIC_PID"):
         return PlatformIds("prolific", worker, get("SESSION_ID"), get("STUDY_ID"))
     if worker := get("participant"):
@@ -84,21 +98,26 @@ def enter(
     """Find this worker's run of the study or start a new one (committed).
 
     Args:
-        salt: hash platform ids with this salt; None stores them raw.
-    Raises: Conflict when the study is closed, or paused for a new worker.
+        salt: hash platform ids with this salt; None stores them raw. MTurk's assignment
+            and HIT ids stay raw: the submit back to MTurk and approving the work need them.
+    Raises: Conflict for a new worker when the study is closed or paused (a returning one
+        finds their run: their code, or a page saying the study is closed).
     """
     if ids.preview:
         raise Invalid("preview mode records nothing; there is no participant to create")
-    if study.status == "closed":
-        raise Conflict("this study is closed and no longer accepts responses; thank you")
 
     def protect(value: str | None) -> str | None:
         return hash_id(value, salt) if (value and salt is not None) else value
 
+    # MTurk's assignment and HIT ids name a task, and the submit back to MTurk needs them.
+    task_id = (lambda value: value) if ids.platform == "mturk" else protect
+
     key = f"{ids.platform}:{protect(ids.worker)}"
     existing = _find(session, study, key)
     if existing is not None:
-        return existing
+        return _keep_assignment(session, existing, ids)
+    if study.status == "closed":
+        raise Conflict(STUDY_CLOSED)
     if study.status == "paused":
         raise Conflict("this study is paused and not taking new participants right now")
     participant = Participant(
@@ -106,8 +125,9 @@ def enter(
         token=secrets.token_urlsafe(24),
         worker_key=key,
         platform=ids.platform,
-        assignment_id=protect(ids.assignment),
-        hit_id=protect(ids.hit),
+        assignment_id=task_id(ids.assignment),
+        hit_id=task_id(ids.hit),
+        turk_submit_to=ids.submit_to,
         state="consent",
         pilot=pilot,
     )
@@ -120,6 +140,18 @@ def enter(
         if existing is None:
             raise
         return existing
+    return participant
+
+
+def _keep_assignment(session: Session, participant: Participant, ids: PlatformIds) -> Participant:
+    """A returning MTurk worker may hold a new assignment (they returned the HIT and took it
+    again): the finished run is submitted to that one."""
+    if ids.platform == "mturk" and ids.assignment and ids.submit_to:
+        held = (participant.assignment_id, participant.turk_submit_to)
+        if held != (ids.assignment, ids.submit_to):
+            participant.assignment_id, participant.hit_id = ids.assignment, ids.hit
+            participant.turk_submit_to = ids.submit_to
+            session.commit()
     return participant
 
 
@@ -211,7 +243,13 @@ _CONSENT = (
 _START = (
     update(_P)
     .where(_P.c.id == bindparam("participant"), _P.c.state == "instructions")
-    .values(state="task", condition_id=bindparam("condition"), started_at=_NOW)
+    .values(
+        state="task",
+        condition_id=bindparam("condition"),
+        slot=next_slot(bindparam("condition"), bindparam("is_pilot", type_=_P.c.pilot.type)),
+        started_at=_NOW,
+    )
+    .returning(_P.c.slot)
 )
 _SHOWN = (
     update(_T).where(_T.c.id == bindparam("trial"), _T.c.shown_at.is_(None)).values(shown_at=_NOW)
@@ -281,6 +319,9 @@ def _reload(session: Session, run: Run) -> None:
 
 
 def consent(session: Session, run: Run, agree: bool) -> None:
+    """Record the participant's consent or refusal. Raises: Conflict when the study is closed."""
+    if run.study.status == "closed":
+        raise Conflict(STUDY_CLOSED)
     if run.state != "consent":
         return  # a repeated form post: nothing changes
     state = "instructions" if agree else "declined"
@@ -293,25 +334,20 @@ def consent(session: Session, run: Run, agree: bool) -> None:
 
 
 def start(session: Session, run: Run, res: Resources) -> None:
-    """Assign a group and draw the trials (idempotent once started)."""
+    """Assign a group and the next slot of its design, and draw that slot's trials
+    (idempotent once started)."""
     if run.state != "instructions":
         return
     if run.study.status == "closed":
-        raise Conflict("this study is closed and no longer accepts responses; thank you")
+        raise Conflict(STUDY_CLOSED)
     study = session.get(Study, run.study.id, options=[joinedload(Study.conditions)])
     assert study is not None
-    condition = assign_group(session, study, run.pilot)
-    rng = design.rng_for(study, run.id)
-    if study.kind == "caption":
-        specs = design.caption_trials(study, res, rng)
-    else:
-        specs = design.token_trials(study, condition, res, rng)
-    now = utcnow()
-    connection = session.connection()
-    started = {"participant": run.id, "condition": condition.id, "now": now}
-    if connection.execute(_START, started).rowcount != 1:
+    claimed = _claim_slot(session, run, study, res)
+    if claimed is None:
         _reload(session, run)  # a simultaneous start of the same run won the race
         return
+    now, specs = claimed
+    connection = session.connection()
     rows = [
         {
             **vars(spec),
@@ -326,6 +362,21 @@ def start(session: Session, run: Run, res: Resources) -> None:
         connection.execute(insert(_T), rows)
     session.commit()
     _reload(session, run)
+
+
+def _claim_slot(
+    session: Session, run: Run, study: Study, res: Resources
+) -> tuple[datetime, list[design.TrialSpec]] | None:
+    """Put ``run`` in the next free slot of the emptiest group and draw that slot's trials
+    (not committed). None when a simultaneous start of the same run won the race."""
+    condition = assign_group(session, study, run.pilot)
+    lock_group(session, condition)  # until the commit: the group's starters take turns
+    now = utcnow()
+    params = {"participant": run.id, "condition": condition.id, "is_pilot": run.pilot, "now": now}
+    slot = session.connection().execute(_START, params).scalar_one_or_none()
+    if slot is None:
+        return None
+    return now, design.participant_trials(study, condition, slot, res)
 
 
 def current_trial(session: Session, run: Run) -> TrialContent | None:
@@ -350,7 +401,11 @@ def _first_unanswered(run: Run) -> int | None:
 
 
 def _answerable(run: Run, trial_id: str) -> int | None:
-    """The position of the trial to record, or None when it was already answered."""
+    """The position of the trial to record, or None when it was already answered.
+
+    Raises: Conflict when the study is closed (the answer is not recorded)."""
+    if run.study.status == "closed":
+        raise Conflict(STUDY_CLOSED)
     if run.state != "task":
         return None
     index = next((i for i, t in enumerate(run.trials) if t.public_id == trial_id), None)
@@ -379,15 +434,26 @@ def submit_choice(session: Session, run: Run, trial_id: str, key: str) -> None:
 
 
 def clean_labels(labels: list[str], max_chars: int) -> list[str]:
-    """Trim three labels; each must be non-empty and at most ``max_chars`` characters."""
+    """Three labels as a reader sees them (``visible_text``: NFKC, no invisible characters),
+    each non-empty, at most ``max_chars`` characters and different from the others when
+    case is ignored.
+
+    Example:
+        >>> clean_labels(["Cat", "cat\\u200b", "kitten"], 60)
+        Traceback (most recent call last):
+        app.services.errors.Invalid: label 2 repeats label 1: give three different words
+    """
     if len(labels) != 3:
         raise Invalid("give exactly three labels")
-    cleaned = [plain_text(label, f"label {n}") for n, label in enumerate(labels, start=1)]
+    cleaned = [visible_text(label, f"label {n}") for n, label in enumerate(labels, start=1)]
+    seen: dict[str, int] = {}
     for number, label in enumerate(cleaned, start=1):
         if not label:
             raise Invalid(f"label {number} is empty: type a word or short phrase")
         if len(label) > max_chars:
             raise Invalid(f"label {number} is longer than {max_chars} characters")
+        if (first := seen.setdefault(label.casefold(), number)) != number:
+            raise Invalid(f"label {number} repeats label {first}: give three different words")
     return cleaned
 
 
@@ -402,7 +468,7 @@ def submit_labels(
         raise Invalid("this study asks for a choice, not labels")
     cleaned = clean_labels(labels, max_chars)
     check = run.trials[index].check_word
-    passed = None if check is None else cleaned[0].lower() == check
+    passed = None if check is None else cleaned[0].casefold() == check
     _finish_trial(session, run, index, _CLAIM_LABELS, {"said": cleaned, "right": passed})
 
 

@@ -43,7 +43,11 @@ def test_pages_do_not_leak_answers(client: TestClient, admin: dict[str, str]) ->
     export_rows = []
     for _ in range(6):
         html = answer_token_trial(client, page)
-        export = client.get(f"/api/v1/studies/{study['id']}/export/responses.csv", headers=admin)
+        export = client.get(
+            f"/api/v1/studies/{study['id']}/export/responses.csv",
+            params={"include_partial": "true"},  # the run is not finished yet
+            headers=admin,
+        )
         row = list(csv.DictReader(io.StringIO(export.text)))[-1]
         export_rows.append(row)
         hidden = {row["target_class"], row["distractor_class"]}
@@ -72,7 +76,11 @@ def test_reload_resumes_and_resubmission_does_not_double_count(
     again = enter(client, study["slug"], PROLIFIC_PID="P1", STUDY_ID="S", SESSION_ID="X")
     assert again == page
     assert "Question 2 of 4" in client.get(again).text
-    export = client.get(f"/api/v1/studies/{study['id']}/export/responses.csv", headers=admin)
+    export = client.get(
+        f"/api/v1/studies/{study['id']}/export/responses.csv",
+        params={"include_partial": "true"},
+        headers=admin,
+    )
     assert len(list(csv.DictReader(io.StringIO(export.text)))) == 1
 
 
