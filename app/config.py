@@ -3,15 +3,23 @@
 from __future__ import annotations
 
 import os
+import re
 from pathlib import Path
 from typing import Literal
 
-from pydantic import Field, model_validator
+from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from agents import data, registry
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+MTURK_FRAME_ANCESTORS = ("'self'", "https://worker.mturk.com", "https://workersandbox.mturk.com")
+"""The sites that frame an MTurk ExternalQuestion (live and sandbox), and the service itself."""
+MTURK_SUBMIT_ORIGINS = ("https://www.mturk.com", "https://workersandbox.mturk.com")
+"""MTurk's ``turkSubmitTo`` values: where a finished assignment is posted (live, sandbox)."""
+CSP_SOURCE = re.compile(r"^('self'|'none'|https?://[A-Za-z0-9.\-*]+(:\d{1,5})?)$")
+"""A host source or keyword of CSP frame-ancestors (no paths, separators or quotes)."""
+ORIGIN = re.compile(r"^https?://[A-Za-z0-9.\-]+(:\d{1,5})?$", re.IGNORECASE)
 
 
 class Settings(BaseSettings):
@@ -30,7 +38,10 @@ class Settings(BaseSettings):
     admin_token: str = ""
     """The experimenters' login token; empty: generated at first start and logged once."""
     hash_worker_ids: bool = False
-    """Store platform ids (worker, assignment, session) only as salted SHA-256 hashes."""
+    """Store platform ids (worker, Prolific session) only as salted SHA-256 hashes.
+
+    MTurk's assignment and HIT ids stay as given: the submit back to MTurk and approving
+    the work need them, and they name a task, not a person."""
     worker_id_salt: str = ""
     """Salt for hashed worker ids; empty: a random salt generated once and kept in the database."""
     auto_migrate: bool = True
@@ -55,10 +66,44 @@ class Settings(BaseSettings):
     """Torch threads per worker for Sentence-BERT; 0: the cores shared among the
     ``WEB_CONCURRENCY`` workers (uvicorn's variable for ``--workers``; `protocomm serve`
     sets it)."""
+    frame_ancestors: list[str] = Field(default_factory=lambda: list(MTURK_FRAME_ANCESTORS))
+    """Who may show the participant pages in a frame (CSP ``frame-ancestors`` sources):
+    MTurk's worker and sandbox sites, which frame an ExternalQuestion HIT. Admin pages are
+    never framed. Set as JSON: ``PROTOCOMM_FRAME_ANCESTORS='["'self'", "https://..."]'``."""
+    extra_turk_submit_origins: list[str] = Field(default_factory=list)
+    """Origins accepted as MTurk's ``turkSubmitTo`` besides MTurk's own (live and sandbox),
+    e.g. a local stand-in for tests, as JSON: ``'["http://localhost:8100"]'``."""
     templates_dir: Path = REPO_ROOT / "templates"
     """The Jinja2 pages (the checkout's templates/; the Docker image sets its own)."""
     static_dir: Path = REPO_ROOT / "static"
     """The stylesheet folder served at /static."""
+
+    @field_validator("frame_ancestors")
+    @classmethod
+    def _csp_sources(cls, value: list[str]) -> list[str]:
+        bad = [source for source in value if not CSP_SOURCE.match(source)]
+        if bad or not value:
+            raise ValueError(
+                "PROTOCOMM_FRAME_ANCESTORS lists origins such as https://worker.mturk.com or "
+                f"'self' (or just 'none'), got {bad or value}"
+            )
+        return value
+
+    @field_validator("extra_turk_submit_origins")
+    @classmethod
+    def _origins(cls, value: list[str]) -> list[str]:
+        bad = [origin for origin in value if not ORIGIN.match(origin)]
+        if bad:
+            raise ValueError(
+                "PROTOCOMM_EXTRA_TURK_SUBMIT_ORIGINS lists origins (scheme://host[:port], no "
+                f"path), got {bad}"
+            )
+        return [origin.lower() for origin in value]
+
+    @property
+    def turk_submit_origins(self) -> tuple[str, ...]:
+        """Every origin accepted as ``turkSubmitTo``: MTurk's two and the extra ones."""
+        return MTURK_SUBMIT_ORIGINS + tuple(self.extra_turk_submit_origins)
 
     @model_validator(mode="after")
     def _refuse_weak_secrets(self) -> Settings:

@@ -32,11 +32,14 @@ MAX_BODY_BYTES = 1 << 20
 DB_RETRY_AFTER_S = 5
 """The retry hint sent with a 503 when the database is unreachable."""
 UNSAFE = frozenset({"POST", "PUT", "PATCH", "DELETE"})
-SECURITY_HEADERS = [
-    (b"x-content-type-options", b"nosniff"),
-    (b"x-frame-options", b"DENY"),
-    (b"referrer-policy", b"no-referrer"),
+SECURITY_HEADERS = [(b"x-content-type-options", b"nosniff"), (b"referrer-policy", b"no-referrer")]
+NEVER_FRAMED = [
+    (b"content-security-policy", b"frame-ancestors 'none'"),
+    (b"x-frame-options", b"DENY"),  # for browsers without CSP level 2
 ]
+FRAMABLE_PREFIXES = ("/s/", "/p/", "/static/")
+"""The participant pages (entry, preview, the run) and what they load: MTurk shows an
+ExternalQuestion HIT inside a frame on its worker site."""
 
 
 async def send_json(
@@ -156,19 +159,27 @@ class CrossSiteGuard:
 
 
 class SecurityHeaders:
-    """nosniff, no framing (clickjacking) and no Referer (participant tokens sit in URLs)."""
+    """nosniff, no Referer (participant tokens sit in URLs) and framing rules (clickjacking):
+    participant pages may be framed by ``frame_ancestors`` only, every other page by nobody."""
 
-    def __init__(self, app: ASGIApp) -> None:
+    def __init__(self, app: ASGIApp, frame_ancestors: list[str]) -> None:
         self.app = app
+        framable = [
+            (b"content-security-policy", b"frame-ancestors " + " ".join(frame_ancestors).encode())
+        ]
+        self.framable = SECURITY_HEADERS + framable
+        self.never_framed = SECURITY_HEADERS + NEVER_FRAMED
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
+        path: str = scope["path"]
+        extra = self.framable if path.startswith(FRAMABLE_PREFIXES) else self.never_framed
 
         async def with_headers(message: Message) -> None:
             if message["type"] == "http.response.start":
-                message["headers"] = list(message.get("headers", [])) + SECURITY_HEADERS
+                message["headers"] = list(message.get("headers", [])) + extra
             await send(message)
 
         await self.app(scope, receive, with_headers)
@@ -202,5 +213,5 @@ def install(app: FastAPI) -> None:
     app.add_exception_handler(InterfaceError, database_unavailable)
     app.add_exception_handler(DataError, unstorable_value)
     app.add_middleware(CrossSiteGuard)
-    app.add_middleware(SecurityHeaders)
+    app.add_middleware(SecurityHeaders, frame_ancestors=app.state.settings.frame_ancestors)
     app.add_middleware(BodyLimit)

@@ -16,17 +16,19 @@ from app.services.errors import Invalid
 def analyse_study(
     session: Session,
     study: Study,
-    baseline: str,
+    baseline: str | None,
     exclude: tuple[str, ...] = (),
     sd_filter: float | None = 3.0,
     include_pilot: bool = False,
     drop_failed_checks: bool = False,
+    include_partial: bool = False,
 ) -> tuple[analysis.Analysis, analysis.AnalysisConfig, str]:
-    """Analyse the study's responses exactly as `protocomm analyze` would its CSV export.
+    """Analyse the study's responses exactly as `protocomm analyze` would its CSV export:
+    completed participants only, unless ``include_partial`` adds the unfinished runs.
 
     Returns: the result, its config, and an SVG bar chart of accuracy per group.
     """
-    text = export.export_csv(session, study, "responses", include_pilot)
+    text = export.export_csv(session, study, "responses", include_pilot, include_partial)
     rows = analysis.parse_rows(csv.DictReader(io.StringIO(text)))
     cfg = analysis.AnalysisConfig(
         baseline=baseline,

@@ -2,8 +2,8 @@
 
 The admin token comes from ``PROTOCOMM_ADMIN_TOKEN`` or, when that is empty, is
 generated at first start, logged once, and only its hash is stored. The cookie
-signing key and the worker-id salt are generated once and shared by every worker
-and replica through the database.
+signing key, the completion-code key and the worker-id salt are generated once and
+shared by every worker and replica through the database.
 """
 
 from __future__ import annotations
@@ -25,6 +25,8 @@ log = logging.getLogger(__name__)
 
 COOKIE = "protocomm_admin"
 COOKIE_MAX_AGE = 12 * 3600
+COMPLETION_KEY = "completion_key"
+"""The secrets row behind participants' completion codes (app.services.completion)."""
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,8 @@ def load_secrets(factory: sessionmaker[Session], settings: Settings) -> Secrets:
                     fresh,
                 )
         signing_key, _ = _get_or_create(session, "signing_key", secrets.token_urlsafe(32))
+        # Its own key, so that rotating the cookie key never changes an issued code.
+        _get_or_create(session, COMPLETION_KEY, secrets.token_urlsafe(32))
         salt = (
             settings.worker_id_salt
             or _get_or_create(session, "worker_salt", secrets.token_hex(16))[0]

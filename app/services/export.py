@@ -1,5 +1,9 @@
 """CSV exports of responses and captions, safe to open in a spreadsheet.
 
+By default only completed participants' answers are exported (the data a study reports);
+``include_partial`` adds unfinished runs, flagged ``completed=0``. Every row names the
+participant's platform ids and completion code, for approving their work.
+
 Any text cell that a spreadsheet would read as a formula (starting with ``=``, ``+``,
 ``-``, ``@``, a tab or a carriage return) is prefixed with a single quote.
 """
@@ -16,6 +20,7 @@ from sqlalchemy import select
 from sqlalchemy.orm import Session, selectinload
 
 from app.models import Participant, Study, Trial
+from app.services import completion
 
 RESPONSE_COLUMNS = (
     "study_id",
@@ -33,6 +38,10 @@ RESPONSE_COLUMNS = (
     "attention_check",
     "pilot",
     "platform",
+    "assignment_id",
+    "hit_id",
+    "completed",
+    "completion_code",
     "target_class",
     "distractor_class",
     "team_id",
@@ -58,6 +67,11 @@ CAPTION_COLUMNS = (
     "check_word",
     "passed_check",
     "pilot",
+    "platform",
+    "assignment_id",
+    "hit_id",
+    "completed",
+    "completion_code",
 )
 FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
 
@@ -93,8 +107,9 @@ def worker_id(participant: Participant) -> str:
 
 
 def _submitted_trials(
-    session: Session, study: Study, include_pilot: bool
-) -> Iterator[tuple[Participant, Trial]]:
+    session: Session, study: Study, include_pilot: bool, include_partial: bool
+) -> Iterator[tuple[dict[str, object], Participant, Trial]]:
+    """Each answered trial with its participant and their export columns."""
     query = (
         select(Participant)
         .where(Participant.study_id == study.id)
@@ -103,14 +118,32 @@ def _submitted_trials(
     )
     if not include_pilot:
         query = query.where(Participant.pilot.is_(False))
+    if not include_partial:
+        query = query.where(Participant.state == "done")
+    key = completion.code_key(session)
     for participant in session.scalars(query):
+        ids = participant_columns(key, study, participant)
         for trial in participant.trials:
             if trial.submitted_at is not None:
-                yield participant, trial
+                yield ids, participant, trial
 
 
-def response_rows(session: Session, study: Study, include_pilot: bool = False) -> Iterator[dict]:
-    for p, t in _submitted_trials(session, study, include_pilot):
+def participant_columns(key: bytes, study: Study, participant: Participant) -> dict[str, object]:
+    """Platform ids, whether the run is complete, and the code it earned (complete only)."""
+    done = participant.state == "done"
+    return {
+        "platform": participant.platform,
+        "assignment_id": participant.assignment_id,
+        "hit_id": participant.hit_id,
+        "completed": done,
+        "completion_code": completion.code_for(key, study, participant) if done else None,
+    }
+
+
+def response_rows(
+    session: Session, study: Study, include_pilot: bool = False, include_partial: bool = False
+) -> Iterator[dict]:
+    for ids, p, t in _submitted_trials(session, study, include_pilot, include_partial):
         distractor = next((i for i in t.image_ids if i != t.target_image), None)
         yield {
             "study_id": study.id,
@@ -127,7 +160,7 @@ def response_rows(session: Session, study: Study, include_pilot: bool = False) -
             "duration_ms": duration_ms(t),
             "attention_check": t.attention,
             "pilot": p.pilot,
-            "platform": p.platform,
+            **ids,
             "target_class": t.target_class,
             "distractor_class": t.distractor_class,
             "team_id": t.team_id,
@@ -139,8 +172,10 @@ def response_rows(session: Session, study: Study, include_pilot: bool = False) -
         }
 
 
-def caption_rows(session: Session, study: Study, include_pilot: bool = False) -> Iterator[dict]:
-    for p, t in _submitted_trials(session, study, include_pilot):
+def caption_rows(
+    session: Session, study: Study, include_pilot: bool = False, include_partial: bool = False
+) -> Iterator[dict]:
+    for ids, p, t in _submitted_trials(session, study, include_pilot, include_partial):
         labels = (t.labels or []) + ["", "", ""]
         yield {
             "study_id": study.id,
@@ -158,6 +193,7 @@ def caption_rows(session: Session, study: Study, include_pilot: bool = False) ->
             "check_word": t.check_word,
             "passed_check": t.correct if t.attention else None,
             "pilot": p.pilot,
+            **ids,
         }
 
 
@@ -171,10 +207,17 @@ def to_csv(rows: Iterator[dict], columns: tuple[str, ...]) -> str:
     return out.getvalue()
 
 
-def export_csv(session: Session, study: Study, what: str, include_pilot: bool = False) -> str:
+def export_csv(
+    session: Session,
+    study: Study,
+    what: str,
+    include_pilot: bool = False,
+    include_partial: bool = False,
+) -> str:
     """``what`` is "responses" (token studies) or "captions" (caption studies)."""
     if what == "responses":
-        return to_csv(response_rows(session, study, include_pilot), RESPONSE_COLUMNS)
+        rows = response_rows(session, study, include_pilot, include_partial)
+        return to_csv(rows, RESPONSE_COLUMNS)
     if what == "captions":
-        return to_csv(caption_rows(session, study, include_pilot), CAPTION_COLUMNS)
+        return to_csv(caption_rows(session, study, include_pilot, include_partial), CAPTION_COLUMNS)
     raise ValueError(f"export must be 'responses' or 'captions', got {what!r}")

@@ -312,6 +312,7 @@ def test_database_outage_gives_503_with_retry_after_then_recovers(
         assert client.post(action, data={"choice": key}, follow_redirects=False).status_code == 303
         assert client.post(action, data={"choice": key}, follow_redirects=False).status_code == 303
         assert re.search(r"Question 2 of 2", client.get(page).text)
-        export = client.get(f"/api/v1/studies/{study['id']}/export/responses.csv", headers=admin)
+        url = f"/api/v1/studies/{study['id']}/export/responses.csv"
+        export = client.get(url, params={"include_partial": "true"}, headers=admin)
         assert export.text.count("\n") == 2  # header + the one answer, recorded once
     app.state.engine.dispose()

@@ -8,8 +8,6 @@ from __future__ import annotations
 
 import shutil
 import sys
-import threading
-import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,7 +16,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "app"))
 
-from live_server import free_port  # noqa: E402
+from live_server import serve_in_thread  # noqa: E402
 from service_fixtures import (  # noqa: E402,F401 - fixtures are found by name
     admin,
     embedder,
@@ -54,25 +52,12 @@ def live_server(
     tmp_path: Path,
 ) -> Iterator[LiveServer]:
     """The real app under uvicorn in a background thread, on a fresh SQLite database."""
-    import uvicorn
-
     from app.main import create_app
 
     app = create_app(make_settings(installed, f"sqlite:///{tmp_path / 'browser.db'}"))
     app.state.resources._embedder = embedder
-    port = free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 20
-    while not server.started:
-        if time.monotonic() > deadline:
-            raise RuntimeError("uvicorn did not start within 20 s")
-        time.sleep(0.05)
-    yield LiveServer(f"http://127.0.0.1:{port}", app)
-    server.should_exit = True
-    thread.join(timeout=10)
-    app.state.engine.dispose()
+    with serve_in_thread(app) as url:
+        yield LiveServer(url, app)
 
 
 def _chromium_paths() -> tuple[str, str]:
