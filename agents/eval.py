@@ -80,7 +80,7 @@ def load_captions(path: Path) -> dict[int, list[str]]:
     names.update({label: i for i, label in enumerate(language.LABELS)})
     captions: dict[int, list[str]] = {}
     try:
-        with Path(path).open(newline="") as handle:
+        with Path(path).open(newline="", encoding="utf-8") as handle:
             reader = csv.DictReader(handle)
             if reader.fieldnames is None or {"class", "text"} - set(reader.fieldnames):
                 raise ValueError(f"{path} must have the header 'class,text'")

@@ -7,6 +7,9 @@ per condition on test images, as in the paper's AMT columns.
 
 from __future__ import annotations
 
+import csv
+import io
+
 from sqlalchemy.orm import Session
 
 from agents import data
@@ -17,14 +20,25 @@ from app.services.resources import Resources
 
 
 def caption_texts(
-    session: Session, study: Study, include_pilot: bool = False
+    session: Session,
+    study: Study,
+    include_pilot: bool = False,
+    include_failed_checks: bool = False,
+    include_partial: bool = False,
 ) -> dict[int, list[str]]:
-    """Class index -> every label typed for images of that class (attention checks left out)."""
+    """Class index -> every label typed for images of that class.
+
+    Attention-check trials are left out, and so is every label of a worker who failed an
+    attention check, unless ``include_failed_checks``; unfinished runs are left out unless
+    ``include_partial``, as in the exports.
+    """
     if study.kind != "caption":
         raise Invalid("only caption-collection studies have captions to evaluate with")
+    rows = list(export.caption_rows(session, study, include_pilot, include_partial))
+    failed = set() if include_failed_checks else _failed_check_workers(rows)
     texts: dict[int, list[str]] = {}
-    for row in export.caption_rows(session, study, include_pilot):
-        if row["attention_check"]:
+    for row in rows:
+        if row["attention_check"] or row["participant_id"] in failed:
             continue
         cls = data.CLASSES.index(str(row["class"]))
         texts.setdefault(cls, []).extend(
@@ -33,13 +47,33 @@ def caption_texts(
     return texts
 
 
-def caption_text_rows(session: Session, study: Study, include_pilot: bool = False) -> list[dict]:
-    """Rows ``{"class", "text"}``: the ``class,text`` CSV that ``agents.eval`` reads."""
-    return [
-        {"class": data.CLASSES[cls], "text": text}
-        for cls, texts in sorted(caption_texts(session, study, include_pilot).items())
-        for text in texts
-    ]
+def _failed_check_workers(rows: list[dict]) -> set[int]:
+    """Participant ids with a wrong answer to any attention check among ``rows``."""
+    return {
+        row["participant_id"] for row in rows if row["attention_check"] and not row["passed_check"]
+    }
+
+
+def caption_texts_csv(
+    session: Session,
+    study: Study,
+    include_pilot: bool = False,
+    include_failed_checks: bool = False,
+    include_partial: bool = False,
+) -> str:
+    """The ``class,text`` CSV that ``protocomm train --captions`` reads, one row per label.
+
+    A data file for training: every label exactly as stored, with no spreadsheet-formula
+    neutralising (``captions.csv`` is the spreadsheet-safe export), so that
+    ``agents.eval.load_captions`` reads back ``caption_texts``.
+    """
+    out = io.StringIO()
+    writer = csv.writer(out, lineterminator="\n")
+    writer.writerow(("class", "text"))
+    texts = caption_texts(session, study, include_pilot, include_failed_checks, include_partial)
+    for cls, labels in sorted(texts.items()):
+        writer.writerows((data.CLASSES[cls], label) for label in labels)
+    return out.getvalue()
 
 
 def evaluate_team(

@@ -28,6 +28,7 @@ from app.services.export import FORMULA_START
 
 SCRIPT = '<script>alert("x")</script><img src=x onerror=alert(1)>'
 OUR_SCRIPT = '<script src="/static/study.js" defer>'
+ADMIN_SCRIPT = '<script src="/static/admin.js" defer>'
 ODD_TEXTS = [
     "\u202egnp.exe",  # right-to-left override
     "ze\u200bro\u200dwidth\ufeff",
@@ -53,7 +54,8 @@ def _current(client: TestClient, page: str) -> tuple[str, list[str]]:
 
 
 def _responses(client: TestClient, admin: dict[str, str], study: dict) -> list[dict]:
-    export = client.get(f"/api/v1/studies/{study['id']}/export/responses.csv", headers=admin)
+    url = f"/api/v1/studies/{study['id']}/export/responses.csv"
+    export = client.get(url, params={"include_partial": "true"}, headers=admin)  # runs unfinished
     return list(csv.DictReader(io.StringIO(export.text)))
 
 
@@ -142,22 +144,26 @@ def test_captions_with_markup_and_formulas_are_stored_verbatim_and_exported_safe
         client.post("/admin/login", data={"token": ADMIN_TOKEN})
         _assert_escaped(client.get(path).text)
     client.cookies.clear()
-    for what in ("captions", "caption-texts"):
-        text = client.get(f"/api/v1/studies/{study['id']}/export/{what}.csv", headers=admin).text
-        rows = list(csv.reader(io.StringIO(text)))[1:]
-        assert rows, what
-        for row in rows:
-            for cell in row:
-                assert not cell.startswith(FORMULA_START), (what, cell)
-        assert any(SCRIPT in cell for row in rows for cell in row)  # verbatim: CSV is data
-    captions = client.get(f"/api/v1/studies/{study['id']}/export/captions.csv", headers=admin).text
-    assert "'=HYPERLINK" in captions and "'+cmd" in captions and "'@SUM" in captions
+    text = client.get(f"/api/v1/studies/{study['id']}/export/captions.csv", headers=admin).text
+    rows = list(csv.reader(io.StringIO(text)))[1:]
+    assert rows
+    for row in rows:
+        for cell in row:
+            assert not cell.startswith(FORMULA_START), cell
+    assert any(SCRIPT in cell for row in rows for cell in row)  # verbatim: CSV is data
+    assert "'=HYPERLINK" in text and "'+cmd" in text and "'@SUM" in text
+    # caption-texts.csv is the training file: labels exactly as stored, formulas included.
+    url = f"/api/v1/studies/{study['id']}/export/caption-texts.csv"
+    training = csv.reader(io.StringIO(client.get(url, headers=admin).text))
+    texts = [row[1] for row in list(training)[1:]]
+    assert {SCRIPT, "+cmd|' /C calc'!A0", "@SUM(A1:A9)", "-2+3", "TAB", "odd"} == set(texts)
 
 
 def _assert_escaped(html: str) -> None:
     """SCRIPT is on the page only as text: escaped, never as a tag or attribute."""
     assert SCRIPT not in html and "<img src=x" not in html
-    assert re.findall(r"<script[^>]*>", html) == [OUR_SCRIPT]  # the page's own, nothing else
+    # the pages' own scripts (the admin pages add theirs), nothing else
+    assert set(re.findall(r"<script[^>]*>", html)) <= {OUR_SCRIPT, ADMIN_SCRIPT}
     assert str(escape(SCRIPT)) in html
 
 
