@@ -1,7 +1,106 @@
-// Participant forms marked data-inline are sent in the background and the page the server
-// answers with (the next one) replaces this one: one request per answer instead of a post
-// and a redirect. Without JavaScript the same forms post and redirect as usual.
+// Enhances the participant pages; each works without it (plain forms, post/redirect/get).
+//
+// - Forms marked data-inline are sent in the background and the page the server answers
+//   with (the next one) replaces this one: one request per answer instead of a post and a
+//   redirect.
+// - The Back button stays in the study: every page shown this way gets a history entry of
+//   the same address, and going back to any of them shows what the server says is current
+//   (the question to answer now, never an answered one).
+// - After each answer the new page's heading takes the focus and a live region announces
+//   the page, so screen readers follow.
+// - Labels typed but not sent are kept in sessionStorage (per trial) and survive a reload.
 "use strict";
+
+const LABELS = "protocomm:labels:"; // + the trial's public id
+
+function announce(text) {
+  const region = document.getElementById("announce");
+  if (!region) return;
+  region.textContent = "";
+  // A change after a pause is announced even when the text is the same as before.
+  setTimeout(() => { region.textContent = text; }, 100);
+}
+
+// The refused answer's message, else what the page asks to focus (the done page's "Submit
+// HIT"), else its heading.
+function focusPage(main) {
+  const error = main.querySelector("#error");
+  const target = error || main.querySelector("[autofocus]") || main.querySelector("h1");
+  if (!target) return;
+  if (!target.hasAttribute("tabindex")) target.setAttribute("tabindex", "-1");
+  target.focus();
+  announce(error ? error.textContent.trim() : document.title);
+}
+
+function storage() {
+  try {
+    return window.sessionStorage; // may throw where storage is switched off
+  } catch {
+    return null;
+  }
+}
+
+// Restore the current trial's unsent labels and keep them as they are typed; drop those of
+// every other trial (answered ones: the server accepted them).
+function keepLabels(main) {
+  const store = storage();
+  if (!store) return;
+  const form = main.querySelector("form[data-trial]");
+  const key = form ? LABELS + form.dataset.trial : null;
+  for (let i = store.length - 1; i >= 0; i--) {
+    const name = store.key(i);
+    if (name && name.startsWith(LABELS) && name !== key) store.removeItem(name);
+  }
+  const boxes = form ? [...form.querySelectorAll("input[type=text]")] : [];
+  if (!boxes.length) return;
+  try {
+    const saved = JSON.parse(store.getItem(key) || "[]");
+    boxes.forEach((box, i) => {
+      if (!box.value && typeof saved[i] === "string") box.value = saved[i];
+    });
+  } catch {
+    store.removeItem(key);
+  }
+  form.addEventListener("input", () => {
+    try {
+      store.setItem(key, JSON.stringify(boxes.map((box) => box.value)));
+    } catch {
+      // storage full: the labels are still on the page
+    }
+  });
+}
+
+function show(page, { newEntry }) {
+  const main = page.querySelector("main");
+  if (!main) throw new Error("no page in the answer");
+  document.title = page.title;
+  document.querySelector("main").replaceWith(main);
+  const refresh = page.querySelector('meta[http-equiv="refresh"]');
+  if (refresh) document.head.append(refresh); // the done page's return to the platform
+  if (newEntry) history.pushState({ study: "page" }, "", location.href);
+  window.scrollTo(0, 0);
+  keepLabels(main);
+  focusPage(main);
+}
+
+async function fetchPage(url, init) {
+  const response = await fetch(url, { credentials: "same-origin", cache: "no-store", ...init });
+  const page = new DOMParser().parseFromString(await response.text(), "text/html");
+  if (!page.querySelector("main")) throw new Error(`no page in the answer (HTTP ${response.status})`);
+  return { page, ok: response.ok };
+}
+
+// Back (or Forward) to one of this study's entries, or a page restored from the browser's
+// back-forward cache: show the page that is current now.
+async function showCurrent() {
+  try {
+    const { page } = await fetchPage(location.href);
+    show(page, { newEntry: false });
+  } catch (error) {
+    console.warn(error);
+    location.reload();
+  }
+}
 
 document.addEventListener("submit", async (event) => {
   const form = event.target;
@@ -10,21 +109,12 @@ document.addEventListener("submit", async (event) => {
   if (form.dataset.sending) return; // a double click sends the answer once
   form.dataset.sending = "yes";
   try {
-    const response = await fetch(form.action, {
+    const { page, ok } = await fetchPage(form.action, {
       method: "POST",
       body: new URLSearchParams(new FormData(form, event.submitter)),
       headers: { "X-Next-Page": "inline" },
-      credentials: "same-origin",
     });
-    const page = new DOMParser().parseFromString(await response.text(), "text/html");
-    const main = page.querySelector("main");
-    if (!main) throw new Error(`no page in the answer (HTTP ${response.status})`);
-    document.title = page.title;
-    document.querySelector("main").replaceWith(main);
-    const refresh = page.querySelector('meta[http-equiv="refresh"]');
-    if (refresh) document.head.append(refresh); // the done page's return to the platform
-    window.scrollTo(0, 0);
-    main.querySelector("[autofocus]")?.focus();
+    show(page, { newEntry: ok }); // a refused answer (422) shows the same trial again
   } catch (error) {
     // Network trouble or a non-page answer (503 while the database restarts): post the
     // form the ordinary way, so the browser shows what the server says. Answers are
@@ -34,3 +124,22 @@ document.addEventListener("submit", async (event) => {
     form.requestSubmit(event.submitter);
   }
 });
+
+window.addEventListener("popstate", (event) => {
+  if (event.state && event.state.study) showCurrent();
+});
+
+window.addEventListener("pageshow", (event) => {
+  if (event.persisted) showCurrent();
+});
+
+// A participant page opened afresh (not a reload, which keeps its history state) gets one
+// more entry of its own, so that Back from the first page (the consent page) stays too.
+// (Chrome's Back button skips an entry added before the participant touched the page; a
+// click, tap or key press on it makes the entry count again.)
+if (document.querySelector("main form[data-inline]") && history.state === null) {
+  history.replaceState({ study: "first" }, "");
+  history.pushState({ study: "page" }, "");
+}
+
+keepLabels(document.querySelector("main"));
