@@ -4,8 +4,9 @@ Follows the paper's appendix: trials completed in extremely short or long time
 (outside 3 standard deviations of the completion time, over all trials) are dropped;
 the baseline group is compared with the pooled other groups and with each group by
 a Pearson chi-square test on the 2x2 table (group x correct) without continuity
-correction. For the paper's table (BERT 393/597 vs pooled Proto 1035/1496) this
-gives chi2(1, N=2093) = 3.21, p = .073.
+correction. Every group is also tested against chance (binomial), so a study with a
+single group, or no baseline, is analysed too. For the paper's table (BERT 393/597 vs
+pooled Proto 1035/1496) this gives chi2(1, N=2093) = 3.21, p = .073.
 """
 
 from __future__ import annotations
@@ -32,8 +33,9 @@ class AnalysisError(ValueError):
 class AnalysisConfig:
     """How an export is analysed; defaults follow the paper."""
 
-    baseline: str
-    """The group compared with the others (the paper's BERT group)."""
+    baseline: str | None = None
+    """The group compared with the others (the paper's BERT group); None: no comparison,
+    only each group against chance."""
     exclude: tuple[str, ...] = ()
     """Groups left out entirely (the paper's second test drops Proto-1)."""
     sd_filter: float | None = 3.0
@@ -78,7 +80,8 @@ class ChiSquare:
 @dataclass(frozen=True)
 class Analysis:
     groups: dict[str, GroupStats]
-    pooled: ChiSquare
+    pooled: ChiSquare | None
+    """The baseline against the pooled other groups; None without a baseline or others."""
     per_group: dict[str, ChiSquare]
     dropped_by_time: int
     kept: int
@@ -101,7 +104,7 @@ class Analysis:
                 }
                 for name, g in self.groups.items()
             },
-            "pooled": vars_of(self.pooled),
+            "pooled": vars_of(self.pooled) if self.pooled else None,
             "per_group": {name: vars_of(c) for name, c in self.per_group.items()},
             "dropped_by_time": self.dropped_by_time,
             "kept": self.kept,
@@ -216,9 +219,9 @@ def group_stats(responses: Sequence[Response], chance: float) -> GroupStats:
 
 
 def analyse(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
-    """Per-group statistics and the baseline's chi-square tests.
+    """Per-group statistics (binomial against chance) and the baseline's chi-square tests.
 
-    Raises: AnalysisError when the baseline is absent or nothing is left to compare.
+    Raises: AnalysisError when no scored trial is left, or the baseline has none.
     """
     present = {r.group for r in responses}
     unknown = [g for g in cfg.exclude if g not in present]
@@ -238,24 +241,14 @@ def analyse(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
     by_group: dict[str, list[Response]] = {}
     for r in kept:
         by_group.setdefault(r.group, []).append(r)
-    if cfg.baseline not in by_group:
+    if not by_group:
+        raise AnalysisError("no scored responses are left to analyse")
+    if cfg.baseline is not None and cfg.baseline not in by_group:
         raise AnalysisError(
             f"the baseline group {cfg.baseline!r} has no responses; groups: {sorted(by_group)}"
         )
     groups = {name: group_stats(by_group[name], cfg.chance) for name in sorted(by_group)}
-    base = groups[cfg.baseline]
-    others = [g for name, g in groups.items() if name != cfg.baseline]
-    if not others:
-        raise AnalysisError("only the baseline group has responses: nothing to compare it with")
-    pooled = chi_square(
-        (base.correct, base.samples),
-        (sum(g.correct for g in others), sum(g.samples for g in others)),
-    )
-    per_group = {
-        name: chi_square((base.correct, base.samples), (g.correct, g.samples))
-        for name, g in groups.items()
-        if name != cfg.baseline
-    }
+    pooled, per_group = _compare_with_baseline(groups, cfg.baseline)
     return Analysis(
         groups,
         pooled,
@@ -267,6 +260,26 @@ def analyse(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
     )
 
 
+def _compare_with_baseline(
+    groups: dict[str, GroupStats], baseline: str | None
+) -> tuple[ChiSquare | None, dict[str, ChiSquare]]:
+    """The baseline against the pooled others and against each; (None, {}) if no pair."""
+    others = [g for name, g in groups.items() if name != baseline]
+    if baseline is None or not others:
+        return None, {}
+    base = groups[baseline]
+    pooled = chi_square(
+        (base.correct, base.samples),
+        (sum(g.correct for g in others), sum(g.samples for g in others)),
+    )
+    per_group = {
+        name: chi_square((base.correct, base.samples), (g.correct, g.samples))
+        for name, g in groups.items()
+        if name != baseline
+    }
+    return pooled, per_group
+
+
 def format_report(result: Analysis, cfg: AnalysisConfig) -> str:
     """A plain-text table and test lines, as ``protocomm analyze`` prints them."""
     header = f"{'group':12s} {'samples':>7s} {'workers':>7s} {'accuracy':>8s}"
@@ -276,10 +289,12 @@ def format_report(result: Analysis, cfg: AnalysisConfig) -> str:
             f"{name:12s} {g.samples:7d} {g.unique_workers:7d} {g.accuracy:8.2%}  "
             f"[{g.ci_low:.3f}, {g.ci_high:.3f}]  {g.binom_p:.3g}"
         )
-    p = result.pooled
-    lines.append(
-        f"{cfg.baseline} vs pooled others: chi2({p.dof}, N={p.n}) = {p.chi2:.2f}, p = {p.p:.3g}"
-    )
+    if (p := result.pooled) is not None:
+        lines.append(
+            f"{cfg.baseline} vs pooled others: chi2({p.dof}, N={p.n}) = {p.chi2:.2f}, p = {p.p:.3g}"
+        )
+    else:
+        lines.append("no baseline comparison: each group is tested against chance only")
     for name, c in result.per_group.items():
         lines.append(f"{cfg.baseline} vs {name}: chi2(1, N={c.n}) = {c.chi2:.2f}, p = {c.p:.3g}")
     filt = "off" if cfg.sd_filter is None else f"{cfg.sd_filter:g} SD"

@@ -1,21 +1,34 @@
-"""Experimenters' pages behind the admin login: studies, live counts, exports, analysis."""
+"""Experimenters' pages behind the admin login: studies, settings, pilots, counts, analysis.
+
+The study forms (new study, edit settings) are generated from ``StudyCreate``'s fields,
+so a setting added there is offered, shown and editable here without another change.
+"""
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+import types
+import typing
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal
 
-from fastapi import APIRouter, Form, Query, Request
+from fastapi import APIRouter, Depends, Form, Query, Request
 from fastapi.responses import RedirectResponse, Response
 from pydantic import ValidationError
+from pydantic.fields import FieldInfo
 
 from app.deps import ResourcesDep, SecretsDep, SessionDep, is_admin
 from app.schemas import ConditionCreate, StudyCreate
-from app.services import loop, studies
+from app.services import design, loop, pilot, studies
 from app.services.analysis_view import analyse_study
 from app.services.auth import COOKIE, COOKIE_MAX_AGE
 from app.services.errors import Invalid, ServiceError
 
 router = APIRouter(prefix="", tags=["admin"], include_in_schema=False)
+
+DESIGN_SLOTS = 12
+"""Design rows shown per group on the study page (the design repeats after its cycle)."""
+PILOT_MAX = 200
+"""Most simulated participants one press of the page's pilot button runs."""
 
 
 def _page(request: Request, name: str, context: dict[str, Any], status: int = 200) -> Response:
@@ -31,6 +44,201 @@ def _page(request: Request, name: str, context: dict[str, Any], status: int = 20
 
 def _login_redirect() -> Response:
     return RedirectResponse("/admin/login", status_code=303)
+
+
+# --- the study form, generated from StudyCreate ---------------------------------------------
+
+
+@dataclass(frozen=True)
+class FormField:
+    """One StudyCreate field as a form control."""
+
+    name: str
+    label: str
+    widget: str  # text, textarea, number, select, list, pairs, conditions
+    hint: str
+    options: tuple[str, ...] = ()
+    minimum: int | None = None
+    maximum: int | None = None
+
+    @property
+    def input_id(self) -> str:
+        return INPUT_IDS.get(self.name, self.name)
+
+
+LABELS = {
+    "trials_per_participant": "Trials per participant",
+    "completion_code": "Completion code (fixed scheme)",
+    "redirect_url": "Redirect URL (Prolific)",
+    "conditions": "Groups: one a line, NAME = baseline or NAME = TEAM_ID",
+    "split": "Image split",
+    "classes": "Classes (caption studies)",
+    "pairs": "Held-out pairs (token studies)",
+}
+"""Labels where the field name alone says too little; other fields get their name."""
+INPUT_IDS = {"trials_per_participant": "trials"}
+"""Element ids kept from earlier versions of the form (scripts and tests use them)."""
+FORMATS = {
+    "list": "Comma-separated.",
+    "pairs": "Comma-separated ANIMAL-VEHICLE pairs, e.g. cat-truck, dog-automobile.",
+}
+"""How a list is typed into its text box, by widget."""
+LONG_TEXT = 1000
+"""Optional text fields allowing more characters than this are text areas."""
+
+
+def _widget(name: str, field: FieldInfo) -> tuple[str, tuple[str, ...]]:
+    annotation = field.annotation
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    optional = isinstance(annotation, types.UnionType) or typing.get_origin(annotation) is (
+        typing.Union
+    )
+    inner = args[0] if optional and len(args) == 1 else annotation
+    if name == "conditions":
+        return "conditions", ()
+    if typing.get_origin(inner) is Literal:
+        options = tuple(str(a) for a in typing.get_args(inner))
+        # "" leaves the choice to StudyCreate's default (which may depend on other fields).
+        return "select", options if field.is_required() else ("", *options)
+    if inner is int:
+        return "number", ()
+    if typing.get_origin(inner) is list:
+        (item,) = typing.get_args(inner)
+        return ("pairs" if typing.get_origin(item) is tuple else "list"), ()
+    longest = max((getattr(m, "max_length", 0) or 0 for m in field.metadata), default=0)
+    return ("textarea" if longest > LONG_TEXT else "text"), ()
+
+
+def _bound(field: FieldInfo, attr: str) -> int | None:
+    return next((int(getattr(m, attr)) for m in field.metadata if hasattr(m, attr)), None)
+
+
+def _form_fields() -> tuple[FormField, ...]:
+    fields = []
+    for name, field in StudyCreate.model_fields.items():
+        widget, options = _widget(name, field)
+        fields.append(
+            FormField(
+                name=name,
+                label=LABELS.get(name, name.replace("_", " ").capitalize()),
+                widget=widget,
+                hint=" ".join(
+                    [*(field.description or "").replace("``", "").split(), FORMATS.get(widget, "")]
+                ).strip(),
+                options=options,
+                minimum=_bound(field, "ge"),
+                maximum=_bound(field, "le"),
+            )
+        )
+    return tuple(fields)
+
+
+FORM_FIELDS = _form_fields()
+
+
+def _parse_conditions(text: str) -> list[ConditionCreate]:
+    """Lines ``NAME = baseline`` or ``NAME = TEAM_ID``."""
+    conditions = []
+    for line in text.splitlines():
+        if not line.strip():
+            continue
+        name, sep, source = line.partition("=")
+        if not sep:
+            raise Invalid(
+                f"group line {line.strip()!r} must look like NAME = baseline or NAME = TEAM_ID"
+            )
+        source = source.strip()
+        try:
+            if source == "baseline":
+                conditions.append(ConditionCreate(name=name.strip(), baseline=True))
+            else:
+                conditions.append(ConditionCreate(name=name.strip(), team=source))
+        except ValidationError as exc:
+            raise Invalid(f"group line {line.strip()!r}: {studies.describe(exc)}") from exc
+    return conditions
+
+
+def _parse_pairs(text: str) -> list[tuple[str, str]]:
+    """``cat-truck, dog-automobile`` -> [("cat", "truck"), ("dog", "automobile")]."""
+    pairs = []
+    for item in text.replace("\n", ",").split(","):
+        if item.strip():
+            animal, _, vehicle = item.strip().partition("-")
+            pairs.append((animal.strip(), vehicle.strip()))
+    return pairs
+
+
+def spec_args(form: dict[str, str]) -> dict[str, Any]:
+    """The StudyCreate arguments a submitted study form gives; empty fields take defaults.
+
+    Raises: Invalid for a number or a group line that cannot be read.
+    """
+    args: dict[str, Any] = {}
+    for f in FORM_FIELDS:
+        if f.name not in form:
+            continue
+        raw = form[f.name]
+        value = raw.strip()
+        if f.widget == "conditions":
+            args[f.name] = _parse_conditions(raw)
+        elif not value:
+            if f.widget in ("text", "textarea"):  # cleared: no value (or "", refused if required)
+                args[f.name] = None if not StudyCreate.model_fields[f.name].is_required() else ""
+        elif f.widget == "number":
+            try:
+                args[f.name] = int(value)
+            except ValueError as exc:
+                raise Invalid(f"{f.label.lower()} must be a whole number, got {value!r}") from exc
+        elif f.widget == "list":
+            args[f.name] = [v.strip() for v in value.split(",") if v.strip()]
+        elif f.widget == "pairs":
+            args[f.name] = _parse_pairs(value)
+        else:  # browsers send a text area's line breaks as CRLF
+            args[f.name] = value.replace("\r\n", "\n")
+    return args
+
+
+def form_values(spec: StudyCreate) -> dict[str, str]:
+    """A study's settings as the form shows them (the inverse of ``spec_args``)."""
+    values: dict[str, str] = {}
+    for f in FORM_FIELDS:
+        value = getattr(spec, f.name, None)
+        if f.widget == "conditions":
+            values[f.name] = "\n".join(
+                f"{c.name} = {'baseline' if c.baseline else c.team}" for c in value or []
+            )
+        elif f.widget == "pairs":
+            values[f.name] = ", ".join(f"{a}-{v}" for a, v in value or [])
+        elif f.widget == "list":
+            values[f.name] = ", ".join(value or [])
+        else:
+            values[f.name] = "" if value is None else str(value)
+    return values
+
+
+def _defaults() -> dict[str, str]:
+    """The new-study form: StudyCreate's defaults; choices left to StudyCreate stay blank."""
+    values = form_values(StudyCreate.model_construct(name="", kind="token"))
+    blank = {f.name: "" for f in FORM_FIELDS if f.widget == "select" and "" in f.options}
+    return {**values, **blank}
+
+
+def setting_rows(spec: StudyCreate) -> list[tuple[FormField, str]]:
+    """Every setting but the groups (a table of their own) with its value as text."""
+    shown = form_values(spec)
+    return [(f, shown[f.name]) for f in FORM_FIELDS if f.widget != "conditions"]
+
+
+async def _form(request: Request) -> dict[str, str]:
+    """The submitted form's text fields."""
+    form = await request.form()
+    return {k: v for k, v in form.items() if isinstance(v, str)}
+
+
+FormDep = Annotated[dict[str, str], Depends(_form)]
+
+
+# --- login ---------------------------------------------------------------------------------
 
 
 @router.get("/")
@@ -76,119 +284,81 @@ def logout() -> Response:
     return response
 
 
+# --- the studies list and the new-study form ------------------------------------------------
+
+
+def _dashboard(
+    request: Request,
+    session: Any,
+    res: Any,
+    form: dict[str, str],
+    error: str | None = None,
+    status: int = 200,
+) -> Response:
+    rows = [(s, studies.counts(session, s)) for s in studies.list_studies(session)]
+    context = {
+        "rows": rows,
+        "fields": FORM_FIELDS,
+        "form": form,
+        "token_teams": studies.token_teams(res),
+        "error": error,
+    }
+    return _page(request, "admin_index.html", context, status)
+
+
 @router.get("/admin")
 def dashboard(
     request: Request, session: SessionDep, secrets: SecretsDep, res: ResourcesDep
 ) -> Response:
     if not is_admin(request, secrets):
         return _login_redirect()
-    rows = [(s, studies.counts(session, s)) for s in studies.list_studies(session)]
-    return _page(
-        request, "admin_index.html", {"rows": rows, "teams": sorted(res.teams), "form": {}}
-    )
-
-
-def _parse_conditions(text: str) -> list[ConditionCreate]:
-    """Lines ``NAME = baseline`` or ``NAME = TEAM_ID``."""
-    conditions = []
-    for line in text.splitlines():
-        if not line.strip():
-            continue
-        name, sep, source = line.partition("=")
-        if not sep:
-            raise Invalid(
-                f"condition line {line.strip()!r} must look like NAME = baseline or NAME = TEAM_ID"
-            )
-        source = source.strip()
-        if source == "baseline":
-            conditions.append(ConditionCreate(name=name.strip(), baseline=True))
-        else:
-            conditions.append(ConditionCreate(name=name.strip(), team=source))
-    return conditions
-
-
-def _parse_pairs(text: str) -> list[tuple[str, str]]:
-    """``cat-truck, dog-automobile`` -> [("cat", "truck"), ("dog", "automobile")]."""
-    pairs = []
-    for item in text.replace("\n", ",").split(","):
-        if item.strip():
-            animal, _, vehicle = item.strip().partition("-")
-            pairs.append((animal.strip(), vehicle.strip()))
-    return pairs
+    return _dashboard(request, session, res, _defaults())
 
 
 @router.post("/admin/studies")
 def create_from_form(
-    request: Request,
-    session: SessionDep,
-    secrets: SecretsDep,
-    res: ResourcesDep,
-    name: Annotated[str, Form()] = "",
-    kind: Annotated[str, Form()] = "token",
-    trials: Annotated[int, Form()] = 10,
-    attention_checks: Annotated[int, Form()] = 0,
-    completion_code: Annotated[str, Form()] = "",
-    redirect_url: Annotated[str, Form()] = "",
-    conditions: Annotated[str, Form()] = "",
-    pairs: Annotated[str, Form()] = "",
-    classes: Annotated[str, Form()] = "",
-    split: Annotated[str, Form()] = "",
-    seed: Annotated[int, Form()] = 0,
+    request: Request, session: SessionDep, secrets: SecretsDep, res: ResourcesDep, form: FormDep
 ) -> Response:
     if not is_admin(request, secrets):
         return _login_redirect()
-    form = _form_values(locals())
     try:
-        spec_args: dict[str, Any] = {
-            "name": name,
-            "kind": kind,
-            "trials_per_participant": trials,
-            "attention_checks": attention_checks,
-            "completion_code": completion_code.strip() or None,
-            "redirect_url": redirect_url.strip() or None,
-            "conditions": _parse_conditions(conditions),
-            "seed": seed,
-        }
-        if pairs.strip():
-            spec_args["pairs"] = _parse_pairs(pairs)
-        if classes.strip():
-            spec_args["classes"] = [c.strip() for c in classes.split(",") if c.strip()]
-        if split.strip():
-            spec_args["split"] = split.strip()
-        study = studies.create_study(session, StudyCreate(**spec_args), res)
+        study = studies.create_study(session, StudyCreate(**spec_args(form)), res)
     except ValidationError as exc:
-        error = "; ".join(str(e["msg"]).removeprefix("Value error, ") for e in exc.errors())
-        return _form_error(request, session, res, error, form)
+        return _dashboard(request, session, res, form, studies.describe(exc), 422)
     except ServiceError as exc:
-        return _form_error(request, session, res, str(exc), form)
+        return _dashboard(request, session, res, form, str(exc), exc.status)
     return RedirectResponse(f"/admin/studies/{study.id}", status_code=303)
 
 
-def _form_values(values: dict[str, Any]) -> dict[str, Any]:
-    """The submitted form fields, to refill the form after an error."""
-    skip = {"request", "session", "secrets", "res"}
-    return {k: v for k, v in values.items() if k not in skip}
+# --- one study ------------------------------------------------------------------------------
 
 
-def _form_error(
-    request: Request, session: Any, res: Any, error: str, form: dict[str, Any]
-) -> Response:
-    rows = [(s, studies.counts(session, s)) for s in studies.list_studies(session)]
-    return _page(
-        request,
-        "admin_index.html",
-        {"rows": rows, "teams": sorted(res.teams), "error": error, "form": form},
-        422,
-    )
-
-
-def _study_context(request: Request, session: Any, res: Any, study: Any) -> dict[str, Any]:
-    return {
+def _study_context(
+    request: Request, session: Any, res: Any, study: Any, include_pilot: bool = False
+) -> dict[str, Any]:
+    spec = studies.spec_of(study)
+    context: dict[str, Any] = {
         "study": study,
-        "counts": studies.counts(session, study),
+        "settings": setting_rows(spec),
+        "fields": FORM_FIELDS,
+        "form": form_values(spec),
+        "editable": not studies.started_participants(session, study),
+        "include_pilot": include_pilot,
+        "counts": studies.counts(session, study, include_pilot),
         "entry": str(request.url_for("entry", slug=study.slug)),
-        "caption_teams": [t.id for t in res.teams.values() if t.embedder == "bert" and t.lexicon],
+        "token_teams": studies.token_teams(res),
+        "caption_teams": studies.caption_teams(res),
+        "pilot_max": PILOT_MAX,
     }
+    try:
+        context["plan"] = design.plan(study, res, DESIGN_SLOTS)
+    except ServiceError as exc:
+        context["plan_error"] = str(exc)
+    return context
+
+
+def _flag(value: str | None) -> bool:
+    return (value or "").lower() in ("1", "true", "on", "yes")
 
 
 @router.get("/admin/studies/{study_id}")
@@ -202,31 +372,99 @@ def study_page(
     exclude: Annotated[list[str], Query()] = [],  # noqa: B006 - FastAPI query list default
     time_filter: str = "on",
     drop_failed_checks: bool = False,
+    include_pilot: str | None = None,
+    include_partial: bool = False,
+    piloted: int | None = None,
+    edited: bool = False,
 ) -> Response:
     if not is_admin(request, secrets):
         return _login_redirect()
     study = studies.get_study(session, study_id)
-    context = _study_context(request, session, res, study)
+    pilots = _flag(include_pilot)
+    context = _study_context(request, session, res, study, pilots)
     context.update(
         baseline=baseline,
         exclude=exclude,
         time_filter=time_filter,
         drop_failed_checks=drop_failed_checks,
+        include_partial=include_partial,
+        piloted=piloted,
+        edited=edited,
     )
-    if study.kind == "token" and baseline:
+    # The analysis runs once its form was sent; an empty baseline means "no comparison".
+    if study.kind == "token" and baseline is not None:
         try:
             result, cfg, chart = analyse_study(
                 session,
                 study,
-                baseline,
+                baseline or None,
                 tuple(exclude),
                 3.0 if time_filter == "on" else None,
+                include_pilot=pilots,
                 drop_failed_checks=drop_failed_checks,
+                include_partial=include_partial,
             )
             context.update(result=result, chart=chart, cfg=cfg)
         except ServiceError as exc:
             context["analysis_error"] = str(exc)
     return _page(request, "admin_study.html", context)
+
+
+@router.post("/admin/studies/{study_id}/settings")
+def edit_settings(
+    study_id: int,
+    request: Request,
+    session: SessionDep,
+    secrets: SecretsDep,
+    res: ResourcesDep,
+    form: FormDep,
+) -> Response:
+    """Change the settings of a study nobody has started (the page's settings form)."""
+    if not is_admin(request, secrets):
+        return _login_redirect()
+    study = studies.get_study(session, study_id)
+    try:
+        studies.update_study(session, study, spec_args(form), res)
+    except ServiceError as exc:
+        session.rollback()
+        context = _study_context(request, session, res, study)
+        context.update(form=form, edit_error=str(exc))
+        return _page(request, "admin_study.html", context, exc.status)
+    return RedirectResponse(f"/admin/studies/{study_id}?edited=true", status_code=303)
+
+
+@router.post("/admin/studies/{study_id}/pilot")
+def run_pilot(
+    study_id: int,
+    request: Request,
+    session: SessionDep,
+    secrets: SecretsDep,
+    res: ResourcesDep,
+    form: FormDep,
+) -> Response:
+    """Run simulated participants through the study (``protocomm pilot`` from the page)."""
+    if not is_admin(request, secrets):
+        return _login_redirect()
+    study = studies.get_study(session, study_id)
+    try:
+        n = int(form.get("participants", "").strip() or 0)
+        seed = int(form.get("seed", "").strip() or 0)
+    except ValueError:
+        n = seed = -1
+    try:
+        if not 1 <= n <= PILOT_MAX or seed < 0:
+            raise Invalid(
+                f"a pilot from this page runs 1 to {PILOT_MAX} participants with a seed of 0 "
+                "or more; use `protocomm pilot` for more"
+            )
+        report = pilot.run_pilot(session, study, res, n, form.get("team") or None, seed)
+    except ServiceError as exc:
+        session.rollback()
+        context = _study_context(request, session, res, study, include_pilot=True)
+        context["pilot_error"] = str(exc)
+        return _page(request, "admin_study.html", context, exc.status)
+    url = f"/admin/studies/{study_id}?include_pilot=true&piloted={report.participants}#counts"
+    return RedirectResponse(url, status_code=303)
 
 
 @router.post("/admin/studies/{study_id}/status")

@@ -15,12 +15,12 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from sqlalchemy import select
+from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
-from app.models import Participant, Study
+from app.models import Participant, Study, Trial
 from app.services import participants
-from app.services.errors import Invalid, NotFound
+from app.services.errors import Invalid, NotFound, ServiceError
 from app.services.resources import Resources
 
 log = logging.getLogger(__name__)
@@ -74,7 +74,11 @@ def run_pilot(
     team_id: str | None = None,
     seed: int = 0,
 ) -> PilotReport:
-    """Run ``n`` simulated participants through ``study``; returns per-group tallies."""
+    """Run ``n`` simulated participants through ``study``; returns per-group tallies.
+
+    Raises: Invalid for a bad count or team; any service error of a run (a closed study,
+        a missing model) after deleting this pilot's participants, so none is left half-run.
+    """
     if n < 1:
         raise Invalid("a pilot needs at least one simulated participant")
     team = res.team(team_id) if team_id else None
@@ -85,24 +89,51 @@ def run_pilot(
     rng = np.random.default_rng(seed)
     report = PilotReport(study.id)
     batch = uuid.uuid4().hex[:8]
-    for i in range(n):
-        ids = participants.PlatformIds("pilot", f"pilot-{batch}-{i:03d}")
-        p = participants.enter(session, study, ids, salt=None, pilot=True)
-        run = participants.by_token(session, p.token)
-        participants.consent(session, run, agree=True)
-        participants.start(session, run, res)
-        while (trial := participants.current_trial(session, run)) is not None:
-            if study.kind == "token":
-                participants.submit_choice(
-                    session, run, trial.public_id, _choose(trial, res, team, rng)
-                )
-            else:
-                labels = _pilot_labels(trial, rng)
-                limit = res.settings.max_label_chars
-                participants.submit_labels(session, run, trial.public_id, labels, limit)
-        session.refresh(p)  # the answers were written past the ORM
-        _tally(report, p)
+    try:
+        for i in range(n):
+            _run_one(session, study, res, team, rng, f"pilot-{batch}-{i:03d}", report)
+    except ServiceError:
+        session.rollback()
+        _delete_batch(session, study, batch)
+        raise
     return report
+
+
+def _delete_batch(session: Session, study: Study, batch: str) -> None:
+    runs = select(Participant.id).where(
+        Participant.study_id == study.id, Participant.worker_key.like(f"pilot:pilot-{batch}-%")
+    )
+    session.execute(delete(Trial).where(Trial.participant_id.in_(runs)))
+    session.execute(delete(Participant).where(Participant.id.in_(runs)))
+    session.commit()
+
+
+def _run_one(
+    session: Session,
+    study: Study,
+    res: Resources,
+    team: Any | None,
+    rng: np.random.Generator,
+    worker: str,
+    report: PilotReport,
+) -> None:
+    """One simulated participant from entry to completion."""
+    ids = participants.PlatformIds("pilot", worker)
+    p = participants.enter(session, study, ids, salt=None, pilot=True)
+    run = participants.by_token(session, p.token)
+    participants.consent(session, run, agree=True)
+    participants.start(session, run, res)
+    while (trial := participants.current_trial(session, run)) is not None:
+        if study.kind == "token":
+            participants.submit_choice(
+                session, run, trial.public_id, _choose(trial, res, team, rng)
+            )
+        else:
+            labels = _pilot_labels(trial, rng)
+            limit = res.settings.max_label_chars
+            participants.submit_labels(session, run, trial.public_id, labels, limit)
+    session.refresh(p)  # the answers were written past the ORM
+    _tally(report, p)
 
 
 def _pilot_labels(trial: Any, rng: np.random.Generator) -> list[str]:

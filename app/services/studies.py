@@ -1,15 +1,18 @@
-"""Creating studies, changing their status, and counting their participants."""
+"""Creating and editing studies, changing their status, and counting their participants."""
 
 from __future__ import annotations
 
 import secrets
+from dataclasses import dataclass
+from typing import Any
 
-from sqlalchemy import func, select
+from pydantic import ValidationError
+from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from app.models import Condition, Participant, Study, Trial
-from app.schemas import GroupCounts, StudyCounts, StudyCreate
-from app.services.errors import Invalid, NotFound
+from app.schemas import STUDY_COLUMNS, ConditionCreate, GroupCounts, StudyCounts, StudyCreate
+from app.services.errors import Conflict, Invalid, NotFound
 from app.services.resources import Resources
 
 
@@ -27,27 +30,118 @@ def create_study(session: Session, spec: StudyCreate, resources: Resources) -> S
     Raises: Invalid for unknown teams or teams that cannot be plotted in 2-D;
         Unavailable when the baseline's embedder is not installed.
     """
-    study = Study(
-        slug=new_slug(),
-        name=spec.name.strip(),
-        kind=spec.kind,
-        status="open",
-        trials_per_participant=spec.trials_per_participant,
-        attention_checks=spec.attention_checks,
-        completion_code=spec.completion_code,
-        redirect_url=spec.redirect_url,
-        config=spec.study_config(),
-    )
-    conditions = spec.conditions or []
-    if spec.kind == "caption" and not conditions:
-        study.conditions.append(Condition(name="all", source="none", position=0))
-    for position, cond in enumerate(conditions):
-        study.conditions.append(
-            _condition(cond.name, cond.team, cond.baseline, position, resources)
-        )
+    study = Study(slug=new_slug(), status="open")
+    _apply(study, spec)
+    study.conditions.extend(_conditions(spec, resources))
     session.add(study)
     session.commit()
     return study
+
+
+def _apply(study: Study, spec: StudyCreate) -> None:
+    """Write the settings of ``spec`` (all but the conditions) onto ``study``."""
+    for name in STUDY_COLUMNS:
+        setattr(study, name, getattr(spec, name))
+    study.name = spec.name.strip()
+    study.config = spec.study_config()
+
+
+def _conditions(spec: StudyCreate, resources: Resources) -> list[Condition]:
+    if spec.kind == "caption" and not spec.conditions:
+        return [Condition(name="all", source="none", position=0)]
+    return [
+        _condition(cond.name, cond.team, cond.baseline, position, resources)
+        for position, cond in enumerate(spec.conditions)
+    ]
+
+
+def spec_of(study: Study) -> StudyCreate:
+    """The study's settings as the StudyCreate that would create it again.
+
+    Settings a study made by an older version lacks take their defaults. Not validated
+    (a stored study is shown even if today's rules would refuse it); edits validate.
+    """
+    values = _stored_settings(study)
+    values["conditions"] = [ConditionCreate(**c) for c in values["conditions"]]
+    return StudyCreate.model_construct(**values)
+
+
+def _stored_settings(study: Study) -> dict[str, Any]:
+    """StudyCreate's arguments as stored (JSON values; conditions as dicts)."""
+    values: dict[str, Any] = {
+        name: study.config.get(name, field.get_default(call_default_factory=True))
+        for name, field in StudyCreate.model_fields.items()
+    }
+    values.update({name: getattr(study, name) for name in STUDY_COLUMNS})
+    values["conditions"] = [
+        {"name": c.name, "baseline": True}
+        if c.source == "baseline"
+        else {"name": c.name, "team": c.team_id}
+        for c in study.conditions
+        if c.source != "none"
+    ]
+    return values
+
+
+def describe(exc: ValidationError) -> str:
+    """Pydantic's errors as one sentence, e.g. "trials_per_participant: Input should be ..."."""
+    parts = []
+    for err in exc.errors():
+        where = ".".join(str(p) for p in err.get("loc", ()))
+        message = str(err["msg"]).removeprefix("Value error, ")
+        parts.append(f"{where}: {message}" if where else message)
+    return "; ".join(parts)
+
+
+def started_participants(session: Session, study: Study) -> int:
+    """Real (not pilot) participants who started the task: once there is one, the design
+    they were given is fixed."""
+    query = select(func.count()).where(
+        Participant.study_id == study.id,
+        Participant.pilot.is_(False),
+        Participant.started_at.is_not(None),
+    )
+    return session.scalar(query) or 0
+
+
+def update_study(
+    session: Session, study: Study, changes: dict[str, Any], resources: Resources
+) -> Study:
+    """Change settings of a study nobody has started yet, validated as a new study would be.
+
+    ``changes`` maps StudyCreate fields to new values; the others keep theirs. Pilot runs
+    do not block an edit, but are deleted by it: they were drawn from the old design.
+
+    Raises: Conflict once a real participant started; Invalid (nothing stored) for
+        settings a new study could not have.
+    """
+    if started_participants(session, study):
+        raise Conflict(
+            "participants have started this study, so its settings can no longer change; "
+            "create a new study for a different design"
+        )
+    merged = {**_stored_settings(study), **changes}
+    try:
+        spec = StudyCreate.model_validate(merged)
+    except ValidationError as exc:
+        raise Invalid(describe(exc)) from exc
+    conditions = _conditions(spec, resources)  # raises Invalid before anything changes
+    pilots = select(Participant.id).where(
+        Participant.study_id == study.id, Participant.pilot.is_(True)
+    )
+    session.execute(delete(Trial).where(Trial.participant_id.in_(pilots)))
+    session.execute(delete(Participant).where(Participant.id.in_(pilots.scalar_subquery())))
+    _apply(study, spec)
+    if _condition_keys(study.conditions) != _condition_keys(conditions):
+        study.conditions.clear()
+        session.flush()  # the old rows go before new ones reuse their (study, name)
+        study.conditions.extend(conditions)
+    session.commit()
+    return study
+
+
+def _condition_keys(conditions: list[Condition]) -> list[tuple[str, str, str | None, str | None]]:
+    return [(c.name, c.source, c.team_id, c.team_sha256) for c in conditions]
 
 
 def _condition(
@@ -146,3 +240,46 @@ def counts(session: Session, study: Study, include_pilot: bool = False) -> Study
         completed=completed_total,
         groups=groups,
     )
+
+
+@dataclass(frozen=True)
+class TeamChoice:
+    """A registered team as the admin pages offer it: what it is and how well it did."""
+
+    id: str
+    method: str
+    holdout: tuple[str, str] | None
+    metrics: dict[str, float]
+
+
+TOKEN_METRICS = ("self_in", "self_out", "train_reward")
+"""What `protocomm models list` reports of the 2-D teams: self-play accuracy, reward."""
+CAPTION_METRICS = ("caption_in", "caption_out", "label_in", "label_out")
+"""Listening to captions and label words of seen (in) and held-out (out) classes."""
+
+
+def token_teams(res: Resources) -> list[TeamChoice]:
+    """Teams a token-interpretation study can show: those speaking 2-D tokens."""
+    return _choices(res, lambda t: t.comm_dim == 2, TOKEN_METRICS)
+
+
+def caption_teams(res: Resources) -> list[TeamChoice]:
+    """Teams that can be evaluated with collected captions: they read Sentence-BERT."""
+    return _choices(res, lambda t: t.embedder == "bert" and t.lexicon is not None, CAPTION_METRICS)
+
+
+def _choices(res: Resources, fits: Any, keys: tuple[str, ...]) -> list[TeamChoice]:
+    return [
+        TeamChoice(
+            team.id,
+            team.method,
+            team.holdout,
+            {
+                k: float(team.metrics[k])
+                for k in keys
+                if isinstance(team.metrics.get(k), int | float)
+            },
+        )
+        for team in sorted(res.teams.values(), key=lambda t: t.id)
+        if fits(team)
+    ]

@@ -26,7 +26,7 @@ def test_create_study_by_form_and_analyse(client: TestClient, admin: dict[str, s
         data={
             "name": "Form study",
             "kind": "token",
-            "trials": "2",
+            "trials_per_participant": "2",
             "completion_code": "DONE",
             "conditions": "BERT = baseline\nBERT2 = baseline",
             "pairs": "cat-truck, dog-ship",
@@ -70,7 +70,12 @@ def test_api_validation_is_4xx_with_messages(client: TestClient, admin: dict[str
         ),
         ({**base, "conditions": [{"name": "A"}]}, "exactly one"),
         (
-            {"name": "x", "kind": "token", "conditions": [{"name": "A", "baseline": True}]},
+            {
+                "name": "x",
+                "kind": "token",
+                "completion_codes": "fixed",
+                "conditions": [{"name": "A", "baseline": True}],
+            },
             "completion_code",
         ),
         ({**base, "kind": "poll"}, "kind"),
@@ -104,11 +109,11 @@ def test_analysis_page_can_drop_workers_who_failed_a_check(
         attention_checks=1,
         conditions=[{"name": "BERT", "baseline": True}, {"name": "BERT2", "baseline": True}],
     )
-    for worker in "abcdef":
+    for w, worker in enumerate("abcdefgh"):
         page = enter(client, study["slug"], participant=worker)
         consent_and_start(client, page)
-        for _ in range(3):
-            answer_token_trial(client, page, pick=0)
+        for t in range(4):  # 3 trials and the check
+            answer_token_trial(client, page, pick=(w + t) % 2)
     export = client.get(f"/api/v1/studies/{study['id']}/export/responses.csv", headers=admin)
     rows = list(csv.DictReader(io.StringIO(export.text)))
     failed = {r["worker_id"] for r in rows if r["attention_check"] == "1" and r["correct"] == "0"}

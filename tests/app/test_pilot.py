@@ -9,10 +9,12 @@ import re
 
 import pytest
 from fastapi.testclient import TestClient
-from study_helpers import create_study
+from sqlalchemy import func, select
+from study_helpers import ADMIN_TOKEN, create_study
 
 from agents import cli
 from app.config import Settings
+from app.models import Participant
 from app.services.studies import new_slug
 
 
@@ -65,3 +67,26 @@ def test_study_slugs_never_start_with_a_dash() -> None:
     assert len(slugs) == 2000
     assert not any(slug.startswith("-") for slug in slugs)
     assert all(len(slug) == 12 and re.fullmatch(r"[A-Za-z0-9_-]+", slug) for slug in slugs)
+
+
+def test_a_pilot_that_fails_leaves_no_participant_behind(
+    client: TestClient, admin: dict[str, str], teams: dict[str, str]
+) -> None:
+    from dataclasses import replace
+
+    study = create_study(client, admin, conditions=[{"name": "T", "team": teams["human"]}])
+    res = client.app.state.resources  # type: ignore[attr-defined]
+    team = res.teams[teams["human"]]
+    res.teams[team.id] = replace(team, sha256="0" * 64)  # retrained after the study was made
+    try:
+        client.post("/admin/login", data={"token": ADMIN_TOKEN})
+        failed = client.post(f"/admin/studies/{study['id']}/pilot", data={"participants": "3"})
+        assert failed.status_code == 503 and "changed since the study was created" in failed.text
+    finally:
+        res.teams[team.id] = team
+    counts = client.get(
+        f"/api/v1/studies/{study['id']}/counts", params={"include_pilot": True}, headers=admin
+    ).json()
+    assert counts["participants"] == 0
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        assert session.scalar(select(func.count()).select_from(Participant)) == 0

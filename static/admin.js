@@ -1,0 +1,66 @@
+// The admin pages' small conveniences; every page works without them.
+// - "Add" buttons of the team picker append a group line to the groups text area.
+// - The study form shows the team picker only for token studies.
+// - The study page's counts table refreshes itself from the counts JSON every few seconds.
+"use strict";
+
+const COUNTS_EVERY_MS = 5000;
+
+document.addEventListener("click", (event) => {
+  const button = event.target.closest("[data-add-group]");
+  if (!button) return;
+  const area = document.getElementById(button.dataset.target);
+  const line = button.dataset.addGroup;
+  const lines = area.value.split("\n").filter((l) => l.trim());
+  if (!lines.includes(line)) lines.push(line);
+  area.value = lines.join("\n");
+  area.focus();
+});
+
+function showPickers(form) {
+  const kind = form.querySelector('select[name="kind"]');
+  if (!kind) return;
+  for (const picker of form.querySelectorAll("[data-for-kind]")) {
+    picker.hidden = picker.dataset.forKind !== kind.value;
+  }
+}
+
+for (const form of document.querySelectorAll("form")) {
+  showPickers(form);
+  form.addEventListener("change", (event) => {
+    if (event.target.name === "kind") showPickers(form);
+  });
+}
+
+function percent(value) {
+  return value === null ? "–" : `${(100 * value).toFixed(1)}%`;
+}
+
+async function refreshCounts(table) {
+  const response = await fetch(table.dataset.countsUrl, { credentials: "same-origin" });
+  if (!response.ok) throw new Error(`counts: HTTP ${response.status}`);
+  const counts = await response.json();
+  for (const row of table.querySelectorAll("tr[data-group]")) {
+    const group = counts.groups[row.dataset.group];
+    if (!group) continue;
+    for (const cell of row.querySelectorAll("[data-field]")) {
+      const value = group[cell.dataset.field];
+      cell.textContent = cell.dataset.field === "accuracy" ? percent(value) : String(value);
+    }
+  }
+  document.getElementById("total-started").textContent = String(counts.participants);
+  document.getElementById("total-completed").textContent = String(counts.completed);
+  document.getElementById("study-status").textContent = counts.status;
+  const stamp = document.getElementById("counts-updated");
+  if (stamp) stamp.textContent = `Updated ${new Date().toLocaleTimeString()}.`;
+}
+
+const countsTable = document.querySelector("table[data-counts-url]");
+if (countsTable) {
+  const timer = setInterval(() => {
+    refreshCounts(countsTable).catch((error) => {
+      console.warn(error); // logged out or the server is gone: stop asking
+      clearInterval(timer);
+    });
+  }, COUNTS_EVERY_MS);
+}
