@@ -32,4 +32,8 @@ VOLUME ["/data"]
 EXPOSE 8000
 HEALTHCHECK --interval=30s --timeout=5s --start-period=60s --retries=3 \
     CMD python -c "import urllib.request; urllib.request.urlopen('http://127.0.0.1:8000/health', timeout=4)"
+# uvicorn faces clients directly here: `protocomm serve` closes slow and broken ones by the
+# PROTOCOMM_HEADER_TIMEOUT_S (10), PROTOCOMM_BODY_TIMEOUT_S (30), PROTOCOMM_KEEP_ALIVE_TIMEOUT_S
+# (5), PROTOCOMM_SEND_TIMEOUT_S (30) and PROTOCOMM_MAX_CONNECTIONS (500 per worker) settings;
+# change them with `docker run -e`.
 CMD ["protocomm", "serve", "--host", "0.0.0.0", "--port", "8000"]
