@@ -9,6 +9,7 @@ from __future__ import annotations
 import fcntl
 import logging
 import os
+import re
 import sqlite3
 import threading
 from collections.abc import Iterator
@@ -18,7 +19,8 @@ from typing import Any, Self
 
 from alembic import command
 from alembic.config import Config
-from sqlalchemy import Engine, create_engine, event, text
+from sqlalchemy import URL, Engine, create_engine, event, make_url, text
+from sqlalchemy.exc import InterfaceError, OperationalError
 from sqlalchemy.orm import Session, sessionmaker
 
 log = logging.getLogger(__name__)
@@ -58,7 +60,18 @@ def make_engine(url: str) -> Engine:
             cursor.close()
 
         return engine
-    return create_engine(url, pool_pre_ping=True)
+    timeout = (
+        {}
+        if "connect_timeout" in make_url(url).query
+        else {"connect_timeout": PG_CONNECT_TIMEOUT_S}
+    )
+    return create_engine(url, pool_pre_ping=True, connect_args=timeout)
+
+
+PG_CONNECT_TIMEOUT_S = 10
+"""How long a new PostgreSQL connection may take (unless the URL sets ``connect_timeout``): an
+unreachable host fails in this time (at start, and per request in an outage) instead of
+hanging for the kernel's TCP timeout."""
 
 
 SQLITE_BUSY_TIMEOUT_S = 30.0
@@ -276,6 +289,108 @@ def _upgrade(engine: Engine) -> None:
         cfg.attributes["connection"] = connection
         command.upgrade(cfg, "head")
     log.info("database at %s is migrated", engine.url.render_as_string(hide_password=True))
+
+
+class UnusableDatabase(ValueError):
+    """The database cannot be reached or written at start; the message names the cause and
+    what to check, in one sentence."""
+
+
+def open_database(url: str, upgrade: bool = True) -> Engine:
+    """An engine for ``url`` whose database answers (and, with ``upgrade``, is migrated).
+
+    Raises:
+        UnusableDatabase: PostgreSQL unreachable, a wrong password, an unknown role or
+            database; a SQLite file or directory the server may not write.
+
+    Example::
+
+        open_database("postgresql+psycopg://app@127.0.0.1:5439/study")
+        # UnusableDatabase: the database at 127.0.0.1:5439 cannot be reached: connection
+        # refused; is PostgreSQL running and listening there? (PROTOCOMM_DATABASE_URL)
+    """
+    try:
+        engine = make_engine(url)
+        if upgrade:
+            migrate(engine)
+        else:
+            with engine.connect():
+                pass
+    except (OSError, OperationalError, InterfaceError) as exc:
+        raise UnusableDatabase(start_failure(make_url(url), exc)) from exc
+    return engine
+
+
+_SETTING = "PROTOCOMM_DATABASE_URL"
+_PG_CAUSES: list[tuple[str, str]] = [
+    # (pattern in libpq's message, the sentence after "the database at HOST:PORT ")
+    (
+        r"Connection refused",
+        "cannot be reached: connection refused; is PostgreSQL running and listening there?",
+    ),
+    (
+        r"timeout expired|timed out",
+        "does not answer (no reply within {timeout} s); check the "
+        "host, the port and any firewall between",
+    ),
+    (
+        r'role "(?P<role>[^"]*)" does not exist',
+        'has no role "{role}"; create it (createuser {role}) or fix the user name',
+    ),
+    (
+        r'database "(?P<db>[^"]*)" does not exist',
+        'has no database "{db}"; create it (createdb {db}) or fix the database name',
+    ),
+    (
+        r"password authentication failed",
+        'refused the password of user "{user}"; check the password',
+    ),
+    (
+        r"no password supplied",
+        'wants a password for user "{user}" and none was given; add it '
+        "as postgresql+psycopg://USER:PASSWORD@HOST/DB",
+    ),
+    (
+        r"no pg_hba.conf entry",
+        'does not let user "{user}" in from this host (pg_hba.conf); '
+        "ask its administrator or fix the user name",
+    ),
+]
+
+
+def start_failure(url: URL, exc: BaseException) -> str:
+    """One sentence saying why ``url``'s database cannot be used and what to check."""
+    cause = getattr(exc, "orig", None) or exc
+    if url.get_backend_name() == "sqlite":
+        return _sqlite_failure(url.database or "", cause)
+    cause_text = str(cause)
+    where = f"{url.host or 'localhost'}:{url.port or 5432}"
+    if re.search(r"failed to resolve host|could not translate host name", cause_text):
+        return (
+            f"cannot find the database host {url.host!r}: no such name; check the host ({_SETTING})"
+        )
+    for pattern, sentence in _PG_CAUSES:
+        found = re.search(pattern, cause_text)
+        if found:
+            timeout = url.query.get("connect_timeout", PG_CONNECT_TIMEOUT_S)
+            fields = {"user": url.username or "", "timeout": timeout}
+            detail = sentence.format(**fields, **found.groupdict())
+            return f"the database at {where} {detail} ({_SETTING})"
+    first_line = cause_text.strip().splitlines()[0] if cause_text.strip() else type(cause).__name__
+    return f"cannot use the database at {where}: {first_line} ({_SETTING})"
+
+
+def _sqlite_failure(path: str, cause: BaseException) -> str:
+    folder = os.path.dirname(os.path.abspath(path))
+    if isinstance(cause, OSError):
+        what = f"{(cause.strerror or str(cause)).lower()} on {cause.filename or path}"
+    else:
+        what = str(cause)
+    return (
+        f"cannot write the SQLite database {path}: {what}; the server needs write access to "
+        f"the file and to its directory {folder} (SQLite keeps its journal and lock files "
+        f"there): check their owner and permissions, or set {_SETTING}"
+    )
 
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:

@@ -16,10 +16,9 @@ from app.services.resources import Resources
 def service_session(settings: Settings | None = None) -> Iterator[tuple[Session, Resources]]:
     """A session on the configured (migrated) database and the installed resources."""
     settings = settings or Settings(preload_embedder=False)
-    engine = db.make_engine(settings.resolved_database_url)
+    # Raises db.UnusableDatabase (one sentence, exit 2 in the CLI) for a database it cannot use.
+    engine = db.open_database(settings.resolved_database_url, upgrade=settings.auto_migrate)
     try:
-        if settings.auto_migrate:
-            db.migrate(engine)
         res = Resources.load(settings)
         with db.session_factory(engine)() as session:
             yield session, res

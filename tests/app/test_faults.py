@@ -10,6 +10,7 @@ import contextlib
 import random
 import re
 import socket
+import sqlite3
 import threading
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
@@ -280,6 +281,74 @@ def pg_through_proxy(database_url: str) -> Iterator[tuple[str, TcpProxy]]:
         proxy.cut()
 
 
+OUTAGE_PAGE = "the study is briefly unavailable; your answers so far are saved. reload"
+INLINE = {"X-Next-Page": "inline"}  # how study.js posts an answer
+STUDY = {
+    "name": "Made in an outage",
+    "kind": "token",
+    "conditions": [{"name": "A", "baseline": True}],
+}
+
+
+def _assert_outage_page(response: httpx.Response) -> None:
+    """What a browser gets: a page saying to reload, never cached, with a retry hint."""
+    assert response.status_code == 503, response.text
+    assert response.headers["content-type"].startswith("text/html"), response.text
+    assert response.headers["retry-after"].isdigit()
+    assert response.headers["cache-control"] == "no-store"
+    assert OUTAGE_PAGE in " ".join(response.text.split()).lower(), response.text
+
+
+def _assert_outage_json(response: httpx.Response) -> None:
+    """What an API client gets: JSON 503 with Retry-After."""
+    assert response.status_code == 503, response.text
+    assert response.headers["retry-after"].isdigit()
+    assert response.headers["cache-control"] == "no-store"
+    assert "retry" in response.json()["detail"]
+
+
+def test_a_locked_sqlite_database_gives_the_outage_page_then_recovers(
+    installed: tuple[Path, Path],
+    embedder: object,
+    teams: dict[str, str],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Another program holds the SQLite file's write lock (a backup, the sqlite3 shell) past
+    the busy timeout: answers get the outage page, API writes JSON 503; nothing half-done is
+    stored, and the same answer goes through once the lock is gone."""
+    from service_fixtures import make_settings
+
+    from app import db
+    from app.main import create_app
+
+    monkeypatch.setattr(db, "SQLITE_BUSY_TIMEOUT_S", 0.5)  # give up after 0.5 s, not 30
+    path = tmp_path / "study.db"
+    app = create_app(make_settings(installed, f"sqlite:///{path}"))
+    admin = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+    with TestClient(app) as client:
+        study = _team_study(client, admin, teams, 2)
+        page = enter(client, study["slug"], participant="locked-out")
+        consent_and_start(client, page)
+        html = client.get(page).text
+        action, key = TRIAL_FORM.search(html).group(1), CHOICE.findall(html)[0]  # type: ignore[union-attr]
+        blocker = sqlite3.connect(path, isolation_level=None)
+        try:
+            blocker.execute("BEGIN EXCLUSIVE")
+            _assert_outage_page(client.post(action, data={"choice": key}))
+            _assert_outage_page(client.post(action, data={"choice": key}, headers=INLINE))
+            _assert_outage_json(client.post("/api/v1/studies", json=STUDY, headers=admin))
+        finally:
+            blocker.rollback()
+            blocker.close()
+        assert re.search(r"Question 1 of 2", client.get(page).text)  # nothing was recorded
+        assert client.post(action, data={"choice": key}, follow_redirects=False).status_code == 303
+        assert re.search(r"Question 2 of 2", client.get(page).text)
+        studies = client.get("/api/v1/studies", headers=admin).json()
+        assert [s["name"] for s in studies] == [study["name"]]  # the refused study is not there
+    app.state.engine.dispose()
+
+
 def test_database_outage_gives_503_with_retry_after_then_recovers(
     installed: tuple[Path, Path],
     embedder: object,
@@ -302,12 +371,14 @@ def test_database_outage_gives_503_with_retry_after_then_recovers(
         proxy.cut()
         for response in (
             client.post(action, data={"choice": key}),
+            client.post(action, data={"choice": key}, headers=INLINE),
             client.get(page),
-            client.get(f"/api/v1/studies/{study['id']}/counts", headers=admin),
+            client.get(f"/s/{study['slug']}", params={"participant": "newcomer"}),
+            client.get(f"/admin/studies/{study['id']}", headers=admin),
         ):
-            assert response.status_code == 503, response.text
-            assert response.headers["retry-after"].isdigit()
-            assert "retry" in response.json()["detail"]
+            _assert_outage_page(response)
+        _assert_outage_json(client.get(f"/api/v1/studies/{study['id']}/counts", headers=admin))
+        _assert_outage_json(client.post("/api/v1/studies", json=STUDY, headers=admin))
         proxy.start()
         assert client.post(action, data={"choice": key}, follow_redirects=False).status_code == 303
         assert client.post(action, data={"choice": key}, follow_redirects=False).status_code == 303
@@ -316,3 +387,17 @@ def test_database_outage_gives_503_with_retry_after_then_recovers(
         export = client.get(url, params={"include_partial": "true"}, headers=admin)
         assert export.text.count("\n") == 2  # header + the one answer, recorded once
     app.state.engine.dispose()
+
+
+def test_a_value_postgresql_refuses_gets_a_page_in_browsers_and_json_in_the_api(
+    client: TestClient, admin: dict[str, str], database_url: str
+) -> None:
+    if not database_url.startswith("postgresql"):
+        pytest.skip("SQLite stores NUL characters")
+    study = create_study(client, admin)
+    entry = client.get(f"/s/{study['slug']}", params={"participant": "nul\x00id"})
+    assert entry.status_code == 422, entry.text
+    assert entry.headers["content-type"].startswith("text/html")
+    assert "cannot be stored" in entry.text
+    refused = client.post("/api/v1/studies", json={**STUDY, "name": "nul\x00"}, headers=admin)
+    assert refused.status_code == 422 and "cannot be stored" in refused.json()["detail"]

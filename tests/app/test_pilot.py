@@ -6,9 +6,11 @@ import csv
 import io
 import json
 import re
+from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
+from live_server import free_port
 from sqlalchemy import func, select
 from study_helpers import ADMIN_TOKEN, create_study
 
@@ -59,6 +61,21 @@ def test_pilot_unknown_study_is_one_sentence(
     monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(settings.models_dir))
     assert cli.main(["pilot", "no-such-study"]) == 2
     assert "no study 'no-such-study'" in capsys.readouterr().err
+
+
+def test_pilot_on_a_database_nobody_serves_is_one_sentence(
+    installed: tuple[Path, Path],
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    monkeypatch.setenv(
+        "PROTOCOMM_DATABASE_URL", f"postgresql+psycopg://postgres@127.0.0.1:{free_port()}/x"
+    )
+    monkeypatch.setenv("PROTOCOMM_DATA_DIR", str(installed[0]))
+    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(installed[1]))
+    assert cli.main(["pilot", "some-study"]) == 2
+    err = capsys.readouterr().err
+    assert "cannot be reached: connection refused" in err and "Traceback" not in err
 
 
 def test_study_slugs_never_start_with_a_dash() -> None:

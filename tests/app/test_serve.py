@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -82,3 +83,53 @@ def test_serve_refuses_no_workers_and_a_taken_port(
         port = str(shared.getsockname()[1])
         assert cli.main(["serve", "--port", port, "--workers", "2"]) == 2
     assert "cannot listen on 127.0.0.1" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_workers_that_keep_dying_are_restarted_ever_later(
+    installed: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """A worker that dies soon after its start waits 1, 2, 4 ... s before the next one (a
+    crash loop used to restart 8 times in 40 s): for 10 s every worker is killed the moment it
+    appears, and each new worker's wait since the death it replaces is measured."""
+    env = server_env(*installed, f"sqlite:///{tmp_path / 'study.db'}", ADMIN_TOKEN)
+    server = LiveServer(env, workers=2, log_path=tmp_path / "server.log").start()
+    try:
+        deaths: list[float] = []  # kills not yet followed by a new worker, oldest first
+        waits: list[float] = []
+        killed: set[int] = set()
+
+        def kill(pid: int) -> None:
+            os.kill(pid, signal.SIGKILL)
+            killed.add(pid)
+            deaths.append(time.monotonic())
+
+        for pid in server.worker_pids():
+            kill(pid)
+        window_ends = time.monotonic() + 10
+        while time.monotonic() < window_ends:
+            for pid in server.worker_pids() - killed:
+                waits.append(time.monotonic() - deaths.pop(0))
+                kill(pid)
+            time.sleep(0.02)
+        # Both workers die together, so they come back in pairs: after 1, 2 and 4 s (plus up
+        # to the supervisor's 0.5 s poll). Without back-off there would be dozens.
+        nominal = [1, 1, 2, 2, 4, 4]
+        assert len(waits) == len(nominal), (waits, server.log())
+        for waited, expected in zip(sorted(waits), nominal, strict=True):
+            assert expected - 0.05 <= waited <= expected + 1.5, (waits, server.log())
+        assert server.process is not None and server.process.poll() is None  # still supervising
+        deadline = time.monotonic() + 180  # the next start comes after 8 s; then they serve
+        while time.monotonic() < deadline and len(server.worker_pids() - killed) < 2:
+            time.sleep(0.2)
+        assert len(server.worker_pids() - killed) == 2, server.log()
+        while time.monotonic() < deadline:
+            with contextlib.suppress(httpx.HTTPError):
+                if httpx.get(f"{server.url}/health", timeout=5).status_code == 200:
+                    break
+            time.sleep(0.2)
+        else:
+            pytest.fail(f"the server did not serve again: {server.log()}")
+        assert "starting another in 4 s" in server.log()
+    finally:
+        server.stop()

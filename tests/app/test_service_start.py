@@ -2,12 +2,22 @@
 
 from __future__ import annotations
 
+import functools
 import gc
 import logging
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
+from live_server import REPO, free_port
 from sqlalchemy import create_engine, inspect
 
 from app import db
@@ -150,3 +160,222 @@ def test_migrations_match_the_models(database_url: str) -> None:
         diff = compare_metadata(MigrationContext.configure(connection), Base.metadata)
     engine.dispose()
     assert diff == []
+
+
+# --- the database cannot be used at start: one sentence, exit status 2 ----------------------
+
+
+def _unwritable_directory(tmp_path: Path) -> Path:
+    """A directory this process cannot create files in: mode 0555, or, for root (whom modes do
+    not stop), sysfs, where nobody may create files."""
+    folder = tmp_path / "read-only"
+    folder.mkdir()
+    folder.chmod(0o555)
+    try:
+        (folder / "probe").touch()
+    except PermissionError:
+        return folder
+    (folder / "probe").unlink()
+    return Path("/sys")
+
+
+def _closed_port(_tmp_path: Path) -> str:
+    return f"postgresql+psycopg://postgres@127.0.0.1:{free_port()}/test"
+
+
+def _unknown_role(_tmp_path: Path) -> str:
+    return "postgresql+psycopg://no_such_role@127.0.0.1:5432/test"
+
+
+def _unknown_database(_tmp_path: Path) -> str:
+    return "postgresql+psycopg://postgres@127.0.0.1:5432/no_such_database"
+
+
+def _read_only_sqlite_directory(tmp_path: Path) -> str:
+    return f"sqlite:///{_unwritable_directory(tmp_path) / 'study.db'}"
+
+
+START_FAILURES = [
+    pytest.param(_closed_port, "cannot be reached: connection refused", id="closed-port"),
+    pytest.param(
+        _unknown_role, 'has no role "no_such_role"', id="unknown-role", marks=pytest.mark.postgres
+    ),
+    pytest.param(
+        _unknown_database,
+        'has no database "no_such_database"; create it',
+        id="unknown-database",
+        marks=pytest.mark.postgres,
+    ),
+    pytest.param(
+        _read_only_sqlite_directory,
+        "cannot write the SQLite database",
+        id="read-only-sqlite-directory",
+    ),
+]
+
+
+def _start_env(tmp_path: Path, url: str) -> dict[str, str]:
+    return {
+        "PROTOCOMM_DATABASE_URL": url,
+        "PROTOCOMM_DATA_DIR": str(tmp_path / "data"),
+        "PROTOCOMM_MODELS_DIR": str(tmp_path / "models"),
+        "PROTOCOMM_ADMIN_TOKEN": "x" * 20,
+        "PROTOCOMM_PRELOAD_EMBEDDER": "false",
+    }
+
+
+def _assert_one_sentence(stderr: str, expected: str) -> None:
+    assert "Traceback" not in stderr, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
+    assert lines[0].startswith("protocomm: error: ") and expected in lines[0], stderr
+    assert "PROTOCOMM_DATABASE_URL" in lines[0]
+
+
+@pytest.mark.parametrize(("database", "expected"), START_FAILURES)
+def test_serve_names_why_the_database_cannot_be_used(
+    database: Callable[[Path], str],
+    expected: str,
+    tmp_path: Path,
+    capfd: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """`protocomm serve` (one worker) on a database it cannot use: the cause, exit 2."""
+    from agents import cli
+
+    for name, value in _start_env(tmp_path, database(tmp_path)).items():
+        monkeypatch.setenv(name, value)
+    monkeypatch.setenv("WEB_CONCURRENCY", "1")  # restored afterwards: serve sets it
+    assert cli.main(["serve", "--port", str(free_port()), "--log-level", "warning"]) == 2
+    _assert_one_sentence(capfd.readouterr().err, expected)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    ("database", "expected", "workers"),
+    [
+        pytest.param(_closed_port, "connection refused", 1, id="closed-port-1-worker"),
+        pytest.param(_closed_port, "connection refused", 2, id="closed-port-2-workers"),
+        pytest.param(
+            _read_only_sqlite_directory,
+            "cannot write the SQLite database",
+            2,
+            id="read-only-sqlite-directory-2-workers",
+        ),
+    ],
+)
+def test_serve_process_exits_2_with_the_cause(
+    database: Callable[[Path], str], expected: str, workers: int, tmp_path: Path
+) -> None:
+    """The real command in a child process; with --workers 2 every worker fails its start, so
+    the supervisor ends the server with the workers' reason instead of restarting them."""
+    env = {**os.environ, "HF_HUB_OFFLINE": "1", **_start_env(tmp_path, database(tmp_path))}
+    args = [sys.executable, "-m", "agents.cli", "serve", "--port", str(free_port())]
+    done = subprocess.run(  # noqa: S603 - our own interpreter and arguments
+        [*args, "--workers", str(workers), "--log-level", "warning"],
+        cwd=REPO,
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=180,
+    )
+    assert done.returncode == 2, done.stderr
+    _assert_one_sentence(done.stderr, expected)
+
+
+@pytest.fixture(scope="module")
+def password_postgres(tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
+    """A private PostgreSQL cluster that asks for passwords (scram-sha-256); yields the URL of
+    its ``postgres`` role without the password. The shared server trusts every local login,
+    so a wrong password cannot be tried there."""
+    bin_dir = Path("/usr/lib/postgresql") / _newest_pg_version() / "bin"
+    if not (bin_dir / "initdb").exists():
+        pytest.skip("no PostgreSQL server binaries (initdb) on this machine")
+    as_user: list[str] = []
+    root = tmp_path_factory.mktemp("password-pg")
+    if os.geteuid() == 0:  # initdb refuses root; run the cluster as the postgres account
+        if shutil.which("runuser") is None:
+            pytest.skip("running as root without runuser to start a private cluster")
+        as_user = ["runuser", "-u", "postgres", "--"]
+        root = Path(tempfile.mkdtemp(prefix="protocomm-pg-"))
+        shutil.chown(root, "postgres")
+    (root / "pw").write_text("right-password\n")
+    if as_user:
+        shutil.chown(root / "pw", "postgres")
+    data, port = root / "data", free_port()
+    run = functools.partial(subprocess.run, check=True, capture_output=True)
+    run([*as_user, bin_dir / "initdb", "-D", data, "-U", "postgres", "--auth=scram-sha-256",
+         f"--pwfile={root / 'pw'}", "--no-sync"])  # fmt: skip
+    options = f"-p {port} -k {root} -c listen_addresses=127.0.0.1 -c fsync=off"
+    run(
+        [*as_user, bin_dir / "pg_ctl", "-D", data, "-w", "-o", options, "-l", root / "log", "start"]
+    )
+    try:
+        yield f"postgresql+psycopg://postgres@127.0.0.1:{port}/postgres"
+    finally:
+        run([*as_user, bin_dir / "pg_ctl", "-D", data, "-m", "immediate", "stop"])
+        shutil.rmtree(root, ignore_errors=True)
+
+
+def _newest_pg_version() -> str:
+    versions = sorted(Path("/usr/lib/postgresql").glob("*/bin/initdb"))
+    return versions[-1].parts[-3] if versions else "none"
+
+
+@pytest.mark.postgres
+@pytest.mark.parametrize(
+    ("password", "expected"),
+    [
+        (":wrong-password", 'refused the password of user "postgres"; check the password'),
+        ("", 'wants a password for user "postgres" and none was given'),
+    ],
+    ids=["wrong-password", "no-password"],
+)
+def test_serve_names_a_refused_password(
+    password_postgres: str,
+    password: str,
+    expected: str,
+    tmp_path: Path,
+    capfd: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from agents import cli
+
+    url = password_postgres.replace("postgres@", f"postgres{password}@", 1)
+    for name, value in _start_env(tmp_path, url).items():
+        monkeypatch.setenv(name, value)
+    monkeypatch.delenv("PGPASSWORD", raising=False)
+    monkeypatch.setenv("PGPASSFILE", str(tmp_path / "no-pgpass"))
+    monkeypatch.setenv("WEB_CONCURRENCY", "1")
+    assert cli.main(["serve", "--port", str(free_port()), "--log-level", "warning"]) == 2
+    err = capfd.readouterr().err
+    _assert_one_sentence(err, expected)
+    assert "wrong-password" not in err  # the password is never repeated
+
+
+@pytest.mark.postgres
+def test_the_right_password_opens_the_private_cluster(password_postgres: str) -> None:
+    """The cluster above refuses only what it should (else the two tests prove nothing)."""
+    url = password_postgres.replace("postgres@", "postgres:right-password@", 1)
+    db.open_database(url).dispose()
+
+
+def test_serve_names_a_database_that_does_not_answer(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A port that takes connections and never answers (a hung server, a proxy to nowhere):
+    the start ends after the connect timeout instead of hanging."""
+    from agents import cli
+
+    with socket.socket() as silent:
+        silent.bind(("127.0.0.1", 0))
+        silent.listen()
+        port = silent.getsockname()[1]
+        url = f"postgresql+psycopg://postgres@127.0.0.1:{port}/test?connect_timeout=1"
+        for name, value in _start_env(tmp_path, url).items():
+            monkeypatch.setenv(name, value)
+        monkeypatch.setenv("WEB_CONCURRENCY", "1")
+        started = time.monotonic()
+        assert cli.main(["serve", "--port", str(free_port()), "--log-level", "warning"]) == 2
+        assert time.monotonic() - started < 10
+    _assert_one_sentence(capfd.readouterr().err, "does not answer (no reply within 1 s)")
