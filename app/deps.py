@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import asyncio
+import ipaddress
 from collections.abc import AsyncIterator
 from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
 from typing import Annotated
 
-from fastapi import Depends, HTTPException, Request
+from fastapi import Depends, HTTPException, Request, Response
 from sqlalchemy.orm import Session
 
 from app.config import Settings
-from app.services.auth import COOKIE, Secrets
+from app.services import auth
+from app.services.auth import COOKIE, DEVICE_COOKIE, DEVICE_MAX_AGE, Secrets
 from app.services.resources import Resources
 
 # The dependencies are ``async`` although they do no I/O of their own: FastAPI runs a
@@ -52,23 +55,111 @@ SettingsDep = Annotated[Settings, Depends(get_settings)]
 SecretsDep = Annotated[Secrets, Depends(get_secrets)]
 
 
-def is_admin(request: Request, secrets: Secrets) -> bool:
-    """A valid ``Authorization: Bearer TOKEN`` header or a signed login cookie."""
+@dataclass(frozen=True)
+class Verdict:
+    """What a request's admin credentials are worth."""
+
+    admin: bool
+    retry_after: int = 0
+    """Seconds the client must wait (too many failures); 0 when not throttled."""
+
+
+def bearer_token(request: Request) -> str | None:
     header = request.headers.get("authorization", "")
-    if header.lower().startswith("bearer ") and secrets.check_token(header[7:].strip()):
-        return True
-    cookie = request.cookies.get(COOKIE)
-    return bool(cookie and secrets.valid_cookie(cookie))
+    return header[7:].strip() if header.lower().startswith("bearer ") else None
 
 
-async def require_admin(request: Request, secrets: SecretsDep) -> None:
-    if not is_admin(request, secrets):
+def throttle_key(request: Request, secrets: Secrets) -> str:
+    """The client whose failures count: its device cookie if genuine, else its address."""
+    device = secrets.device_id(request.cookies.get(DEVICE_COOKIE, ""))
+    if device:
+        return f"device:{device}"
+    return f"address:{address_key(request.client.host if request.client else 'unknown')}"
+
+
+def address_key(host: str) -> str:
+    """An IPv6 client as its /64: one subscriber usually holds a whole /64 to rotate through."""
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
+        return host  # not an IP (a test client, a unix socket)
+    if isinstance(address, ipaddress.IPv6Address):
+        if address.ipv4_mapped:
+            return str(address.ipv4_mapped)
+        return str(ipaddress.ip_network(f"{address}/64", strict=False))
+    return str(address)
+
+
+def authenticate(request: Request, secrets: Secrets) -> Verdict:
+    """Check the session cookie, then a bearer token; every failure counts against the client.
+
+    A live session passes even when the client is throttled: its id (32 random bytes) cannot
+    be guessed, and an attacker's failures from the same address must not end it. Opens its
+    own database session, so call it from a thread, not the event loop.
+    """
+    cookie, bearer = request.cookies.get(COOKIE), bearer_token(request)
+    if cookie:
+        with request.app.state.sessions() as session:
+            if auth.session_valid(session, secrets, cookie):
+                return Verdict(admin=True)
+    if cookie is None and bearer is None:
+        return Verdict(admin=False)  # no attempt at all, nothing to count
+    throttle, client = request.app.state.login_throttle, throttle_key(request, secrets)
+    if wait := throttle.retry_after(client):
+        return Verdict(admin=False, retry_after=wait)
+    if bearer is not None and secrets.check_token(bearer):
+        throttle.succeed(client)
+        return Verdict(admin=True)
+    throttle.fail(client)
+    return Verdict(admin=False)
+
+
+def is_admin(request: Request, secrets: Secrets) -> bool:
+    """A valid ``Authorization: Bearer TOKEN`` header or a live login session cookie."""
+    return authenticate(request, secrets).admin
+
+
+def set_private_cookie(
+    request: Request, response: Response, name: str, value: str, max_age: int
+) -> None:
+    """A cookie scripts cannot read, sent to this site only, and only over https when on it."""
+    response.set_cookie(
+        name,
+        value,
+        max_age=max_age,
+        httponly=True,
+        samesite="strict",
+        secure=request.url.scheme == "https",
+    )
+
+
+def remember_device(request: Request, response: Response, secrets: Secrets) -> None:
+    """Give a client that just proved the token a device cookie, unless it holds one."""
+    if not secrets.device_id(request.cookies.get(DEVICE_COOKIE, "")):
+        set_private_cookie(
+            request, response, DEVICE_COOKIE, secrets.device_cookie(), DEVICE_MAX_AGE
+        )
+
+
+def require_admin(request: Request, response: Response, secrets: SecretsDep) -> None:
+    # A plain def: FastAPI runs it in a thread, where authenticate may query the database.
+    verdict = authenticate(request, secrets)
+    if verdict.retry_after:
+        raise HTTPException(
+            status_code=429,
+            detail=f"too many failed admin logins from this client; retry in "
+            f"{verdict.retry_after} s",
+            headers={"Retry-After": str(verdict.retry_after)},
+        )
+    if not verdict.admin:
         raise HTTPException(
             status_code=401,
             detail="admin login required: send `Authorization: Bearer TOKEN` or log in at "
             "/admin/login",
             headers={"WWW-Authenticate": "Bearer"},
         )
+    if bearer_token(request) is not None:
+        remember_device(request, response, secrets)
 
 
 AdminDep = Annotated[None, Depends(require_admin)]

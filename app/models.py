@@ -159,3 +159,16 @@ class Secret(Base):
 
     name: Mapped[str] = mapped_column(String(64), primary_key=True)
     value: Mapped[str] = mapped_column(Text)
+
+
+class AdminSession(Base):
+    """A logged-in experimenter's browser. Only the SHA-256 of the cookie's id is stored, so
+    a copy of the database opens no session; logout deletes the row."""
+
+    __tablename__ = "admin_sessions"
+
+    id_sha256: Mapped[str] = mapped_column(String(64), primary_key=True)
+    credential: Mapped[str] = mapped_column(String(64))
+    """Fingerprint of the admin token it was opened with: a changed token ends the session."""
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    expires_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), index=True)

@@ -4,6 +4,12 @@ The admin token comes from ``PROTOCOMM_ADMIN_TOKEN`` or, when that is empty, is
 generated at first start, logged once, and only its hash is stored. The cookie
 signing key, the completion-code key and the worker-id salt are generated once and
 shared by every worker and replica through the database.
+
+A login opens a server-side session: the browser's cookie holds a random id, the
+``admin_sessions`` table only its SHA-256. Logout deletes the row; each row records a
+fingerprint of the admin token it was opened with, so a changed token ends every session.
+A browser that once logged in also keeps a signed *device cookie* (OWASP's "device
+cookies" against brute force): app.services.throttle counts its failures on their own.
 """
 
 from __future__ import annotations
@@ -13,18 +19,24 @@ import hmac
 import logging
 import secrets
 from dataclasses import dataclass
+from datetime import UTC, timedelta
 
-from itsdangerous import BadSignature, URLSafeTimedSerializer
+from itsdangerous import BadData, URLSafeTimedSerializer
+from sqlalchemy import delete
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.config import Settings
-from app.models import Secret
+from app.models import AdminSession, Secret, utcnow
 
 log = logging.getLogger(__name__)
 
 COOKIE = "protocomm_admin"
 COOKIE_MAX_AGE = 12 * 3600
+"""Seconds an admin session lasts from its login."""
+DEVICE_COOKIE = "protocomm_device"
+DEVICE_MAX_AGE = 90 * 24 * 3600
+"""Seconds a device cookie is honoured after the login that issued it."""
 COMPLETION_KEY = "completion_key"
 """The secrets row behind participants' completion codes (app.services.completion)."""
 
@@ -39,18 +51,66 @@ class Secrets:
         digest = hashlib.sha256(token.encode()).hexdigest()
         return hmac.compare_digest(digest, self.admin_token_sha256)
 
-    def serializer(self) -> URLSafeTimedSerializer:
-        return URLSafeTimedSerializer(self.signing_key, salt="admin-login")
+    @property
+    def credential(self) -> str:
+        """Fingerprint of the admin token, stored with each session it opens."""
+        key = self.signing_key.encode()
+        return hmac.new(key, self.admin_token_sha256.encode(), hashlib.sha256).hexdigest()
 
-    def admin_cookie(self) -> str:
-        return self.serializer().dumps({"admin": True})
+    def _devices(self) -> URLSafeTimedSerializer:
+        return URLSafeTimedSerializer(self.signing_key, salt="admin-device")
 
-    def valid_cookie(self, value: str) -> bool:
+    def device_cookie(self) -> str:
+        """A new signed device cookie (a random device id)."""
+        return self._devices().dumps({"device": secrets.token_urlsafe(16)})
+
+    def device_id(self, value: str) -> str | None:
+        """The device id in a genuine, unexpired device cookie, else None."""
         try:
-            data = self.serializer().loads(value, max_age=COOKIE_MAX_AGE)
-        except BadSignature:
-            return False
-        return isinstance(data, dict) and data.get("admin") is True
+            data = self._devices().loads(value, max_age=DEVICE_MAX_AGE)
+        except BadData:
+            return None
+        device = data.get("device") if isinstance(data, dict) else None
+        return device if isinstance(device, str) else None
+
+
+def _id_hash(cookie: str) -> str:
+    return hashlib.sha256(cookie.encode()).hexdigest()
+
+
+def open_session(session: Session, keys: Secrets) -> str:
+    """Store a new admin session (forgetting expired ones); returns the cookie's value."""
+    now = utcnow()
+    session.execute(delete(AdminSession).where(AdminSession.expires_at <= now))
+    cookie = secrets.token_urlsafe(32)
+    expires = now + timedelta(seconds=COOKIE_MAX_AGE)
+    session.add(
+        AdminSession(
+            id_sha256=_id_hash(cookie),
+            credential=keys.credential,
+            created_at=now,
+            expires_at=expires,
+        )
+    )
+    session.commit()
+    return cookie
+
+
+def session_valid(session: Session, keys: Secrets, cookie: str) -> bool:
+    """Whether ``cookie`` names an unexpired session opened with the current admin token."""
+    row = session.get(AdminSession, _id_hash(cookie))
+    if row is None or not hmac.compare_digest(row.credential, keys.credential):
+        return False
+    expires = row.expires_at
+    if expires.tzinfo is None:  # SQLite keeps no offset; every stored time is UTC
+        expires = expires.replace(tzinfo=UTC)
+    return expires > utcnow()
+
+
+def close_session(session: Session, cookie: str) -> None:
+    """Logout: the session ``cookie`` names opens nothing any more."""
+    session.execute(delete(AdminSession).where(AdminSession.id_sha256 == _id_hash(cookie)))
+    session.commit()
 
 
 def _get_or_create(session: Session, name: str, make: str) -> tuple[str, bool]:
@@ -91,4 +151,8 @@ def load_secrets(factory: sessionmaker[Session], settings: Settings) -> Secrets:
             settings.worker_id_salt
             or _get_or_create(session, "worker_salt", secrets.token_hex(16))[0]
         )
-    return Secrets(token_hash, signing_key, salt)
+        keys = Secrets(token_hash, signing_key, salt)
+        # Sessions opened with another admin token would be refused anyway: forget them.
+        session.execute(delete(AdminSession).where(AdminSession.credential != keys.credential))
+        session.commit()
+    return keys

@@ -1,4 +1,10 @@
-"""Brute-force protection for the admin login: failed attempts per client in a sliding window.
+"""Brute-force protection for the admin token: failed attempts per client in a sliding window.
+
+Every way in counts (the login form, ``Authorization: Bearer``, an unknown admin cookie),
+and a client over the limit gets 429 with ``Retry-After`` before its token is even looked
+at. A client is its device cookie where it holds a genuine one (a browser or script that
+once logged in, OWASP's "device cookies"), else its address: an attacker's failures lock
+out their address, never a device that proved the token before.
 
 One ``LoginThrottle`` hangs on ``app.state`` (per worker process). With the default
 generated token (24 random bytes) guessing is hopeless anyway; the throttle keeps logs
