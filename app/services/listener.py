@@ -167,13 +167,15 @@ def _check(res: Resources, items: list[Item]) -> _Checked:
     return _Checked(items, captions, teams, candidates)
 
 
-def _predict_checked(res: Resources, checked: _Checked) -> list[Prediction]:
+def _predict_checked(res: Resources, checked: _Checked, client: Hashable) -> list[Prediction]:
     done = []
     for team, rows in checked.by_team():
         texts = [checked.captions[i] for i in rows]
         with _refused_text_is_invalid():
             if team.embedder == "bert":  # shared across concurrent requests: one encode for many
-                listened = res.caption_batcher().embed_then(texts, checked.follow_up(team, rows))
+                listened = res.caption_batcher().embed_then(
+                    texts, checked.follow_up(team, rows), client
+                )
             else:
                 found = np.asarray(res.language_embedder(team.embedder).embed(texts), np.float32)
                 with _LISTEN_ONE_AT_A_TIME:
@@ -182,8 +184,10 @@ def _predict_checked(res: Resources, checked: _Checked) -> list[Prediction]:
     return checked.predictions(done)
 
 
-async def predict(res: Resources, items: list[Item]) -> list[Prediction]:
+async def predict(res: Resources, items: list[Item], client: Hashable = None) -> list[Prediction]:
     """Batch prediction: (caption, [image a, image b], team or None) per item.
+
+    ``client`` (an API key, an address) is whom the caption batcher shares batches among.
 
     Sentence-BERT captions go to the shared batcher, whose worker thread also runs their
     listeners, batched with other requests'; each team listens in one call. The event loop
@@ -193,13 +197,13 @@ async def predict(res: Resources, items: list[Item]) -> list[Prediction]:
     checked = _check(res, items)
     batcher = res.loaded_caption_batcher()
     if batcher is None or any(t.embedder != "bert" for t in checked.teams):
-        return await run_in_threadpool(_predict_checked, res, checked)
+        return await run_in_threadpool(_predict_checked, res, checked, client)
     groups = checked.by_team()
     with _refused_text_is_invalid():
         listened = await asyncio.gather(
             *(
                 batcher.embed_then_async(
-                    [checked.captions[i] for i in rows], checked.follow_up(team, rows)
+                    [checked.captions[i] for i in rows], checked.follow_up(team, rows), client
                 )
                 for team, rows in groups
             )
@@ -209,7 +213,9 @@ async def predict(res: Resources, items: list[Item]) -> list[Prediction]:
     )
 
 
-async def embed(res: Resources, texts: list[str]) -> tuple[np.ndarray, str]:
+async def embed(
+    res: Resources, texts: list[str], client: Hashable = None
+) -> tuple[np.ndarray, str]:
     """(tokens (n, 3), the PCA version) of checked captions, batched with other requests'.
 
     The event loop waits for the batcher, holding no thread; the model's first load runs
@@ -219,7 +225,7 @@ async def embed(res: Resources, texts: list[str]) -> tuple[np.ndarray, str]:
     if batcher is None:
         batcher = await run_in_threadpool(res.caption_batcher)
     with _refused_text_is_invalid():
-        tokens = await batcher.embed_async(texts)
+        tokens = await batcher.embed_async(texts, client)
     return tokens, res.embedder().version
 
 

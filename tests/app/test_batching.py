@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 
 import anyio.to_thread
@@ -179,3 +180,73 @@ def test_api_clients_wait_for_the_batcher_without_holding_route_threads(
     answers = asyncio.run(many())
     assert [a.status_code for a in answers] == [200] * 16, [a.text for a in answers]
     assert batcher.encode_calls - before < 8
+
+
+class Gated:
+    """An encode that records each batch's texts and holds the first until released."""
+
+    def __init__(self) -> None:
+        self.batches: list[list[str]] = []
+        self.started, self.release = threading.Event(), threading.Event()
+
+    def __call__(self, texts: list[str]) -> np.ndarray:
+        self.batches.append(list(texts))
+        self.started.set()
+        self.release.wait(timeout=30)
+        return np.array([[len(t), 0.0, 1.0] for t in texts], np.float32)  # (n, 3)
+
+
+def _wait_until(condition: object, timeout_s: float = 30.0) -> None:
+    deadline = time.monotonic() + timeout_s
+    while not condition():  # type: ignore[operator]
+        assert time.monotonic() < deadline, "the batcher never got there"
+        time.sleep(0.001)
+
+
+FLOODS = {
+    name: [f"{name} {i:03d} " + "a very long caption " * 24 for i in range(256)]  # 492 chars
+    for name in ("flood-a", "flood-b", "flood-c")
+}
+LONE = "a lone red truck"
+
+
+def _floods_and_a_lone_caption(clients: dict[str, object]) -> tuple[Gated, list[np.ndarray]]:
+    """flood-a's first batch is encoding while flood-b and flood-c queue 256 long captions
+    each and then a lone caption arrives; ``clients`` maps each request to its client."""
+    encode = Gated()
+    config = BatchingConfig(max_batch=64, max_batch_chars=2000, max_per_client=4)
+    batcher = EncodeBatcher(encode, config)
+    with ThreadPoolExecutor(4) as pool:
+        first = pool.submit(batcher.embed, FLOODS["flood-a"], clients["flood-a"])
+        encode.started.wait(timeout=30)
+        later = [pool.submit(batcher.embed, FLOODS[n], clients[n]) for n in ("flood-b", "flood-c")]
+        _wait_until(lambda: batcher.waiting == 252 + 2 * 256)
+        lone = pool.submit(batcher.embed, [LONE], clients["lone"])
+        _wait_until(lambda: batcher.waiting == 252 + 2 * 256 + 1)
+        encode.release.set()
+        results = [f.result(timeout=60) for f in (first, *later, lone)]
+    assert results[-1].tolist() == [[float(len(LONE)), 0.0, 1.0]]
+    for name, result in zip(FLOODS, results, strict=False):  # each flood got its own tokens
+        assert result[:, 0].tolist() == [float(len(t)) for t in FLOODS[name]]
+    for batch in encode.batches:  # never past 2000 characters, never 5 texts of one flood
+        assert sum(map(len, batch)) <= 2000
+        assert max(sum(t.startswith(n) for t in batch) for n in FLOODS) <= 4
+    return encode, results
+
+
+def test_a_lone_client_is_served_in_the_next_batch_and_floods_take_turns() -> None:
+    encode, _ = _floods_and_a_lone_caption({n: n for n in (*FLOODS, "lone")})
+    assert encode.batches[0] == FLOODS["flood-a"][:4]  # what was encoding
+    # Never served and one text waiting: first in the next batch, then the next new client.
+    assert encode.batches[1] == [LONE, *FLOODS["flood-b"][:4]]
+    owners = [batch[0].split()[0] for batch in encode.batches[2:8]]
+    assert owners == ["flood-c", "flood-a", "flood-b"] * 2  # then round-robin
+    assert len(encode.batches) == 3 * 64  # 4 long captions a batch, the lone one beside 4
+
+
+def test_requests_of_one_client_take_turns_too() -> None:
+    """Anonymous clients behind one address are one client: its requests take turns, so the
+    lone caption still goes in the next batch."""
+    encode, _ = _floods_and_a_lone_caption({n: "127.0.0.1" for n in (*FLOODS, "lone")})
+    assert encode.batches[1][0] == LONE
+    assert {t.split()[0] for t in encode.batches[1][1:]} <= {"flood-b", "flood-c"}

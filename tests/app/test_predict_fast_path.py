@@ -34,6 +34,15 @@ class RouteStandIn:
         await send({"type": "http.response.body", "body": b"route"})
 
 
+def in_app(fast: PredictFastPath, app: object) -> PredictFastPath:
+    """``fast`` as the app runs it: Starlette puts the app (its state: keys, quotas) in scope."""
+
+    async def with_app(scope: Scope, receive: Receive, send: Send) -> None:
+        await fast({**scope, "app": app}, receive, send)
+
+    return with_app  # type: ignore[return-value]
+
+
 def _post_all(app: PredictFastPath, requests: list[tuple[bytes, str]]) -> list[httpx.Response]:
     async def post_all() -> list[httpx.Response]:
         transport = httpx.ASGITransport(app=app)
@@ -52,6 +61,7 @@ def test_valid_requests_never_reach_the_route_and_others_arrive_intact(
     resources = client.app.state.resources  # type: ignore[attr-defined]
     route = RouteStandIn()
     fast = PredictFastPath(route, resources=lambda: resources)
+    fast = in_app(fast, client.app)
     valid = json.dumps({"caption": "a fluffy kitten", "image_ids": PAIR}).encode()
     refused = [
         (b'{"caption": "a cat", "image_ids": ', "application/json"),  # not JSON
