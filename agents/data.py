@@ -89,11 +89,21 @@ class Split:
         return len(self.labels)
 
 
+IMAGE_ID_PATTERN = "^(train|test)-[0-9]{5}$"
+"""Image ids as this module writes them: the split and five ASCII digits."""
+
+
 def parse_image_id(image_id: str) -> tuple[str, int]:
-    """``"test-00042"`` -> ``("test", 42)``; raises ValueError for anything else."""
+    """``"test-00042"`` -> ``("test", 42)``; raises ValueError for anything else.
+
+    Only ASCII digits: ``int()`` would read ``"test-０００４２"`` as the same image.
+    """
     split, _, number = image_id.partition("-")
-    if split not in SPLITS or len(number) != 5 or not number.isdigit():
-        raise ValueError(f"image id must look like 'test-00042', got {image_id!r}")
+    if split not in SPLITS or len(number) != 5 or not (number.isascii() and number.isdigit()):
+        raise ValueError(
+            f"image id must look like 'test-00042' (the split, a hyphen, five ASCII digits), "
+            f"got {image_id!r}"
+        )
     return split, int(number)
 
 

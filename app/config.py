@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import ipaddress
 import os
 import re
 from pathlib import Path
 from typing import Literal
 
+import limits.storage
+import limits.util
 from pydantic import Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
@@ -56,6 +59,22 @@ class Settings(BaseSettings):
     """Longest single label a participant may type in caption collection."""
     max_batch: int = 256
     """Most items in one batch listener request."""
+    api_access: Literal["open", "keys"] = "open"
+    """Who may use the listener, embed and image API (``/api/v1/listener/*``,
+    ``/api/v1/embed``, ``/api/v1/images``, ``/images/*.png``): ``open``, anyone (local use);
+    ``keys``, only requests with an API key or the admin token (``Authorization: Bearer``)."""
+    api_keys: list[str] = Field(default_factory=list)
+    """API keys accepted besides those created at ``/api/v1/api-keys``, as JSON:
+    ``'["a-key-of-16-or-more-characters"]'``."""
+    caption_quota_per_key: str = ""
+    """Captions one API key may send, as ``limits`` rates (``"600/minute"``, several joined
+    by ``;``); a batch of 256 counts 256. Empty: no quota. The admin token has none."""
+    caption_quota_per_address: str = ""
+    """Captions one client address may send (an IPv6 client: its /64), as for
+    ``caption_quota_per_key``; with or without a key. Empty: no quota."""
+    quota_storage: str = "memory://"
+    """Where the quotas count (a ``limits`` storage URI): ``memory://`` counts in each worker
+    on its own; ``redis://host:6379`` shares the counts among workers and replicas."""
     threads: int = Field(default=4, ge=1)
     """Threads per worker running the routes' database work (requests beyond wait in order).
 
@@ -66,6 +85,19 @@ class Settings(BaseSettings):
     """Torch threads per worker for Sentence-BERT; 0: the cores shared among the
     ``WEB_CONCURRENCY`` workers (uvicorn's variable for ``--workers``; `protocomm serve`
     sets it)."""
+    header_timeout_s: float = Field(default=10.0, gt=0)
+    """Seconds a client has to send a request's headers, from the connection's opening (or
+    a later request's first byte); then 408 and the connection is closed (slowloris)."""
+    body_timeout_s: float = Field(default=30.0, gt=0)
+    """Seconds a client has to send a request's body once its headers are in (1 MiB in 30 s
+    is 35 kB/s); then 408 and the connection is closed."""
+    keep_alive_timeout_s: float = Field(default=5.0, gt=0)
+    """Seconds an idle keep-alive connection stays open after a response."""
+    send_timeout_s: float = Field(default=30.0, gt=0)
+    """Seconds a response may wait for a client that has stopped reading it (the worker's
+    send buffer full); then the connection is dropped."""
+    max_connections: int = Field(default=500, ge=1)
+    """Open connections each worker serves; a request on one more gets 503 and Retry-After."""
     frame_ancestors: list[str] = Field(default_factory=lambda: list(MTURK_FRAME_ANCESTORS))
     """Who may show the participant pages in a frame (CSP ``frame-ancestors`` sources):
     MTurk's worker and sandbox sites, which frame an ExternalQuestion HIT. Admin pages are
@@ -73,10 +105,44 @@ class Settings(BaseSettings):
     extra_turk_submit_origins: list[str] = Field(default_factory=list)
     """Origins accepted as MTurk's ``turkSubmitTo`` besides MTurk's own (live and sandbox),
     e.g. a local stand-in for tests, as JSON: ``'["http://localhost:8100"]'``."""
+    trusted_proxies: list[str] = Field(default_factory=list)
+    """Addresses (or networks, or ``*``) of the reverse proxies whose ``X-Forwarded-For`` and
+    ``X-Forwarded-Proto`` are believed, as JSON: ``'["127.0.0.1"]'``. Empty: no forwarded
+    header is believed, and the client is the connection's own address."""
     templates_dir: Path = REPO_ROOT / "templates"
     """The Jinja2 pages (the checkout's templates/; the Docker image sets its own)."""
     static_dir: Path = REPO_ROOT / "static"
     """The stylesheet folder served at /static."""
+
+    @field_validator("api_keys")
+    @classmethod
+    def _long_keys(cls, value: list[str]) -> list[str]:
+        if any(len(key) < 16 for key in value):
+            raise ValueError("every key in PROTOCOMM_API_KEYS must be at least 16 characters")
+        return value
+
+    @field_validator("caption_quota_per_key", "caption_quota_per_address")
+    @classmethod
+    def _rates(cls, value: str) -> str:
+        try:
+            if value:
+                limits.util.parse_many(value)
+        except ValueError:
+            raise ValueError(
+                f"a caption quota reads like 600/minute or 20/second;600/minute, got {value!r}"
+            ) from None
+        return value
+
+    @field_validator("quota_storage")
+    @classmethod
+    def _storage_uri(cls, value: str) -> str:
+        scheme = value.partition("://")[0]
+        if "://" not in value or scheme not in limits.storage.SCHEMES:
+            raise ValueError(
+                f"PROTOCOMM_QUOTA_STORAGE is a limits storage URI such as memory:// or "
+                f"redis://127.0.0.1:6379, got {value!r}"
+            )
+        return value
 
     @field_validator("frame_ancestors")
     @classmethod
@@ -88,6 +154,26 @@ class Settings(BaseSettings):
                 f"'self' (or just 'none'), got {bad or value}"
             )
         return value
+
+    @field_validator("trusted_proxies")
+    @classmethod
+    def _proxy_addresses(cls, value: list[str]) -> list[str]:
+        """Written as uvicorn's ProxyHeadersMiddleware parses them (it ignores what it cannot)."""
+        parsed = []
+        for entry in value:
+            try:
+                if entry == "*":
+                    parsed.append(entry)
+                elif "/" in entry:
+                    parsed.append(str(ipaddress.ip_network(entry, strict=False)))
+                else:
+                    parsed.append(str(ipaddress.ip_address(entry)))
+            except ValueError:
+                raise ValueError(
+                    "PROTOCOMM_TRUSTED_PROXIES lists IP addresses or networks such as "
+                    f"127.0.0.1 or 10.0.0.0/8 (or *), got {entry!r}"
+                ) from None
+        return parsed
 
     @field_validator("extra_turk_submit_origins")
     @classmethod

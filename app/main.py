@@ -10,12 +10,14 @@ from __future__ import annotations
 
 import gc
 import logging
+import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
 from pathlib import Path
 
 import anyio.to_thread
 import fastapi_offline
+import pydantic_core
 import torch
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
@@ -23,13 +25,17 @@ from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
+from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 from app import db, middleware
 from app.config import Settings
 from app.middleware import ASGIApp, Message, Receive, Scope, Send
-from app.routes import admin, api, listener, participant
+from app.routes import admin, api, api_keys, listener, participant
+from app.schemas import ErrorItem, ErrorResponse
+from app.services.api_keys import ApiKeys
 from app.services.auth import load_secrets
 from app.services.errors import ServiceError
+from app.services.quota import CaptionQuota
 from app.services.resources import Resources
 from app.services.throttle import LoginThrottle
 
@@ -46,15 +52,21 @@ DOCS_POLICY = (
 sidebar otherwise fetches its maker's logo from cdn.redoc.ly). The viewers need inline
 scripts and styles. Set in a <meta> tag, so the service's own header policy (framing)
 stays as it is on every page."""
+ERROR_RESPONSES: dict[int | str, dict[str, object]] = {
+    "4XX": {"model": ErrorResponse, "description": "The request was refused; `detail` says why"},
+    "5XX": {"model": ErrorResponse, "description": "The service cannot answer now (503)"},
+}
+"""Declared on every operation: each error the service sends has the ErrorResponse body."""
+PRIVATE_PREFIXES = ("/admin/", "/api/v1/studies", "/api/v1/api-keys")
+"""The experimenters' pages and API (worker ids, completion codes, exports, API keys): never
+cached."""
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     """Build the service for ``settings`` (default: read from ``PROTOCOMM_*`` variables)."""
     settings = settings or Settings()
     torch.set_num_threads(settings.resolved_torch_threads)
-    engine = db.make_engine(settings.resolved_database_url)
-    if settings.auto_migrate:
-        db.migrate(engine)
+    engine = db.open_database(settings.resolved_database_url, upgrade=settings.auto_migrate)
     sessions = db.session_factory(engine)
 
     @asynccontextmanager
@@ -80,15 +92,24 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.resources = Resources.load(settings)
     app.state.templates = Jinja2Templates(directory=str(settings.templates_dir))
     app.mount("/static", StaticFiles(directory=str(settings.static_dir)), name="static")
-    for module in (participant, admin, api, listener):
-        app.include_router(module.router)
+    for module in (participant, admin, api, api_keys, listener):
+        app.include_router(module.router, responses=ERROR_RESPONSES)
     _install_docs(app)
     _install_favicon(app, settings)
     _install_error_handlers(app)
     app.state.login_throttle = LoginThrottle()
+    app.state.api_keys = ApiKeys(settings.api_keys, sessions)
+    app.state.caption_quota = CaptionQuota(
+        settings.caption_quota_per_key, settings.caption_quota_per_address, settings.quota_storage
+    )
+    # Inside the fast path: the requests it answers validated as JSON already.
+    app.add_middleware(StrictJSON)
     app.add_middleware(listener.PredictFastPath, resources=lambda: app.state.resources)
     middleware.install(app)
+    app.add_middleware(NoStore)
     app.add_middleware(HeadAsGet)
+    if settings.trusted_proxies:  # outermost: every layer sees the real client and scheme
+        app.add_middleware(ProxyHeadersMiddleware, trusted_hosts=settings.trusted_proxies)
     # Everything loaded so far (models, teams, features: millions of objects) lives as long
     # as the process; left to the collector, each full collection walked all of it and
     # stalled every request for hundreds of milliseconds (the load benchmark's p99).
@@ -169,42 +190,137 @@ class HeadAsGet:
         await self.app({**scope, "method": "GET"}, receive, headers_only)
 
 
+class NoStore:
+    """``Cache-Control: no-store`` on every answer under ``PRIVATE_PREFIXES`` (pages, JSON,
+    CSV exports, errors and redirects alike) that does not set its own."""
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        path = scope.get("path", "")
+        if scope["type"] != "http" or not (path == "/admin" or path.startswith(PRIVATE_PREFIXES)):
+            await self.app(scope, receive, send)
+            return
+
+        async def no_store(message: Message) -> None:
+            if message["type"] == "http.response.start":
+                headers = list(message.get("headers", []))
+                if all(name.lower() != b"cache-control" for name, _ in headers):
+                    message["headers"] = [*headers, (b"cache-control", b"no-store")]
+            await send(message)
+
+        await self.app(scope, receive, no_store)
+
+
+class StrictJSON:
+    """Refuse (422) a JSON request body that is not strict JSON: ``NaN``, ``Infinity``,
+    numbers beyond a float (``1e400``) or of more than 4300 digits, lone UTF-16 surrogates
+    (``"\\ud800"``), invalid UTF-8.
+
+    Python's json module (which FastAPI parses with) reads all of these, so they reached
+    validation as ``nan``, ``inf`` or strings that cannot be encoded, and the answer echoing
+    them could not be written (500). JSON bodies are those FastAPI parses as JSON: those
+    with a JSON media type.
+    """
+
+    def __init__(self, app: ASGIApp) -> None:
+        self.app = app
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if not (
+            scope["type"] == "http"
+            and scope["method"] in middleware.UNSAFE
+            and _json_media_type(scope["headers"])
+        ):
+            await self.app(scope, receive, send)
+            return
+        messages, body = await middleware.read_body(receive)
+        problem = _json_problem(body) if body else None
+        if problem is not None:
+            refusal = _error_response(422, f"the request body is not valid JSON: {problem}")
+            await middleware.send_json(send, 422, bytes(refusal.body))
+            return
+        await self.app(scope, middleware.replay(messages, receive), send)
+
+
+def _json_media_type(headers: list[tuple[bytes, bytes]]) -> bool:
+    for name, value in headers:
+        if name == b"content-type":
+            kind = value.split(b";", 1)[0].strip().lower()
+            return kind == b"application/json" or kind.endswith(b"+json")
+    return False  # FastAPI (strict_content_type) does not read an untyped body as JSON
+
+
+def _json_problem(body: bytes) -> str | None:
+    """What makes ``body`` something other than strict JSON with finite numbers, or None."""
+    try:
+        value = pydantic_core.from_json(body, allow_inf_nan=False)  # refuses NaN, surrogates
+    except ValueError as exc:
+        return str(exc)
+    return "numbers must be finite (1e400 is beyond a float)" if _has_infinity(value) else None
+
+
+def _has_infinity(value: object) -> bool:
+    # from_json reads an overflowing literal (1e400) as inf; NaN it refuses itself.
+    if isinstance(value, float):
+        return math.isinf(value)
+    if isinstance(value, dict):
+        return any(_has_infinity(v) for v in value.values())
+    if isinstance(value, list):
+        return any(_has_infinity(v) for v in value)
+    return False
+
+
 def _wants_json(request: Request) -> bool:
-    return request.url.path.startswith(("/api/", "/health"))
+    return request.url.path.startswith(middleware.JSON_PREFIXES)
+
+
+def _printable(text: str) -> str:
+    """``text`` that can be encoded as UTF-8: a lone surrogate becomes ``\\ud800``."""
+    return text.encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def _error_response(
+    status: int, detail: str, errors: list[ErrorItem] | None = None
+) -> JSONResponse:
+    """The ErrorResponse body every error has (see ``ERROR_RESPONSES``)."""
+    body = ErrorResponse(detail=_printable(detail), errors=errors or [])
+    return JSONResponse(body.model_dump(mode="json"), status_code=status)
+
+
+def _error_items(exc: RequestValidationError) -> list[ErrorItem]:
+    """Where and what, without the offending input: echoing it is what failed on ``NaN``."""
+    items = []
+    for err in exc.errors():
+        msg = str(err.get("msg", "invalid value"))
+        if err.get("type") == "json_invalid" and "error" in err.get("ctx", {}):
+            msg = f"{msg}: {err['ctx']['error']}"
+        loc = [p if isinstance(p, int) else _printable(str(p)) for p in err.get("loc", ())]
+        items.append(ErrorItem(loc=loc, msg=_printable(msg), type=str(err.get("type", ""))))
+    return items
 
 
 def _install_error_handlers(app: FastAPI) -> None:
-    @app.exception_handler(ServiceError)
-    async def service_error(request: Request, exc: ServiceError) -> Response:
+    def answer(request: Request, status: int, detail: str, errors: list[ErrorItem]) -> Response:
         if _wants_json(request):
-            return JSONResponse({"detail": str(exc)}, status_code=exc.status)
+            return _error_response(status, detail, errors)
         return app.state.templates.TemplateResponse(
             request=request,
             name="error.html",
-            context={"message": str(exc)},
-            status_code=exc.status,
+            context={"message": _printable(detail)},
+            status_code=status,
         )
+
+    @app.exception_handler(ServiceError)
+    async def service_error(request: Request, exc: ServiceError) -> Response:
+        return answer(request, exc.status, str(exc), [])
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, exc: RequestValidationError) -> Response:
+        items = _error_items(exc)
         messages = []
-        for err in exc.errors():
-            where = ".".join(str(p) for p in err.get("loc", ()) if p != "body")
-            messages.append(f"{where}: {err.get('msg')}" if where else str(err.get("msg")))
-        detail = "; ".join(messages) or "invalid request"
-        if _wants_json(request):
-            return JSONResponse({"detail": detail, "errors": _plain(exc.errors())}, status_code=422)
-        return app.state.templates.TemplateResponse(
-            request=request, name="error.html", context={"message": detail}, status_code=422
-        )
-
-
-def _plain(errors: object) -> object:
-    """Validation errors without non-JSON values (pydantic may include exceptions in ctx)."""
-    if isinstance(errors, list):
-        return [_plain(e) for e in errors]
-    if isinstance(errors, dict):
-        return {k: _plain(v) for k, v in errors.items() if k != "ctx"}
-    if isinstance(errors, tuple):
-        return list(errors)
-    return errors if isinstance(errors, str | int | float | bool | type(None)) else str(errors)
+        for item in items:
+            where = ".".join(str(p) for p in item.loc if p != "body")
+            messages.append(f"{where}: {item.msg}" if where else item.msg)
+        return answer(request, 422, "; ".join(messages) or "invalid request", items)

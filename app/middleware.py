@@ -31,6 +31,8 @@ MAX_BODY_BYTES = 1 << 20
 """Largest request body accepted (1 MiB): a batch of 256 captions of 500 characters fits."""
 DB_RETRY_AFTER_S = 5
 """The retry hint sent with a 503 when the database is unreachable."""
+JSON_PREFIXES = ("/api/", "/health", "/images/")
+"""Paths whose errors are JSON (API clients); every other page's errors are HTML pages."""
 UNSAFE = frozenset({"POST", "PUT", "PATCH", "DELETE"})
 SECURITY_HEADERS = [(b"x-content-type-options", b"nosniff"), (b"referrer-policy", b"no-referrer")]
 NEVER_FRAMED = [
@@ -51,6 +53,27 @@ async def send_json(
         {"type": "http.response.start", "status": status, "headers": headers + (extra or [])}
     )
     await send({"type": "http.response.body", "body": body})
+
+
+async def read_body(receive: Receive) -> tuple[list[Message], bytes]:
+    """The request's messages and its whole body, for a middleware that looks before the app."""
+    messages = []
+    while True:
+        message = await receive()
+        messages.append(message)
+        if message["type"] != "http.request" or not message.get("more_body", False):
+            break
+    return messages, b"".join(m.get("body", b"") for m in messages)
+
+
+def replay(messages: list[Message], receive: Receive) -> Receive:
+    """A ``receive`` that hands the app ``messages`` (from ``read_body``) again, then the rest."""
+    pending = list(messages)
+
+    async def replayed() -> Message:
+        return pending.pop(0) if pending else await receive()
+
+    return replayed
 
 
 async def _send_detail(
@@ -186,24 +209,41 @@ class SecurityHeaders:
 
 
 def database_unavailable(request: Request, exc: Exception) -> Response:
-    """503 with ``Retry-After`` when the database is down, restarting or locked."""
+    """503 with ``Retry-After`` when the database is down, restarting or locked: JSON for API
+    clients, a page that says to reload for participants' and experimenters' browsers.
+
+    The request's session is rolled back when it closes, so nothing half-done is stored."""
     log.warning("database unavailable on %s %s: %s", request.method, request.url.path, exc.args)
-    return JSONResponse(
-        {"detail": "the study database is briefly unavailable; please retry in a few seconds"},
-        status_code=503,
+    return _error(
+        request,
+        503,
+        "the study database is briefly unavailable; please retry in a few seconds",
         headers={"Retry-After": str(DB_RETRY_AFTER_S), "Cache-Control": "no-store"},
+        page=("unavailable.html", {"retry_after": DB_RETRY_AFTER_S}),
     )
 
 
 def unstorable_value(request: Request, exc: Exception) -> Response:
     """422 when the database refuses a value (a NUL character, text longer than its column)."""
     log.info("database refused a value on %s %s: %s", request.method, request.url.path, exc.args)
-    return JSONResponse(
-        {
-            "detail": "a value in the request cannot be stored: it is too long or contains a "
-            "NUL character"
-        },
-        status_code=422,
+    detail = "a value in the request cannot be stored: it is too long or contains a NUL character"
+    return _error(request, 422, detail)
+
+
+def _error(
+    request: Request,
+    status: int,
+    detail: str,
+    headers: dict[str, str] | None = None,
+    page: tuple[str, dict[str, Any]] | None = None,
+) -> Response:
+    """``{"detail": detail}`` for API clients; for browsers ``page`` (a template and its
+    context), by default the error page with ``detail``."""
+    if request.url.path.startswith(JSON_PREFIXES):
+        return JSONResponse({"detail": detail}, status_code=status, headers=headers)
+    name, context = page or ("error.html", {"message": detail})
+    return request.app.state.templates.TemplateResponse(
+        request=request, name=name, context=context, status_code=status, headers=headers
     )
 
 

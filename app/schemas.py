@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
-from datetime import datetime
-from typing import Literal
+from datetime import UTC, datetime
+from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    field_validator,
+    model_validator,
+)
 
 from agents import data
 from app.services.richtext import clean_source
@@ -17,6 +24,52 @@ DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (
     ("deer", "airplane"),
 )
 """Four animal-vehicle held-out pairs (the paper used four but does not name them)."""
+
+
+def _as_utc(moment: datetime) -> datetime:
+    """The database stores UTC; SQLite hands it back without its offset."""
+    return moment if moment.tzinfo else moment.replace(tzinfo=UTC)
+
+
+UtcDatetime = Annotated[datetime, AfterValidator(_as_utc)]
+"""A response's datetime, always sent with its UTC offset."""
+
+
+def _image_id(value: str) -> str:
+    data.parse_image_id(value)  # ValueError (a 422 that says what an id looks like)
+    return value
+
+
+ImageId = Annotated[
+    str,
+    AfterValidator(_image_id),
+    Field(json_schema_extra={"pattern": data.IMAGE_ID_PATTERN}, examples=["test-00001"]),
+]
+"""A CIFAR-10 image id exactly as the dataset writes it (ASCII digits only, so an id has
+one spelling and two different ids are two different images)."""
+
+
+class ErrorItem(BaseModel):
+    """One problem with a request: where it is and what is wrong."""
+
+    model_config = ConfigDict(use_attribute_docstrings=True)
+
+    loc: list[str | int]
+    """The path to the offending value, e.g. ``["body", "texts", 0]``."""
+    msg: str
+    type: str
+    """The machine-readable kind of problem (pydantic's error types, ``json_invalid``, ...)."""
+
+
+class ErrorResponse(BaseModel):
+    """Every error the service answers with (4xx and 5xx), validation or otherwise."""
+
+    model_config = ConfigDict(use_attribute_docstrings=True)
+
+    detail: str
+    """One sentence saying what was wrong and what to do."""
+    errors: list[ErrorItem] = []
+    """For invalid requests, each problem found; empty for the other errors."""
 
 
 class ConditionCreate(BaseModel):
@@ -159,7 +212,7 @@ class StudyPublic(BaseModel):
     completion_code: str | None
     redirect_url: str | None
     config: dict[str, object]
-    created_at: datetime
+    created_at: UtcDatetime
     conditions: list[ConditionPublic]
     entry_url: str
 
@@ -187,7 +240,7 @@ class ListenerRequest(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
     caption: str
-    image_ids: list[str] = Field(min_length=2, max_length=2)
+    image_ids: list[ImageId] = Field(min_length=2, max_length=2)
     team: str | None = None
 
 

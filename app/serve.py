@@ -6,7 +6,9 @@ connections to whichever worker waits longest: in the load benchmark 29 or all 3
 connections went to one of two workers, which then did all the work. Here every worker
 binds its own ``SO_REUSEPORT`` socket on the same port, and the kernel spreads new
 connections over them. The parent only watches: a worker that dies is started again on
-its socket; SIGTERM or SIGINT stops them all.
+its socket (after 1, 2, 4 ... s when it keeps dying soon after its start); when every
+worker's start-up fails (the database cannot be reached), the server ends with the reason;
+SIGTERM or SIGINT stops them all.
 """
 
 from __future__ import annotations
@@ -16,12 +18,17 @@ import multiprocessing
 import os
 import signal
 import socket
-from dataclasses import dataclass
-from multiprocessing.connection import wait
+import sys
+import time
+from dataclasses import dataclass, replace
+from multiprocessing.connection import Connection, wait
 from multiprocessing.process import BaseProcess
 from typing import Any
 
 import uvicorn
+
+from app.config import Settings
+from app.connection_limits import ConnectionLimits
 
 log = logging.getLogger(__name__)
 
@@ -35,9 +42,20 @@ class ServeOptions:
     workers: int = 1
     log_level: str = "info"
     access_log: bool = True
+    limits: ConnectionLimits | None = None
+    """Read deadlines and the connection cap; None: from the ``PROTOCOMM_*`` settings."""
 
     def uvicorn_kwargs(self) -> dict[str, Any]:
-        return {"factory": True, "log_level": self.log_level, "access_log": self.access_log}
+        limits = self.limits or ConnectionLimits.from_settings(Settings())
+        return {
+            "factory": True,
+            "log_level": self.log_level,
+            "access_log": self.access_log,
+            # uvicorn would believe X-Forwarded-For from 127.0.0.1; the app applies forwarded
+            # headers itself, from PROTOCOMM_TRUSTED_PROXIES only (app.main).
+            "proxy_headers": False,
+            **limits.uvicorn_kwargs(),
+        }
 
 
 def serve(options: ServeOptions) -> None:
@@ -45,32 +63,18 @@ def serve(options: ServeOptions) -> None:
     if options.workers < 1:
         raise ValueError(f"--workers must be at least 1, got {options.workers}")
     os.environ["WEB_CONCURRENCY"] = str(options.workers)
+    if options.limits is None:
+        options = replace(options, limits=ConnectionLimits.from_settings(Settings()))
     if options.workers == 1:
         uvicorn.run(APP, host=options.host, port=options.port, **options.uvicorn_kwargs())
         return
     _refuse_a_taken_port(options.host, options.port)
     sockets = [_listening_socket(options.host, options.port) for _ in range(options.workers)]
-    stopping = False
-
-    def stop(_signum: int, _frame: object) -> None:
-        nonlocal stopping
-        stopping = True
-
-    signal.signal(signal.SIGTERM, stop)
-    signal.signal(signal.SIGINT, stop)
-    workers = [_start(sock, options) for sock in sockets]
-    log.info("serving on http://%s:%d with %d workers", options.host, options.port, len(workers))
-    while not stopping:
-        wait([w.sentinel for w in workers], timeout=0.5)
-        for i, worker in enumerate(workers):
-            if not worker.is_alive() and not stopping:
-                log.error("worker %s exited with %s; starting another", worker.pid, worker.exitcode)
-                workers[i] = _start(sockets[i], options)
-    for worker in workers:
-        if worker.is_alive():
-            os.kill(worker.pid, signal.SIGTERM)  # type: ignore[arg-type]
-    for worker in workers:
-        worker.join(timeout=30)
+    supervisor = Supervisor(sockets, options)
+    signal.signal(signal.SIGTERM, supervisor.stop)
+    signal.signal(signal.SIGINT, supervisor.stop)
+    log.info("serving on http://%s:%d with %d workers", options.host, options.port, len(sockets))
+    supervisor.run()
 
 
 def _refuse_a_taken_port(host: str, port: int) -> None:
@@ -103,15 +107,126 @@ def _bind(host: str, port: int, share: bool) -> socket.socket:
     return sock
 
 
-def _start(sock: socket.socket, options: ServeOptions) -> BaseProcess:
-    worker = multiprocessing.get_context("spawn").Process(
-        target=_worker, args=(sock, options), name="protocomm-worker"
-    )
-    worker.start()
-    return worker
+RESTART_DELAY_S = 1.0
+"""A worker that dies within ``HEALTHY_AFTER_S`` of its start is restarted after this long,
+then after twice as long each further time, up to ``RESTART_MAX_DELAY_S``."""
+RESTART_MAX_DELAY_S = 32.0
+HEALTHY_AFTER_S = 60.0
+"""A worker that lived this long is restarted at once, and its back-off starts afresh."""
+START_FAILED = 2
+"""A worker's exit status when the app's start-up checks failed (the reason goes to the
+parent); when every worker's last start failed so, the server ends with that reason."""
 
 
-def _worker(sock: socket.socket, options: ServeOptions) -> None:
+def next_restart_delay(previous_s: float, lived_s: float) -> float:
+    """Seconds to wait before restarting a worker that lived ``lived_s`` and had waited
+    ``previous_s`` before its start: 0 after a healthy run, else 1, 2, 4 ... up to the cap."""
+    if lived_s >= HEALTHY_AFTER_S:
+        return 0.0
+    return min(max(2 * previous_s, RESTART_DELAY_S), RESTART_MAX_DELAY_S)
+
+
+@dataclass
+class _Slot:
+    """One listening socket and the worker process serving it."""
+
+    sock: socket.socket
+    worker: BaseProcess | None = None
+    started_at: float = 0.0
+    delay_s: float = 0.0  # before the next start
+    restart_at: float = 0.0
+    start_failure: str | None = None  # why the latest start failed; None: it did not
+    reports: Connection | None = None  # from the worker: None once started, or why it failed
+
+
+class Supervisor:
+    """Start a worker on each socket and restart those that die, with exponential back-off
+    for workers that die soon after their start (a crash loop would otherwise spin)."""
+
+    def __init__(self, sockets: list[socket.socket], options: ServeOptions) -> None:
+        self.options = options
+        self.slots = [_Slot(sock) for sock in sockets]
+        self.context = multiprocessing.get_context("spawn")
+        self.stopping = False
+
+    def stop(self, _signum: int, _frame: object) -> None:
+        self.stopping = True
+
+    def run(self) -> None:
+        """Supervise until stopped; raises ValueError when every worker failed to start."""
+        try:
+            for i in range(len(self.slots)):
+                self._start(i, time.monotonic())
+            while not self.stopping:
+                sentinels = [s.worker.sentinel for s in self.slots if s.worker is not None]
+                if sentinels:
+                    wait(sentinels, timeout=0.5)
+                else:  # all waiting out their back-off
+                    time.sleep(0.5)
+                self._read_reports()
+                self._restart_the_dead(time.monotonic())
+                if all(slot.start_failure for slot in self.slots):
+                    raise ValueError(self.slots[0].start_failure)
+        finally:
+            self._stop_workers()
+
+    def _start(self, i: int, now: float) -> None:
+        slot = self.slots[i]
+        if slot.reports is not None:
+            slot.reports.close()
+        # A pipe of its own: a worker killed while writing cannot block the others.
+        slot.reports, writer = self.context.Pipe(duplex=False)
+        slot.worker = self.context.Process(
+            target=_worker, args=(slot.sock, self.options, writer), name="protocomm-worker"
+        )
+        slot.worker.start()
+        writer.close()
+        slot.started_at = now
+
+    def _read_reports(self) -> None:
+        for slot in self.slots:
+            try:
+                while slot.reports is not None and slot.reports.poll():
+                    slot.start_failure = slot.reports.recv()
+            except EOFError:  # the worker is gone
+                slot.reports.close()  # type: ignore[union-attr]
+                slot.reports = None
+
+    def _restart_the_dead(self, now: float) -> None:
+        for i, slot in enumerate(self.slots):
+            if slot.worker is not None and not slot.worker.is_alive():
+                lived = now - slot.started_at
+                slot.delay_s = next_restart_delay(slot.delay_s, lived)
+                slot.restart_at = now + slot.delay_s
+                code = slot.worker.exitcode
+                why = f"could not start: {slot.start_failure}" if code == START_FAILED else None
+                log.error(
+                    "worker %s %s after %.1f s; starting another in %.0f s",
+                    slot.worker.pid,
+                    why or f"exited with {code}",
+                    lived,
+                    slot.delay_s,
+                )
+                slot.worker = None
+            if slot.worker is None and now >= slot.restart_at and not self.stopping:
+                self._start(i, now)
+
+    def _stop_workers(self) -> None:
+        running = [s.worker for s in self.slots if s.worker is not None and s.worker.is_alive()]
+        for worker in running:
+            os.kill(worker.pid, signal.SIGTERM)  # type: ignore[arg-type]
+        for worker in running:
+            worker.join(timeout=30)
+
+
+def _worker(sock: socket.socket, options: ServeOptions, reports: Connection) -> None:
     config = uvicorn.Config(APP, **options.uvicorn_kwargs())
     config.configure_logging()
+    try:
+        config.load()  # the app factory: database, secrets, models
+    except ValueError as exc:  # a start-up check's sentence (app.db.UnusableDatabase): no traceback
+        reports.send(str(exc))
+        sys.exit(START_FAILED)
+    reports.send(None)
+    reports.close()
     uvicorn.Server(config).run(sockets=[sock])

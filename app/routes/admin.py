@@ -16,9 +16,17 @@ from fastapi.responses import RedirectResponse, Response
 from pydantic import ValidationError
 from pydantic.fields import FieldInfo
 
-from app.deps import ResourcesDep, SecretsDep, SessionDep, is_admin
+from app.deps import (
+    ResourcesDep,
+    SecretsDep,
+    SessionDep,
+    is_admin,
+    remember_device,
+    set_private_cookie,
+    throttle_key,
+)
 from app.schemas import ConditionCreate, StudyCreate
-from app.services import design, loop, pilot, studies
+from app.services import api_keys, auth, design, loop, pilot, studies
 from app.services.analysis_view import analyse_study
 from app.services.auth import COOKIE, COOKIE_MAX_AGE
 from app.services.errors import Invalid, ServiceError
@@ -43,7 +51,9 @@ def _page(request: Request, name: str, context: dict[str, Any], status: int = 20
 
 
 def _login_redirect() -> Response:
-    return RedirectResponse("/admin/login", status_code=303)
+    response = RedirectResponse("/admin/login", status_code=303)
+    response.delete_cookie(COOKIE)  # ended or unknown: the browser need not send it again
+    return response
 
 
 # --- the study form, generated from StudyCreate ---------------------------------------------
@@ -253,9 +263,13 @@ def login_page(request: Request) -> Response:
 
 
 @router.post("/admin/login")
-def login(request: Request, secrets: SecretsDep, token: Annotated[str, Form()] = "") -> Response:
-    throttle = request.app.state.login_throttle
-    client = request.client.host if request.client else "unknown"
+def login(
+    request: Request,
+    session: SessionDep,
+    secrets: SecretsDep,
+    token: Annotated[str, Form()] = "",
+) -> Response:
+    throttle, client = request.app.state.login_throttle, throttle_key(request, secrets)
     if wait := throttle.retry_after(client):
         error = f"too many failed logins; try again in {wait} s"
         response = _page(request, "login.html", {"error": error}, 429)
@@ -266,19 +280,16 @@ def login(request: Request, secrets: SecretsDep, token: Annotated[str, Form()] =
         return _page(request, "login.html", {"error": "that token is not the admin token"}, 401)
     throttle.succeed(client)
     response = RedirectResponse("/admin", status_code=303)
-    response.set_cookie(
-        COOKIE,
-        secrets.admin_cookie(),
-        max_age=COOKIE_MAX_AGE,
-        httponly=True,
-        samesite="strict",
-        secure=request.url.scheme == "https",
-    )
+    cookie = auth.open_session(session, secrets)
+    set_private_cookie(request, response, COOKIE, cookie, COOKIE_MAX_AGE)
+    remember_device(request, response, secrets)
     return response
 
 
 @router.post("/admin/logout")
-def logout() -> Response:
+def logout(request: Request, session: SessionDep) -> Response:
+    if cookie := request.cookies.get(COOKIE):
+        auth.close_session(session, cookie)
     response = RedirectResponse("/admin/login", status_code=303)
     response.delete_cookie(COOKIE)
     return response
@@ -294,6 +305,8 @@ def _dashboard(
     form: dict[str, str],
     error: str | None = None,
     status: int = 200,
+    key_message: str | None = None,
+    new_key: str | None = None,
 ) -> Response:
     rows = [(s, studies.counts(session, s)) for s in studies.list_studies(session)]
     context = {
@@ -302,6 +315,10 @@ def _dashboard(
         "form": form,
         "token_teams": studies.token_teams(res),
         "error": error,
+        "api_access": request.app.state.settings.api_access,
+        "api_keys": api_keys.list_keys(session),
+        "key_message": key_message,
+        "new_key": new_key,
     }
     return _page(request, "admin_index.html", context, status)
 
@@ -328,6 +345,38 @@ def create_from_form(
     except ServiceError as exc:
         return _dashboard(request, session, res, form, str(exc), exc.status)
     return RedirectResponse(f"/admin/studies/{study.id}", status_code=303)
+
+
+@router.post("/admin/api-keys")
+def create_api_key(
+    request: Request, session: SessionDep, secrets: SecretsDep, res: ResourcesDep, form: FormDep
+) -> Response:
+    """A new API key, shown on the page this once."""
+    if not is_admin(request, secrets):
+        return _login_redirect()
+    try:
+        _, key = api_keys.create_key(session, form.get("label", ""))
+    except ServiceError as exc:
+        return _dashboard(
+            request, session, res, _defaults(), key_message=str(exc), status=exc.status
+        )
+    return _dashboard(request, session, res, _defaults(), new_key=key)
+
+
+@router.post("/admin/api-keys/{key_id}/revoke")
+def revoke_api_key(
+    key_id: str, request: Request, session: SessionDep, secrets: SecretsDep, res: ResourcesDep
+) -> Response:
+    if not is_admin(request, secrets):
+        return _login_redirect()
+    try:
+        api_keys.revoke_key(session, key_id)
+    except ServiceError as exc:
+        return _dashboard(
+            request, session, res, _defaults(), key_message=str(exc), status=exc.status
+        )
+    request.app.state.api_keys.forget(key_id)
+    return RedirectResponse("/admin#api-keys", status_code=303)
 
 
 # --- one study ------------------------------------------------------------------------------

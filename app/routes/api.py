@@ -103,7 +103,11 @@ def live_counts(
     return studies.counts(session, studies.get_study(session, study_id), include_pilot)
 
 
-@router.get("/{study_id}/export/{what}.csv", response_class=Response)
+@router.get(
+    "/{study_id}/export/{what}.csv",
+    response_class=Response,
+    responses={200: {"content": {"text/csv": {}}, "description": "The CSV file"}},
+)
 def export_csv(
     study_id: int,
     what: str,

@@ -6,13 +6,14 @@ from collections.abc import Callable
 from typing import Annotated
 
 import numpy as np
-from fastapi import APIRouter, Query, Request
+from fastapi import APIRouter, Depends, HTTPException, Query, Request
+from fastapi.concurrency import run_in_threadpool
 from fastapi.responses import Response
 from pydantic import ValidationError
 
 from agents import data
-from app.deps import ResourcesDep
-from app.middleware import ASGIApp, Message, Receive, Scope, Send, send_json
+from app.deps import ResourcesDep, address_key, authenticate, bearer_token
+from app.middleware import ASGIApp, Receive, Scope, Send, read_body, replay, send_json
 from app.schemas import (
     EmbedRequest,
     EmbedResponse,
@@ -26,6 +27,7 @@ from app.schemas import (
 )
 from app.services import images, listener
 from app.services.errors import Invalid, NotFound, ServiceError
+from app.services.quota import ADMIN, ApiClient, QuotaExceeded
 from app.services.resources import Resources
 
 router = APIRouter(tags=["listener"])
@@ -37,40 +39,115 @@ def health(res: ResourcesDep) -> dict[str, object]:
     return res.health()
 
 
+# --- who may call: API keys and caption quotas (PROTOCOMM_API_ACCESS, ..._QUOTA_...) ------
+
+CHARGED = "captions_charged"
+"""Set in a request's state once its captions are counted (by the fast path)."""
+
+
+def known_client(request: Request) -> ApiClient | None:
+    """The client, when that needs no lookup: the API is open, or the request carries a key
+    this worker knows (configured, or found lately). None: ``checked_client`` decides."""
+    address = address_key(request.client.host if request.client else "unknown")
+    if request.app.state.settings.api_access == "open":
+        return ApiClient(None, address)
+    token = bearer_token(request)
+    key_id = request.app.state.api_keys.known(token) if token else None
+    return ApiClient(key_id, address) if key_id else None
+
+
+def checked_client(request: Request) -> ApiClient:
+    """The client with a valid API key or admin credentials, or 401 (429 when the client's
+    failed admin logins are throttled). Queries the database: call it from a thread."""
+    if (client := known_client(request)) is not None:
+        return client
+    address = address_key(request.client.host if request.client else "unknown")
+    token = bearer_token(request)
+    if token and (key_id := request.app.state.api_keys.identify(token)):
+        return ApiClient(key_id, address)
+    verdict = authenticate(request, request.app.state.secrets)  # counts a failure
+    if verdict.admin:
+        return ApiClient(ADMIN, address)
+    if verdict.retry_after:
+        raise HTTPException(
+            status_code=429,
+            detail=f"too many failed logins from this client; retry in {verdict.retry_after} s",
+            headers={"Retry-After": str(verdict.retry_after)},
+        )
+    raise HTTPException(
+        status_code=401,
+        detail="this API needs a key: send `Authorization: Bearer KEY` with a key from "
+        "PROTOCOMM_API_KEYS or one an experimenter created at /api/v1/api-keys"
+        if token is None
+        else "that API key is not valid (revoked, mistyped, or never created)",
+        headers={"WWW-Authenticate": "Bearer"},
+    )
+
+
+async def api_client(request: Request) -> ApiClient:
+    client = known_client(request)
+    return client if client is not None else await run_in_threadpool(checked_client, request)
+
+
+ApiClientDep = Annotated[ApiClient, Depends(api_client)]
+
+
+def charge(request: Request, client: ApiClient, captions: int) -> None:
+    """Count a request's captions against its client's quotas, or refuse it (429)."""
+    if getattr(request.state, CHARGED, False):
+        return
+    try:
+        request.app.state.caption_quota.charge(client, captions)
+    except QuotaExceeded as exc:
+        raise HTTPException(
+            status_code=429, detail=str(exc), headers={"Retry-After": str(exc.retry_after)}
+        ) from exc
+
+
 PREDICT_PATH = "/api/v1/listener/predict"
 
 
 @router.post(PREDICT_PATH)
-async def predict(body: ListenerRequest, res: ResourcesDep) -> ListenerResponse:
+async def predict(
+    body: ListenerRequest, request: Request, res: ResourcesDep, client: ApiClientDep
+) -> ListenerResponse:
     """Which of two images a caption refers to, according to a team's listener.
 
     ``PredictFastPath`` answers the requests that succeed; this route, the others.
     """
-    return await predict_one(res, body)
+    charge(request, client, 1)
+    return await predict_one(res, body, client)
 
 
-async def predict_one(res: Resources, body: ListenerRequest) -> ListenerResponse:
-    (result,) = await listener.predict(res, [(body.caption, body.image_ids, body.team)])
+async def predict_one(res: Resources, body: ListenerRequest, client: ApiClient) -> ListenerResponse:
+    item = (body.caption, body.image_ids, body.team)
+    (result,) = await listener.predict(res, [item], client.fair_share)
     return ListenerResponse(**vars(result))
 
 
 @router.post("/api/v1/listener/predict/batch")
-async def predict_batch(body: ListenerBatchRequest, res: ResourcesDep) -> ListenerBatchResponse:
+async def predict_batch(
+    body: ListenerBatchRequest, request: Request, res: ResourcesDep, client: ApiClientDep
+) -> ListenerBatchResponse:
     """Many predictions at once (one embedding batch, one listener call per team)."""
     if len(body.items) > res.settings.max_batch:
         raise Invalid(
             f"a batch holds at most {res.settings.max_batch} items, got {len(body.items)}"
         )
+    charge(request, client, len(body.items))
     items = [(i.caption, i.image_ids, i.team) for i in body.items]
-    results = await listener.predict(res, items)
+    results = await listener.predict(res, items, client.fair_share)
     return ListenerBatchResponse(results=[ListenerResponse(**vars(r)) for r in results])
 
 
 @router.post("/api/v1/embed")
-async def embed(body: EmbedRequest, res: ResourcesDep) -> EmbedResponse:
+async def embed(
+    body: EmbedRequest, request: Request, res: ResourcesDep, client: ApiClientDep
+) -> EmbedResponse:
     """Texts -> 3-D tokens (Sentence-BERT + the fixed PCA)."""
     texts = [listener.check_caption(t, res.settings.max_caption_chars) for t in body.texts]
-    tokens, version = await listener.embed(res, texts)  # (n, 3), batched with others
+    charge(request, client, len(texts))
+    tokens, version = await listener.embed(res, texts, client.fair_share)  # (n, 3), batched
     return EmbedResponse(
         tokens=[[round(float(v), 6) for v in row] for row in tokens], pca_version=version
     )
@@ -80,6 +157,7 @@ async def embed(body: EmbedRequest, res: ResourcesDep) -> EmbedResponse:
 def list_images(
     request: Request,
     res: ResourcesDep,
+    _: ApiClientDep,
     class_name: Annotated[str, Query(alias="class")],
     split: str = "test",
     limit: Annotated[int, Query(ge=1, le=1000)] = 20,
@@ -103,13 +181,19 @@ def list_images(
     )
 
 
-@router.get("/images/{image_id}.png", name="image_png", response_class=Response)
-def image_png(image_id: str, res: ResourcesDep) -> Response:
+@router.get(
+    "/images/{image_id}.png",
+    name="image_png",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}, "description": "The image"}},
+)
+def image_png(image_id: str, res: ResourcesDep, _: ApiClientDep) -> Response:
     """A CIFAR-10 image by its stable id, as PNG."""
+    shared = "public" if res.settings.api_access == "open" else "private"  # keyed: no proxy
     return Response(
         images.png_bytes(res.image(image_id)),
         media_type="image/png",
-        headers={"Cache-Control": "public, max-age=86400"},
+        headers={"Cache-Control": f"{shared}, max-age=86400"},
     )
 
 
@@ -135,9 +219,11 @@ class PredictFastPath:
     serialization cost 0.3 ms of CPU per request here (a cached caption's whole request
     went from 0.65 to 0.3-0.45 ms; an encoded one costs about 3), paid on every request
     of the busiest API route. This takes only the requests it can answer: a JSON body that
-    validates and predicts. Anything else (another content type, an invalid body, an
-    unknown team or image) is replayed to the app, whose ``predict`` route answers it as
-    usual, so errors and the OpenAPI schema keep one source.
+    validates and predicts, from a client known without a lookup (the API is open, or a key
+    this worker knows) and within its caption quota. Anything else (another content type, an
+    invalid body, a key to look up, admin credentials, a refusal, an unknown team or image)
+    is replayed to the app, whose ``predict`` route answers it as usual, so errors and the
+    OpenAPI schema keep one source.
     """
 
     def __init__(self, app: ASGIApp, resources: Callable[[], Resources]) -> None:
@@ -152,11 +238,23 @@ class PredictFastPath:
         ):
             await self.app(scope, receive, send)
             return
-        messages, body = await _read_body(receive)
+        messages, body = await read_body(receive)
+        request = Request(scope)
         try:
-            answer = await predict_one(self.resources(), ListenerRequest.model_validate_json(body))
+            parsed = ListenerRequest.model_validate_json(body)
+            client = known_client(request)  # None: a key to look up, or admin credentials
+            if client is not None:
+                request.app.state.caption_quota.charge(client, 1)  # a refusal counts nothing
         except (ValidationError, ServiceError):
-            await self.app(scope, _replay(messages, receive), send)
+            client = None
+        if client is None:
+            await self.app(scope, replay(messages, receive), send)
+            return
+        try:
+            answer = await predict_one(self.resources(), parsed, client)
+        except ServiceError:
+            setattr(request.state, CHARGED, True)  # the route answers it, counting it once
+            await self.app(scope, replay(messages, receive), send)
             return
         await send_json(send, 200, answer.model_dump_json().encode())
 
@@ -166,22 +264,3 @@ def _is_json(headers: list[tuple[bytes, bytes]]) -> bool:
         if name == b"content-type":
             return value.split(b";", 1)[0].strip().lower() == b"application/json"
     return False
-
-
-async def _read_body(receive: Receive) -> tuple[list[Message], bytes]:
-    messages = []
-    while True:
-        message = await receive()
-        messages.append(message)
-        if message["type"] != "http.request" or not message.get("more_body", False):
-            break
-    return messages, b"".join(m.get("body", b"") for m in messages)
-
-
-def _replay(messages: list[Message], receive: Receive) -> Receive:
-    pending = list(messages)
-
-    async def replayed() -> Message:
-        return pending.pop(0) if pending else await receive()
-
-    return replayed

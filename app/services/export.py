@@ -82,8 +82,8 @@ def safe_cell(value: object) -> object:
         return ""
     if isinstance(value, bool):
         return int(value)
-    if isinstance(value, datetime):
-        return value.isoformat(timespec="milliseconds")
+    if isinstance(value, datetime):  # with its offset, which SQLite does not hand back
+        return _aware(value).isoformat(timespec="milliseconds")
     if isinstance(value, str) and value.startswith(FORMULA_START):
         return "'" + value
     return value

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import http.server
+import re
 import threading
 from functools import partial
 from pathlib import Path
@@ -56,9 +57,12 @@ def test_classes_groups_and_ids():
     assert set(data.VEHICLES) == {"airplane", "automobile", "ship", "truck"}
     assert len(data.ANIMALS) == 6 and not data.ANIMALS & data.VEHICLES
     assert data.parse_image_id("train-01234") == ("train", 1234)
-    for bad in ("val-00001", "test-1", "test-abcde", "../etc"):
-        with pytest.raises(ValueError):
+    # Non-ASCII digits (full-width, Arabic-Indic) would be int()'s aliases of test-00001.
+    for bad in ("val-00001", "test-1", "test-abcde", "../etc", "test-００００１", "test-٠٠٠٠١"):
+        with pytest.raises(ValueError, match="five ASCII digits"):
             data.parse_image_id(bad)
+        assert not re.fullmatch(data.IMAGE_ID_PATTERN, bad)
+    assert re.fullmatch(data.IMAGE_ID_PATTERN, "train-01234")
 
 
 def test_unknown_class_folder_is_refused_and_cache_untouched(tmp_path, image_tree_tarball):

@@ -281,9 +281,9 @@ def test_admin_login_brute_force_is_rate_limited(client: TestClient) -> None:
     right = client.post("/admin/login", data={"token": ADMIN_TOKEN}, follow_redirects=False)
     assert right.status_code == 429
     assert re.search(r"try again in \d+ s", right.text)
-    # Bearer API access is not a login form and is unaffected.
+    # The bearer header is another way in, throttled alike (issue 17; tests/app/test_auth.py).
     headers = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
-    assert client.get("/api/v1/studies", headers=headers).status_code == 200
+    assert client.get("/api/v1/studies", headers=headers).status_code == 429
 
 
 def test_login_throttle_window_and_reset() -> None:

@@ -138,7 +138,7 @@ def test_listener_errors_are_4xx(client: TestClient, teams: dict[str, str]) -> N
     cases = [
         ({"caption": "", "image_ids": pair}, 422, "empty"),
         ({"caption": "x" * 501, "image_ids": pair}, 422, "longer than"),
-        ({"caption": "a cat", "image_ids": ["test-00000", "bogus"]}, 404, "look like"),
+        ({"caption": "a cat", "image_ids": ["test-00000", "bogus"]}, 422, "look like"),
         ({"caption": "a cat", "image_ids": ["test-00000", "test-99999"]}, 404, "has 80 images"),
         ({"caption": "a cat", "image_ids": ["test-00000", "test-00000"]}, 422, "two different"),
         ({"caption": "a cat", "image_ids": ["test-00000"]}, 422, "image_ids"),
