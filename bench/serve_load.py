@@ -137,7 +137,9 @@ async def participant(conn: Connection, slug: str, worker: str, kind: str, st: S
             body = {"choice": key}
         else:
             check = CHECK.search(shown.text)
-            words = [str(w) for w in rng.choice(WORDS, 3)]
+            # Three different labels (the service refuses repeats), the check word first.
+            pool = [w for w in WORDS if not check or w != check.group(1)]
+            words = [str(w) for w in rng.choice(pool, 3, replace=False)]
             if check:
                 words[0] = check.group(1)
             key = "|".join(words)

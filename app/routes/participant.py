@@ -108,7 +108,8 @@ def _current_page(request: Request, session: Session, p: Run, settings: Settings
 
 def _done_page(request: Request, session: Session, p: Run, base: dict[str, Any]) -> Response:
     """The completion code and the way back: MTurk's submit form or Prolific's redirect."""
-    finish = completion.completion(session, p.id)
+    key = completion.derive_key(request.app.state.secrets.completion_key)
+    finish = completion.completion(session, p.id, key)
     return _page(request, "done.html", {**base, "finish": finish})
 
 
@@ -143,7 +144,7 @@ def _trial_page(
     }
     if p.study.kind == "token":
         assert trial.labelled_tokens is not None and trial.token is not None
-        context["svg"] = plot.communication_plot(trial.labelled_tokens, trial.token)
+        context["svg"] = participants.trial_map(trial)
         return _page(request, "trial_token.html", context, status)
     return _page(request, "trial_caption.html", context, status)
 

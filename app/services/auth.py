@@ -46,6 +46,8 @@ class Secrets:
     admin_token_sha256: str
     signing_key: str
     worker_salt: str
+    completion_key: str
+    """The secret behind participants' completion codes (app.services.completion)."""
 
     def check_token(self, token: str) -> bool:
         digest = hashlib.sha256(token.encode()).hexdigest()
@@ -146,12 +148,12 @@ def load_secrets(factory: sessionmaker[Session], settings: Settings) -> Secrets:
                 )
         signing_key, _ = _get_or_create(session, "signing_key", secrets.token_urlsafe(32))
         # Its own key, so that rotating the cookie key never changes an issued code.
-        _get_or_create(session, COMPLETION_KEY, secrets.token_urlsafe(32))
+        completion_key, _ = _get_or_create(session, COMPLETION_KEY, secrets.token_urlsafe(32))
         salt = (
             settings.worker_id_salt
             or _get_or_create(session, "worker_salt", secrets.token_hex(16))[0]
         )
-        keys = Secrets(token_hash, signing_key, salt)
+        keys = Secrets(token_hash, signing_key, salt, completion_key)
         # Sessions opened with another admin token would be refused anyway: forget them.
         session.execute(delete(AdminSession).where(AdminSession.credential != keys.credential))
         session.commit()

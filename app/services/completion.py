@@ -17,7 +17,7 @@ from collections.abc import Collection
 from dataclasses import dataclass
 from urllib.parse import urlsplit
 
-from sqlalchemy.orm import Session
+from sqlalchemy.orm import Session, joinedload
 
 from app.models import Participant, Secret, Study
 from app.services.auth import COMPLETION_KEY
@@ -35,10 +35,13 @@ def code_key(session: Session) -> bytes:
     app.services.auth.load_secrets creates at the first start)."""
     row = session.get(Secret, COMPLETION_KEY)
     if row is None:
-        raise RuntimeError(
-            "the deployment's completion-code key is missing; start the service once"
-        )
-    return hmac.new(row.value.encode(), CODE_KEY_LABEL, hashlib.sha256).digest()
+        raise RuntimeError("the completion-code key is missing; start the service once")
+    return derive_key(row.value)
+
+
+def derive_key(secret: str) -> bytes:
+    """The HMAC key for codes, from the ``completion_key`` secret's value."""
+    return hmac.new(secret.encode(), CODE_KEY_LABEL, hashlib.sha256).digest()
 
 
 def participant_code(key: bytes, study_id: int, worker_key: str) -> str:
@@ -106,12 +109,13 @@ class Completion:
     """Where other platforms (Prolific) take the participant back."""
 
 
-def completion(session: Session, participant_id: int) -> Completion:
-    """The done page's code and way back for a finished participant."""
-    participant = session.get(Participant, participant_id)
+def completion(session: Session, participant_id: int, key: bytes) -> Completion:
+    """The done page's code and way back for a finished participant (``key``: ``code_key``'s,
+    which the app keeps from its start)."""
+    participant = session.get(Participant, participant_id, options=[joinedload(Participant.study)])
     assert participant is not None
     study = participant.study
-    code = code_for(code_key(session), study, participant)
+    code = code_for(key, study, participant)
     if participant.turk_submit_to and participant.assignment_id:  # MTurk's entry kept both
         submit = participant.turk_submit_to + EXTERNAL_SUBMIT
         return Completion(code, submit, participant.assignment_id, None)

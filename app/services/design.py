@@ -231,13 +231,18 @@ def participant_trials(study: Study, cond: Condition, slot: int, res: Resources)
 def _image_drawer(res: Resources, split: str, rng: np.random.Generator) -> Callable[[str], str]:
     """Draws images of a class without repeats within a participant (until the class runs out)."""
     labels = res.split(split).labels
-    pools: dict[str, list[int]] = {}
+    # Per class: a permutation of its images, taken from the end; and how many are left.
+    # (Kept as numpy arrays: a list of every index of a class cost a participant's start
+    # about 2 ms per class shown.)
+    pools: dict[str, tuple[np.ndarray, int]] = {}
 
     def draw(cls: str) -> str:
-        if not pools.get(cls):
+        order, left = pools.get(cls, (np.empty(0, dtype=np.int64), 0))
+        if left == 0:
             (indices,) = np.nonzero(labels == data.CLASSES.index(cls))
-            pools[cls] = [int(i) for i in rng.permutation(indices)]
-        return f"{split}-{pools[cls].pop():05d}"
+            order, left = rng.permutation(indices), len(indices)
+        pools[cls] = (order, left - 1)
+        return f"{split}-{int(order[left - 1]):05d}"
 
     return draw
 

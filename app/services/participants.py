@@ -21,7 +21,7 @@ from sqlalchemy.orm import Session, joinedload
 
 from app.config import MTURK_SUBMIT_ORIGINS
 from app.models import Participant, Study, Trial, utcnow
-from app.services import design
+from app.services import design, plot
 from app.services.assignment import assign_group, lock_group, next_slot
 from app.services.completion import turk_submit_origin
 from app.services.errors import Conflict, Invalid, NotFound
@@ -271,6 +271,19 @@ _DONE = (
 
 _contents: LruCache[str, tuple[TrialContent, ...]] = LruCache(2048)
 """The last runs' trial contents by participant token."""
+_maps: LruCache[str, str] = LruCache(4096)
+"""The last token trials' maps (SVG) by trial id: placing the labels costs more than the rest
+of the page."""
+
+
+def trial_map(trial: TrialContent) -> str:
+    """A token trial's map as SVG, drawn once per worker (a trial never changes)."""
+    svg = _maps.get(trial.public_id)
+    if svg is None:
+        assert trial.labelled_tokens is not None and trial.token is not None
+        svg = plot.communication_plot(trial.labelled_tokens, trial.token)
+        _maps.put(trial.public_id, svg)
+    return svg
 
 
 def by_token(session: Session, token: str) -> Run:
