@@ -20,6 +20,7 @@ lint: $(STAMP)
 	$(BIN)/ruff check agents app tests bench
 	$(BIN)/ruff format --check agents app tests bench
 	$(BIN)/mypy agents app
+	$(BIN)/lint-imports
 
 test: $(STAMP)
 	bash scripts/test.sh

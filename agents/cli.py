@@ -172,30 +172,6 @@ def _cmd_analyze(args: argparse.Namespace) -> None:
         print(analysis.format_report(result, cfg))
 
 
-def _cmd_pilot(args: argparse.Namespace) -> None:
-    from app.services.errors import ServiceError  # the service's own CLI entry points
-    from app.services.pilot import pilot_from_settings
-
-    try:
-        report = pilot_from_settings(args.study, args.participants, args.team, args.seed)
-    except ServiceError as exc:
-        raise UsageError(str(exc)) from exc
-    print(json.dumps(report.to_json(), indent=2))
-
-
-def _cmd_evaluate_captions(args: argparse.Namespace) -> None:
-    from app.services.errors import ServiceError
-    from app.services.loop import evaluate_from_settings
-
-    try:
-        scores = evaluate_from_settings(
-            args.study, args.team, args.trials, args.seed, args.include_pilot
-        )
-    except ServiceError as exc:
-        raise UsageError(str(exc)) from exc
-    print(json.dumps(scores, indent=2))
-
-
 def _sweep_config(args: argparse.Namespace) -> Any:
     from agents import selfplay
 
@@ -377,13 +353,14 @@ def _add_trainer_flags(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _cmd_serve(args: argparse.Namespace) -> None:
-    from app.serve import ServeOptions, serve  # the service's own entry point
-
-    serve(ServeOptions(args.host, args.port, args.workers, args.log_level, not args.no_access_log))
+Commands = argparse._SubParsersAction
+"""Where a package adds its own subcommands (app.cli adds the service's)."""
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(
+    more_commands: Callable[[Commands], None] | None = None,
+) -> argparse.ArgumentParser:
+    """The science commands, plus those ``more_commands`` adds to the subcommand set."""
     parser = argparse.ArgumentParser(prog="protocomm", description=__doc__.splitlines()[0])
     parser.add_argument("-v", "--verbose", action="store_true", help="log progress details")
     commands = parser.add_subparsers(dest="command", required=True)
@@ -480,14 +457,6 @@ def build_parser() -> argparse.ArgumentParser:
     figures.set_defaults(run=_cmd_sweep_figures)
     _add_reference_commands(commands, sweep)
 
-    serve = commands.add_parser("serve", help="run the web service")
-    serve.add_argument("--host", default="127.0.0.1")
-    serve.add_argument("--port", type=int, default=8000)
-    serve.add_argument("--workers", type=int, default=1, help="processes, each on its own socket")
-    serve.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
-    serve.add_argument("--no-access-log", action="store_true", help="no line per request")
-    serve.set_defaults(run=_cmd_serve)
-
     analyze = commands.add_parser("analyze", help="analyse a study's responses.csv export")
     analyze.add_argument("export", help="responses CSV exported by the study service")
     analyze.add_argument("--baseline", required=True, help="the group compared with the others")
@@ -503,28 +472,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     analyze.add_argument("--json", action="store_true")
     analyze.set_defaults(run=_cmd_analyze)
-    pilot = commands.add_parser("pilot", help="run simulated participants through a study")
-    pilot.add_argument("study", help="study id or slug")
-    pilot.add_argument("--participants", type=int, default=10)
-    pilot.add_argument("--team", help="answer with this 2-D listener team (default: at random)")
-    pilot.add_argument("--seed", type=int, default=0)
-    pilot.set_defaults(run=_cmd_pilot)
-    loop = commands.add_parser(
-        "evaluate-captions", help="evaluate a listener team with a caption study's labels"
-    )
-    loop.add_argument("study", help="caption study id or slug")
-    loop.add_argument("--team", required=True, help="a proto-bert or cont-bert team id")
-    loop.add_argument("--trials", type=int, default=500, help="trials per condition")
-    loop.add_argument("--seed", type=int, default=0)
-    loop.add_argument(
-        "--include-pilot", action="store_true", help="also use `protocomm pilot` captions"
-    )
-    loop.set_defaults(run=_cmd_evaluate_captions)
+    if more_commands is not None:
+        more_commands(commands)
     return parser
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
+def main(
+    argv: Sequence[str] | None = None, more_commands: Callable[[Commands], None] | None = None
+) -> int:
+    """Run one command; 2 with one sentence for a user's mistake (``USER_ERRORS``)."""
+    parser = build_parser(more_commands)
     args = parser.parse_args(argv)
     logging.basicConfig(
         level=logging.INFO if args.verbose else logging.WARNING,

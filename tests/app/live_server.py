@@ -97,7 +97,7 @@ class LiveServer:
     def start(self, timeout_s: float = 180.0) -> LiveServer:
         """Start and wait until /health answers; raises with the server's log when it does not."""
         env = {**os.environ, "HF_HUB_OFFLINE": "1", "TRANSFORMERS_OFFLINE": "1", **self.env}
-        args = [sys.executable, "-m", "agents.cli", "serve", "--host", "127.0.0.1"]
+        args = [sys.executable, "-m", "app.cli", "serve", "--host", "127.0.0.1"]
         args += ["--port", str(self.port), "--workers", str(self.workers)]
         args += ["--log-level", "warning", "--no-access-log"]
         log = open(self.log_path, "ab") if self.log_path else subprocess.DEVNULL  # noqa: SIM115

@@ -19,8 +19,9 @@ from hypothesis import given
 from hypothesis import strategies as st
 from study_helpers import TRIAL_FORM, consent_and_start, create_study, enter
 
-from agents import cli, data
+from agents import data
 from agents import eval as evaluation
+from app import cli
 from app.config import Settings
 from app.services.errors import Invalid
 from app.services.participants import clean_labels

@@ -14,7 +14,7 @@ from live_server import free_port
 from sqlalchemy import func, select
 from study_helpers import ADMIN_TOKEN, create_study
 
-from agents import cli
+from app import cli
 from app.config import Settings
 from app.models import Participant
 from app.services.studies import new_slug

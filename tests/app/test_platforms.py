@@ -24,7 +24,7 @@ from study_helpers import (
     enter,
 )
 
-from agents import cli
+from app import cli
 from app.config import Settings
 from app.main import create_app
 from app.models import Participant, Study, Trial

@@ -65,7 +65,7 @@ def test_two_workers_share_connections_and_a_dead_one_is_replaced(
 def test_serve_refuses_no_workers_and_a_taken_port(
     capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from agents import cli
+    from app import cli
 
     monkeypatch.setenv("WEB_CONCURRENCY", "1")  # restored afterwards: serve sets it
     assert cli.main(["serve", "--workers", "0"]) == 2

@@ -241,7 +241,7 @@ def test_serve_names_why_the_database_cannot_be_used(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """`protocomm serve` (one worker) on a database it cannot use: the cause, exit 2."""
-    from agents import cli
+    from app import cli
 
     for name, value in _start_env(tmp_path, database(tmp_path)).items():
         monkeypatch.setenv(name, value)
@@ -270,7 +270,7 @@ def test_serve_process_exits_2_with_the_cause(
     """The real command in a child process; with --workers 2 every worker fails its start, so
     the supervisor ends the server with the workers' reason instead of restarting them."""
     env = {**os.environ, "HF_HUB_OFFLINE": "1", **_start_env(tmp_path, database(tmp_path))}
-    args = [sys.executable, "-m", "agents.cli", "serve", "--port", str(free_port())]
+    args = [sys.executable, "-m", "app.cli", "serve", "--port", str(free_port())]
     done = subprocess.run(  # noqa: S603 - our own interpreter and arguments
         [*args, "--workers", str(workers), "--log-level", "warning"],
         cwd=REPO,
@@ -339,7 +339,7 @@ def test_serve_names_a_refused_password(
     capfd: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    from agents import cli
+    from app import cli
 
     url = password_postgres.replace("postgres@", f"postgres{password}@", 1)
     for name, value in _start_env(tmp_path, url).items():
@@ -365,7 +365,7 @@ def test_serve_names_a_database_that_does_not_answer(
 ) -> None:
     """A port that takes connections and never answers (a hung server, a proxy to nowhere):
     the start ends after the connect timeout instead of hanging."""
-    from agents import cli
+    from app import cli
 
     with socket.socket() as silent:
         silent.bind(("127.0.0.1", 0))

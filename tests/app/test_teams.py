@@ -17,7 +17,8 @@ from study_helpers import (
     enter,
 )
 
-from agents import cli, data
+from agents import data
+from app import cli
 from app.config import Settings
 
 

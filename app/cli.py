@@ -1,0 +1,80 @@
+"""The ``protocomm`` command as installed: the science commands of ``agents.cli`` plus the
+service's own (``serve``, ``pilot``, ``evaluate-captions``).
+
+The entry point lives here, above both packages, so that ``agents`` never imports ``app``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from collections.abc import Sequence
+
+from agents import cli as science
+from app.services.errors import ServiceError
+
+
+def _cmd_serve(args: argparse.Namespace) -> None:
+    from app.serve import ServeOptions, serve
+
+    serve(ServeOptions(args.host, args.port, args.workers, args.log_level, not args.no_access_log))
+
+
+def _cmd_pilot(args: argparse.Namespace) -> None:
+    from app.services.pilot import pilot_from_settings
+
+    try:
+        report = pilot_from_settings(args.study, args.participants, args.team, args.seed)
+    except ServiceError as exc:
+        raise science.UsageError(str(exc)) from exc
+    print(json.dumps(report.to_json(), indent=2))
+
+
+def _cmd_evaluate_captions(args: argparse.Namespace) -> None:
+    from app.services.loop import evaluate_from_settings
+
+    try:
+        scores = evaluate_from_settings(
+            args.study, args.team, args.trials, args.seed, args.include_pilot
+        )
+    except ServiceError as exc:
+        raise science.UsageError(str(exc)) from exc
+    print(json.dumps(scores, indent=2))
+
+
+def add_service_commands(commands: science.Commands) -> None:
+    """``serve``, ``pilot`` and ``evaluate-captions``."""
+    serve = commands.add_parser("serve", help="run the web service")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--workers", type=int, default=1, help="processes, each on its own socket")
+    serve.add_argument("--log-level", default="info", choices=["debug", "info", "warning", "error"])
+    serve.add_argument("--no-access-log", action="store_true", help="no line per request")
+    serve.set_defaults(run=_cmd_serve)
+    pilot = commands.add_parser("pilot", help="run simulated participants through a study")
+    pilot.add_argument("study", help="study id or slug")
+    pilot.add_argument("--participants", type=int, default=10)
+    pilot.add_argument("--team", help="answer with this 2-D listener team (default: at random)")
+    pilot.add_argument("--seed", type=int, default=0)
+    pilot.set_defaults(run=_cmd_pilot)
+    loop = commands.add_parser(
+        "evaluate-captions", help="evaluate a listener team with a caption study's labels"
+    )
+    loop.add_argument("study", help="caption study id or slug")
+    loop.add_argument("--team", required=True, help="a proto-bert or cont-bert team id")
+    loop.add_argument("--trials", type=int, default=500, help="trials per condition")
+    loop.add_argument("--seed", type=int, default=0)
+    loop.add_argument(
+        "--include-pilot", action="store_true", help="also use `protocomm pilot` captions"
+    )
+    loop.set_defaults(run=_cmd_evaluate_captions)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """``protocomm``: every command; exit 2 with one sentence for a user's mistake."""
+    return science.main(argv, more_commands=add_service_commands)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
