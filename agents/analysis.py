@@ -5,7 +5,7 @@ Follows the paper's appendix: trials completed in extremely short or long time
 the baseline group is compared with the pooled other groups and with each group by
 a Pearson chi-square test on the 2x2 table (group x correct) without continuity
 correction. Every group is also tested against chance (binomial), so a study with a
-single group, or no baseline, is analysed too. For the paper's table (BERT 393/597 vs
+single group, or no baseline, is analyzed too. For the paper's table (BERT 393/597 vs
 pooled Proto 1035/1496) this gives chi2(1, N=2093) = 3.21, p = .073.
 """
 
@@ -20,18 +20,16 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
+from agents.errors import AnalysisError
+
 REQUIRED_COLUMNS = ("group", "worker_id", "correct", "duration_ms")
 TRUE = {"1", "true", "True", "TRUE", "yes"}
 FALSE = {"0", "false", "False", "FALSE", "no"}
 
 
-class AnalysisError(ValueError):
-    """An export that cannot be analysed (missing columns, unknown groups, no rows)."""
-
-
 @dataclass(frozen=True)
 class AnalysisConfig:
-    """How an export is analysed; defaults follow the paper."""
+    """How an export is analyzed; defaults follow the paper."""
 
     baseline: str | None = None
     """The group compared with the others (the paper's BERT group); None: no comparison,
@@ -186,9 +184,9 @@ def wilson(correct: int, n: int, z: float = 1.959963984540054) -> tuple[float, f
         return (math.nan, math.nan)
     p = correct / n
     denom = 1 + z * z / n
-    centre = (p + z * z / (2 * n)) / denom
+    center = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
-    return (max(0.0, centre - half), min(1.0, centre + half))
+    return (max(0.0, center - half), min(1.0, center + half))
 
 
 def chi_square(a: tuple[int, int], b: tuple[int, int]) -> ChiSquare:
@@ -218,7 +216,7 @@ def group_stats(responses: Sequence[Response], chance: float) -> GroupStats:
     )
 
 
-def analyse(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
+def analyze(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
     """Per-group statistics (binomial against chance) and the baseline's chi-square tests.
 
     Raises: AnalysisError when no scored trial is left, or the baseline has none.
@@ -242,7 +240,7 @@ def analyse(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
     for r in kept:
         by_group.setdefault(r.group, []).append(r)
     if not by_group:
-        raise AnalysisError("no scored responses are left to analyse")
+        raise AnalysisError("no scored responses are left to analyze")
     if cfg.baseline is not None and cfg.baseline not in by_group:
         raise AnalysisError(
             f"the baseline group {cfg.baseline!r} has no responses; groups: {sorted(by_group)}"

@@ -165,7 +165,7 @@ def _cmd_analyze(args: argparse.Namespace) -> None:
         sd_filter=None if args.no_time_filter else args.sd,
         drop_failed_checks=args.drop_failed_checks,
     )
-    result = analysis.analyse(analysis.read_export(Path(args.export)), cfg)
+    result = analysis.analyze(analysis.read_export(Path(args.export)), cfg)
     if args.json:
         print(json.dumps(result.to_json(), indent=2))
     else:
@@ -457,7 +457,7 @@ def build_parser(
     figures.set_defaults(run=_cmd_sweep_figures)
     _add_reference_commands(commands, sweep)
 
-    analyze = commands.add_parser("analyze", help="analyse a study's responses.csv export")
+    analyze = commands.add_parser("analyze", help="analyze a study's responses.csv export")
     analyze.add_argument("export", help="responses CSV exported by the study service")
     analyze.add_argument("--baseline", required=True, help="the group compared with the others")
     analyze.add_argument(

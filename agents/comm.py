@@ -18,21 +18,20 @@ never updated.
 
 What "fixed to the label embeddings" means under the sigmoid: Sentence-BERT+PCA label
 tokens lie roughly in [-0.5, 0.5]^3, and ``sigmoid`` of them would crowd all ten into
-[0.38, 0.62]^3, where the channel noise (sigma = 0.05) confuses neighbours and a listener
+[0.38, 0.62]^3, where the channel noise (sigma = 0.05) confuses neighbors and a listener
 learns slowly. We therefore place the embeddings in the cube with one fixed *similarity*
 transform, :class:`LexiconMap` (a single scale and a shift, fitted on the ten label
 tokens so that they span [0.05, 0.95] along their widest dimension), which preserves the
 embedding geometry up to scale, and store ``T = logit(map(e))`` so that the emitted token
 for prototype ``k`` is exactly ``map(e_k)``. The same map carries any other language
 embedding (a caption, the word "animal") into the channel at evaluation time. Continuous
-agents are grounded on the same map centred on 0 (``offset=0``), so both methods see
+agents are grounded on the same map centered on 0 (``offset=0``), so both methods see
 identical token geometry and spread.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Protocol
 
 import numpy as np
 import torch
@@ -57,7 +56,7 @@ def gumbel_softmax(
     """Straight-through Gumbel-softmax.
 
     Args:
-        logits: (batch, k) unnormalised log-probabilities.
+        logits: (batch, k) unnormalized log-probabilities.
         temperature: softmax temperature of the relaxation (0.1 agent-only, 1.0 human-agent).
         generator: source of the Gumbel noise; ignored when ``greedy``.
         greedy: argmax of the logits, no noise (evaluation).
@@ -76,19 +75,6 @@ def gumbel_softmax(
     return hard - soft.detach() + soft  # forward: hard; backward: d soft
 
 
-class Head(Protocol):
-    """What every communication head offers."""
-
-    in_dim: int
-    """Width of the raw network output the head consumes."""
-    out_dim: int
-    """Width of the message it emits (the channel dimension c)."""
-
-    def __call__(
-        self, raw: torch.Tensor, generator: torch.Generator | None = None, greedy: bool = False
-    ) -> torch.Tensor: ...
-
-
 class PrototypeHead(nn.Module):
     """z prototypes in a c-dimensional unit cube, chosen by straight-through Gumbel-softmax.
 
@@ -98,7 +84,7 @@ class PrototypeHead(nn.Module):
         temperature: Gumbel-softmax temperature.
         tokens: optional (z, c) pre-sigmoid values; initial values of a learnable ``T``, or
             the fixed lexicon when ``learn_tokens`` is False.
-        learn_tokens: whether ``T`` is a parameter the optimiser updates.
+        learn_tokens: whether ``T`` is a parameter the optimizer updates.
         generator: seeds the random initial ``T`` when ``tokens`` is None.
     """
 

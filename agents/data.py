@@ -30,6 +30,7 @@ import numpy as np
 from PIL import Image
 
 from agents.atomic import replaced_folder
+from agents.errors import DataError
 
 log = logging.getLogger(__name__)
 
@@ -53,10 +54,6 @@ OFFICIAL_URL = "https://www.cs.toronto.edu/~kriz/cifar-10-python.tar.gz"
 OFFICIAL_MD5 = "c58f30108f718f92721af3b95e74349a"
 CACHE_VERSION = 1
 FIX_HINT = "run `protocomm data import PATH` (or `protocomm data fetch`) first"
-
-
-class DataError(Exception):
-    """Missing, corrupt or unexpected data; the message names the file and the fix."""
 
 
 def is_vehicle(class_index: int) -> bool:

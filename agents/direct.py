@@ -3,7 +3,7 @@
 The paper trains reference-game teams with MADDPG (:mod:`agents.maddpg`): each agent
 improves against a learned centralised critic. In a two-step game with a shared reward
 the critic is not needed — the listener's choice probability is a differentiable
-function of the speaker's message, so the expected reward can be maximised directly,
+function of the speaker's message, so the expected reward can be maximized directly,
 as emergent-communication toolkits (EGG) do for reference games::
 
     message = sigmoid(gumbel_st(logits(target)) @ T)        # (batch, c); hard one-hot forward
@@ -198,7 +198,7 @@ def fit(
         pool: targets of the listener loss (None, or no class_messages: no listener loss).
     """
     params = [p for p in (*speaker.parameters(), *listener.parameters()) if p.requires_grad]
-    optimiser = torch.optim.Adam(params, lr=cfg.lr)
+    optimizer = torch.optim.Adam(params, lr=cfg.lr)
     result = FitResult([], [])
     for step in range(cfg.steps):
         sigma = cfg.sigma_at(step, game.cfg.sigma)
@@ -222,10 +222,10 @@ def fit(
                 generator,
             )
             loss = loss + cfg.listener_weight * label
-        optimiser.zero_grad()
+        optimizer.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-        optimiser.step()
+        optimizer.step()
         picked = episodes.rewards.gather(1, logits.detach().argmax(dim=1, keepdim=True))
         result.rewards.append(float(picked.mean()))
         result.losses.append(float(loss.detach()))
@@ -284,7 +284,7 @@ def train_team_direct(
     direct = direct or DirectConfig()
     started = time.perf_counter()
     generator = torch.Generator().manual_seed(cfg.seed)
-    torch.manual_seed(cfg.seed)  # nn.Linear initialisation draws from the global generator
+    torch.manual_seed(cfg.seed)  # nn.Linear initialization draws from the global generator
     embedder = team.EMBEDDERS.get(cfg.method)
     if embedder is not None and label_tokens is None:
         label_tokens = team.label_embeddings(embedder)

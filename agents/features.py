@@ -58,13 +58,9 @@ class FeatureConfig:
     pca_dims: int = 10
     """Dimensions kept by the PCA (the paper's 10)."""
     seed: int = 0
-    """Seed for initialisation, shuffling and augmentation."""
+    """Seed for initialization, shuffling and augmentation."""
     threads: int = 0
     """Torch CPU threads; 0 keeps torch's default (all cores)."""
-
-    @property
-    def feature_dims(self) -> int:
-        return 8 * self.width
 
 
 def _conv_bn(c_in: int, c_out: int) -> nn.Sequential:
@@ -104,7 +100,7 @@ class ResNet9(nn.Module):
         self.head = nn.Linear(8 * w, classes, bias=False)
 
     def features(self, x: torch.Tensor) -> torch.Tensor:
-        """(batch, 3, 32, 32) normalised images -> (batch, 8 * width)."""
+        """(batch, 3, 32, 32) normalized images -> (batch, 8 * width)."""
         return self.body(x)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
@@ -112,7 +108,7 @@ class ResNet9(nn.Module):
 
 
 def to_input(images: np.ndarray | torch.Tensor) -> torch.Tensor:
-    """(n, 32, 32, 3) uint8 -> normalised float (n, 3, 32, 32), channels_last."""
+    """(n, 32, 32, 3) uint8 -> normalized float (n, 3, 32, 32), channels_last."""
     x = torch.tensor(np.asarray(images)).permute(0, 3, 1, 2).float().div_(255)
     mean = torch.tensor(MEAN).view(1, 3, 1, 1)
     std = torch.tensor(STD).view(1, 3, 1, 1)
@@ -120,7 +116,7 @@ def to_input(images: np.ndarray | torch.Tensor) -> torch.Tensor:
 
 
 def augment(x: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
-    """Random crop (reflect-pad 4) and horizontal flip, on a normalised batch."""
+    """Random crop (reflect-pad 4) and horizontal flip, on a normalized batch."""
     n = x.shape[0]
     padded = F.pad(x, (4, 4, 4, 4), mode="reflect")
     offsets = torch.randint(0, 9, (n,), generator=generator) * 9 + torch.randint(
@@ -205,7 +201,7 @@ def train_classifier(
     """
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
-    torch.manual_seed(cfg.seed)  # initialisation only; batches use explicit generators
+    torch.manual_seed(cfg.seed)  # initialization only; batches use explicit generators
     model = ResNet9(cfg.width).to(memory_format=torch.channels_last)  # type: ignore[call-overload]
     # BatchNorm scales and shifts are not decayed.
     decay = [p for p in model.parameters() if p.ndim > 1]

@@ -122,13 +122,13 @@ def pretrain(
 
     Returns: {"epochs": epochs run, "loss": best training loss}.
     """
-    optimiser = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
+    optimizer = torch.optim.Adam(actor.parameters(), lr=cfg.lr)
     best, best_state, since_best, epochs = float("inf"), None, 0, 0
     for epochs in range(1, cfg.max_epochs + 1):  # noqa: B007 - the count is reported
         loss = supervised_loss(actor, gset, generator)
-        optimiser.zero_grad()
+        optimizer.zero_grad()
         loss.backward()
-        optimiser.step()
+        optimizer.step()
         value = loss.item()
         if value < best - 1e-6:
             best, since_best = value, 0

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 
 from agents import data, registry
+from agents.errors import LanguageError
 from agents.features import fit_pca, project
 
 log = logging.getLogger(__name__)
@@ -74,10 +75,6 @@ EMBEDDING_DIM = 384
 """MiniLM's sentence embedding size."""
 
 
-class LanguageError(ValueError):
-    """Text that cannot be embedded (empty, too long, unknown label)."""
-
-
 def pca_sentences() -> list[tuple[str, str]]:
     """The 68 (class, sentence) pairs the language PCA is fitted on."""
     return [(cls, stem + name) for cls in data.CLASSES for name in NAMES[cls] for stem in STEMS]
@@ -93,10 +90,10 @@ def model_path() -> Path:
 
 
 class SentenceEncoder:
-    """MiniLM sentence embeddings (384-D, normalised), loaded offline on first use.
+    """MiniLM sentence embeddings (384-D, normalized), loaded offline on first use.
 
     ``encode`` gives what ``SentenceTransformer.encode`` gives (the same tokenizer, weights,
-    kernels, mean pooling and normalisation: identical numbers, tested), but runs the
+    kernels, mean pooling and normalization: identical numbers, tested), but runs the
     transformer as a TorchScript trace made on first use. The Python around Hugging Face's
     layers cost 13% of the CPU per caption at a batch of 16 and 31% for a lone caption
     (one torch thread, alternating calls, measured here); the trace runs the same kernels
@@ -145,7 +142,7 @@ class SentenceEncoder:
         with torch.inference_mode():
             hidden = traced(*_bert_inputs(features))  # (n, length, 384)
             pooled = self.model[1]({"token_embeddings": hidden, **features})  # mean pooling
-            return self.model[2](pooled)["sentence_embedding"].numpy()  # normalised, (n, 384)
+            return self.model[2](pooled)["sentence_embedding"].numpy()  # normalized, (n, 384)
 
 
 class _LastHidden(torch.nn.Module):
@@ -184,7 +181,7 @@ def _trace_transformer(model: Any) -> torch.jit.ScriptModule | None:
     transformers_logging.set_verbosity_error()
     try:
         with torch.inference_mode(), warnings.catch_warnings():
-            # torch.jit.trace is deprecated in favour of torch.compile, which compiles for tens
+            # torch.jit.trace is deprecated in favor of torch.compile, which compiles for tens
             # of seconds per process here; its TracerWarnings are what the probes check.
             warnings.simplefilter("ignore")
             example = _bert_inputs(model.preprocess(TRACE_EXAMPLE))
@@ -310,7 +307,7 @@ def label_tokens(embedder: Embedder) -> np.ndarray:
 
 
 def render_figure(path: Path, encoder: SentenceEncoder | None = None) -> None:
-    """The appendix figure: 2-D PCA of the 68 sentence embeddings, coloured by class."""
+    """The appendix figure: 2-D PCA of the 68 sentence embeddings, colored by class."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -321,10 +318,10 @@ def render_figure(path: Path, encoder: SentenceEncoder | None = None) -> None:
     mean, components, _ = fit_pca(vectors, 2)
     points = project(vectors, mean, components)
     fig, ax = plt.subplots(figsize=(8, 6), dpi=120)
-    colours = plt.get_cmap("tab10")
+    colors = plt.get_cmap("tab10")
     for index, cls in enumerate(data.CLASSES):
         rows = [i for i, (c, _) in enumerate(pairs) if c == cls]
-        ax.scatter(points[rows, 0], points[rows, 1], color=colours(index), label=cls, s=30)
+        ax.scatter(points[rows, 0], points[rows, 1], color=colors(index), label=cls, s=30)
         for i in rows:
             ax.annotate(
                 pairs[i][1],

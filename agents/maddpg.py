@@ -232,7 +232,7 @@ def check_agents(env: Env, actors: Sequence[Actor]) -> None:
 
 
 class _Learner:
-    """The networks, targets and optimisers of one training run."""
+    """The networks, targets and optimizers of one training run."""
 
     def __init__(self, actors: Sequence[Actor], cfg: MADDPGConfig) -> None:
         self.actors = list(actors)

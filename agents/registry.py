@@ -23,14 +23,11 @@ import torch
 from safetensors.torch import load_file, save_file
 
 from agents.atomic import replaced_folder
+from agents.errors import ArtifactError
 
 WEIGHTS = "weights.safetensors"
 CONFIG = "config.json"
 FIX_HINT = "run `protocomm models list` to see what is installed"
-
-
-class ArtifactError(Exception):
-    """A missing, corrupt or mismatched artifact."""
 
 
 def models_dir() -> Path:

@@ -18,7 +18,6 @@ import logging
 import math
 import multiprocessing
 import statistics
-import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -29,7 +28,7 @@ import torch
 from agents import comm, maddpg, nets, registry
 from agents.envs import particle
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 Method = Literal["proto", "one-hot", "cont"]
 METHODS: tuple[Method, ...] = ("proto", "one-hot", "cont")
@@ -333,7 +332,7 @@ class _BestCheckpoint:
         score = evaluate(
             self.env, self.actors, self.sweep.eval_episodes, seed + 2 * EVAL_SEED_OFFSET
         )
-        logger.info("checkpoint at %d episodes: %.1f", episodes_done, score)
+        log.info("checkpoint at %d episodes: %.1f", episodes_done, score)
         if self.best is None or score > self.best[0]:
             self.best = (score, [copy.deepcopy(a.state_dict()) for a in self.actors])
 
@@ -398,7 +397,7 @@ def run_sweep(
     done = {(s.row, s.method, s.seed, s.episodes): s for s in read_scores(path)}
     jobs = jobs_for(sweep)
     todo = [job for job in jobs if job.key not in done]
-    logger.info(
+    log.info(
         "%d of %d teams already in %s; training %d",
         len(jobs) - len(todo),
         len(jobs),
@@ -475,13 +474,6 @@ def _format_cell(cell: Cell | None) -> str:
         return "-"
     se = f"{cell.stderr:.1f}" if cell.teams > 1 else "-"  # one team has no standard error
     return f"{cell.median:.1f} ({se}) n={cell.teams}"
-
-
-def time_team(row: Row, method: Method, seed: int = 0) -> tuple[float, float]:
-    """Wall time (s) of one paper-length team and its score; for bench/selfplay.py."""
-    started = time.perf_counter()
-    _, score = train_team(row, method, seed, SweepConfig(rows=(row.key,)))
-    return time.perf_counter() - started, score.reward
 
 
 # --- figures ----------------------------------------------------------------------------
@@ -637,7 +629,7 @@ def figure_teams(
             if retrain:
                 raise registry.ArtifactError("retraining requested")
             teams[name] = load_team(row, "proto", seed, episodes)
-            logger.info("loaded %s", team_name(row, "proto", seed, episodes))
+            log.info("loaded %s", team_name(row, "proto", seed, episodes))
         except registry.ArtifactError:
             teams[name] = train_team(row, "proto", seed, sweep)
             save_team(row, *teams[name])
@@ -667,7 +659,7 @@ def _pyplot() -> Any:
 def render_prototypes(actors: Sequence[nets.Actor], path: Path) -> Path:
     """The speaker's 9 prototypes in the 3-D channel beside the 9-points landmarks."""
     plt = _pyplot()
-    colours = plt.get_cmap("tab10")
+    colors = plt.get_cmap("tab10")
     env9 = particle.TargetWorld(FIGURE_ROWS["prototypes"].world, channel_noise=False)
     chosen = prototype_landmarks(actors, env9)  # (9,)
     head = actors[0].head
@@ -677,19 +669,19 @@ def render_prototypes(actors: Sequence[nets.Actor], path: Path) -> Path:
     ax3: Any = fig.add_subplot(1, 2, 1, projection="3d")  # an Axes3D
     for k in range(vocab.shape[0]):
         users = [i for i in range(9) if int(chosen[i]) == k]
-        colour = colours(users[0]) if users else (0.7, 0.7, 0.7)
+        color = colors(users[0]) if users else (0.7, 0.7, 0.7)
         x, y, zc = (float(v) for v in vocab[k])
-        ax3.scatter([x], [y], [zc], color=colour, s=60)
+        ax3.scatter([x], [y], [zc], color=color, s=60)
         ax3.text(x, y, zc, ",".join(map(str, users)) or "unused", fontsize=8)
     ax3.set_title("learned prototypes (c = 3, z = 9, sigma = 0.3)")
     ax2 = fig.add_subplot(1, 2, 2)
     points = env9.landmarks.numpy()
     for i in range(9):
-        ax2.scatter([points[i, 0]], [points[i, 1]], color=colours(i), s=80)
+        ax2.scatter([points[i, 0]], [points[i, 1]], color=colors(i), s=80)
         ax2.annotate(f"{i} -> p{int(chosen[i])}", (points[i, 0], points[i, 1]), fontsize=8)
     ax2.scatter([0], [0], marker="x", color="black")
     ax2.set_aspect("equal")
-    ax2.set_title("9-points landmarks (colour = landmark)")
+    ax2.set_title("9-points landmarks (color = landmark)")
     return _save(fig, path)
 
 

@@ -30,8 +30,7 @@ import numpy as np
 import torch
 
 from agents import direct as directs
-from agents import eval as evaluation
-from agents import registry
+from agents import evaluation, registry
 from agents import team as teams
 from agents.envs.reference import all_holdouts
 
@@ -430,7 +429,7 @@ def _results(tasks: list[Task], workers: int) -> Iterator[tuple[Job, dict[str, A
 # --- the table -----------------------------------------------------------------------------
 
 
-def summarise(values: list[float]) -> tuple[float, float] | None:
+def summarize(values: list[float]) -> tuple[float, float] | None:
     """Mean and standard error in percent, or None for no values."""
     if not values:
         return None
@@ -460,7 +459,7 @@ def table(kind: str, rows: list[dict[str, str]]) -> str:
     for group in sorted(groups, key=lambda g: (list(paper).index(g) if g in paper else 99, g)):
         members = groups[group]
         ours = [
-            summarise([float(r[c]) for r in members if r.get(c) not in (None, "")]) for c in columns
+            summarize([float(r[c]) for r in members if r.get(c) not in (None, "")]) for c in columns
         ]
         lines.append(f"| {group} (ours) | {len(members)} | " + " | ".join(map(_cell, ours)) + " |")
         if group in paper:

@@ -57,7 +57,7 @@ class TeamConfig:
     holdout: tuple[str, str] | None = None
     """(animal, vehicle) never seen in training; None trains on all ten classes."""
     seed: int = 0
-    """Seeds initialisation, episodes, noise and the grounding set."""
+    """Seeds initialization, episodes, noise and the grounding set."""
     z: int = 10
     """Number of prototypes (prototype methods)."""
     comm_dim: int | None = None
@@ -270,7 +270,7 @@ def train_team(
     """
     started = time.perf_counter()
     generator = torch.Generator().manual_seed(cfg.seed)
-    torch.manual_seed(cfg.seed)  # nn.Linear initialisation draws from the global generator
+    torch.manual_seed(cfg.seed)  # nn.Linear initialization draws from the global generator
     embedder = EMBEDDERS.get(cfg.method)
     if embedder is not None and label_tokens is None:
         label_tokens = label_embeddings(embedder)

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from scipy.special import ndtr
 
-logger = logging.getLogger(__name__)
+log = logging.getLogger(__name__)
 
 PROB_TOLERANCE = 1e-6
 """How far a prior's sum may stray from 1."""
@@ -153,7 +153,7 @@ def _choices(
     """Bayes choices (n,) for messages (n, d) and tokens (z, d) in any coordinates."""
     sq = ((messages[:, None, :] - tokens[None, :, :]) ** 2).sum(axis=-1)  # (n, z)
     with np.errstate(divide="ignore"):
-        log_post = -sq / (2.0 * sigma**2) + np.log(prior)[None, :]  # (n, z), unnormalised
+        log_post = -sq / (2.0 * sigma**2) + np.log(prior)[None, :]  # (n, z), unnormalized
     post = np.exp(log_post - log_post.max(axis=1, keepdims=True))
     post /= post.sum(axis=1, keepdims=True)
     return np.argmax(post @ reward, axis=1)  # (n,)
@@ -294,7 +294,7 @@ def one_hot(z: int) -> np.ndarray:
     return np.eye(z)
 
 
-# --- optimisation ---------------------------------------------------------------------
+# --- optimization ---------------------------------------------------------------------
 
 
 @dataclass(frozen=True)
@@ -425,7 +425,7 @@ def optimize(game: Game, config: OptimizeConfig, seed: int) -> OptimizeResult:
             current = tokens.detach().numpy().copy()
             score = checkpoint_score(Game(current, game.prior, game.reward, game.sigma), eval_noise)
             history.append((step, score))
-            logger.info("step %d surrogate %.4f checkpoint %.4f", step, -loss.item(), score)
+            log.info("step %d surrogate %.4f checkpoint %.4f", step, -loss.item(), score)
             if score > best:
                 best, best_tokens = score, current
     return OptimizeResult(

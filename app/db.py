@@ -26,7 +26,7 @@ from sqlalchemy.orm import Session, sessionmaker
 log = logging.getLogger(__name__)
 
 MIGRATIONS = Path(__file__).resolve().parent / "migrations"
-_PG_MIGRATION_LOCK = 727_274_001  # any constant; serialises migrations across replicas
+_PG_MIGRATION_LOCK = 727_274_001  # any constant; serializes migrations across replicas
 
 
 def make_engine(url: str) -> Engine:
@@ -260,7 +260,7 @@ def alembic_config(url: str) -> Config:
 def migrate(engine: Engine) -> None:
     """Upgrade the database to the newest migration (idempotent, safe for replicas).
 
-    Several workers may start at once: PostgreSQL serialises them with an advisory lock,
+    Several workers may start at once: PostgreSQL serializes them with an advisory lock,
     a SQLite file with an exclusive lock on a file beside it.
     """
     with _sqlite_file_lock(engine):
@@ -395,9 +395,3 @@ def _sqlite_failure(path: str, cause: BaseException) -> str:
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(engine, expire_on_commit=False)
-
-
-def session_scope(factory: sessionmaker[Session]) -> Iterator[Session]:
-    """Yield a session and close it; uncommitted work is rolled back."""
-    with factory() as session:
-        yield session

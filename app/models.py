@@ -22,10 +22,6 @@ from sqlalchemy import (
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
-STUDY_KINDS = ("caption", "token")
-STUDY_STATUSES = ("open", "paused", "closed")
-PARTICIPANT_STATES = ("consent", "instructions", "task", "done", "declined")
-
 
 def utcnow() -> datetime:
     return datetime.now(UTC)

@@ -40,7 +40,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from agents import direct, eval, features, language, team  # noqa: E402
+from agents import direct, evaluation, features, language, team  # noqa: E402
 from agents.data import CLASSES  # noqa: E402
 from agents.envs.reference import all_holdouts  # noqa: E402
 
@@ -157,7 +157,7 @@ def all_texts() -> tuple[str, ...]:
     captions = [
         t
         for path in (TUNE_CAPTIONS, TEST_CAPTIONS)
-        for ts in eval.load_captions(path).values()
+        for ts in evaluation.load_captions(path).values()
         for t in ts
     ]
     paper = [s for _, s in language.pca_sentences()]
@@ -238,8 +238,8 @@ def run_job(job: Job) -> dict[str, Any]:
         "wall_s": round(trained.wall_s, 2),
     }
     for split, path in (("", TEST_CAPTIONS), ("tune_", TUNE_CAPTIONS)):
-        captions = eval.load_captions(path)
-        scores = eval.evaluate(trained.team, feats.test, feats.test_labels, captions, embed)
+        captions = evaluation.load_captions(path)
+        scores = evaluation.evaluate(trained.team, feats.test, feats.test_labels, captions, embed)
         if split:
             row["tune_caption_in"] = scores.get("caption_in", "")
             row["tune_caption_out"] = scores.get("caption_out", "")
@@ -357,7 +357,7 @@ def cmd_ablate_pca(args: argparse.Namespace) -> None:
     captions = {
         t
         for p in (TUNE_CAPTIONS, TEST_CAPTIONS)
-        for ts in eval.load_captions(p).values()
+        for ts in evaluation.load_captions(p).values()
         for t in ts
     }
     overlap = captions & set(large_sentences())

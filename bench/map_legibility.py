@@ -5,17 +5,17 @@ and the Sentence-BERT-PCA baseline, this draws each map a token study can show, 
 service's own ``design.token_source`` and ``plot.communication_plot``:
 
 - every held-out (animal, vehicle) pair (all 24, or a team's own holdout) with either class
-  as the target: the 8 other classes labelled, the "?" at the target's token; a team
+  as the target: the 8 other classes labeled, the "?" at the target's token; a team
   without class tokens says one token per test image of the target class instead
   (``--images`` per class, the first of the test split);
-- every attention check: the same 8 labelled classes, the "?" exactly on each of them.
+- every attention check: the same 8 labeled classes, the "?" exactly on each of them.
 
 It prints, per condition, the number of maps, the % with any overlap (label on label,
 label on a point, label on the "?" marker, a leader line through a label, a label outside
 the drawing: ``plot.map_legibility``), the % with a label touching the "?" marker, the %
 with labels overlapping each other, the smallest gap between a label and the marker over
-all maps, the % of target maps whose "?" covers a labelled point's centre (the team's
-token for the target class is at or next to a labelled class's), and the fraction of the
+all maps, the % of target maps whose "?" covers a labeled point's center (the team's
+token for the target class is at or next to a labeled class's), and the fraction of the
 drawing the points span (bounding box and convex hull; mean and smallest). Label widths
 are the safe bound of ``plot.label_width``.
 
@@ -64,16 +64,16 @@ def conditions(res: Resources) -> Iterator[Condition]:
 def maps(source: design.TokenSource, res: Resources, images: int) -> Iterator[tuple[bool, str]]:
     """(attention check?, SVG) for every map a study of this condition can draw."""
     for hidden in source.pairs:
-        labelled = source.labelled(hidden)
+        labeled = source.labeled(hidden)
         for target in hidden:
             for image_id in _target_images(source, res, target, images):
                 token = source.target_token(res, target, image_id)
                 yield (
                     False,
-                    plot.communication_plot(labelled, [round(float(v), 6) for v in token[:2]]),
+                    plot.communication_plot(labeled, [round(float(v), 6) for v in token[:2]]),
                 )
-        for on in labelled.values():
-            yield True, plot.communication_plot(labelled, on)
+        for on in labeled.values():
+            yield True, plot.communication_plot(labeled, on)
 
 
 def _target_images(source: design.TokenSource, res: Resources, cls: str, images: int) -> list[str]:

@@ -293,7 +293,7 @@ def predict_rounds(
 
     Raw encode is measured in this process while the (idle) server holds its model: the
     machine state the predict phase right after it sees. The shared host's speed drifts by
-    a third within minutes, so each ratio compares neighbours and the median is reported.
+    a third within minutes, so each ratio compares neighbors and the median is reported.
     Both encode texts from one shuffled pool: the same mix of lengths, so the same padding
     (a batch is padded to its longest text).
     """

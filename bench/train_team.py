@@ -15,8 +15,7 @@ import time
 import numpy as np
 import torch
 
-from agents import eval as evaluation
-from agents import registry
+from agents import evaluation, registry
 from agents import team as teams
 
 PAPER_S = 90.0

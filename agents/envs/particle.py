@@ -15,11 +15,11 @@ with the appendix's mass 0.1 and damping coefficient 0.9. The force bound is the
   would give 100 units per step; MPE's dt = 0.1 would never arrive.)
 * **triangle**: "distance 200, every pi/3 radians, starting at 0" cannot be an
   equilateral triangle around the spawn point; we place the three landmarks at radius
-  200 at angles 0, 2 pi/3 and 4 pi/3 (an equilateral triangle centred on the origin).
+  200 at angles 0, 2 pi/3 and 4 pi/3 (an equilateral triangle centered on the origin).
 * **9-points**: "landmark i at angle pi/3 + 0.3 floor(i/3)" stacks three landmarks on
-  each point; we read it as three clusters of three: cluster k = floor(i/3) centred at
+  each point; we read it as three clusters of three: cluster k = floor(i/3) centered at
   angle 2 pi k / 3 (the triangle's corners), members at offsets -0.3, 0, +0.3 rad
-  (neighbours 59.8 apart, clusters about 300 apart).
+  (neighbors 59.8 apart, clusters about 300 apart).
 
 Rewards: each step pays ``-distance(listener, target) / horizon``, so an episode's return
 is the mean negative distance over the episode, the number the paper's tables report.
@@ -93,7 +93,7 @@ class ParticleConfig:
     radius: float = 200.0
     """Distance of the fixed landmarks from the origin."""
     cluster_offset: float = 0.3
-    """9-points: angle (rad) between neighbouring landmarks of a cluster."""
+    """9-points: angle (rad) between neighboring landmarks of a cluster."""
     half_width: float = 200.0
     """Uniform world: agents and landmarks spawn in [-half_width, half_width]^2."""
     physics: Physics = Physics()
@@ -133,7 +133,7 @@ class ParticleConfig:
 
 
 def triangle_landmarks(radius: float = 200.0) -> torch.Tensor:
-    """(3, 2): an equilateral triangle centred on the origin, first corner at angle 0."""
+    """(3, 2): an equilateral triangle centered on the origin, first corner at angle 0."""
     angles = torch.arange(3, dtype=torch.float64) * (2 * math.pi / 3)
     return _polar(radius, angles)
 

@@ -23,7 +23,7 @@ def analyse_study(
     drop_failed_checks: bool = False,
     include_partial: bool = False,
 ) -> tuple[analysis.Analysis, analysis.AnalysisConfig, str]:
-    """Analyse the study's responses exactly as `protocomm analyze` would its CSV export:
+    """Analyze the study's responses exactly as `protocomm analyze` would its CSV export:
     completed participants only, unless ``include_partial`` adds the unfinished runs.
 
     Returns: the result, its config, and an SVG bar chart of accuracy per group.
@@ -37,7 +37,7 @@ def analyse_study(
         drop_failed_checks=drop_failed_checks,
     )
     try:
-        result = analysis.analyse(rows, cfg)
+        result = analysis.analyze(rows, cfg)
     except analysis.AnalysisError as exc:
         raise Invalid(str(exc)) from exc
     chart = plot.accuracy_chart(

@@ -36,7 +36,7 @@ COOKIE_MAX_AGE = 12 * 3600
 """Seconds an admin session lasts from its login."""
 DEVICE_COOKIE = "protocomm_device"
 DEVICE_MAX_AGE = 90 * 24 * 3600
-"""Seconds a device cookie is honoured after the login that issued it."""
+"""Seconds a device cookie is honored after the login that issued it."""
 COMPLETION_KEY = "completion_key"
 """The secrets row behind participants' completion codes (app.services.completion)."""
 

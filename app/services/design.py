@@ -42,7 +42,7 @@ CHECK_WORDS: tuple[str, ...] = ("apple", "river", "piano", "yellow", "window", "
 SPEAK_SAMPLE = 200
 """Images per class averaged when a team without class_tokens needs a class's token."""
 PREVIEW_LABELS = 8
-"""Labelled points on the preview's made-up example map (as many as a trial's map)."""
+"""Labeled points on the preview's made-up example map (as many as a trial's map)."""
 
 # Independent random streams drawn from one study seed.
 _SHARED, _ORDER, _IMAGES, _CHECKS, _PREVIEW = range(5)
@@ -284,7 +284,7 @@ def caption_trials(study: Study, cond: Condition, slot: int, res: Resources) -> 
 class TokenSource:
     """Where a condition's tokens come from, resolved once per participant."""
 
-    class_tokens: dict[str, np.ndarray]  # class -> (2,), the labelled nodes' positions
+    class_tokens: dict[str, np.ndarray]  # class -> (2,), the labeled nodes' positions
     team: Any | None
     team_id: str | None
     team_sha256: str | None
@@ -301,8 +301,8 @@ class TokenSource:
         spoken = self.team.speak(res.image_features([image_id]))  # (1, comm_dim)
         return np.asarray(spoken, dtype=np.float64)[0, :2]
 
-    def labelled(self, hidden: Pair) -> dict[str, list[float]]:
-        """The labelled nodes of a map for a participant who interprets ``hidden``."""
+    def labeled(self, hidden: Pair) -> dict[str, list[float]]:
+        """The labeled nodes of a map for a participant who interprets ``hidden``."""
         return {
             c: _rounded(self.class_tokens[c])
             for c in data.CLASSES
@@ -353,7 +353,7 @@ def token_trials(study: Study, cond: Condition, slot: int, res: Resources) -> li
     source = token_source(study, cond, res)
     seed = study_seed(study)
     pair, planned = token_order(study, cond.position, slot, source.pairs)
-    labelled = source.labelled(pair)
+    labeled = source.labeled(pair)
     draw = _image_drawer(
         res, str(study.config["split"]), design_rng(seed, cond.position, slot, _IMAGES)
     )
@@ -362,30 +362,30 @@ def token_trials(study: Study, cond: Condition, slot: int, res: Resources) -> li
     trials = []
     for planned_trial in _with_checks(planned, study.attention_checks, rng):
         if planned_trial is None:
-            check = _attention_pair(labelled, rng, target_first=first_check)
+            check = _attention_pair(labeled, rng, target_first=first_check)
             first_check = not first_check
-            trials.append(_token_spec(source, labelled, check, draw, res, attention=True))
+            trials.append(_token_spec(source, labeled, check, draw, res, attention=True))
         else:
-            trials.append(_token_spec(source, labelled, planned_trial, draw, res))
+            trials.append(_token_spec(source, labeled, planned_trial, draw, res))
     return trials
 
 
 def _attention_pair(
-    labelled: dict[str, list[float]], rng: np.random.Generator, target_first: bool
+    labeled: dict[str, list[float]], rng: np.random.Generator, target_first: bool
 ) -> PairTrial:
-    """A labelled class and one of the other group (animal vs vehicle), both labelled on the
+    """A labeled class and one of the other group (animal vs vehicle), both labeled on the
     map: the "?" will sit exactly on the target's point, an obvious answer."""
-    shown = list(labelled)
+    shown = list(labeled)
     target = shown[int(rng.integers(len(shown)))]
     other = [c for c in shown if (c in data.VEHICLES) != (target in data.VEHICLES)]
     if not other:
-        raise Invalid("an attention check needs labelled animals and vehicles on the map")
+        raise Invalid("an attention check needs labeled animals and vehicles on the map")
     return PairTrial(target, other[int(rng.integers(len(other)))], target_first)
 
 
 def _token_spec(
     source: TokenSource,
-    labelled: dict[str, list[float]],
+    labeled: dict[str, list[float]],
     planned: PairTrial,
     draw: Callable[[str], str],
     res: Resources,
@@ -393,7 +393,7 @@ def _token_spec(
 ) -> TrialSpec:
     target, distractor = draw(planned.target), draw(planned.distractor)
     if attention:
-        token = labelled[planned.target]
+        token = labeled[planned.target]
     else:
         token = _rounded(source.target_token(res, planned.target, target))
     return TrialSpec(
@@ -405,7 +405,7 @@ def _token_spec(
         team_id=source.team_id,
         team_sha256=source.team_sha256,
         pca_version=source.pca_version,
-        labelled_tokens=labelled,
+        labelled_tokens=labeled,
         token=token,
     )
 
@@ -417,11 +417,11 @@ def preview_map(study: Study) -> tuple[dict[str, list[float]], list[float]]:
     """A made-up example map for the preview page: classes at random positions (seeded by
     the study), so it matches no map of the study and nothing read from it helps in a trial.
 
-    Returns: (labelled, token) for ``plot.communication_plot``.
+    Returns: (labeled, token) for ``plot.communication_plot``.
     """
     rng = np.random.default_rng([study_seed(study), study.id, _PREVIEW])
     chosen = set(rng.choice(len(data.CLASSES), size=PREVIEW_LABELS, replace=False).tolist())
-    labelled = {
+    labeled = {
         c: _rounded(rng.uniform(-1, 1, 2)) for i, c in enumerate(data.CLASSES) if i in chosen
     }
-    return labelled, _rounded(rng.uniform(-1, 1, 2))
+    return labeled, _rounded(rng.uniform(-1, 1, 2))

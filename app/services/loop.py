@@ -1,6 +1,6 @@
 """Closing the loop: a caption study's labels evaluate a listener team (Caption In / Out).
 
-The labels participants typed become the caption pool of ``agents.eval`` (texts per
+The labels participants typed become the caption pool of ``agents.evaluation`` (texts per
 class), which embeds them with the team's Sentence-BERT + PCA and plays 500 trials
 per condition on test images, as in the paper's AMT columns.
 """
@@ -65,7 +65,7 @@ def caption_texts_csv(
 
     A data file for training: every label exactly as stored, with no spreadsheet-formula
     neutralising (``captions.csv`` is the spreadsheet-safe export), so that
-    ``agents.eval.load_captions`` reads back ``caption_texts``.
+    ``agents.evaluation.load_captions`` reads back ``caption_texts``.
     """
     out = io.StringIO()
     writer = csv.writer(out, lineterminator="\n")
@@ -85,12 +85,12 @@ def evaluate_team(
     seed: int = 0,
     include_pilot: bool = False,
 ) -> dict[str, float]:
-    """Run ``agents.eval.evaluate`` with this study's captions; returns every condition's score.
+    """Run ``agents.evaluation.evaluate`` with this study's captions; returns each score.
 
     Raises: Invalid when the team reads no Sentence-BERT tokens or a needed class has no
         caption; Unavailable when features or the embedder are missing.
     """
-    from agents import eval as evaluation
+    from agents import evaluation
 
     team = res.team(team_id)
     if team.lexicon is None or team.embedder != "bert":

@@ -1,6 +1,6 @@
 """Server-drawn SVG: the communication-space map and the analysis bar chart.
 
-The map holds only what the participant should see: labelled nodes and one unlabelled
+The map holds only what the participant should see: labeled nodes and one unlabelled
 node, the "?" marker. Coordinates are refitted to the drawing, so raw token values (which
 could identify a team) are not in the page either. Every condition's map is drawn by the
 same procedure: ``fit_to_drawing`` spreads the points, ``place_labels`` labels them so that
@@ -75,16 +75,16 @@ def line_box(x: float, baseline: float, text: str) -> Box:
 # --- spreading the points ----------------------------------------------------------------
 
 
-def fit_to_drawing(labelled: Sequence[Sequence[float]], token: Sequence[float]) -> list[Point]:
-    """Drawing coordinates of the labelled tokens and, last, the unlabelled one.
+def fit_to_drawing(labeled: Sequence[Sequence[float]], token: Sequence[float]) -> list[Point]:
+    """Drawing coordinates of the labeled tokens and, last, the unlabelled one.
 
     One similarity transform for all points, so distances in the picture are distances
-    in the space: rotate by the angle that fits the labelled points into the smallest
+    in the space: rotate by the angle that fits the labeled points into the smallest
     square (so a diagonal cloud uses the diagonal, and every map of one participant, whose
-    labelled points are the same, keeps its orientation), scale uniformly so all points
-    fill the square inside ``PAD``, and centre them. The y axis points up.
+    labeled points are the same, keeps its orientation), scale uniformly so all points
+    fill the square inside ``PAD``, and center them. The y axis points up.
     """
-    points = [(float(p[0]), float(p[1])) for p in [*labelled, token]]
+    points = [(float(p[0]), float(p[1])) for p in [*labeled, token]]
     angle = _square_rotation(points[:-1] or points)
     cos, sin = math.cos(angle), math.sin(angle)
     turned = [(cos * x - sin * y, sin * x + cos * y) for x, y in points]
@@ -176,7 +176,7 @@ def place_labels(nodes: Sequence[tuple[Point, tuple[str, ...]]], marker: Point) 
     left, above, below, the diagonals), then ever farther out, with a leader line, on rings
     8 units apart. Crowded nodes choose first; if one finds no spot it goes first in a new
     round. Only when no order works may leader lines pass over other points (never over
-    the marker). A node under the marker (an attention check) is labelled beside the marker.
+    the marker). A node under the marker (an attention check) is labeled beside the marker.
     """
     circles = [(x, y, POINT_R) for (x, y), _ in nodes] + [(*marker, MARKER_R)]
     for over_points in (False, True):
@@ -301,7 +301,7 @@ def _boxes_distance(a: Box, b: Box) -> float:
 
 
 def _box_circle_distance(box: Box, circle: Circle) -> float:
-    """Distance from the circle's centre to the box (0 inside it)."""
+    """Distance from the circle's center to the box (0 inside it)."""
     x, y, _ = circle
     dx = max(box[0] - x, 0.0, x - box[2])
     dy = max(box[1] - y, 0.0, y - box[3])
@@ -352,25 +352,25 @@ def _segments_cross(a: Segment, b: Segment) -> bool:
 # --- drawing -----------------------------------------------------------------------------
 
 
-def communication_plot(labelled: dict[str, list[float]], token: list[float]) -> str:
-    """An SVG of labelled tokens (name -> [x, y]) and one unlabelled token [x, y].
+def communication_plot(labeled: dict[str, list[float]], token: list[float]) -> str:
+    """An SVG of labeled tokens (name -> [x, y]) and one unlabelled token [x, y].
 
     Points closer than 5 units in the drawing share one node and one label ("cat / dog");
-    a labelled point under the "?" keeps its label beside the "?", which is drawn on top.
+    a labeled point under the "?" keeps its label beside the "?", which is drawn on top.
 
     Example:
         >>> svg = communication_plot({"cat": [0.1, 0.2], "truck": [0.9, 0.4]}, [0.5, 0.5])
         >>> svg.count('class="label"')
         2
     """
-    names = list(labelled)
-    drawn = fit_to_drawing([labelled[name] for name in names], token)
+    names = list(labeled)
+    drawn = fit_to_drawing([labeled[name] for name in names], token)
     marker = drawn[-1]
     nodes = _merge_close(dict(zip(names, drawn[:-1], strict=True)))
     labels = place_labels([(p, label_lines(group)) for p, group in nodes], marker)
     parts = [
         f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {WIDTH} {HEIGHT}" '
-        'class="space" role="img" aria-label="communication space with labelled points '
+        'class="space" role="img" aria-label="communication space with labeled points '
         'and one new point marked with a question mark">',
         f'<rect x="1" y="1" width="{WIDTH - 2}" height="{HEIGHT - 2}" class="frame"/>',
     ]
@@ -425,7 +425,7 @@ class Legibility:
     hull: float
     """The area of the points' convex hull as a fraction of the drawing's area."""
     points_under_marker: int = 0
-    """Labelled points whose centre the marker covers (by design in an attention check)."""
+    """Labeled points whose center the marker covers (by design in an attention check)."""
 
     @property
     def overlaps(self) -> int:
@@ -443,7 +443,7 @@ class DrawnMap:
     """What a drawn map shows, read back from its SVG."""
 
     points: list[Circle]
-    """The labelled nodes."""
+    """The labeled nodes."""
     marker: Circle
     """The "?" node, its stroke included."""
     lines: list[tuple[int, str, Box]]
@@ -455,7 +455,7 @@ def read_map(svg: str) -> DrawnMap:
     """Read a map drawn by ``communication_plot`` (or any SVG with its classes) back.
 
     Label lines are taken as boxes of ``label_width`` (a safe bound of the rendered width)
-    by ``ASCENT`` + ``DESCENT``; ``text-anchor`` is honoured, so maps drawn by other
+    by ``ASCENT`` + ``DESCENT``; ``text-anchor`` is honored, so maps drawn by other
     placements are read the same way.
     """
     ns = "{http://www.w3.org/2000/svg}"
@@ -520,8 +520,8 @@ def legibility(drawn: DrawnMap) -> Legibility:
     )
     outside = sum(1 for _, b in lines if b[0] < 0 or b[1] < 0 or b[2] > WIDTH or b[3] > HEIGHT)
     gap = min((_box_circle_distance(box, marker) - marker[2] for _, box in lines), default=math.inf)
-    centres = [(x, y) for x, y, _ in [*points, marker]]
-    xs, ys = [p[0] for p in centres], [p[1] for p in centres]
+    centers = [(x, y) for x, y, _ in [*points, marker]]
+    xs, ys = [p[0] for p in centers], [p[1] for p in centers]
     area = WIDTH * HEIGHT
     spread = (max(xs) - min(xs)) * (max(ys) - min(ys)) / area
     return Legibility(
@@ -532,7 +532,7 @@ def legibility(drawn: DrawnMap) -> Legibility:
         outside,
         gap,
         spread,
-        _hull_area(centres) / area,
+        _hull_area(centers) / area,
         sum(1 for p in points if math.dist(p[:2], marker[:2]) < marker[2]),
     )
 
@@ -563,7 +563,7 @@ def accuracy_chart(groups: dict[str, tuple[float, float, float]], chance: float 
 
     Each value is written above its interval's top, so no interval line crosses it, on a
     white halo that keeps it legible over the grid and the chance line; the chance line
-    is labelled in the right margin.
+    is labeled in the right margin.
     """
     width, height, left, right, top_margin, bottom = 560, 270, 48, 92, 26, 40
     inner_h = height - bottom - top_margin

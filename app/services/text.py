@@ -50,7 +50,7 @@ def invisible(ch: str) -> bool:
 
 
 def visible_text(value: str, what: str) -> str:
-    """``plain_text`` with invisible characters removed, then NFKC-normalised.
+    """``plain_text`` with invisible characters removed, then NFKC-normalized.
 
     What is left is what a reader sees: a label made only of zero-width characters becomes
     empty, and look-alike forms (full-width letters, ligatures, no-break spaces) become the

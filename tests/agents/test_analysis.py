@@ -50,7 +50,7 @@ def write_export(path: Path, groups: dict[str, tuple[int, float]], outliers: int
 def test_paper_chi_square_is_reproduced(tmp_path: Path) -> None:
     export = tmp_path / "responses.csv"
     write_export(export, PAPER)
-    result = analysis.analyse(analysis.read_export(export), analysis.AnalysisConfig("BERT"))
+    result = analysis.analyze(analysis.read_export(export), analysis.AnalysisConfig("BERT"))
     assert result.groups["BERT"].samples == 597
     assert result.groups["BERT"].correct == 393
     assert result.groups["BERT"].unique_workers == 30
@@ -59,7 +59,7 @@ def test_paper_chi_square_is_reproduced(tmp_path: Path) -> None:
     assert result.pooled.p == pytest.approx(0.073, abs=0.0005)
     # Without Proto-1: chi2(1, N=1799) = 16.15, p < .0001.
     cfg = analysis.AnalysisConfig("BERT", exclude=("Proto-1",))
-    without = analysis.analyse(analysis.read_export(export), cfg)
+    without = analysis.analyze(analysis.read_export(export), cfg)
     assert without.pooled.n == 1799
     assert without.pooled.chi2 == pytest.approx(16.15, abs=0.005)
     assert without.pooled.p < 1e-4
@@ -69,8 +69,8 @@ def test_time_filter_drops_outliers_and_can_be_switched_off(tmp_path: Path) -> N
     export = tmp_path / "responses.csv"
     write_export(export, {"BERT": (100, 0.6), "Proto": (100, 0.8)}, outliers=2)
     responses = analysis.read_export(export)
-    on = analysis.analyse(responses, analysis.AnalysisConfig("BERT"))
-    off = analysis.analyse(responses, analysis.AnalysisConfig("BERT", sd_filter=None))
+    on = analysis.analyze(responses, analysis.AnalysisConfig("BERT"))
+    off = analysis.analyze(responses, analysis.AnalysisConfig("BERT", sd_filter=None))
     assert on.dropped_by_time == 2 and on.groups["BERT"].samples == 100
     assert off.dropped_by_time == 0 and off.groups["BERT"].samples == 102
 
@@ -117,9 +117,9 @@ def test_attention_checks_are_not_scored_and_can_exclude_workers(tmp_path: Path)
     rows += ["A,lazy,1,1000,0", "B,other,1,1000,0", "B,other,0,1000,0"]
     export.write_text(columns + "\n".join(rows) + "\n")
     responses = analysis.read_export(export)
-    kept = analysis.analyse(responses, analysis.AnalysisConfig("A", sd_filter=None))
+    kept = analysis.analyze(responses, analysis.AnalysisConfig("A", sd_filter=None))
     assert kept.groups["A"].samples == 3 and kept.failed_checks == 1
     cfg = analysis.AnalysisConfig("A", sd_filter=None, drop_failed_checks=True)
-    dropped = analysis.analyse(responses, cfg)
+    dropped = analysis.analyze(responses, cfg)
     assert dropped.groups["A"].samples == 2 and dropped.dropped_by_checks == 1
     assert dropped.groups["A"].unique_workers == 1

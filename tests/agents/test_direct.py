@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from agents import comm, data, direct, eval, language, listening, team
+from agents import comm, data, direct, evaluation, language, listening, team
 from agents.envs.reference import ReferenceConfig, ReferenceGame, all_holdouts
 
 HOLDOUT = ("cat", "truck")
@@ -109,7 +109,7 @@ def test_one_hot_label_out_stays_at_chance() -> None:
         for holdout in all_holdouts():
             cfg = team.TeamConfig(method="onehot", holdout=holdout, seed=seed)
             trained = direct.train_team_direct(cfg, features, labels, None, cfg_small)
-            result = eval.evaluate(trained.team, test_features, test_labels, trials=500)
+            result = evaluation.evaluate(trained.team, test_features, test_labels, trials=500)
             label_in.append(result["label_in"])
             label_out.append(result["label_out"])
     assert np.mean(label_in) > 0.7  # it did learn the seen classes
@@ -123,7 +123,7 @@ def test_proto_team_generalises_on_a_structured_space() -> None:
     cfg = team.TeamConfig(method="proto-hand", holdout=HOLDOUT)
     trained = direct.train_team_direct(cfg, features, labels, hand_tokens(), small(60))
     embed = language.load_embedder("hand").embed
-    result = eval.evaluate(trained.team, test_features, test_labels, embed=embed, trials=500)
+    result = evaluation.evaluate(trained.team, test_features, test_labels, embed=embed, trials=500)
     assert result["label_in"] > 0.7 and result["label_out"] > 0.9
 
 

@@ -1,4 +1,4 @@
-"""MADDPG: solves a tiny signalling game; refuses actors and configs that do not fit."""
+"""MADDPG: solves a tiny signaling game; refuses actors and configs that do not fit."""
 
 from __future__ import annotations
 

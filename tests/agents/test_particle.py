@@ -61,13 +61,13 @@ def test_nine_points_form_three_clusters_of_three() -> None:
     assert points[4].tolist() == pytest.approx([-100.0, 200 * math.sin(2 * math.pi / 3)], abs=1e-3)
     angles = torch.atan2(points[:, 1], points[:, 0])
     assert (angles[1] - angles[0]).item() == pytest.approx(0.3, abs=1e-6)
-    neighbour = 2 * 200 * math.sin(0.15)
+    neighbor = 2 * 200 * math.sin(0.15)
     distances = torch.cdist(points, points)
     for i in range(9):
         same = [j for j in range(9) if j // 3 == i // 3 and j != i]
         other = [j for j in range(9) if j // 3 != i // 3]
-        assert distances[i, same].max().item() <= 2 * neighbour + 1e-3
-        assert distances[i, other].min().item() > 4 * neighbour
+        assert distances[i, same].max().item() <= 2 * neighbor + 1e-3
+        assert distances[i, other].min().item() > 4 * neighbor
 
 
 def _still(env, batch: int) -> list[torch.Tensor]:

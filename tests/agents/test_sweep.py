@@ -59,9 +59,9 @@ def test_bad_sweeps_are_refused() -> None:
 
 
 def test_summary_is_mean_and_standard_error_in_percent() -> None:
-    mean, se = sweep.summarise([0.5, 0.7]) or (0.0, 0.0)
+    mean, se = sweep.summarize([0.5, 0.7]) or (0.0, 0.0)
     assert mean == pytest.approx(60.0) and se == pytest.approx(10.0)
-    assert sweep.summarise([]) is None
+    assert sweep.summarize([]) is None
 
 
 def test_a_sweep_writes_rows_resumes_and_prints_the_papers_table(

@@ -10,8 +10,7 @@ import pytest
 import torch
 from synthetic_features import clustered
 
-from agents import data, language, registry
-from agents import eval as evaluation
+from agents import data, evaluation, language, registry
 from agents import team as teams
 from agents.language import HAND_TABLE, LABELS
 

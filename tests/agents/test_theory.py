@@ -1,4 +1,4 @@
-"""The noisy-channel theory: Monte Carlo vs closed forms, the appendix, optimisation, errors."""
+"""The noisy-channel theory: Monte Carlo vs closed forms, the appendix, optimization, errors."""
 
 from __future__ import annotations
 

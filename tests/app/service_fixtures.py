@@ -44,12 +44,12 @@ def _write_images(root: Path) -> None:
 
 def _write_features(models: Path) -> None:
     rng = np.random.default_rng(1)
-    centres = rng.normal(size=(10, 10)).astype(np.float32) * 3
+    centers = rng.normal(size=(10, 10)).astype(np.float32) * 3
     tensors = {}
     for split, n in PER_CLASS.items():
         labels = np.repeat(np.arange(10), n)
         tensors[split] = torch.from_numpy(
-            centres[labels] + rng.normal(size=(len(labels), 10)).astype(np.float32)
+            centers[labels] + rng.normal(size=(len(labels), 10)).astype(np.float32)
         )
         tensors[f"{split}_labels"] = torch.from_numpy(labels.astype(np.uint8))
     registry.save(

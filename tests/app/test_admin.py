@@ -19,7 +19,7 @@ def test_admin_pages_need_login(client: TestClient) -> None:
     )
 
 
-def test_create_study_by_form_and_analyse(client: TestClient, admin: dict[str, str]) -> None:
+def test_create_study_by_form_and_analyze(client: TestClient, admin: dict[str, str]) -> None:
     assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
     response = client.post(
         "/admin/studies",

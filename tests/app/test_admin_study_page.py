@@ -210,7 +210,7 @@ def test_settings_are_editable_until_the_first_participant_starts(
         ({"trials_per_participant": 0}, "trials_per_participant"),
         ({"conditions": [{"name": "X", "team": "teams/none"}]}, "unknown team"),
         ({"conditions": [{"name": "Y", "team": teams["zero-shot"]}]}, "2-D"),
-        ({"colour": "red"}, "colour"),
+        ({"color": "red"}, "color"),
         ({"kind": "caption"}, "caption-collection studies have no teams"),
     ]:
         refused = client.patch(url, json=change, headers=admin)
@@ -312,10 +312,10 @@ def test_pilot_from_the_page_and_include_pilots(
     assert re.search(r'data-field="started">2<', ran.text)
     plain = client.get(url).text
     assert not re.search(r'data-field="started">2<', plain)
-    analysed = client.get(
+    analyzed = client.get(
         url, params={"baseline": "A", "include_pilot": "true", "time_filter": "off"}
     )
-    assert "vs pooled others" in analysed.text and "pilot runs included" in analysed.text
+    assert "vs pooled others" in analyzed.text and "pilot runs included" in analyzed.text
     refused = client.get(url, params={"baseline": "A", "time_filter": "off"})
     assert "no scored responses" in refused.text
     # Bad pilot requests: one sentence each, nothing run.

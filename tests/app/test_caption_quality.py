@@ -19,8 +19,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 from study_helpers import TRIAL_FORM, consent_and_start, create_study, enter
 
-from agents import data
-from agents import eval as evaluation
+from agents import data, evaluation
 from app import cli
 from app.config import Settings
 from app.services.errors import Invalid
@@ -44,7 +43,7 @@ INVISIBLE = [
 ]
 
 
-# --- normalisation ------------------------------------------------------------------------
+# --- normalization ------------------------------------------------------------------------
 
 
 @pytest.mark.parametrize("ch", INVISIBLE)

@@ -144,10 +144,10 @@ def test_token_plan_lists_one_pair_per_slot() -> None:
 
 def test_preview_map_is_made_up_and_seeded() -> None:
     study = _study("token", 6, seed=5)
-    labelled, token = design.preview_map(study)
-    assert len(labelled) == design.PREVIEW_LABELS and labelled == design.preview_map(study)[0]
-    assert token not in labelled.values()
-    assert design.preview_map(_study("token", 6, seed=6))[0] != labelled
+    labeled, token = design.preview_map(study)
+    assert len(labeled) == design.PREVIEW_LABELS and labeled == design.preview_map(study)[0]
+    assert token not in labeled.values()
+    assert design.preview_map(_study("token", 6, seed=6))[0] != labeled
 
 
 def test_slots_count_up_per_group_and_pilots_apart(

@@ -5,7 +5,7 @@ The solver sees every page of a run (the public MTurk preview, consent, instruct
 each trial), the SVG maps in them, the image URLs and bytes, the public image endpoint,
 and which picture shows which class (what a person sees; looked up in the database). It
 tries every trick that needs no understanding of the maps: remembering where each
-labelled class was drawn on any page and matching the "?" to it once maps are aligned on
+labeled class was drawn on any page and matching the "?" to it once maps are aligned on
 their common labels (or ruling a class out), matching image bytes to the public images,
 and regularities of position, class, key order and file size. The same solver scores far
 above chance on a deliberately leaky design (each map labels the other pairs' classes,
@@ -40,7 +40,7 @@ ALIGN_TOLERANCE = 1.5
 """Drawing units: maps of one space agree this well after alignment (coordinates are
 rounded to 0.1); a made-up map does not."""
 MATCH_TOLERANCE = 3.0
-"""A "?" this close to a remembered labelled point is taken to be that class."""
+"""A "?" this close to a remembered labeled point is taken to be that class."""
 SVG = re.compile(r"<svg\b.*?</svg>", re.DOTALL)
 IMAGE_URL = re.compile(r'src="(/[^"]+\.png)"')
 NS = "{http://www.w3.org/2000/svg}"
@@ -50,7 +50,7 @@ Point = tuple[float, float]
 
 @dataclass(frozen=True)
 class SeenMap:
-    """A map as drawn on a page: labelled points by class, and the "?" if there is one."""
+    """A map as drawn on a page: labeled points by class, and the "?" if there is one."""
 
     labels: dict[str, Point]
     marker: Point | None
@@ -73,7 +73,7 @@ def read_maps(html: str) -> list[SeenMap]:
             if "new" in c.get("class", "")
         ]
         texts = [t for t in root.iter(f"{NS}text") if "label" in t.get("class", "").split()]
-        assert len(texts) == len(known), "every labelled point has one label, in the same order"
+        assert len(texts) == len(known), "every labeled point has one label, in the same order"
         labels = {}
         for point, text in zip(known, texts, strict=True):
             for name in "".join(text.itertext()).split("/"):
@@ -288,7 +288,7 @@ def test_the_solver_beats_chance_on_a_leaky_design(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
     """The old design: trials alternate between two pairs and each map labels every class
-    but its own trial's pair, so a class held out in one trial is labelled in another."""
+    but its own trial's pair, so a class held out in one trial is labeled in another."""
     honest = design.participant_trials
 
     def leaky(study: Study, cond: Condition, slot: int, res: Resources) -> list[TrialSpec]:
@@ -301,7 +301,7 @@ def test_the_solver_beats_chance_on_a_leaky_design(
         ]
         for spec in mixed:
             if not spec.attention:
-                spec.labelled_tokens = source.labelled(
+                spec.labelled_tokens = source.labeled(
                     (str(spec.target_class), str(spec.distractor_class))
                 )
         return mixed

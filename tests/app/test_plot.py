@@ -1,7 +1,7 @@
 """The communication-space map: every label once, legible (nothing overlaps), points spread.
 
 Legibility is measured from the SVG alone (``plot.map_legibility``), over random point sets,
-coincident points, a "?" on a labelled point, hostile label text, and every map a token
+coincident points, a "?" on a labeled point, hostile label text, and every map a token
 study can draw for the committed 2-D teams and the baseline (the benchmark's maps).
 """
 
@@ -40,10 +40,10 @@ def assert_legible(svg: str) -> plot.Legibility:
 
 
 def test_plot_has_eight_labels_and_one_unlabelled_node() -> None:
-    labelled = {f"class{i}": [float(i), float(i % 3)] for i in range(8)}
-    svg = plot.communication_plot(labelled, [3.5, 1.0])
+    labeled = {f"class{i}": [float(i), float(i % 3)] for i in range(8)}
+    svg = plot.communication_plot(labeled, [3.5, 1.0])
     assert svg.count('class="known"') == 8 and svg.count('class="new"') == 1
-    assert label_texts(svg) == sorted(labelled)
+    assert label_texts(svg) == sorted(labeled)
     assert_legible(svg)
 
 
@@ -64,8 +64,8 @@ def test_many_coincident_names_wrap_onto_lines() -> None:
 
 def test_the_question_mark_on_a_labelled_point_keeps_that_label_beside_it() -> None:
     # An attention check: the "?" sits exactly on "horse".
-    labelled = {"horse": [0.0, 0.5], "ship": [1.0, 1.0], "cat": [0.5, 0.0]}
-    svg = plot.communication_plot(labelled, [0.0, 0.5])
+    labeled = {"horse": [0.0, 0.5], "ship": [1.0, 1.0], "cat": [0.5, 0.0]}
+    svg = plot.communication_plot(labeled, [0.0, 0.5])
     drawn = plot.read_map(svg)
     horse = next(box for _, text, box in drawn.lines if text == "horse")
     gap = plot._box_circle_distance(horse, drawn.marker) - drawn.marker[2]
@@ -101,17 +101,15 @@ def test_random_point_sets_never_overlap(seed: int) -> None:
     for number in range(60):
         n = rng.randint(1, 10)
         spread = rng.choice([1.0, 0.02])  # spread out, or one tight cluster
-        labelled: dict[str, list[float]] = {}
+        labeled: dict[str, list[float]] = {}
         for i, name in enumerate(rng.sample(sorted(CLASS_NAMES), n)):
-            same = labelled and rng.random() < 0.25  # some points coincide
-            point = list(labelled[next(iter(labelled))]) if same else None
-            labelled[name] = point or [rng.gauss(0, spread), rng.gauss(0, spread) * 0.2 * (i % 3)]
+            same = labeled and rng.random() < 0.25  # some points coincide
+            point = list(labeled[next(iter(labeled))]) if same else None
+            labeled[name] = point or [rng.gauss(0, spread), rng.gauss(0, spread) * 0.2 * (i % 3)]
         on_point = number % 4 == 0
-        token = (
-            list(rng.choice(list(labelled.values()))) if on_point else [rng.gauss(0, spread)] * 2
-        )
-        svg = plot.communication_plot(labelled, token)
-        assert names_in(svg) == sorted(labelled)
+        token = list(rng.choice(list(labeled.values()))) if on_point else [rng.gauss(0, spread)] * 2
+        svg = plot.communication_plot(labeled, token)
+        assert names_in(svg) == sorted(labeled)
         assert_legible(svg)
 
 
@@ -119,10 +117,10 @@ CLASS_NAMES = set(data.CLASSES)
 
 
 def test_the_fit_keeps_distances_and_fills_the_square() -> None:
-    labelled = [[0.0, 0.0], [1.0, 0.1], [0.3, 0.05], [0.7, 0.02]]
+    labeled = [[0.0, 0.0], [1.0, 0.1], [0.3, 0.05], [0.7, 0.02]]
     token = [0.5, 0.08]
-    drawn = plot.fit_to_drawing(labelled, token)
-    tokens = [*labelled, token]
+    drawn = plot.fit_to_drawing(labeled, token)
+    tokens = [*labeled, token]
     ratios = [
         math.dist(drawn[i], drawn[j]) / math.dist(tokens[i], tokens[j])
         for i in range(len(tokens))
@@ -138,16 +136,16 @@ def test_the_fit_keeps_distances_and_fills_the_square() -> None:
 
 def test_a_near_collinear_cloud_is_laid_along_the_diagonal() -> None:
     # Before, such a strip of tokens filled the width and a tenth of the height.
-    labelled = [[x / 10, (x % 2) * 0.02] for x in range(9)]
-    drawn = plot.fit_to_drawing(labelled, [0.45, 0.01])
+    labeled = [[x / 10, (x % 2) * 0.02] for x in range(9)]
+    drawn = plot.fit_to_drawing(labeled, [0.45, 0.01])
     xs, ys = [p[0] for p in drawn], [p[1] for p in drawn]
     assert min(max(xs) - min(xs), max(ys) - min(ys)) > 0.6 * (plot.WIDTH - 2 * plot.PAD)
 
 
 def test_labelled_points_keep_their_orientation_whatever_the_question_mark() -> None:
-    labelled = [[0.0, 0.0], [1.0, 0.3], [0.2, 0.9], [0.6, 0.5]]
-    one = plot.fit_to_drawing(labelled, [0.1, 0.1])
-    other = plot.fit_to_drawing(labelled, [0.9, 0.9])
+    labeled = [[0.0, 0.0], [1.0, 0.3], [0.2, 0.9], [0.6, 0.5]]
+    one = plot.fit_to_drawing(labeled, [0.1, 0.1])
+    other = plot.fit_to_drawing(labeled, [0.9, 0.9])
 
     def angle(points: list[tuple[float, float]]) -> float:
         return math.atan2(points[1][1] - points[0][1], points[1][0] - points[0][0])

@@ -157,9 +157,9 @@ def test_baseline_tokens_are_the_label_tokens_first_two_dims(
     export = client.get(f"/api/v1/studies/{study['id']}/export/responses.csv", headers=admin)
     row = next(csv.DictReader(io.StringIO(export.text)))
     tokens = language.label_tokens(embedder)[:, :2]
-    labelled = json.loads(row["labelled_tokens"])
-    assert len(labelled) == 8
-    for cls, point in labelled.items():
+    labeled = json.loads(row["labelled_tokens"])
+    assert len(labeled) == 8
+    for cls, point in labeled.items():
         assert abs(point[0] - tokens[data.CLASSES.index(cls)][0]) < 1e-5
     target = tokens[data.CLASSES.index(row["target_class"])]
     assert abs(json.loads(row["token"])[1] - target[1]) < 1e-5

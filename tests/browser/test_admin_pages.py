@@ -1,7 +1,7 @@
 """A newcomer's first session on the admin pages, in headless Chromium.
 
 Log in, create a token study with the team picker, edit a setting, run a pilot, watch
-the counts update without a reload as a participant answers, analyse, and create a
+the counts update without a reload as a participant answers, analyze, and create a
 caption study. Every page is screenshotted into test-artifacts/browser/.
 """
 
@@ -113,7 +113,7 @@ def test_newcomer_creates_edits_pilots_and_watches_counts(  # type: ignore[no-un
     shot("counts-live")
     # A single group's analysis is a binomial test against chance.
     Select(browser.find_element(By.ID, "baseline")).select_by_value("")
-    click(browser, "#analyse")
+    click(browser, "#analyze")
     assert "No comparison between groups" in browser.find_element(By.ID, "analysis").text
     assert "Time-filtered" in browser.find_element(By.ID, "filter-note").text
     assert browser.find_elements(By.ID, "settings-fixed")  # a participant started

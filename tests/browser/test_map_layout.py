@@ -126,16 +126,16 @@ def test_random_and_hostile_maps_overlap_nothing_in_the_real_font(
             rng.choice(HOSTILE) + f" {i}" if rng.random() < 0.3 else f"class{i}" for i in range(n)
         ]
         spread = 0.05 if cluster else 1.0
-        labelled: dict[str, list[float]] = {}
+        labeled: dict[str, list[float]] = {}
         for name in names:  # a fifth of the points coincide with the one before
-            last = list(labelled.values())[-1:]
+            last = list(labeled.values())[-1:]
             fresh = [rng.random() * spread, rng.random() * spread]
-            labelled[name] = list(last[0]) if last and rng.random() < 0.2 else fresh
-        if number % 3 == 0:  # an attention check: the "?" on a labelled point
-            token = list(rng.choice(list(labelled.values())))
+            labeled[name] = list(last[0]) if last and rng.random() < 0.2 else fresh
+        if number % 3 == 0:  # an attention check: the "?" on a labeled point
+            token = list(rng.choice(list(labeled.values())))
         else:
             token = [rng.random() * spread, rng.random() * spread]
-        svgs.append(plot.communication_plot(labelled, token))
+        svgs.append(plot.communication_plot(labeled, token))
     real = show(browser, tmp_path, svgs)
     check(svgs, real, "random")
     assert "<script>" not in "".join(svgs)

@@ -202,7 +202,7 @@ def test_experimenter_creates_analyses_and_exports(
     counts = browser.find_element(By.ID, "counts").text
     assert "BERT" in counts and "Proto-1" in counts
     shot("study")
-    click(browser, "#analyse")
+    click(browser, "#analyze")
     assert "vs pooled others" in browser.find_element(By.ID, "analysis").text
     shot("analysis")
     browser.find_element(By.ID, "export-responses").click()  # a download: no new page

@@ -8,8 +8,7 @@ import numpy as np
 import pytest
 from synthetic_features import clustered
 
-from agents import data
-from agents import eval as evaluation
+from agents import data, evaluation
 from agents import team as teams
 
 CAPTIONS = Path(__file__).resolve().parent.parent / "data" / "captions.csv"

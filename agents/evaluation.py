@@ -43,7 +43,6 @@ CONDITIONS: tuple[str, ...] = (
     "caption_in",
     "caption_out",
 )
-BINARY_CONDITIONS: tuple[str, ...] = ("binary_in", "binary_out")
 
 
 @dataclass(frozen=True)
@@ -118,9 +117,6 @@ def draw_trials(labels: np.ndarray, classes: tuple[int, ...], n: int, seed: int)
     target, distractor = sampler.pairs(n, generator)
     slot = torch.randint(2, (n,), generator=generator)
     return Trials(target.numpy(), distractor.numpy(), slot.numpy())
-
-
-MessageFn = Callable[[Trials], np.ndarray]
 
 
 def play(
