@@ -16,10 +16,13 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated
 
 import numpy as np
+from pydantic import Field, model_validator
 from scipy import stats
 
+from agents.config import settings
 from agents.errors import AnalysisError
 
 REQUIRED_COLUMNS = ("group", "worker_id", "correct", "duration_ms")
@@ -27,21 +30,27 @@ TRUE = {"1", "true", "True", "TRUE", "yes"}
 FALSE = {"0", "false", "False", "FALSE", "no"}
 
 
-@dataclass(frozen=True)
+@settings
 class AnalysisConfig:
     """How an export is analyzed; defaults follow the paper."""
 
     baseline: str | None = None
-    """The group compared with the others (the paper's BERT group); None: no comparison,
+    """The group compared with the others (the paper's BERT group); none: no comparison,
     only each group against chance."""
     exclude: tuple[str, ...] = ()
     """Groups left out entirely (the paper's second test drops Proto-1)."""
-    sd_filter: float | None = 3.0
+    sd_filter: Annotated[float, Field(gt=0)] | None = 3.0
     """Drop trials whose duration is outside mean +- this many SDs; None keeps all."""
-    chance: float = 0.5
+    chance: Annotated[float, Field(gt=0, lt=1)] = 0.5
     """Accuracy under guessing (two images)."""
     drop_failed_checks: bool = False
     """Drop every trial of a worker who failed an attention check (off, as in the paper)."""
+
+    @model_validator(mode="after")
+    def _baseline_is_kept(self) -> AnalysisConfig:
+        if self.baseline is not None and self.baseline in self.exclude:
+            raise ValueError(f"the baseline group {self.baseline!r} cannot also be excluded")
+        return self
 
 
 @dataclass(frozen=True)
@@ -139,6 +148,10 @@ def read_export(path: Path) -> list[Response]:
             return parse_rows(csv.DictReader(handle))
     except FileNotFoundError as exc:
         raise AnalysisError(f"{path} does not exist") from exc
+    except IsADirectoryError as exc:
+        raise AnalysisError(f"{path} is a folder, not a responses CSV") from exc
+    except UnicodeDecodeError as exc:
+        raise AnalysisError(f"{path} is not a UTF-8 CSV ({exc.reason})") from exc
 
 
 def parse_rows(rows: Iterable[Mapping[str, str]]) -> list[Response]:

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import re
 import types
 import typing
 from collections.abc import Callable, Iterable, Sequence
@@ -158,8 +159,7 @@ def add_flags(
         default = getattr(shown, name) if shown is not None else info.default
         if isinstance(default, tuple):
             default = ",".join(map(str, default))
-        description = (info.description or "").strip().split("\n\n")[0].replace("%", "%%")
-        help_text = f"{' '.join(description.split())} (default: {default})"
+        help_text = f"{_plain(info.description or '')} (default: {default})"
         optional, annotation = _is_optional(info.annotation)
         if annotation is bool and not optional:
             parser.add_argument(
@@ -168,10 +168,19 @@ def add_flags(
             continue
         choices = _choices(info.annotation)
         metavar = "{" + ",".join(map(str, choices)) + "}" if choices else name.upper()
+        if _sequence_of(annotation) is not None:
+            metavar += ",..."  # a tuple field takes comma-separated items
         parser.add_argument(
             flag, dest=name, type=_flag_type(cls, name), default=None, metavar=metavar,
             help=help_text,
         )  # fmt: skip
+
+
+def _plain(docstring: str) -> str:
+    """A field docstring's first paragraph as one line of help (no reST markup)."""
+    text = docstring.strip().split("\n\n")[0]
+    text = re.sub(r":\w+:`~?([^`]+)`", r"\1", text).replace("``", "")
+    return " ".join(text.split()).replace("%", "%%")
 
 
 def _flag_type(cls: type, name: str) -> Callable[[str], Any]:

@@ -20,6 +20,7 @@ import logging
 import os
 import pickle
 import tarfile
+import urllib.parse
 import urllib.request
 import zlib
 from collections.abc import Callable, Iterator
@@ -134,7 +135,10 @@ def import_path(path: Path, root: Path | None = None) -> dict[str, int]:
     if not path.exists():
         raise DataError(f"{path} does not exist")
     if path.is_dir():
-        splits = _read_image_tree(_iter_folder(path), str(path))
+        try:
+            splits = _read_image_tree(_iter_folder(path), str(path))
+        except OSError as exc:
+            raise DataError(f"{path}: cannot read {exc.filename} ({exc.strerror})") from exc
         source = "image-folder"
     else:
         try:
@@ -274,6 +278,10 @@ def _write_cache(arrays: Arrays, root: Path | None, *, source: str, origin: str)
 # --- fetching -------------------------------------------------------------------------
 
 
+DOWNLOAD_SCHEMES = ("http", "https", "ftp", "file")
+"""What urllib can download from."""
+
+
 def fetch(
     root: Path | None = None,
     url: str = OFFICIAL_URL,
@@ -285,6 +293,8 @@ def fetch(
     Args:
         progress: called with (bytes so far, total bytes or 0) while downloading.
     """
+    if urllib.parse.urlsplit(url).scheme not in DOWNLOAD_SCHEMES:
+        raise DataError(f"cannot download {url!r}: expected an http(s)://, ftp:// or file:// URL")
     downloads = (root or data_dir()) / "downloads"
     downloads.mkdir(parents=True, exist_ok=True)
     archive = downloads / url.rsplit("/", 1)[-1]

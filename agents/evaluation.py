@@ -30,8 +30,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agents import data
+from agents import data, methods
 from agents.envs.reference import ClassSampler, reward_matrix
+from agents.errors import DataError
 from agents.team import Team
 
 TRIALS = 500
@@ -82,16 +83,18 @@ def load_captions(path: Path) -> dict[int, list[str]]:
         with Path(path).open(newline="", encoding="utf-8") as handle:
             reader = csv.DictReader(handle)
             if reader.fieldnames is None or {"class", "text"} - set(reader.fieldnames):
-                raise ValueError(f"{path} must have the header 'class,text'")
+                raise DataError(f"{path} must have the header 'class,text'")
             for line, row in enumerate(reader, start=2):
                 cls, text = (row["class"] or "").strip(), (row["text"] or "").strip()
                 if cls not in names:
-                    raise ValueError(f"{path}:{line}: unknown class {cls!r}")
+                    raise DataError(f"{path}:{line}: unknown class {cls!r}")
                 if not text:
-                    raise ValueError(f"{path}:{line}: empty caption")
+                    raise DataError(f"{path}:{line}: empty caption")
                 captions.setdefault(names[cls], []).append(text)
-    except FileNotFoundError as exc:
-        raise FileNotFoundError(f"caption file {path} does not exist") from exc
+    except FileNotFoundError:
+        raise DataError(f"caption file {path} does not exist") from None
+    except (IsADirectoryError, UnicodeDecodeError) as exc:
+        raise DataError(f"caption file {path} is not a UTF-8 CSV file ({exc})") from None
     return captions
 
 
@@ -207,7 +210,7 @@ def _label_messages(
     team: Team, embed: Callable[[list[str]], np.ndarray] | None
 ) -> np.ndarray | None:
     """(10, c) the message for each class label, or None if the team cannot take one."""
-    if team.method == "onehot":
+    if methods.method(team.method).head == "one-hot":  # its labels are the class indices
         return np.eye(team.comm_dim, dtype=np.float32)
     if team.lexicon is None or embed is None:
         return None

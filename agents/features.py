@@ -21,15 +21,17 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
+from pydantic import Field, model_validator
 from safetensors.torch import load_file, save_file
 from torch import nn
 from torch.nn import functional as F
 
 from agents import data, registry
+from agents.config import settings
 
 log = logging.getLogger(__name__)
 
@@ -37,30 +39,39 @@ MEAN = (0.4914, 0.4822, 0.4465)
 STD = (0.2470, 0.2435, 0.2616)
 
 
-@dataclass(frozen=True)
+@settings
 class FeatureConfig:
     """How the feature extractor is trained."""
 
-    width: int = 32
+    width: Annotated[int, Field(ge=1)] = 32
     """Channels of the first block; the blocks have width, 2w, 4w, 8w (ResNet-9 uses 64)."""
-    epochs: int = 24
+    epochs: Annotated[int, Field(ge=1)] = 24
     """Training epochs (one-cycle schedule over all of them)."""
-    batch_size: int = 512
+    batch_size: Annotated[int, Field(ge=1)] = 512
     """Training batch size."""
-    lr: float = 0.2
+    lr: Annotated[float, Field(gt=0)] = 0.2
     """Peak learning rate of the one-cycle schedule (SGD, Nesterov momentum 0.9)."""
-    warmup_fraction: float = 0.25
+    warmup_fraction: Annotated[float, Field(ge=0, le=1)] = 0.25
     """Fraction of training spent ramping the learning rate up linearly."""
-    weight_decay: float = 5e-4
+    weight_decay: Annotated[float, Field(ge=0)] = 5e-4
     """L2 weight decay, as in the paper's SGD recipe."""
-    label_smoothing: float = 0.2
+    label_smoothing: Annotated[float, Field(ge=0, lt=1)] = 0.2
     """Cross-entropy label smoothing."""
-    pca_dims: int = 10
+    pca_dims: Annotated[int, Field(ge=1)] = 10
     """Dimensions kept by the PCA (the paper's 10)."""
-    seed: int = 0
+    seed: Annotated[int, Field(ge=0)] = 0
     """Seed for initialization, shuffling and augmentation."""
-    threads: int = 0
+    threads: Annotated[int, Field(ge=0)] = 0
     """Torch CPU threads; 0 keeps torch's default (all cores)."""
+
+    @model_validator(mode="after")
+    def _pca_fits_the_features(self) -> FeatureConfig:
+        if self.pca_dims > 8 * self.width:
+            raise ValueError(
+                f"pca_dims ({self.pca_dims}) cannot exceed the {8 * self.width} feature "
+                f"dimensions of width {self.width}"
+            )
+        return self
 
 
 def _conv_bn(c_in: int, c_out: int) -> nn.Sequential:
@@ -315,13 +326,13 @@ def build(
     )
     mean, components, ratio = fit_pca(train_x, cfg.pca_dims)
     metrics["pca_explained_variance"] = float(ratio.sum())
-    settings = asdict(cfg)
-    registry.save("features", "classifier", dict(model.state_dict()), settings, metrics, models)
+    recipe = asdict(cfg)
+    registry.save("features", "classifier", dict(model.state_dict()), recipe, metrics, models)
     pca = registry.save(
         "features",
         "pca",
         {"mean": torch.from_numpy(mean), "components": torch.from_numpy(components)},
-        settings,
+        recipe,
         {"explained_variance_ratio": ratio.tolist()},
         models,
     )
@@ -334,7 +345,7 @@ def build(
             "train_labels": torch.from_numpy(np.asarray(train.labels).copy()),
             "test_labels": torch.from_numpy(np.asarray(test.labels).copy()),
         },
-        settings,
+        recipe,
         metrics,
         models,
         pca_sha256=pca.sha256,

@@ -17,12 +17,14 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Literal
+from typing import Annotated, Literal
 
 import numpy as np
 import torch
+from pydantic import Field
 from torch.nn import functional as F
 
+from agents.config import settings
 from agents.maddpg import ExtraLoss
 from agents.nets import Actor
 
@@ -31,25 +33,20 @@ log = logging.getLogger(__name__)
 LossKind = Literal["mse", "ce"]
 
 
-@dataclass(frozen=True)
+@settings
 class GroundingConfig:
     """Supervised grounding settings; defaults are the paper's."""
 
-    examples: int = 100
+    examples: Annotated[int, Field(ge=1)] = 100
     """Supervised (image, communication) pairs (1,000 in the appendix variant)."""
-    max_epochs: int = 5000
+    max_epochs: Annotated[int, Field(ge=1)] = 5000
     """Upper bound on speaker pretraining epochs (full batch)."""
-    patience: int = 50
+    patience: Annotated[int, Field(ge=1)] = 50
     """Stop pretraining after this many epochs without a lower loss."""
-    lr: float = 0.01
+    lr: Annotated[float, Field(gt=0)] = 0.01
     """Adam learning rate of the pretraining."""
-    weight: float = 1.0
+    weight: Annotated[float, Field(ge=0)] = 1.0
     """Weight of the supervised loss when added to the speaker's policy loss."""
-
-    def __post_init__(self) -> None:
-        for name in ("examples", "max_epochs", "patience"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"GroundingConfig.{name} must be >= 1, got {getattr(self, name)}")
 
 
 @dataclass(frozen=True)

@@ -23,8 +23,8 @@ from agents.maddpg import ExtraLoss
 from agents.nets import Actor
 
 Objective = Literal["reward", "ce", "soft"]
-GROUNDED_METHODS = ("proto-bert", "proto-hand", "cont-bert", "onehot")
-"""Methods whose class messages are fixed label tokens the listener can be grounded on."""
+Pool = Literal["grounding", "all"]
+"""Targets of the listener loss: the speaker's grounding images, or every training image."""
 
 
 def choice_loss(logits: torch.Tensor, rewards: torch.Tensor, objective: Objective) -> torch.Tensor:
@@ -97,11 +97,23 @@ class GroundingPool:
         return draw_episodes(self.game, target, distractor, generator)
 
 
+def training_rows(game: ReferenceGame) -> torch.Tensor:
+    """(n,) row index of every image of the game's training classes."""
+    return torch.nonzero(torch.isin(game.labels, torch.tensor(game.classes))).flatten()
+
+
 def rows_of(game: ReferenceGame, inputs: torch.Tensor) -> torch.Tensor:
     """(n,) row index in the game's features of each of the (n, 10) grounding inputs."""
-    rows = torch.nonzero(torch.isin(game.labels, torch.tensor(game.classes))).flatten()
+    rows = training_rows(game)
     distance = torch.cdist(inputs, game.features[rows])  # (n, training images)
     return rows[distance.argmin(dim=1)]
+
+
+def pool_of(game: ReferenceGame, grounding_inputs: torch.Tensor, pool: Pool) -> GroundingPool:
+    """The listener loss's targets: the rows of the (n, 10) grounding inputs, or all
+    training images."""
+    rows = training_rows(game) if pool == "all" else rows_of(game, grounding_inputs)
+    return GroundingPool(game, rows)
 
 
 def label_loss(

@@ -32,12 +32,15 @@ import logging
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from typing import Annotated, Literal
 
 import torch
+from pydantic import Field
 from torch import nn
 from torch.nn import functional as F
 
 from agents import comm
+from agents.config import settings
 from agents.envs.base import Env
 from agents.nets import Actor, Critic
 
@@ -61,59 +64,39 @@ RoundCallback = Callable[[int, float], None]
 """``callback(round_index, mean_episode_return)`` after every rollout round."""
 
 
-@dataclass(frozen=True)
+CriticTarget = Literal["td", "monte-carlo"]
+
+
+@settings
 class MADDPGConfig:
     """MADDPG settings; defaults are the paper's human-agent reference-game values."""
 
-    episodes: int = 20_000
+    episodes: Annotated[int, Field(ge=1)] = 20_000
     """Training episodes in total."""
-    episodes_per_update: int = 50
+    episodes_per_update: Annotated[int, Field(ge=1)] = 50
     """Episodes rolled out (in parallel) between updates."""
-    batch_size: int = 1024
+    batch_size: Annotated[int, Field(ge=1)] = 1024
     """Transitions sampled from the replay buffer per update."""
-    buffer_size: int = 10_000
+    buffer_size: Annotated[int, Field(ge=1)] = 10_000
     """Replay buffer capacity, in transitions (one per agent-step of one episode)."""
-    tau: float = 1e-4
+    tau: Annotated[float, Field(gt=0, le=1)] = 1e-4
     """Soft-update rate of the target networks (0.01 in the agent-only worlds)."""
-    lr: float = 0.01
+    lr: Annotated[float, Field(gt=0)] = 0.01
     """Adam learning rate for actors and critics."""
-    gamma: float = 0.95
+    gamma: Annotated[float, Field(ge=0, le=1)] = 0.95
     """Discount factor."""
-    updates_per_round: int = 1
+    updates_per_round: Annotated[int, Field(ge=1)] = 1
     """Gradient updates per agent after each rollout round."""
-    grad_clip: float = 0.5
+    grad_clip: Annotated[float, Field(gt=0)] = 0.5
     """Gradient-norm clip for every network."""
-    logit_penalty: float = 1e-3
+    logit_penalty: Annotated[float, Field(ge=0)] = 1e-3
     """Weight of the mean squared raw policy outputs in the policy loss."""
-    exploration_noise: float = 0.1
+    exploration_noise: Annotated[float, Field(ge=0)] = 0.1
     """Std of Gaussian noise added to continuous outputs during rollouts."""
-    critic_target: str = "td"
+    critic_target: CriticTarget = "td"
     """"td": r + gamma * Q'(o', mu'(o')), the classic target through the target networks;
     "monte-carlo": the observed discounted return-to-go of the episode, which needs no
     bootstrapping (short episodes such as the two-step reference game)."""
-
-    def __post_init__(self) -> None:
-        positive = {
-            "episodes": self.episodes,
-            "episodes_per_update": self.episodes_per_update,
-            "batch_size": self.batch_size,
-            "buffer_size": self.buffer_size,
-            "updates_per_round": self.updates_per_round,
-        }
-        for name, value in positive.items():
-            if value < 1:
-                raise ValueError(f"MADDPGConfig.{name} must be >= 1, got {value}")
-        if not 0 < self.tau <= 1:
-            raise ValueError(f"MADDPGConfig.tau must be in (0, 1], got {self.tau}")
-        if not self.lr > 0:
-            raise ValueError(f"MADDPGConfig.lr must be > 0, got {self.lr}")
-        if not 0 <= self.gamma <= 1:
-            raise ValueError(f"MADDPGConfig.gamma must be in [0, 1], got {self.gamma}")
-        if self.critic_target not in ("td", "monte-carlo"):
-            raise ValueError(
-                "MADDPGConfig.critic_target must be 'td' or 'monte-carlo', "
-                f"got {self.critic_target!r}"
-            )
 
     @property
     def rounds(self) -> int:

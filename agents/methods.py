@@ -82,3 +82,10 @@ def method(name: str) -> Method:
         return METHODS[name]
     except KeyError:
         raise KeyError(f"unknown method {name!r}; expected one of {', '.join(METHODS)}") from None
+
+
+def reading(embedder: Embedder | None = None) -> tuple[str, ...]:
+    """The methods whose listeners read language (through ``embedder``, when given)."""
+    return tuple(
+        m.name for m in METHODS.values() if m.reads_language and embedder in (None, m.embedder)
+    )

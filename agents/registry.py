@@ -72,7 +72,7 @@ def save(
     root: Path | None = None,
     **extra: Any,
 ) -> Artifact:
-    """Write an artifact atomically (into a temporary folder, then renamed).
+    """Write an artifact atomically (into a staging folder, then swapped in; see agents.atomic).
 
     Example:
         >>> save("pca", "language", {"mean": torch.zeros(384)}, {"dims": 3})  # doctest: +SKIP
@@ -165,4 +165,6 @@ def list_artifacts(kind: str | None = None, root: Path | None = None) -> list[Ar
     if not base.exists():
         return []
     pattern = f"{kind}/*/{CONFIG}" if kind else f"*/*/{CONFIG}"
-    return sorted((read(p.parent) for p in base.glob(pattern)), key=lambda a: a.id)
+    # Hidden folders are saves in progress (agents.atomic's staging), not artifacts.
+    folders = [p.parent for p in base.glob(pattern) if not p.parent.name.startswith(".")]
+    return sorted((read(folder) for folder in folders), key=lambda a: a.id)

@@ -1,50 +1,46 @@
 """Sweeps: many teams trained and evaluated in parallel, one CSV row per team.
 
-Kinds (the paper's tables):
+Kinds (the paper's tables), each a row of :data:`KINDS`:
     zero-shot      cont-bert, proto-bert, proto-hand, one-hot x 24 holdouts x seeds
     ablation       proto-bert with noise (sigma 0.05) or none, R = paper or identity
     grounding1000  cont-bert, proto-bert, one-hot with 1,000 supervised examples
     binary         cont-bert, proto-bert evaluated with "animal"/"vehicle" labels
     human-study    the five proto-free human-study models (all classes, c = 2)
 
-Sweeps are resumable: rows already in the CSV (by key) are skipped. Workers are
-separate processes, each with one torch thread.
+Sweeps run on :mod:`agents.runner`: resumable (rows already in the CSV, by key, are
+skipped), refusing a CSV made with other settings, on local worker processes or Ray.
 """
 
 from __future__ import annotations
 
-import csv
 import functools
 import hashlib
 import json
 import logging
 import math
-import multiprocessing
+import socket
+import tempfile
 import time
-from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, replace
+from collections.abc import Callable, Mapping
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
-import torch
+from pydantic import Field, model_validator
 
 from agents import direct as directs
-from agents import evaluation, registry
+from agents import evaluation, registry, runner
 from agents import team as teams
+from agents.config import settings
 from agents.envs.reference import all_holdouts
+from agents.errors import ArtifactError
+from agents.methods import METHODS, MethodName
 
 log = logging.getLogger(__name__)
 
-KINDS: tuple[str, ...] = ("zero-shot", "ablation", "grounding1000", "binary", "human-study")
 COLUMNS: tuple[str, ...] = evaluation.CONDITIONS  # the paper's six table columns
-LABEL_NAMES = {
-    "cont-bert": "Cont (BERT)",
-    "proto-bert": "Proto (BERT)",
-    "proto-hand": "Proto (Hand)",
-    "onehot": "One-hot",
-    "proto-free": "Proto (free, human study)",
-}
+Holdout = tuple[str, str]
 
 # The paper's tables: mean % (standard error), in COLUMNS order; None where not reported.
 Cell = tuple[float, float] | None
@@ -75,6 +71,77 @@ PAPER: dict[str, dict[str, list[Cell]]] = {
 }
 
 
+# --- the sweep kinds, as data --------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Variant:
+    """One group of a table: a method and how its recipe differs from the kind's."""
+
+    method: MethodName
+    group: str = ""
+    """The table row its teams count towards (default: the method's label)."""
+    overrides: Mapping[str, Any] = field(default_factory=dict)
+    """TeamConfig fields that differ from the kind's recipe."""
+
+    @property
+    def label(self) -> str:
+        return self.group or METHODS[self.method].label
+
+
+def holdout_recipe(seed: int, holdout: Holdout | None) -> teams.TeamConfig:
+    """The paper's zero-shot recipe for one holdout."""
+    return teams.TeamConfig(holdout=holdout, seed=seed)
+
+
+def human_study_recipe(seed: int, holdout: Holdout | None) -> teams.TeamConfig:
+    """The human-study recipe (all ten classes)."""
+    return teams.human_study_config(seed)
+
+
+@dataclass(frozen=True)
+class Kind:
+    """One table: its variants and the recipe they change."""
+
+    variants: tuple[Variant, ...]
+    recipe: Callable[[int, Holdout | None], teams.TeamConfig] = holdout_recipe
+    per_holdout: bool = True
+    """One team per holdout and seed; False: one per seed, on all ten classes."""
+    save_every_seed: bool = False
+    """``save_teams`` saves every seed's team (else only seed 0's)."""
+
+
+def _ablation(sigma: float, reward: str) -> Variant:
+    noise = "yes" if sigma else "no"
+    relation = "!=" if reward == "paper" else "="
+    overrides = {"sigma": sigma, "reward": reward}
+    return Variant("proto-bert", f"noise {noise}, R {relation} I", overrides)
+
+
+KindName = Literal["zero-shot", "ablation", "grounding1000", "binary", "human-study"]
+KINDS: dict[KindName, Kind] = {
+    "zero-shot": Kind(
+        tuple(Variant(m) for m in ("cont-bert", "proto-bert", "proto-hand", "onehot"))
+    ),
+    "ablation": Kind(
+        tuple(
+            _ablation(s, r)
+            for s, r in ((0.05, "paper"), (0.05, "identity"), (0.0, "paper"), (0.0, "identity"))
+        )
+    ),
+    "grounding1000": Kind(
+        tuple(
+            Variant(m, overrides={"grounding_examples": 1000})
+            for m in ("cont-bert", "proto-bert", "onehot")
+        )
+    ),
+    "binary": Kind((Variant("cont-bert"), Variant("proto-bert"))),
+    "human-study": Kind(
+        (Variant("proto-free"),), human_study_recipe, per_holdout=False, save_every_seed=True
+    ),
+}
+
+
 @dataclass(frozen=True)
 class Job:
     """One team of a sweep."""
@@ -82,10 +149,12 @@ class Job:
     team: teams.TeamConfig
     group: str
     """The table row this team counts towards."""
-    trainer: str = "maddpg"
+    trainer: teams.Trainer = "maddpg"
     """"maddpg" (the paper's) or "direct" (:mod:`agents.direct`)."""
     direct: directs.DirectConfig | None = None
     """The direct trainer's settings (None: its defaults)."""
+    save: bool = False
+    """Keep the trained team in the models directory."""
 
     @property
     def key(self) -> str:
@@ -93,116 +162,62 @@ class Job:
         t = self.team
         settings = f"sigma{t.sigma:g}-{t.reward}-g{t.grounding_examples}"
         if self.trainer == "maddpg":
-            return f"{t.name}-{settings}-e{t.episodes}"
-        key = f"{directs.direct_name(t)}-{settings}"
+            return f"{teams.team_name(t)}-{settings}-e{t.episodes}"
+        key = f"{teams.team_name(t, 'direct')}-{settings}"
         if self.direct not in (None, directs.DirectConfig()):
             chosen = json.dumps(asdict(self.direct), sort_keys=True).encode()
             key += "-d" + hashlib.sha256(chosen).hexdigest()[:8]
         return key
 
 
-@dataclass(frozen=True)
+@settings
 class SweepConfig:
     """Which teams a sweep trains; defaults are the paper's full tables."""
 
-    kind: str = "zero-shot"
-    """One of KINDS."""
-    seeds: int = 5
+    kind: KindName = "zero-shot"
+    """The table: one of KINDS."""
+    seeds: Annotated[int, Field(ge=1)] = 5
     """Teams per holdout (seeds 0..seeds-1)."""
-    holdouts: int = 24
+    holdouts: Annotated[int, Field(ge=1, le=24)] = 24
     """Use the first this-many of the 24 (animal, vehicle) pairs."""
-    episodes: int | None = None
+    episodes: Annotated[int, Field(ge=1)] | None = None
     """Override the self-play episodes (None: the paper's)."""
-    trials: int = evaluation.TRIALS
+    trials: Annotated[int, Field(ge=1)] = evaluation.TRIALS
     """Evaluation trials per condition."""
-    workers: int = 2
-    """Parallel worker processes."""
     save_teams: bool = False
     """Also save every seed-0 team (and every human-study team) to the models directory."""
-    methods: tuple[str, ...] | None = None
+    methods: tuple[MethodName, ...] | None = None
     """Only these methods (None: all of the table's)."""
-    trainer: str = "maddpg"
+    trainer: teams.Trainer = "maddpg"
     """"maddpg" (the paper's) or "direct"."""
     direct: directs.DirectConfig | None = None
     """The direct trainer's settings (None: its defaults)."""
 
-    def __post_init__(self) -> None:
-        if self.trainer not in directs.TRAINERS:
-            raise ValueError(
-                f"unknown trainer {self.trainer!r}; expected one of {', '.join(directs.TRAINERS)}"
-            )
+    @model_validator(mode="after")
+    def _trainer_settings_match(self) -> SweepConfig:
         if self.trainer == "direct" and self.episodes is not None:
             raise ValueError("episodes apply to MADDPG; set the direct trainer's steps instead")
-        if self.kind not in KINDS:
-            raise ValueError(f"unknown sweep {self.kind!r}; expected one of {', '.join(KINDS)}")
-        if not 1 <= self.holdouts <= 24:
-            raise ValueError(f"holdouts must be 1..24, got {self.holdouts}")
-        for name in ("seeds", "trials", "workers"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.episodes is not None and self.episodes < 1:
-            raise ValueError(f"episodes must be >= 1, got {self.episodes}")
-        unknown = set(self.methods or ()) - set(teams.METHODS)
-        if unknown:
-            raise ValueError(
-                f"unknown method {', '.join(sorted(unknown))}; expected {', '.join(teams.METHODS)}"
-            )
+        if self.trainer == "maddpg" and self.direct is not None:
+            raise ValueError("direct settings need the direct trainer (trainer=direct)")
+        return self
 
 
 def jobs(cfg: SweepConfig) -> list[Job]:
     """Every team of the sweep, in a fixed order (seed-major, so early rows cover all)."""
-    pairs = all_holdouts()[: cfg.holdouts]
+    kind = KINDS[cfg.kind]
+    pairs: list[Holdout | None] = (
+        list(all_holdouts()[: cfg.holdouts]) if kind.per_holdout else [None]
+    )
+    variants = [v for v in kind.variants if cfg.methods is None or v.method in cfg.methods]
     out: list[Job] = []
-
-    def add(group: str, **settings: Any) -> None:
-        if cfg.methods is not None and settings["method"] not in cfg.methods:
-            return
-        team = teams.TeamConfig(**settings)
-        if cfg.episodes is not None:
-            team = replace(team, episodes=cfg.episodes)
-        out.append(Job(team, group, cfg.trainer, cfg.direct))
-
-    if cfg.kind == "human-study":
-        for seed in range(cfg.seeds):
-            team = teams.human_study_config(seed)
-            if cfg.episodes is not None:
-                team = replace(team, episodes=cfg.episodes)
-            out.append(Job(team, LABEL_NAMES["proto-free"], cfg.trainer, cfg.direct))
-        return out
     for seed in range(cfg.seeds):
         for pair in pairs:
-            if cfg.kind == "zero-shot":
-                for method in ("cont-bert", "proto-bert", "proto-hand", "onehot"):
-                    add(LABEL_NAMES[method], method=method, holdout=pair, seed=seed)
-            elif cfg.kind == "grounding1000":
-                for method in ("cont-bert", "proto-bert", "onehot"):
-                    add(
-                        LABEL_NAMES[method],
-                        method=method,
-                        holdout=pair,
-                        seed=seed,
-                        grounding_examples=1000,
-                    )
-            elif cfg.kind == "binary":
-                for method in ("cont-bert", "proto-bert"):
-                    add(LABEL_NAMES[method], method=method, holdout=pair, seed=seed)
-            else:  # ablation
-                for sigma, reward in (
-                    (0.05, "paper"),
-                    (0.05, "identity"),
-                    (0.0, "paper"),
-                    (0.0, "identity"),
-                ):
-                    noise = "yes" if sigma else "no"
-                    group = f"noise {noise}, R {'!=' if reward == 'paper' else '='} I"
-                    add(
-                        group,
-                        method="proto-bert",
-                        holdout=pair,
-                        seed=seed,
-                        sigma=sigma,
-                        reward=reward,
-                    )
+            for variant in variants:
+                team = replace(kind.recipe(seed, pair), method=variant.method, **variant.overrides)
+                if cfg.episodes is not None:
+                    team = replace(team, episodes=cfg.episodes)
+                save = cfg.save_teams and (seed == 0 or kind.save_every_seed)
+                out.append(Job(team, variant.label, cfg.trainer, cfg.direct, save))
     return out
 
 
@@ -223,7 +238,11 @@ class Context:
 
 @functools.cache
 def load_context(models: Path | None, captions: Path | None) -> Context:
-    """Load the committed features and both language embedders once per process."""
+    """Load the committed features and both language embedders once per process.
+
+    Reads ``features/cifar10`` and ``language/pca`` from ``models`` and the captions CSV:
+    what every machine that trains teams needs (not the CIFAR-10 images).
+    """
     from agents import features, language
 
     feats = features.load_features(models)
@@ -247,12 +266,12 @@ def run_team(
     direct: directs.DirectConfig | None = None,
 ) -> tuple[dict[str, Any], teams.Team]:
     """Train (with "maddpg" or "direct"), evaluate and optionally save one team."""
-    embedder = teams.EMBEDDERS.get(cfg.method)
+    embedder = METHODS[cfg.method].embedder
     tokens = context.label_tokens[embedder] if embedder else None
     trained = directs.train(cfg, *context.train, tokens, trainer, direct)
     started = time.perf_counter()
     team = trained.team
-    if cfg.method == "proto-free":
+    if METHODS[cfg.method].head == "learned-prototype":  # its class tokens are what it says
         team = replace(team, class_tokens=teams.most_frequent_tokens(team, *context.test))
     results = evaluation.evaluate(
         team,
@@ -274,27 +293,48 @@ def run_team(
     return metrics, team
 
 
-Task = tuple[Job, Path | None, Path | None, int, bool]
-"""(job, models dir, captions CSV, trials, save the team)."""
+def team_artifact(team: teams.Team, metrics: dict[str, Any]) -> runner.Artifact:
+    """The team as the artifact :func:`agents.team.save_team` writes, for the driver to save."""
+    with tempfile.TemporaryDirectory(prefix="protocomm-team-") as scratch:
+        saved = teams.save_team(team, metrics, Path(scratch))
+        meta, tensors = registry.load(saved.id, root=Path(scratch))
+    return runner.Artifact(meta.kind, meta.name, tensors, meta.config, meta.metrics)
 
 
-def _work(args: Task) -> tuple[Job, dict[str, Any]]:
-    job, models, captions, trials, save = args
-    torch.set_num_threads(1)
-    context = load_context(models, captions)
-    metrics, _ = run_team(job.team, context, trials, save, job.trainer, job.direct)
-    return job, metrics
+@dataclass(frozen=True)
+class Task:
+    """A job with what a worker needs to run it (the runner's job)."""
+
+    job: Job
+    models: Path
+    """The driver's models directory: every node reads the features and PCA at this path."""
+    captions: Path | None
+    trials: int
+    features_sha256: str
+    """The driver's image features, which every node must hold."""
+
+    @property
+    def key(self) -> str:
+        return self.job.key
+
+
+def train_and_evaluate(task: Task) -> runner.Outcome:
+    """One team, in a worker: its CSV row, and its weights when the job keeps them."""
+    job = task.job
+    features = registry.find("features/cifar10", task.models)
+    if features.sha256 != task.features_sha256:
+        raise ArtifactError(
+            f"{features.path} on {socket.gethostname()} is not the driver's image features "
+            f"({features.sha256[:12]}, the driver's {task.features_sha256[:12]}); "
+            "copy the driver's models folder to every node"
+        )
+    context = load_context(task.models, task.captions)
+    metrics, team = run_team(job.team, context, task.trials, False, job.trainer, job.direct)
+    artifacts = (team_artifact(team, metrics),) if job.save else ()
+    return runner.Outcome(_row(job, metrics), artifacts)
 
 
 # --- the sweep -----------------------------------------------------------------------------
-
-
-def read_rows(path: Path) -> list[dict[str, str]]:
-    """Rows already in a sweep CSV (empty if it does not exist)."""
-    if not path.exists():
-        return []
-    with path.open(newline="") as handle:
-        return list(csv.DictReader(handle))
 
 
 ROW_FIELDS = (
@@ -340,90 +380,59 @@ def _row(job: Job, metrics: dict[str, Any]) -> dict[str, Any]:
     return row
 
 
+def _sha256(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def recorded_settings(cfg: SweepConfig, models: Path, captions: Path | None) -> dict[str, Any]:
+    """What every row of a sweep's CSV shares; the scope (seeds, holdouts, methods) may grow."""
+    direct = (cfg.direct or directs.DirectConfig()) if cfg.trainer == "direct" else None
+    return {
+        "kind": cfg.kind,
+        "trials": cfg.trials,
+        "trainer": cfg.trainer,
+        "episodes": cfg.episodes,
+        "direct": asdict(direct) if direct else None,
+        "features_sha256": registry.find("features/cifar10", models).sha256,
+        "captions": str(captions.resolve()) if captions else None,
+        "captions_sha256": _sha256(captions) if captions else None,
+    }
+
+
+def describe_row(row: Mapping[str, Any]) -> str:
+    """One line per finished team: its key, scores and training time."""
+    return (
+        f"{row['key']}: label in {row['label_in']} out {row['label_out']}"
+        f" self in {row['self_in']} ({row['train_s']} s)"
+    )
+
+
 def run(
     cfg: SweepConfig,
     out: Path,
     models: Path | None = None,
     captions: Path | None = None,
-    progress: Callable[[int, int, dict[str, Any]], None] | None = None,
+    executor: runner.ExecutorConfig = runner.LOCAL,
+    describe: Callable[[Mapping[str, Any]], str] | None = None,
 ) -> list[dict[str, str]]:
-    """Run the sweep's missing teams, appending one CSV row each; returns all rows.
+    """Run the sweep's missing teams, appending one CSV row each; returns its teams' rows.
 
     Args:
-        out: the CSV; rows whose key it already holds are skipped (resume).
+        out: the CSV; rows whose key it already holds are skipped (resume). A CSV with
+            other columns, or made with other settings (:func:`recorded_settings`), is refused.
         models: models directory (features, language PCA; saved teams); None: the default.
         captions: ``class,text`` CSV for the Caption columns (None: no Caption columns).
-        progress: called as ``progress(done, total, row)`` after each team.
+        executor: local worker processes or a Ray cluster.
+        describe: a line to print per finished team (e.g. :func:`describe_row`).
     """
     models = models or registry.models_dir()
-    _check_header(out)
-    features_sha256 = registry.find("features/cifar10", models).sha256
-    _check_features(out, features_sha256)
-    done = {row["key"] for row in read_rows(out)}
-    todo = [job for job in jobs(cfg) if job.key not in done]
-    log.info("%s: %d teams done, %d to train", cfg.kind, len(done), len(todo))
-    out.parent.mkdir(parents=True, exist_ok=True)
-    config = {
-        **asdict(cfg),
-        "captions": str(captions) if captions else None,
-        "features_sha256": features_sha256,
-    }
-    out.with_suffix(".config.json").write_text(json.dumps(config, indent=2) + "\n")
-    tasks: list[Task] = [
-        (
-            job,
-            models,
-            captions,
-            cfg.trials,
-            cfg.save_teams and (job.team.seed == 0 or cfg.kind == "human-study"),
-        )
-        for job in todo
-    ]
-    for index, (job, metrics) in enumerate(_results(tasks, cfg.workers), start=1):
-        row = _row(job, metrics)
-        write_header = not out.exists() or out.stat().st_size == 0
-        with out.open("a", newline="") as handle:
-            writer = csv.DictWriter(handle, fieldnames=ROW_FIELDS)
-            if write_header:
-                writer.writeheader()
-            writer.writerow(row)
-        if progress is not None:
-            progress(index, len(tasks), row)
-    return read_rows(out)
-
-
-def _check_header(out: Path) -> None:
-    """Refuse to append to a CSV whose columns differ (rows would land under wrong headers)."""
-    if not out.exists() or out.stat().st_size == 0:
-        return
-    with out.open(newline="") as handle:
-        header = next(csv.reader(handle), [])
-    if tuple(header) != ROW_FIELDS:
-        raise ValueError(
-            f"{out} has other columns than this version writes; give a new --out or move it"
-        )
-
-
-def _check_features(out: Path, features_sha256: str) -> None:
-    """Refuse to extend a CSV whose teams were trained on other image features: its means
-    would mix two feature sets (configs written before this check carry no hash)."""
-    config = out.with_suffix(".config.json")
-    if not out.exists() or out.stat().st_size == 0 or not config.exists():
-        return
-    recorded = json.loads(config.read_text()).get("features_sha256")
-    if recorded not in (None, features_sha256):
-        raise ValueError(
-            f"{out} holds teams trained on other image features ({recorded[:12]}, now "
-            f"{features_sha256[:12]}); give a new --out or move it"
-        )
-
-
-def _results(tasks: list[Task], workers: int) -> Iterator[tuple[Job, dict[str, Any]]]:
-    if workers == 1 or len(tasks) <= 1:
-        yield from map(_work, tasks)
-        return
-    with multiprocessing.get_context("spawn").Pool(workers) as pool:
-        yield from pool.imap_unordered(_work, tasks)
+    settings = recorded_settings(cfg, models, captions)
+    features = settings["features_sha256"]
+    tasks = [Task(job, models, captions, cfg.trials, features) for job in jobs(cfg)]
+    return runner.run(
+        tasks, train_and_evaluate, out, ROW_FIELDS, settings, executor,
+        describe=describe, models=models,
+    )  # fmt: skip
 
 
 # --- the table -----------------------------------------------------------------------------

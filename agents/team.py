@@ -6,13 +6,10 @@ This module is the contract the web service codes against::
     messages = team.speak(features)                 # (n, 10) -> (n, comm_dim), greedy
     probs = team.listen(messages, candidates)       # (n, comm_dim), (n, 2, 10) -> (n, 2)
 
-Methods (``TeamConfig.method``):
-    proto-bert  prototype tokens fixed to the Sentence-BERT label tokens, MSE grounding
-    proto-hand  prototype tokens fixed to the paper's hand-crafted label tokens
-    cont-bert   continuous (tanh) messages grounded on the Sentence-BERT label tokens
-    onehot      one-hot messages (c = 10) grounded on the class labels
-    proto-free  learnable tokens, cross-entropy grounding of the softmax layer only
-                (the human-study models: c = 2, all ten classes, sigma 0.2)
+A team's method (``TeamConfig.method``) is a row of the method table, :mod:`agents.methods`.
+Both trainers, MADDPG (:func:`train_team`) and the direct one (:mod:`agents.direct`),
+start from :func:`prepare` (seeding, game, agents, grounding pairs) and end with
+:func:`trained_team`; :func:`team_name` and :func:`team_settings` name and describe the result.
 
 Teams are registry artifacts of kind "teams": the actors' weights plus a JSON config with
 method, holdout, settings and metrics. Features given to ``speak``/``listen`` are the raw
@@ -26,96 +23,106 @@ import time
 from collections import Counter
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Annotated, Any, Literal
 
 import numpy as np
 import torch
+from pydantic import Field, field_validator, model_validator
 from torch import nn
 
-from agents import comm, data, grounding, listening, maddpg, registry
+from agents import comm, data, grounding, listening, maddpg, methods, registry
+from agents.config import settings
 from agents.envs.reference import (
+    FEATURE_DIM,
     ReferenceConfig,
     ReferenceGame,
+    RewardKind,
     check_holdout,
     listener_observation,
 )
 from agents.nets import Actor
 
+if TYPE_CHECKING:
+    from agents.direct import DirectConfig
+
 log = logging.getLogger(__name__)
 
 KIND = "teams"
-METHODS: tuple[str, ...] = ("proto-bert", "proto-hand", "cont-bert", "onehot", "proto-free")
-EMBEDDERS = {"proto-bert": "bert", "proto-hand": "hand", "cont-bert": "bert"}
+# Two views of the method table (agents.methods), for the sweeps, the CLI and bench/.
+Trainer = Literal["maddpg", "direct"]
+"""How a team is trained: MADDPG (the paper's, here) or end to end (:mod:`agents.direct`)."""
 
 
-@dataclass(frozen=True)
+@settings
 class TeamConfig:
     """One team's recipe; defaults are the paper's zero-shot proto-bert team."""
 
-    method: str = "proto-bert"
-    """One of METHODS."""
+    method: methods.MethodName = "proto-bert"
+    """How the speaker talks and is grounded (one row of the table in agents.methods)."""
     holdout: tuple[str, str] | None = None
     """(animal, vehicle) never seen in training; None trains on all ten classes."""
-    seed: int = 0
+    seed: Annotated[int, Field(ge=0)] = 0
     """Seeds initialization, episodes, noise and the grounding set."""
-    z: int = 10
+    z: Annotated[int, Field(ge=1)] = 10
     """Number of prototypes (prototype methods)."""
-    comm_dim: int | None = None
-    """Channel dimension; None means the method's paper value (10 one-hot, else 3)."""
-    sigma: float = 0.05
+    comm_dim: Annotated[int, Field(ge=1)] | None = None
+    """Channel dimension c; none: the method's (10 for onehot, else 3)."""
+    sigma: Annotated[float, Field(ge=0)] = 0.05
     """Training channel noise."""
-    reward: str = "paper"
-    """Reward matrix: "paper" or "identity"."""
-    temperature: float = 1.0
+    reward: RewardKind = "paper"
+    """Reward matrix: "paper" (1 / 0.75 same group / 0) or "identity"."""
+    temperature: Annotated[float, Field(gt=0)] = 1.0
     """Gumbel-softmax temperature (1.0 in the human-agent experiments)."""
-    episodes: int = 20_000
+    episodes: Annotated[int, Field(ge=1)] = 20_000
     """Self-play episodes."""
-    grounding_examples: int = 100
+    grounding_examples: Annotated[int, Field(ge=1)] = 100
     """Supervised image -> communication pairs."""
-    updates_per_round: int = 1
+    updates_per_round: Annotated[int, Field(ge=1)] = 1
     """MADDPG updates after every 50 episodes."""
-    critic_target: str = "td"
+    critic_target: maddpg.CriticTarget = "td"
     """MADDPG critic target: "td" (the paper's, through target networks) or "monte-carlo"."""
-    listener_grounding: float = 1.0
+    listener_grounding: Annotated[float, Field(ge=0)] = 1.0
     """MADDPG only: weight of the listener's loss on the grounding pairs (each pair's label
     message, through the noisy channel, must pick its image against another training
-    class; :mod:`agents.listening`); 0 grounds the speaker alone."""
+    class; see agents.listening); 0 grounds the speaker alone."""
 
-    def __post_init__(self) -> None:
-        if self.method not in METHODS:
+    @field_validator("holdout")
+    @classmethod
+    def _one_animal_then_one_vehicle(
+        cls, holdout: tuple[str, str] | None
+    ) -> tuple[str, str] | None:
+        return check_holdout(holdout)
+
+    @model_validator(mode="after")
+    def _fits_the_method(self) -> TeamConfig:
+        method = methods.METHODS[self.method]
+        classes = len(data.CLASSES)
+        if method.one_token_per_class and self.z != classes:
             raise ValueError(
-                f"unknown method {self.method!r}; expected one of {', '.join(METHODS)}"
+                f"{self.method} grounds one prototype per class, so z must be {classes}"
             )
-        if not isinstance(self.z, int) or self.z < 1:
-            raise ValueError(f"z must be an integer >= 1, got {self.z!r}")
-        if self.comm_dim is not None and self.comm_dim < 1:
-            raise ValueError(f"comm_dim must be >= 1, got {self.comm_dim}")
-        if self.method == "onehot" and self.comm_dim not in (None, len(data.CLASSES)):
-            raise ValueError("one-hot teams are grounded on the 10 class labels, so comm_dim is 10")
-        if self.method == "proto-free" and self.z != len(data.CLASSES):
-            raise ValueError("proto-free teams ground one prototype per class, so z must be 10")
-        if self.method in ("proto-bert", "proto-hand", "cont-bert") and self.channel_dim != 3:
-            raise ValueError(f"{self.method} uses 3-D label embeddings, so comm_dim must be 3")
-        if self.method in ("proto-bert", "proto-hand") and self.z != len(data.CLASSES):
-            raise ValueError(f"{self.method} fixes one token per class label, so z must be 10")
-        if not self.listener_grounding >= 0:
-            raise ValueError(f"listener_grounding must be >= 0, got {self.listener_grounding!r}")
-        object.__setattr__(self, "holdout", check_holdout(self.holdout))
-        _ = self.game  # validates sigma and reward
+        # Fixed class messages (label tokens, one-hot labels) set the channel's width.
+        if method.grounds_listener and self.channel_dim != method.channel_dim:
+            raise ValueError(
+                f"{self.method} sends {method.channel_dim}-D class messages, "
+                f"so comm_dim must be {method.channel_dim}"
+            )
+        return self
 
     @property
     def channel_dim(self) -> int:
         """The resolved channel dimension c."""
         if self.comm_dim is not None:
             return self.comm_dim
-        return len(data.CLASSES) if self.method == "onehot" else 3
+        return methods.METHODS[self.method].channel_dim
 
     @property
     def game(self) -> ReferenceConfig:
-        return ReferenceConfig(self.channel_dim, self.sigma, self.holdout, self.reward)  # type: ignore[arg-type]
+        """The game this team trains in."""
+        return ReferenceConfig(self.channel_dim, self.sigma, self.holdout, self.reward)
 
     @property
-    def trainer(self) -> maddpg.MADDPGConfig:
+    def maddpg_config(self) -> maddpg.MADDPGConfig:
         # The paper's TD targets with tau = 1e-4: the target critics barely move in 400
         # updates, so the speaker learns its messages from the grounding loss, the
         # listener from its critic (its step is terminal, so its target is the reward).
@@ -126,10 +133,16 @@ class TeamConfig:
         )
 
     @property
-    def name(self) -> str:
-        """Registry name, e.g. "proto-bert-cat-truck-s0" or "proto-free-all-s3"."""
-        where = "-".join(self.holdout) if self.holdout else "all"
-        return f"{self.method}-{where}-s{self.seed}"
+    def grounding_config(self) -> grounding.GroundingConfig:
+        return grounding.GroundingConfig(examples=self.grounding_examples)
+
+
+def team_name(cfg: TeamConfig, trainer: Trainer = "maddpg") -> str:
+    """Registry name, e.g. "proto-bert-cat-truck-s0", "proto-bert-direct-cat-truck-s0" or
+    "proto-free-all-s3" (the paper's trainer, MADDPG, goes unnamed)."""
+    where = "-".join(cfg.holdout) if cfg.holdout else "all"
+    trained_by = "" if trainer == "maddpg" else f"-{trainer}"
+    return f"{cfg.method}{trained_by}-{where}-s{cfg.seed}"
 
 
 def human_study_config(seed: int) -> TeamConfig:
@@ -211,43 +224,152 @@ def label_embeddings(embedder: str, models: Path | None = None) -> np.ndarray:
 
 
 def build_speaker(
-    cfg: TeamConfig, labels: np.ndarray | None, generator: torch.Generator
-) -> tuple[Actor, comm.LexiconMap | None, torch.Tensor, grounding.LossKind]:
-    """The speaker, its lexicon map, and the grounding target message of each class.
+    cfg: TeamConfig, label_tokens: np.ndarray | None, generator: torch.Generator
+) -> tuple[Actor, comm.LexiconMap | None, torch.Tensor]:
+    """The speaker, its lexicon map, and the grounding target of each class.
 
     Args:
-        labels: (10, 3) label embeddings for bert/hand methods, else None.
+        label_tokens: (10, w) label embeddings for methods that read language, else None.
+            A width other than the method's 3 builds a w-dimensional speaker (the
+            communication-dimension ablation); such a team trains and evaluates in memory
+            but cannot be saved, as saved teams of these methods are 3-D.
+        generator: draws the initial tokens of learnable prototypes.
 
-    Returns: (speaker, lexicon, class_messages (10, c), grounding loss kind).
+    Returns: (speaker, lexicon, class_messages): (10, c) the message each class's
+        grounding pairs target, or (z, z) one-hot prototype indices for cross-entropy
+        grounding.
     """
-    c = cfg.channel_dim
-    head: nn.Module
-    lexicon = None
-    if cfg.method in ("proto-bert", "proto-hand"):
-        assert labels is not None
-        lexicon = comm.LexiconMap.fit(labels, offset=0.5)
-        tokens = torch.from_numpy(lexicon(labels))  # (10, 3) inside (0, 1)
-        head = comm.PrototypeHead.lexicon(tokens, cfg.temperature)
-        messages = tokens
-    elif cfg.method == "cont-bert":
-        assert labels is not None
-        lexicon = comm.LexiconMap.fit(labels, offset=0.0)
-        head = comm.ContinuousHead(c)
-        messages = torch.from_numpy(lexicon(labels))
-    elif cfg.method == "onehot":
-        head = comm.OneHotHead(c, cfg.temperature)
-        messages = torch.eye(c)
-    else:  # proto-free
-        head = comm.PrototypeHead(cfg.z, c, cfg.temperature, generator=generator)
-        messages = torch.eye(cfg.z)
-    speaker = Actor(10, head, temperature=cfg.temperature)
-    loss: grounding.LossKind = "ce" if cfg.method == "proto-free" else "mse"
-    return speaker, lexicon, messages, loss
+    method = methods.METHODS[cfg.method]
+    lexicon, messages = _class_messages(method, cfg, label_tokens)
+    head = _head(method, cfg, messages, generator)
+    return Actor(FEATURE_DIM, head, temperature=cfg.temperature), lexicon, messages
+
+
+def _class_messages(
+    method: methods.Method, cfg: TeamConfig, label_tokens: np.ndarray | None
+) -> tuple[comm.LexiconMap | None, torch.Tensor]:
+    """The lexicon map (None: no language channel) and each class's grounding target."""
+    if method.lexicon_offset is None:
+        if label_tokens is not None:
+            raise ValueError(f"{method.name} teams take no label tokens")
+        return None, torch.eye(cfg.z if method.head == "learned-prototype" else cfg.channel_dim)
+    if label_tokens is None or label_tokens.ndim != 2 or len(label_tokens) != len(data.CLASSES):
+        shape = None if label_tokens is None else label_tokens.shape
+        raise ValueError(f"{method.name} teams need (10, w) label tokens, got {shape}")
+    lexicon = comm.LexiconMap.fit(label_tokens, offset=method.lexicon_offset)
+    return lexicon, torch.from_numpy(lexicon(label_tokens))  # (10, w)
+
+
+def _head(
+    method: methods.Method, cfg: TeamConfig, messages: torch.Tensor, generator: torch.Generator
+) -> nn.Module:
+    """The speaker's communication head; ``messages`` are the (10, c) class messages."""
+    if method.head == "lexicon-prototype":
+        return comm.PrototypeHead.lexicon(messages, cfg.temperature)
+    if method.head == "continuous":
+        return comm.ContinuousHead(messages.shape[1])
+    if method.head == "one-hot":
+        return comm.OneHotHead(cfg.channel_dim, cfg.temperature)
+    return comm.PrototypeHead(cfg.z, cfg.channel_dim, cfg.temperature, generator=generator)
+
+
+@dataclass(frozen=True)
+class Setup:
+    """What both trainers start from: the game, the untrained agents, their grounding."""
+
+    game: ReferenceGame
+    speaker: Actor
+    listener: Actor
+    lexicon: comm.LexiconMap | None
+    class_messages: torch.Tensor
+    """(10, c) each class's label message (see :func:`build_speaker`)."""
+    grounding_set: grounding.GroundingSet
+    """The speaker's supervised (image, message) pairs, from training classes only."""
+    embedder: str | None
+    """The language embedder the lexicon maps from, or None."""
+    generator: torch.Generator
+    """Seeded with the team's seed; training goes on drawing from it."""
+
+
+def prepare(
+    cfg: TeamConfig,
+    features: np.ndarray,
+    labels: np.ndarray,
+    label_tokens: np.ndarray | None = None,
+    feature_scale: float | None = None,
+) -> Setup:
+    """Seed, build the game and both agents, and draw the speaker's grounding pairs.
+
+    Args:
+        features: (n, 10) raw training features; labels: (n,) their classes.
+        label_tokens: (10, w) label embeddings for methods that read language (loaded
+            when None); their width sets the channel's.
+        feature_scale: features are divided by this (default: the std of all of them).
+    """
+    generator = torch.Generator().manual_seed(cfg.seed)
+    torch.manual_seed(cfg.seed)  # nn.Linear initialization draws from the global generator
+    embedder = methods.METHODS[cfg.method].embedder
+    if embedder is not None and label_tokens is None:
+        label_tokens = label_embeddings(embedder)
+    game_cfg = cfg.game
+    if label_tokens is not None:
+        game_cfg = replace(game_cfg, comm_dim=int(label_tokens.shape[1]))
+    game = ReferenceGame(features, labels, game_cfg, feature_scale=feature_scale)
+    speaker, lexicon, class_messages = build_speaker(cfg, label_tokens, generator)
+    listener = Actor(game.agents[1].obs_dim, None, 2, "discrete", temperature=cfg.temperature)
+    gset = grounding.make_set(
+        game.features.numpy(),
+        game.labels.numpy(),
+        game_cfg.train_classes,
+        class_messages,
+        cfg.grounding_examples,
+        generator,
+        methods.METHODS[cfg.method].grounding_loss,
+    )
+    return Setup(game, speaker, listener, lexicon, class_messages, gset, embedder, generator)
+
+
+def trained_team(
+    setup: Setup, cfg: TeamConfig, trainer: Trainer, direct: DirectConfig | None = None
+) -> Team:
+    """The setup's agents, trained by ``trainer``, as a usable (unsaved) Team."""
+    return Team(
+        id=f"{KIND}/{team_name(cfg, trainer)}",
+        sha256="",
+        method=cfg.method,
+        holdout=cfg.holdout,
+        comm_dim=setup.game.cfg.comm_dim,
+        class_tokens=None,
+        feature_scale=setup.game.feature_scale,
+        lexicon=setup.lexicon,
+        embedder=setup.embedder,
+        config=team_settings(cfg, trainer, direct),
+        speaker=setup.speaker.eval(),
+        listener=setup.listener.eval(),
+    )
+
+
+def team_settings(
+    cfg: TeamConfig, trainer: Trainer = "maddpg", direct: DirectConfig | None = None
+) -> dict[str, Any]:
+    """The JSON-able settings of a team: its recipe, its game, its trainer's and grounding's."""
+    if trainer == "maddpg":
+        trained_by: dict[str, Any] = {"maddpg": asdict(cfg.maddpg_config)}
+    else:
+        if direct is None:
+            raise ValueError(f"the settings of a {trainer} team need its trainer's config")
+        trained_by = {"trainer": trainer, "direct": asdict(direct)}
+    return {
+        "team": asdict(cfg),
+        "game": asdict(cfg.game),
+        **trained_by,
+        "grounding": asdict(cfg.grounding_config),
+    }
 
 
 @dataclass
 class TrainedTeam:
-    """What :func:`train_team` returns: a usable Team plus training figures."""
+    """What the trainers return: a usable Team plus training figures."""
 
     team: Team
     train_reward: float
@@ -262,64 +384,28 @@ def train_team(
     labels: np.ndarray,
     label_tokens: np.ndarray | None = None,
 ) -> TrainedTeam:
-    """Ground, pretrain and self-play one team on training features.
+    """Ground, pretrain and self-play one team with MADDPG on training features.
 
     Args:
         features: (n, 10) raw training features; labels: (n,) their classes.
-        label_tokens: (10, 3) label embeddings for bert/hand methods (loaded if None).
+        label_tokens: (10, w) label embeddings for methods that read language (loaded if None).
     """
     started = time.perf_counter()
-    generator = torch.Generator().manual_seed(cfg.seed)
-    torch.manual_seed(cfg.seed)  # nn.Linear initialization draws from the global generator
-    embedder = EMBEDDERS.get(cfg.method)
-    if embedder is not None and label_tokens is None:
-        label_tokens = label_embeddings(embedder)
-    env = ReferenceGame(features, labels, cfg.game)
-    speaker, lexicon, class_messages, loss_kind = build_speaker(cfg, label_tokens, generator)
-    listener = Actor(env.agents[1].obs_dim, None, 2, "discrete", temperature=cfg.temperature)
-    gset = grounding.make_set(
-        env.features.numpy(),
-        env.labels.numpy(),
-        cfg.game.train_classes,
-        class_messages,
-        cfg.grounding_examples,
-        generator,
-        loss_kind,
+    setup = prepare(cfg, features, labels, label_tokens)
+    gcfg = cfg.grounding_config
+    pre = grounding.pretrain(setup.speaker, setup.grounding_set, gcfg, setup.generator)
+    hooks = [grounding.hook(setup.grounding_set, gcfg.weight)]
+    if cfg.listener_grounding > 0 and methods.METHODS[cfg.method].grounds_listener:
+        pool = listening.pool_of(setup.game, setup.grounding_set.inputs, "grounding")
+        messages = setup.class_messages.float()
+        hooks.append(listening.hook(setup.game, pool, messages, cfg.listener_grounding))
+    actors = [setup.speaker, setup.listener]
+    result = maddpg.train(
+        setup.game, actors, cfg.maddpg_config, setup.generator, maddpg.combine(*hooks)
     )
-    gcfg = grounding.GroundingConfig(examples=cfg.grounding_examples)
-    pre = grounding.pretrain(speaker, gset, gcfg, generator)
-    hooks = [grounding.hook(gset, gcfg.weight)]
-    if cfg.listener_grounding > 0 and cfg.method in listening.GROUNDED_METHODS:
-        pool = listening.GroundingPool(env, listening.rows_of(env, gset.inputs))
-        messages = class_messages.float()
-        hooks.append(listening.hook(env, pool, messages, cfg.listener_grounding))
-    result = maddpg.train(env, [speaker, listener], cfg.trainer, generator, maddpg.combine(*hooks))
-    team = Team(
-        id=f"{KIND}/{cfg.name}",
-        sha256="",
-        method=cfg.method,
-        holdout=cfg.holdout,
-        comm_dim=cfg.channel_dim,
-        class_tokens=None,
-        feature_scale=env.feature_scale,
-        lexicon=lexicon,
-        embedder=embedder,
-        config=team_settings(cfg),
-        speaker=speaker.eval(),
-        listener=listener.eval(),
-    )
+    team = trained_team(setup, cfg, "maddpg")
     wall = time.perf_counter() - started
     return TrainedTeam(team, result.final_reward(), pre, wall, result.rewards)
-
-
-def team_settings(cfg: TeamConfig) -> dict[str, Any]:
-    """The JSON-able settings of a team: its recipe and the trainer's values."""
-    return {
-        "team": asdict(cfg),
-        "game": asdict(cfg.game),
-        "maddpg": asdict(cfg.trainer),
-        "grounding": asdict(grounding.GroundingConfig(examples=cfg.grounding_examples)),
-    }
 
 
 def most_frequent_tokens(
@@ -381,17 +467,14 @@ def list_teams(models: Path | None = None) -> list[Team]:
 def _team_from(meta: registry.Artifact, tensors: dict[str, torch.Tensor]) -> Team:
     config = meta.config
     try:
-        cfg = TeamConfig(**{**config["team"], "holdout": config["team"]["holdout"]})
+        cfg = TeamConfig(**config["team"])
         lexicon = comm.LexiconMap(**config["lexicon"]) if config.get("lexicon") else None
         if lexicon is not None:
             lexicon = replace(lexicon, center=tuple(lexicon.center))
         generator = torch.Generator().manual_seed(0)
-        labels = None
-        if cfg.method in EMBEDDERS:
-            labels = np.zeros((10, 3), dtype=np.float32)
-            labels[:, 0] = np.linspace(0, 1, 10)  # placeholder values; the state dict overwrites
-        speaker, _, _, _ = build_speaker(cfg, labels, generator)
-        listener = Actor(2 * 10 + cfg.channel_dim + 1, None, 2, "discrete", cfg.temperature)
+        speaker, _, _ = build_speaker(cfg, _placeholder_tokens(cfg), generator)
+        listener_obs = 2 * FEATURE_DIM + cfg.channel_dim + 1
+        listener = Actor(listener_obs, None, 2, "discrete", cfg.temperature)
         speaker.load_state_dict(_prefixed(tensors, "speaker."))
         listener.load_state_dict(_prefixed(tensors, "listener."))
     except (KeyError, TypeError, RuntimeError, ValueError) as exc:
@@ -412,6 +495,15 @@ def _team_from(meta: registry.Artifact, tensors: dict[str, torch.Tensor]) -> Tea
         speaker=speaker.eval(),
         listener=listener.eval(),
     )
+
+
+def _placeholder_tokens(cfg: TeamConfig) -> np.ndarray | None:
+    """Distinct (10, c) label tokens to build a lexicon speaker whose saved state replaces them."""
+    if methods.METHODS[cfg.method].lexicon_offset is None:
+        return None
+    tokens = np.zeros((len(data.CLASSES), cfg.channel_dim), dtype=np.float32)
+    tokens[:, 0] = np.linspace(0, 1, len(data.CLASSES))
+    return tokens
 
 
 def _prefixed(tensors: dict[str, torch.Tensor], prefix: str) -> dict[str, torch.Tensor]:

@@ -17,7 +17,7 @@ Three ways to get the expected reward of a game:
 * :func:`exact_expected_reward` — a closed form for z = 2, a numerical integral over
   the tokens' affine span when it has dimension <= 2 (e.g. any z = 3 game);
 * :func:`optimize` — projected gradient ascent on T through a smooth surrogate (a
-  softmax over the Bayes listener's expected rewards, with reparameterised noise).
+  softmax over the Bayes listener's expected rewards, with reparameterized noise).
 """
 
 from __future__ import annotations
@@ -25,18 +25,22 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Annotated, Any
 
 import numpy as np
 import torch
+from pydantic import Field, StrictInt, model_validator
 from scipy.special import ndtr
+
+from agents.config import build, settings
+from agents.errors import ConfigError
 
 log = logging.getLogger(__name__)
 
 PROB_TOLERANCE = 1e-6
 """How far a prior's sum may stray from 1."""
 CHUNK = 65536
-"""Monte Carlo trials evaluated per vectorised chunk (bounds memory)."""
+"""Monte Carlo trials evaluated per vectorized chunk (bounds memory)."""
 MAX_GRID_POINTS = 250_000
 """Largest grid :func:`exact_expected_reward` integrates on."""
 
@@ -297,21 +301,22 @@ def one_hot(z: int) -> np.ndarray:
 # --- optimization ---------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@settings
 class OptimizeConfig:
     """Projected gradient ascent on T through a softmax-listener surrogate."""
 
-    steps: int = 300
+    steps: Annotated[int, Field(ge=0)] = 300
     """Adam steps."""
-    lr: float = 0.02
+    lr: Annotated[float, Field(gt=0)] = 0.02
     """Adam learning rate on T (entries live in [0, 1])."""
-    samples: int = 1024
-    """Noise samples per token per step (reparameterised, redrawn every step)."""
-    temperature: float = 0.05
-    """Softmax temperature over the listener's expected rewards (0 = the Bayes listener)."""
-    eval_every: int = 20
+    samples: Annotated[int, Field(ge=1)] = 1024
+    """Noise samples per token per step (reparameterized, redrawn every step)."""
+    temperature: Annotated[float, Field(gt=0)] = 0.05
+    """Softmax temperature over the listener's expected rewards (towards 0: the Bayes
+    listener)."""
+    eval_every: Annotated[int, Field(ge=1)] = 20
     """Steps between checkpoints scored with the hard Bayes listener."""
-    eval_samples: int = 8192
+    eval_samples: Annotated[int, Field(ge=1)] = 8192
     """Noise samples per token for checkpoint scores (common to all checkpoints)."""
 
 
@@ -395,15 +400,11 @@ def surrogate_gradient(game: Game, samples: int, temperature: float, seed: int) 
 def optimize(game: Game, config: OptimizeConfig, seed: int) -> OptimizeResult:
     """Projected gradient ascent on T, starting from ``game.tokens``.
 
-    Each step redraws reparameterised noise, ascends the surrogate with Adam and clips
+    Each step redraws reparameterized noise, ascends the surrogate with Adam and clips
     T back into the unit cube. Every ``eval_every`` steps the tokens are scored with the
     hard Bayes listener on a fixed noise sample; the best checkpoint (the start
     included) is returned, so the score never decreases.
     """
-    if config.steps < 0 or config.samples < 1 or config.eval_every < 1:
-        raise ValueError("steps must be >= 0 and samples, eval_every >= 1")
-    if config.temperature <= 0:
-        raise ValueError(f"temperature must be positive, got {config.temperature}")
     generator = torch.Generator().manual_seed(seed)
     eval_noise = np.random.default_rng(seed).standard_normal((config.eval_samples, game.c))
     prior = torch.tensor(game.prior)
@@ -474,6 +475,55 @@ APPENDIX_CASES = (
 )
 
 
+Sigma = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+Trials = Annotated[StrictInt, Field(ge=2)]
+Seed = Annotated[StrictInt, Field(ge=0)]
+Matrix = tuple[tuple[float, ...], ...]
+
+
+@settings
+class MonteCarloConfig:
+    """The channel noise and the Monte Carlo draws that score a game."""
+
+    sigma: Sigma = APPENDIX_SIGMA
+    """Standard deviation of the channel's Gaussian noise."""
+    trials: Trials = APPENDIX_TRIALS
+    """Monte Carlo trials per score."""
+    seed: Seed = 0
+    """Seed of the Monte Carlo draws (and of optimize's noise and random start)."""
+
+
+@settings
+class GameSpec:
+    """A game and the Monte Carlo draws that score it: the ``theory simulate`` spec.
+
+    Example:
+        >>> GameSpec(tokens=((0.0,), (1.0,)), sigma=0.3).game().z
+        2
+    """
+
+    tokens: Matrix
+    """T: z rows of c numbers in [0, 1]."""
+    prior: tuple[float, ...] | None = None
+    """P: z probabilities (None: uniform)."""
+    reward: Matrix | None = None
+    """R: a z-by-z matrix (None: the identity)."""
+    sigma: Sigma = APPENDIX_SIGMA
+    """Standard deviation of the channel's Gaussian noise."""
+    trials: Trials = APPENDIX_TRIALS
+    """Monte Carlo trials."""
+    seed: Seed = 0
+    """Seed of the Monte Carlo draws."""
+
+    @model_validator(mode="after")
+    def _is_a_game(self) -> GameSpec:
+        self.game()  # Game checks shapes, the unit cube and the prior's sum
+        return self
+
+    def game(self) -> Game:
+        return Game.create(self.tokens, self.prior, self.reward, self.sigma)
+
+
 def evaluate(game: Game, trials: int, seed: int) -> dict[str, Any]:
     """Monte Carlo estimate plus the exact value when feasible, as a JSON-ready dict."""
     estimate = monte_carlo(game, trials, np.random.default_rng(seed))
@@ -486,62 +536,59 @@ def evaluate(game: Game, trials: int, seed: int) -> dict[str, Any]:
     return out
 
 
-def appendix_report(
-    sigma: float = APPENDIX_SIGMA, trials: int = APPENDIX_TRIALS, seed: int = 0
-) -> dict[str, Any]:
+def appendix_report(runs: MonteCarloConfig) -> dict[str, Any]:
     """One-hot vs the appendix's alternative tokens for both counter-examples."""
     cases = []
     for case in APPENDIX_CASES:
         row: dict[str, Any] = {"case": case.name, "prior": list(case.prior)}
         row["reward"] = [list(r) for r in case.reward]
         for label, tokens in (("one_hot", one_hot(3)), ("alternative", case.alternative)):
-            game = Game.create(tokens, case.prior, case.reward, sigma)
-            row[label] = {"tokens": np.asarray(tokens).tolist(), **evaluate(game, trials, seed)}
+            game = Game.create(tokens, case.prior, case.reward, runs.sigma)
+            row[label] = {
+                "tokens": np.asarray(tokens).tolist(),
+                **evaluate(game, runs.trials, runs.seed),
+            }
         row["paper"] = {"one_hot": case.paper_one_hot, "alternative": case.paper_alternative}
         cases.append(row)
-    return {"sigma": sigma, "sigma_is": "standard deviation", "trials": trials, "cases": cases}
+    return {
+        "sigma": runs.sigma,
+        "sigma_is": "standard deviation",
+        "trials": runs.trials,
+        "cases": cases,
+    }
 
 
-def parse_spec(spec: Any) -> tuple[Game, int, int]:
-    """Read a ``simulate`` spec dict: tokens, optional prior/reward/sigma/trials/seed.
-
-    Returns:
-        (game, trials, seed).
-    """
+def parse_spec(spec: Any) -> GameSpec:
+    """A ``simulate`` spec (JSON's dict) as a GameSpec; ConfigError says what is wrong."""
     if not isinstance(spec, dict):
-        raise ValueError('the spec must be a JSON object with at least a "tokens" field')
-    known = {"tokens", "prior", "reward", "sigma", "trials", "seed"}
-    unknown = sorted(set(spec) - known)
-    if unknown:
-        raise ValueError(f"unknown spec field(s) {unknown}; expected some of {sorted(known)}")
-    if "tokens" not in spec:
-        raise ValueError('the spec needs a "tokens" field: a list of z rows of c numbers')
-    trials, seed = spec.get("trials", APPENDIX_TRIALS), spec.get("seed", 0)
-    for name, value in (("trials", trials), ("seed", seed)):
-        if not isinstance(value, int) or isinstance(value, bool):
-            raise ValueError(f"{name} must be an integer, got {value!r}")
-    sigma = spec.get("sigma", APPENDIX_SIGMA)
-    if not isinstance(sigma, int | float) or isinstance(sigma, bool):
-        raise ValueError(f"sigma must be a number, got {sigma!r}")
-    game = Game.create(spec["tokens"], spec.get("prior"), spec.get("reward"), float(sigma))
-    return game, trials, seed
+        raise ConfigError('the spec must be a JSON object with at least a "tokens" field')
+    return build(GameSpec, **spec)
 
 
 def initial_tokens(init: Any, z: int, c: int, seed: int) -> np.ndarray:
-    """Starting tokens, shape (z, c): "one-hot" (z <= c), "random" (uniform, seeded) or a matrix."""
+    """Starting tokens, shape (z, c): "one-hot" (z <= c), "random" (uniform, seeded) or a matrix.
+
+    Raises:
+        ConfigError: for a start that does not fit z and c.
+    """
     if z < 1 or c < 1:
-        raise ValueError(f"z and c must be at least 1, got z={z}, c={c}")
+        raise ConfigError(f"z and c must be at least 1, got z={z}, c={c}")
     if isinstance(init, str):
         if init == "one-hot":
             if z > c:
-                raise ValueError(f"one-hot start needs z <= c, got z={z}, c={c}; use --init random")
+                raise ConfigError(
+                    f"one-hot start needs z <= c, got z={z}, c={c}; use --init random"
+                )
             return np.eye(z, c)
         if init == "random":
             return np.random.default_rng(seed).random((z, c))
-        raise ValueError(f'init must be "one-hot", "random" or a matrix, got {init!r}')
-    tokens = _as_matrix(init, "init")
+        raise ConfigError(f'init must be "one-hot", "random" or a matrix, got {init!r}')
+    try:
+        tokens = _as_matrix(init, "init")
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
     if tokens.shape != (z, c):
-        raise ValueError(f"init must be ({z}, {c}), got {tokens.shape}")
+        raise ConfigError(f"init must be ({z}, {c}), got {tokens.shape}")
     return tokens
 
 

@@ -7,39 +7,56 @@ The entry point lives here, above both packages, so that ``agents`` never import
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import sys
 from collections.abc import Sequence
 
 from agents import cli as science
+from agents.errors import UsageError
 from app.services.errors import ServiceError
+
+
+def _service_errors_are_usage_errors(run: science.Run) -> science.Run:
+    """The service's one-sentence errors (ServiceError, a database it cannot use) become
+    UsageErrors, which the CLI prints with exit 2."""
+
+    @functools.wraps(run)
+    def wrapped(args: argparse.Namespace) -> None:
+        from app.db import UnusableDatabase  # alembic and SQLAlchemy: only for these commands
+
+        try:
+            run(args)
+        except (ServiceError, UnusableDatabase) as exc:
+            raise UsageError(str(exc)) from exc
+
+    return wrapped
 
 
 def _cmd_serve(args: argparse.Namespace) -> None:
     from app.serve import ServeOptions, serve
 
-    serve(ServeOptions(args.host, args.port, args.workers, args.log_level, not args.no_access_log))
+    options = ServeOptions(
+        args.host, args.port, args.workers, args.log_level, not args.no_access_log
+    )
+    serve(options)  # its start failures are StartFailure, a UsageError
 
 
+@_service_errors_are_usage_errors
 def _cmd_pilot(args: argparse.Namespace) -> None:
     from app.services.pilot import pilot_from_settings
 
-    try:
-        report = pilot_from_settings(args.study, args.participants, args.team, args.seed)
-    except ServiceError as exc:
-        raise science.UsageError(str(exc)) from exc
+    report = pilot_from_settings(args.study, args.participants, args.team, args.seed)
     print(json.dumps(report.to_json(), indent=2))
 
 
+@_service_errors_are_usage_errors
 def _cmd_evaluate_captions(args: argparse.Namespace) -> None:
     from app.services.loop import evaluate_from_settings
 
-    try:
-        scores = evaluate_from_settings(
-            args.study, args.team, args.trials, args.seed, args.include_pilot
-        )
-    except ServiceError as exc:
-        raise science.UsageError(str(exc)) from exc
+    scores = evaluate_from_settings(
+        args.study, args.team, args.trials, args.seed, args.include_pilot
+    )
     print(json.dumps(scores, indent=2))
 
 

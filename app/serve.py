@@ -27,6 +27,7 @@ from typing import Any
 
 import uvicorn
 
+from agents.errors import UsageError
 from app.config import Settings
 from app.connection_limits import ConnectionLimits
 
@@ -58,15 +59,41 @@ class ServeOptions:
         }
 
 
+class StartFailure(UsageError):
+    """The service cannot start for a reason its operator can fix (a flag, a taken port,
+    a setting, a database it cannot use)."""
+
+
+def _settings() -> Settings:
+    try:
+        return Settings()
+    except ValueError as exc:  # pydantic's ValidationError: a bad PROTOCOMM_* variable
+        raise StartFailure(str(exc)) from exc
+
+
+def _loaded(config: uvicorn.Config) -> uvicorn.Config:
+    """``config`` with its app built (database, secrets, models). The app factory's
+    start-up checks raise ValueErrors with one sentence (bad settings,
+    app.db.UnusableDatabase); they become StartFailures, without a traceback."""
+    try:
+        config.load()
+    except ValueError as exc:
+        raise StartFailure(str(exc)) from exc
+    return config
+
+
 def serve(options: ServeOptions) -> None:
     """Serve until stopped; each worker sizes its torch threads by ``WEB_CONCURRENCY``."""
     if options.workers < 1:
-        raise ValueError(f"--workers must be at least 1, got {options.workers}")
+        raise StartFailure(f"--workers must be at least 1, got {options.workers}")
     os.environ["WEB_CONCURRENCY"] = str(options.workers)
     if options.limits is None:
-        options = replace(options, limits=ConnectionLimits.from_settings(Settings()))
+        options = replace(options, limits=ConnectionLimits.from_settings(_settings()))
     if options.workers == 1:
-        uvicorn.run(APP, host=options.host, port=options.port, **options.uvicorn_kwargs())
+        config = uvicorn.Config(
+            APP, host=options.host, port=options.port, **options.uvicorn_kwargs()
+        )
+        uvicorn.Server(_loaded(config)).run()
         return
     _refuse_a_taken_port(options.host, options.port)
     sockets = [_listening_socket(options.host, options.port) for _ in range(options.workers)]
@@ -103,7 +130,7 @@ def _bind(host: str, port: int, share: bool) -> socket.socket:
         sock.bind((host, port))
     except OSError as exc:
         sock.close()
-        raise ValueError(f"cannot listen on {host}:{port}: {exc.strerror}") from exc
+        raise StartFailure(f"cannot listen on {host}:{port}: {exc.strerror}") from exc
     return sock
 
 
@@ -166,7 +193,7 @@ class Supervisor:
                 self._read_reports()
                 self._restart_the_dead(time.monotonic())
                 if all(slot.start_failure for slot in self.slots):
-                    raise ValueError(self.slots[0].start_failure)
+                    raise StartFailure(self.slots[0].start_failure)
         finally:
             self._stop_workers()
 
@@ -223,8 +250,8 @@ def _worker(sock: socket.socket, options: ServeOptions, reports: Connection) -> 
     config = uvicorn.Config(APP, **options.uvicorn_kwargs())
     config.configure_logging()
     try:
-        config.load()  # the app factory: database, secrets, models
-    except ValueError as exc:  # a start-up check's sentence (app.db.UnusableDatabase): no traceback
+        _loaded(config)
+    except StartFailure as exc:
         reports.send(str(exc))
         sys.exit(START_FAILED)
     reports.send(None)

@@ -16,20 +16,20 @@ In/Out and never used for tuning. Neither file is in any language-PCA sentence s
     python bench/direct.py ablate-pca                           # 68 vs the larger set
     python bench/direct.py speed                                # seconds per team
 
-Runs use ``--workers`` processes with one torch thread each (default 2).
+Runs go through :mod:`agents.runner`: ``--workers`` local processes with one torch thread
+each (default 2), or ``--executor ray [--address auto]``; a CSV made on other features or
+caption files is refused.
 """
 
 from __future__ import annotations
 
 import argparse
-import csv
+import hashlib
 import math
-import multiprocessing
 import os
 import statistics
 import sys
-import time
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 from functools import cache
 from pathlib import Path
@@ -40,7 +40,18 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from agents import direct, evaluation, features, language, team  # noqa: E402
+from agents import (  # noqa: E402
+    config,
+    direct,
+    evaluation,
+    features,
+    language,
+    methods,
+    registry,
+    runner,
+    sweep,
+    team,
+)
 from agents.data import CLASSES  # noqa: E402
 from agents.envs.reference import all_holdouts  # noqa: E402
 
@@ -48,8 +59,8 @@ DATA = Path(__file__).resolve().parent / "data"
 TUNE_CAPTIONS = DATA / "captions-tune.csv"
 TEST_CAPTIONS = DATA / "captions-test.csv"
 OUT = ROOT / "runs" / "direct"
-METHODS = ("cont-bert", "proto-bert", "proto-hand", "onehot")
-CONDITIONS = ("label_in", "label_out", "self_in", "self_out", "caption_in", "caption_out")
+METHODS = tuple(v.method for v in sweep.KINDS["zero-shot"].variants)
+CONDITIONS = evaluation.CONDITIONS
 
 FIRST = direct.DirectConfig(steps=600, objective="reward", listener_pool="grounding")
 """The first candidate: expected reward, listener loss on the 100 grounding images."""
@@ -107,8 +118,8 @@ def large_sentences() -> list[str]:
 class Job:
     """One team to train and evaluate."""
 
-    trainer: str
-    method: str
+    trainer: team.Trainer
+    method: methods.MethodName
     holdout: tuple[str, str]
     seed: int
     variant: str = BEST
@@ -184,7 +195,7 @@ def projection(pca: str, dims: int) -> tuple[np.ndarray, np.ndarray]:
     return mean, components
 
 
-def bert_embed(pca: str, dims: int):  # type: ignore[no-untyped-def]
+def bert_embed(pca: str, dims: int) -> Callable[[list[str]], np.ndarray]:
     """texts -> (n, dims) through MiniLM and the named PCA."""
     mean, components = projection(pca, dims)
     vectors = sentence_vectors(all_texts())
@@ -206,13 +217,10 @@ def image_features() -> features.ImageFeatures:
     return features.load_features()
 
 
-def run_job(job: Job) -> dict[str, Any]:
+def run_job(job: Job) -> runner.Outcome:
     """Train and evaluate one team; returns its CSV row."""
-    import torch
-
-    torch.set_num_threads(1)
     feats = image_features()
-    embedder = team.EMBEDDERS.get(job.method)
+    embedder = methods.METHODS[job.method].embedder
     embed = None
     tokens = None
     if embedder == "bert":
@@ -245,45 +253,29 @@ def run_job(job: Job) -> dict[str, Any]:
             row["tune_caption_out"] = scores.get("caption_out", "")
         else:
             row.update({c: scores.get(c, "") for c in CONDITIONS})
-    return row
+    return runner.Outcome(row)
 
 
-def run(jobs: Sequence[Job], out: Path, workers: int) -> list[dict[str, Any]]:
+def recorded_settings() -> dict[str, Any]:
+    """What every row of a benchmark CSV shares: image features, trials, caption files."""
+    return {
+        "features_sha256": registry.find("features/cifar10").sha256,
+        "trials": evaluation.TRIALS,
+        **{
+            f"{path.stem}_sha256": hashlib.sha256(path.read_bytes()).hexdigest()
+            for path in (TUNE_CAPTIONS, TEST_CAPTIONS)
+        },
+    }
+
+
+def describe(row: Mapping[str, Any]) -> str:
+    return f"{row['key']}: label in/out {row['label_in']}/{row['label_out']} ({row['wall_s']} s)"
+
+
+def run(jobs: Sequence[Job], out: Path, executor: runner.ExecutorConfig) -> list[dict[str, str]]:
     """Run the jobs not yet in ``out``; returns every row of ``out`` for these jobs."""
-    out.parent.mkdir(parents=True, exist_ok=True)
-    done = {r["key"]: r for r in read(out)}
-    todo = [j for j in jobs if j.key not in done]
-    print(
-        f"{len(jobs) - len(todo)} of {len(jobs)} teams already in {out}; training {len(todo)}",
-        flush=True,
-    )
-    started = time.perf_counter()
-    new = not out.exists()
-    with out.open("a", newline="") as handle:
-        writer = csv.DictWriter(handle, FIELDS)
-        if new:
-            writer.writeheader()
-        context = multiprocessing.get_context("spawn")
-        with context.Pool(workers) as pool:
-            for index, row in enumerate(pool.imap_unordered(run_job, todo), start=1):
-                writer.writerow(row)
-                handle.flush()
-                done[row["key"]] = row
-                elapsed = time.perf_counter() - started
-                print(
-                    f"[{index}/{len(todo)} {elapsed:.0f}s] {row['key']}: label in/out "
-                    f"{row['label_in']}/{row['label_out']} ({row['wall_s']} s)",
-                    flush=True,
-                )
-    keys = {j.key for j in jobs}
-    return [r for k, r in done.items() if k in keys]
-
-
-def read(path: Path) -> list[dict[str, Any]]:
-    if not path.exists():
-        return []
-    with path.open(newline="") as handle:
-        return list(csv.DictReader(handle))
+    settings = recorded_settings()
+    return runner.run(jobs, run_job, out, FIELDS, settings, executor, describe=describe)
 
 
 # --- tables --------------------------------------------------------------------------------
@@ -302,12 +294,12 @@ def cell(values: Sequence[str | float]) -> str:
 
 
 def table(
-    rows: list[dict[str, Any]], group: Sequence[str], columns: Sequence[str] = CONDITIONS
+    rows: Sequence[Mapping[str, Any]], group: Sequence[str], columns: Sequence[str] = CONDITIONS
 ) -> str:
     """Markdown: one row per distinct value of the ``group`` fields."""
     head = [*group, "teams", *columns, "s/team"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-    groups: dict[tuple[str, ...], list[dict[str, Any]]] = {}
+    groups: dict[tuple[str, ...], list[Mapping[str, Any]]] = {}
     for r in rows:
         groups.setdefault(tuple(str(r[g]) for g in group), []).append(r)
     for values, members in groups.items():
@@ -336,7 +328,7 @@ def cmd_variants(args: argparse.Namespace) -> None:
         for h in holdouts(args.holdouts)
         for v in names
     ]
-    rows = run(jobs, Path(args.out), args.workers)
+    rows = run(jobs, Path(args.out), config.from_args(runner.ExecutorConfig, args))
     cols = ("label_in", "label_out", "self_in", "self_out", "tune_caption_in", "tune_caption_out")
     print(table(rows, ("variant", "method"), cols))
 
@@ -349,7 +341,7 @@ def cmd_ablate_c(args: argparse.Namespace) -> None:
         for h in holdouts(args.holdouts)
         for d in dims
     ]
-    rows = run(jobs, Path(args.out), args.workers)
+    rows = run(jobs, Path(args.out), config.from_args(runner.ExecutorConfig, args))
     print(table(rows, ("dims", "method")))
 
 
@@ -369,7 +361,7 @@ def cmd_ablate_pca(args: argparse.Namespace) -> None:
         for h in holdouts(args.holdouts)
         for p in ("paper", "large")
     ]
-    rows = run(jobs, Path(args.out), args.workers)
+    rows = run(jobs, Path(args.out), config.from_args(runner.ExecutorConfig, args))
     print(
         f"PCA sentence sets: paper {len(language.pca_sentences())}, large {len(large_sentences())}"
     )
@@ -378,9 +370,12 @@ def cmd_ablate_pca(args: argparse.Namespace) -> None:
 
 def cmd_speed(args: argparse.Namespace) -> None:
     """Seconds per proto-bert team, both trainers, in this process (one thread)."""
+    import torch
+
+    torch.set_num_threads(1)  # as the runner's workers train
     jobs = [Job(t, "proto-bert", ("cat", "truck"), 0) for t in ("direct", "maddpg")]
     for job in jobs:
-        row = run_job(job)
+        row = run_job(job).row
         print(
             f"{job.trainer}: {row['wall_s']} s per team, "
             f"label in/out {row['label_in']}/{row['label_out']}"
@@ -398,7 +393,7 @@ def main(argv: list[str] | None = None) -> None:
     def common(p: argparse.ArgumentParser, out: str, holdouts: int, seeds: int) -> None:
         p.add_argument("--holdouts", type=int, default=holdouts, help="how many of the 24 holdouts")
         p.add_argument("--seeds", type=int, default=seeds, help="seeds per holdout")
-        p.add_argument("--workers", type=int, default=2, help="worker processes")
+        config.add_flags(p, runner.ExecutorConfig)
         p.add_argument("--out", default=str(OUT / out), help="CSV of teams (resumable)")
         p.add_argument(
             "--variant", default=BEST, choices=sorted(VARIANTS), help="direct-trainer settings"

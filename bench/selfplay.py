@@ -18,7 +18,9 @@ from pathlib import Path
 
 import torch
 
-from agents import selfplay
+from agents.selfplay.rows import ROWS_BY_KEY
+from agents.selfplay.sweep import read_scores
+from agents.selfplay.training import TrainingConfig, train_team
 
 PAPER_MINUTES = {"triangle": 5.0, "nine-points": 5.0, "uniform": 10.0}
 WORLD_ROWS = {"triangle": "tri-unif", "nine-points": "9p-c9", "uniform": "uniform"}
@@ -27,8 +29,8 @@ WORLD_ROWS = {"triangle": "tri-unif", "nine-points": "9p-c9", "uniform": "unifor
 def from_csv(path: Path) -> dict[str, list[float]]:
     """World -> training wall times (s) of the paper-length teams in a sweep CSV."""
     times: dict[str, list[float]] = {}
-    for score in selfplay.read_scores(path):
-        row = selfplay.ROWS_BY_KEY[score.row]
+    for score in read_scores(path):
+        row = ROWS_BY_KEY[score.row]
         if score.episodes == row.episodes:
             times.setdefault(row.world.world, []).append(score.wall_s)
     return times
@@ -39,9 +41,9 @@ def measure(episode_scale: float) -> dict[str, list[float]]:
     torch.set_num_threads(1)
     times = {}
     for world, key in WORLD_ROWS.items():
-        row = selfplay.ROWS_BY_KEY[key]
-        sweep = selfplay.SweepConfig(rows=(key,), episode_scale=episode_scale)
-        _, score = selfplay.train_team(row, "proto", 0, sweep)
+        row = ROWS_BY_KEY[key]
+        training = TrainingConfig(episode_scale=episode_scale)
+        _, score = train_team(row, "proto", 0, training)
         times[world] = [score.wall_s * row.episodes / score.episodes]
     return times
 

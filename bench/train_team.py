@@ -15,10 +15,12 @@ import time
 import numpy as np
 import torch
 
-from agents import evaluation, registry
+from agents import evaluation, methods, registry
 from agents import team as teams
 
 PAPER_S = 90.0
+ZERO_SHOT = ",".join(name for name, m in methods.METHODS.items() if m.grounds_listener)
+"""The zero-shot table's methods: those grounded on fixed class messages."""
 
 
 def features() -> tuple[str, tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np.ndarray]]:
@@ -37,7 +39,9 @@ def features() -> tuple[str, tuple[np.ndarray, np.ndarray], tuple[np.ndarray, np
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--methods", default="proto-bert,cont-bert,proto-hand,onehot")
+    parser.add_argument(
+        "--methods", default=ZERO_SHOT, help="comma-separated (default: %(default)s)"
+    )
     parser.add_argument("--episodes", type=int, default=20_000)
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
@@ -45,14 +49,16 @@ def main() -> None:
     source, train, test = features()
     from agents import language
 
-    embedders = {name: language.load_embedder(name) for name in ("bert", "hand")}
+    chosen = [methods.method(name) for name in args.methods.split(",")]
+    needed = {m.embedder for m in chosen if m.embedder is not None}
+    embedders = {name: language.load_embedder(name) for name in sorted(needed)}
     print(f"{source}; {args.episodes} episodes per team; {args.threads} torch thread(s)")
     print(f"{'method':12s} {'train s':>8s} {'eval s':>7s} {'self in':>8s} {'paper s':>8s}")
     walls = []
-    for method in args.methods.split(","):
-        embedder = teams.EMBEDDERS.get(method)
+    for method in chosen:
+        embedder = method.embedder
         labels = language.label_tokens(embedders[embedder]) if embedder else None
-        cfg = teams.TeamConfig(method=method, holdout=("cat", "truck"), episodes=args.episodes)
+        cfg = teams.TeamConfig(method=method.name, holdout=("cat", "truck"), episodes=args.episodes)
         trained = teams.train_team(cfg, *train, labels)
         started = time.perf_counter()
         embed = embedders[embedder].embed if embedder else None
@@ -60,7 +66,7 @@ def main() -> None:
         eval_s = time.perf_counter() - started
         walls.append(trained.wall_s + eval_s)
         print(
-            f"{method:12s} {trained.wall_s:8.1f} {eval_s:7.1f} {results['self_in']:8.3f} "
+            f"{method.name:12s} {trained.wall_s:8.1f} {eval_s:7.1f} {results['self_in']:8.3f} "
             f"{PAPER_S:8.0f}"
         )
     per_team = float(np.mean(walls))

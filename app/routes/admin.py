@@ -27,7 +27,7 @@ from app.deps import (
 )
 from app.schemas import ConditionCreate, StudyCreate
 from app.services import api_keys, auth, design, loop, pilot, studies
-from app.services.analysis_view import analyse_study
+from app.services.analysis_view import analyze_study
 from app.services.auth import COOKIE, COOKIE_MAX_AGE
 from app.services.errors import Invalid, ServiceError
 
@@ -443,7 +443,7 @@ def study_page(
     # The analysis runs once its form was sent; an empty baseline means "no comparison".
     if study.kind == "token" and baseline is not None:
         try:
-            result, cfg, chart = analyse_study(
+            result, cfg, chart = analyze_study(
                 session,
                 study,
                 baseline or None,

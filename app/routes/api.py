@@ -19,7 +19,7 @@ from app.schemas import (
     StudyPublic,
 )
 from app.services import export, loop, studies
-from app.services.analysis_view import analyse_study
+from app.services.analysis_view import analyze_study
 from app.services.errors import NotFound
 
 router = APIRouter(prefix="/api/v1/studies", tags=["studies"])
@@ -154,7 +154,7 @@ def analysis_json(
     """The same analysis as `protocomm analyze --json` on this study's responses (completed
     participants, or every run with ``include_partial``); without ``baseline``, each group
     is only tested against chance (binomial)."""
-    result, _cfg, _chart = analyse_study(
+    result, _cfg, _chart = analyze_study(
         session,
         studies.get_study(session, study_id),
         baseline,

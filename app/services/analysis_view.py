@@ -7,13 +7,14 @@ import io
 
 from sqlalchemy.orm import Session
 
-from agents import analysis
+from agents import analysis, config
+from agents.errors import ConfigError
 from app.models import Study
 from app.services import export, plot
 from app.services.errors import Invalid
 
 
-def analyse_study(
+def analyze_study(
     session: Session,
     study: Study,
     baseline: str | None,
@@ -30,15 +31,16 @@ def analyse_study(
     """
     text = export.export_csv(session, study, "responses", include_pilot, include_partial)
     rows = analysis.parse_rows(csv.DictReader(io.StringIO(text)))
-    cfg = analysis.AnalysisConfig(
-        baseline=baseline,
-        exclude=exclude,
-        sd_filter=sd_filter,
-        drop_failed_checks=drop_failed_checks,
-    )
     try:
+        cfg = config.build(
+            analysis.AnalysisConfig,
+            baseline=baseline,
+            exclude=exclude,
+            sd_filter=sd_filter,
+            drop_failed_checks=drop_failed_checks,
+        )
         result = analysis.analyze(rows, cfg)
-    except analysis.AnalysisError as exc:
+    except (ConfigError, analysis.AnalysisError) as exc:
         raise Invalid(str(exc)) from exc
     chart = plot.accuracy_chart(
         {name: (g.accuracy, g.ci_low, g.ci_high) for name, g in result.groups.items()}

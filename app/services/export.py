@@ -77,7 +77,7 @@ FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
 
 
 def safe_cell(value: object) -> object:
-    """Neutralise spreadsheet formulas in text; numbers and empty cells pass through."""
+    """Neutralize spreadsheet formulas in text; numbers and empty cells pass through."""
     if value is None:
         return ""
     if isinstance(value, bool):

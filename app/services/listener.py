@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 from fastapi.concurrency import run_in_threadpool
 
-from agents import data
+from agents import data, methods
 from app.services.batching import FollowUp
 from app.services.errors import Invalid, NotFound, Unavailable
 from app.services.resources import TEAMS_FIX, Resources
@@ -49,13 +49,13 @@ def default_rank(team: Any) -> tuple[bool, bool, bool]:
     """Why one team is a better default listener than another, most important first.
 
     The direct trainer's teams understand unseen captions far better than MADDPG's
-    (README, "A second trainer"), a team trained on all ten classes has seen every class a
-    caption may name, and prototype tokens are the paper's method.
+    (docs/results.md, "The direct trainer"), a team trained on all ten classes has seen
+    every class a caption may name, and prototype tokens are the paper's method.
     """
     return (
         team.config.get("trainer") == "direct",
         team.holdout is None,
-        team.method == "proto-bert",
+        methods.method(team.method).head == "lexicon-prototype",
     )
 
 
@@ -69,14 +69,14 @@ def pick_team(res: Resources, team_id: str | None) -> Any:
         readers = [t for t in res.teams.values() if reads_language(t) and t.embedder == "bert"]
         if not readers:
             raise Unavailable(
-                "no registered team reads language (proto-bert, cont-bert): "
+                f"no registered team reads language ({', '.join(methods.reading('bert'))}): "
                 f"run `{TEAMS_FIX}` or name a team"
             )
         team = max(readers, key=default_rank)
     if not reads_language(team):
         raise Invalid(
-            f"team {team.id!r} ({team.method}) has no language channel; use a proto-bert, "
-            "proto-hand or cont-bert team"
+            f"team {team.id!r} ({team.method}) has no language channel; use a "
+            f"{' or '.join(methods.reading())} team"
         )
     return team
 

@@ -12,7 +12,7 @@ import io
 
 from sqlalchemy.orm import Session
 
-from agents import data
+from agents import data, methods
 from app.models import Study
 from app.services import export
 from app.services.errors import Invalid
@@ -64,7 +64,7 @@ def caption_texts_csv(
     """The ``class,text`` CSV that ``protocomm train --captions`` reads, one row per label.
 
     A data file for training: every label exactly as stored, with no spreadsheet-formula
-    neutralising (``captions.csv`` is the spreadsheet-safe export), so that
+    neutralizing (``captions.csv`` is the spreadsheet-safe export), so that
     ``agents.evaluation.load_captions`` reads back ``caption_texts``.
     """
     out = io.StringIO()
@@ -96,7 +96,7 @@ def evaluate_team(
     if team.lexicon is None or team.embedder != "bert":
         raise Invalid(
             f"team {team.id!r} ({team.method}) does not read Sentence-BERT captions; use a "
-            "proto-bert or cont-bert team"
+            f"{' or '.join(methods.reading('bert'))} team"
         )
     captions = caption_texts(session, study, include_pilot)
     if not captions:

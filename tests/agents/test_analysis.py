@@ -9,6 +9,8 @@ from pathlib import Path
 import pytest
 
 from agents import analysis, cli
+from agents.config import build
+from agents.errors import AnalysisError, ConfigError
 
 # The paper's user-study table: group -> (samples, accuracy); correct = round(n * acc).
 PAPER = {
@@ -123,3 +125,50 @@ def test_attention_checks_are_not_scored_and_can_exclude_workers(tmp_path: Path)
     dropped = analysis.analyze(responses, cfg)
     assert dropped.groups["A"].samples == 2 and dropped.dropped_by_checks == 1
     assert dropped.groups["A"].unique_workers == 1
+
+
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [
+        ({"baseline": "BERT", "exclude": ("BERT",)}, "cannot also be excluded"),
+        ({"sd_filter": 0.0}, "sd_filter: input should be greater than 0"),
+        ({"chance": 1.0}, "chance: input should be less than 1"),
+    ],
+)
+def test_contradictory_or_out_of_range_settings_are_refused(values: dict, message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        build(analysis.AnalysisConfig, **values)
+
+
+def test_cli_time_filter_flags(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    export = tmp_path / "responses.csv"
+    write_export(export, {"BERT": (50, 0.6), "Proto": (50, 0.7)}, outliers=2)
+    base = ["analyze", str(export), "--baseline", "BERT", "--json"]
+    counts = {}
+    for flags in ([], ["--sd", "100"], ["--no-time-filter"]):
+        assert cli.main([*base, *flags]) == 0
+        out = json.loads(capsys.readouterr().out)
+        counts[tuple(flags)] = (out["dropped_by_time"], out["kept"])
+    assert counts[()] == (2, 100)
+    assert counts[("--sd", "100")] == counts[("--no-time-filter",)] == (0, 102)
+    with pytest.raises(SystemExit):  # argparse: the two flags contradict
+        cli.main([*base, "--sd", "2", "--no-time-filter"])
+
+
+def test_cli_without_a_baseline_tests_each_group_against_chance(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    export = tmp_path / "responses.csv"
+    write_export(export, PAPER)
+    assert cli.main(["analyze", str(export), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["pooled"] is None and out["groups"]["BERT"]["samples"] == 597
+
+
+def test_unreadable_exports_are_user_errors(tmp_path: Path) -> None:
+    with pytest.raises(AnalysisError, match="is a folder"):
+        analysis.read_export(tmp_path)
+    binary = tmp_path / "binary.csv"
+    binary.write_bytes(b"group,worker_id\n\xff\xfe\x00")
+    with pytest.raises(AnalysisError, match="not a UTF-8 CSV"):
+        analysis.read_export(binary)

@@ -141,3 +141,9 @@ def test_cli_import_and_errors(tmp_path, monkeypatch, capsys, image_tree_tarball
     err = capsys.readouterr().err
     assert err.startswith("protocomm: error: ") and "nope.tar.gz does not exist" in err
     assert "Traceback" not in err
+
+
+def test_fetch_refuses_what_urllib_cannot_download(tmp_path):
+    with pytest.raises(data.DataError, match="expected an http"):
+        data.fetch(tmp_path, "cifar-10-python.tar.gz")
+    assert not (tmp_path / "downloads").exists()

@@ -8,9 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from pydantic import ValidationError
 
-from agents import comm, data, direct, evaluation, language, listening, team
+from agents import comm, config, data, direct, evaluation, language, listening, team
 from agents.envs.reference import ReferenceConfig, ReferenceGame, all_holdouts
+from agents.errors import ConfigError
 
 HOLDOUT = ("cat", "truck")
 
@@ -43,10 +45,10 @@ def test_loss_decreases_on_a_tiny_game() -> None:
     game = ReferenceGame(features, labels, cfg.game)
     generator = torch.Generator().manual_seed(0)
     torch.manual_seed(0)
-    speaker, _, messages, kind = team.build_speaker(cfg, hand_tokens(), generator)
+    speaker, _, messages = team.build_speaker(cfg, hand_tokens(), generator)
     listener = direct.Actor(game.agents[1].obs_dim, None, 2, "discrete")
     gset = direct.grounding.make_set(
-        game.features, game.labels, game.classes, messages, 100, generator, kind
+        game.features, game.labels, game.classes, messages, 100, generator
     )
     pool = listening.GroundingPool(game, listening.rows_of(game, gset.inputs))
     result = direct.fit(speaker, listener, game, small(80), generator, gset, messages, pool)
@@ -153,13 +155,43 @@ def test_other_label_widths_train_in_memory() -> None:
     assert trained.team.speak(features[:3]).shape == (3, 5)
 
 
-def test_bad_settings_are_refused() -> None:
-    with pytest.raises(ValueError, match="steps"):
-        direct.DirectConfig(steps=0)
-    with pytest.raises(ValueError, match="objective"):
-        direct.DirectConfig(objective="hinge")  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match="listener_sigma"):
-        direct.DirectConfig(listener_sigma=-1.0)
+@pytest.mark.parametrize(
+    ("settings", "message"),
+    [
+        ({"steps": 0}, "steps: input should be greater than or equal to 1"),
+        ({"objective": "hinge"}, "objective: input should be 'reward', 'ce' or 'soft'"),
+        ({"listener_pool": "some"}, "listener_pool: input should be 'grounding' or 'all'"),
+        ({"listener_sigma": -1.0}, "listener_sigma: input should be greater than or equal to 0"),
+        ({"lr": 0.0}, "lr: input should be greater than 0"),
+        ({"sigma_start": -0.5}, "sigma_start: input should be greater than or equal to 0"),
+    ],
+)
+def test_bad_settings_are_refused(settings: dict[str, object], message: str) -> None:
+    with pytest.raises(ConfigError) as caught:
+        config.build(direct.DirectConfig, **settings)
+    assert str(caught.value).startswith(message)
+    with pytest.raises(ValidationError):
+        direct.DirectConfig(**settings)
+
+
+def test_key_value_options_override_the_defaults() -> None:
+    cfg = direct.DirectConfig.from_options(["steps=600", "objective=reward", "pretrain=false"])
+    assert (cfg.steps, cfg.objective, cfg.pretrain) == (600, "reward", False)
+    assert direct.DirectConfig.from_options(["sigma-start=0.3"]).sigma_start == 0.3
+    assert direct.DirectConfig.from_options(["sigma_start=none"]).sigma_start is None
+    assert direct.DirectConfig.from_options(None) == direct.DirectConfig()
+    for bad, message in (
+        (["speed=1"], "--direct takes KEY=VALUE with KEY one of steps"),
+        (["steps"], "--direct takes KEY=VALUE"),
+        (["steps=many"], "steps: input should be a valid integer"),
+        (["pretrain=maybe"], "pretrain: input should be a valid boolean"),
+        (["objective=hinge"], "objective: input should be 'reward', 'ce' or 'soft'"),
+    ):
+        with pytest.raises(ConfigError, match=message):
+            direct.DirectConfig.from_options(bad)
+
+
+def test_an_unknown_trainer_is_refused() -> None:
     features, labels = synthetic(0, 10)
     with pytest.raises(ValueError, match="unknown trainer"):
         direct.train(team.TeamConfig(), features, labels, trainer="ppo")

@@ -10,6 +10,7 @@ from synthetic_features import clustered
 
 from agents import data, evaluation
 from agents import team as teams
+from agents.errors import DataError
 
 CAPTIONS = Path(__file__).resolve().parent.parent / "data" / "captions.csv"
 
@@ -38,9 +39,9 @@ def test_the_shipped_caption_file_has_every_class() -> None:
 def test_bad_caption_files_are_refused(tmp_path: Path, content: str, message: str) -> None:
     path = tmp_path / "captions.csv"
     path.write_text(content)
-    with pytest.raises(ValueError, match=message):
+    with pytest.raises(DataError, match=message):
         evaluation.load_captions(path)
-    with pytest.raises(FileNotFoundError, match="does not exist"):
+    with pytest.raises(DataError, match="does not exist"):
         evaluation.load_captions(tmp_path / "missing.csv")
 
 

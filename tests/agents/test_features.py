@@ -9,6 +9,8 @@ import pytest
 import torch
 
 from agents import data, features, registry
+from agents.config import build
+from agents.errors import ConfigError
 
 TINY = features.FeatureConfig(width=4, epochs=2, batch_size=16, pca_dims=10, threads=1)
 
@@ -42,11 +44,10 @@ def test_build_saves_classifier_pca_and_10d_features(tmp_path, tiny_cache):
 def test_training_resumes_from_its_checkpoint(tmp_path, tiny_cache):
     train, test = data.load_split("train", tiny_cache), data.load_split("test", tiny_cache)
     ckpt = tmp_path / "ckpt"
-    one = features.FeatureConfig(**{**TINY.__dict__, "epochs": 2})
-    full, _ = features.train_classifier(one, train, test, ckpt)
+    full, _ = features.train_classifier(TINY, train, test, ckpt)
     state = json.loads((ckpt / "state.json").read_text())
     assert state["epoch"] == 2
-    resumed, _ = features.train_classifier(one, train, test, ckpt)  # nothing left to do
+    resumed, _ = features.train_classifier(TINY, train, test, ckpt)  # nothing left to do
     for a, b in zip(full.state_dict().values(), resumed.state_dict().values()):
         torch.testing.assert_close(a, b)
 
@@ -75,3 +76,24 @@ def test_augment_outputs_are_crops_of_the_padded_image_or_their_mirrors():
 def test_missing_features_name_the_fix(tmp_path):
     with pytest.raises(registry.ArtifactError, match="protocomm features build"):
         features.load_features(tmp_path)
+
+
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [
+        ({"width": 0}, "width: input should be greater than or equal to 1"),
+        ({"label_smoothing": 1.0}, "label_smoothing: input should be less than 1"),
+        ({"warmup_fraction": 1.5}, "warmup_fraction: input should be less than or equal to 1"),
+        ({"width": 1, "pca_dims": 10}, "pca_dims (10) cannot exceed the 8 feature dimensions"),
+    ],
+)
+def test_bad_settings_are_refused_in_one_sentence(values: dict, message: str) -> None:
+    with pytest.raises(ConfigError) as caught:
+        build(features.FeatureConfig, **values)
+    assert str(caught.value).startswith(message)
+
+
+def test_the_paper_recipe_is_the_default() -> None:
+    assert features.FeatureConfig() == features.FeatureConfig(
+        width=32, epochs=24, batch_size=512, lr=0.2, pca_dims=10, seed=0, threads=0
+    )

@@ -20,10 +20,8 @@ def test_the_hook_trains_only_the_listener_on_training_class_targets() -> None:
     cfg = teams.TeamConfig(method="proto-hand", holdout=("cat", "truck"))
     game = ReferenceGame(features, labels, cfg.game)
     generator = torch.Generator().manual_seed(0)
-    speaker, _, messages, kind = teams.build_speaker(cfg, HAND, generator)
-    gset = grounding.make_set(
-        game.features, game.labels, game.classes, messages, 100, generator, kind
-    )
+    speaker, _, messages = teams.build_speaker(cfg, HAND, generator)
+    gset = grounding.make_set(game.features, game.labels, game.classes, messages, 100, generator)
     pool = listening.GroundingPool(game, listening.rows_of(game, gset.inputs))
     assert torch.equal(game.features[pool.rows], gset.inputs)  # exactly the grounding pairs
     trials = pool.draw(5000, generator)

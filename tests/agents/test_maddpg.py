@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import pytest
 import torch
+from pydantic import ValidationError
 
-from agents import comm, maddpg
+from agents import comm, config, maddpg
 from agents.envs.base import AgentSpec, check_env
+from agents.errors import ConfigError
 from agents.nets import Actor
 
 K = 2
@@ -104,10 +106,20 @@ def test_defaults_are_the_papers_human_agent_settings() -> None:
 
 @pytest.mark.parametrize(
     ("field", "value", "message"),
-    [("episodes", 0, "episodes"), ("tau", 0.0, "tau"), ("lr", -1.0, "lr"), ("gamma", 2.0, "gamma")],
+    [
+        ("episodes", 0, "episodes: input should be greater than or equal to 1"),
+        ("tau", 0.0, "tau: input should be greater than 0"),
+        ("tau", 1.5, "tau: input should be less than or equal to 1"),
+        ("lr", -1.0, "lr: input should be greater than 0"),
+        ("gamma", 2.0, "gamma: input should be less than or equal to 1"),
+        ("critic_target", "mc", "critic_target: input should be 'td' or 'monte-carlo'"),
+    ],
 )
-def test_bad_configs_are_refused(field: str, value: float, message: str) -> None:
-    with pytest.raises(ValueError, match=message):
+def test_bad_configs_are_refused(field: str, value: object, message: str) -> None:
+    with pytest.raises(ConfigError) as caught:
+        config.build(maddpg.MADDPGConfig, **{field: value})
+    assert str(caught.value).startswith(message)
+    with pytest.raises(ValidationError):
         maddpg.MADDPGConfig(**{field: value})
 
 

@@ -61,3 +61,17 @@ def test_models_list_cli(tmp_path, monkeypatch, capsys):
     assert "teams/demo" in out and "label_in=0.93" in out
     assert main(["models", "list", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)[0]["metrics"] == {"label_in": 0.93}
+
+
+def test_models_list_cli_by_kind(tmp_path, monkeypatch, capsys):
+    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(tmp_path))
+    registry.save("teams", "demo", {"T": torch.rand(2, 2)}, {}, {}, tmp_path)
+    registry.save("language", "pca", {"T": torch.rand(2, 2)}, {}, {}, tmp_path)
+    assert main(["models", "list", "--kind", "teams", "--json"]) == 0
+    assert [row["id"] for row in json.loads(capsys.readouterr().out)] == ["teams/demo"]
+    assert main(["models", "list", "--kind", "team"]) == 2
+    err = capsys.readouterr().err
+    assert (
+        err
+        == f"protocomm: error: no artifacts of kind 'team' in {tmp_path}; kinds: language, teams\n"
+    )

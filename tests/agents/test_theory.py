@@ -11,6 +11,8 @@ import pytest
 from scipy.special import ndtr
 
 from agents import cli, theory
+from agents.config import build
+from agents.errors import ConfigError
 
 R_BLOCK = [[1, 1, 0], [1, 1, 0], [0, 0, 1]]
 SKEWED = [0.499, 0.499, 0.002]
@@ -64,7 +66,7 @@ def test_exact_value_refused_when_tokens_span_three_dimensions() -> None:
 
 
 def test_appendix_values_reproduced_within_a_hundredth() -> None:
-    report = theory.appendix_report(trials=100_000, seed=0)
+    report = theory.appendix_report(theory.MonteCarloConfig(trials=100_000, seed=0))
     assert report["sigma_is"] == "standard deviation"
     for case in report["cases"]:
         for label in ("one_hot", "alternative"):
@@ -99,14 +101,14 @@ def test_gradients_reach_every_token_entry() -> None:
 FAST = theory.OptimizeConfig(steps=60, samples=256, eval_every=10, eval_samples=2048)
 
 
-def test_optimisation_stays_at_one_hot_for_the_textbook_case() -> None:
+def test_optimization_stays_at_one_hot_for_the_textbook_case() -> None:
     result = theory.optimize(theory.Game.create(np.eye(3)), FAST, seed=0)
     np.testing.assert_allclose(result.tokens, np.eye(3), atol=1e-9)
     assert result.best_score == result.initial_score
 
 
 @pytest.mark.parametrize(("prior", "reward"), [(None, R_BLOCK), (SKEWED, None)])
-def test_optimisation_beats_one_hot_otherwise(prior, reward) -> None:
+def test_optimization_beats_one_hot_otherwise(prior, reward) -> None:
     game = theory.Game.create(np.eye(3), prior, reward, 0.5)
     config = theory.OptimizeConfig(steps=150, samples=256, eval_every=10, eval_samples=2048)
     result = theory.optimize(game, config, seed=0)
@@ -115,7 +117,7 @@ def test_optimisation_beats_one_hot_otherwise(prior, reward) -> None:
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
-def test_optimisation_never_decreases_the_checkpoint_score(seed: int) -> None:
+def test_optimization_never_decreases_the_checkpoint_score(seed: int) -> None:
     start = theory.initial_tokens("random", 4, 2, seed)
     result = theory.optimize(theory.Game.create(start, sigma=0.3), FAST, seed)
     assert result.best_score >= result.initial_score
@@ -143,13 +145,42 @@ def test_bad_games_are_refused_with_clear_messages(kwargs, message) -> None:
         theory.Game.create(**kwargs)
 
 
-def test_bad_specs_are_refused() -> None:
-    with pytest.raises(ValueError, match="tokens"):
-        theory.parse_spec({"prior": [1.0]})
-    with pytest.raises(ValueError, match="unknown spec field"):
-        theory.parse_spec({"tokens": [[0.0]], "noise": 1})
-    with pytest.raises(ValueError, match="trials must be an integer"):
-        theory.parse_spec({"tokens": [[0.0]], "trials": 1.5})
+@pytest.mark.parametrize(
+    ("spec", "message"),
+    [
+        ({"prior": [1.0]}, "tokens: field required"),
+        ({"tokens": [[0.0]], "noise": 1}, "noise: unexpected keyword argument"),
+        ({"tokens": [[0.0]], "trials": 1.5}, "trials: input should be a valid integer"),
+        ({"tokens": [[0.0]], "trials": True}, "trials: input should be a valid integer"),
+        ({"tokens": [[0.0]], "trials": 1}, "trials: input should be greater than or equal to 2"),
+        ({"tokens": [[0.0]], "sigma": 0}, "sigma: input should be greater than 0"),
+        ({"tokens": [[0.0]], "seed": -1}, "seed: input should be greater than or equal to 0"),
+        ({"tokens": [[0.0, 1.5]]}, "tokens must lie in the unit cube"),
+        ({"tokens": [[0.0], [1.0]], "prior": [0.5, 0.6]}, "prior must sum to 1"),
+        ([[0.0]], "the spec must be a JSON object"),
+    ],
+)
+def test_bad_specs_are_refused_in_one_sentence(spec: object, message: str) -> None:
+    with pytest.raises(ConfigError) as caught:
+        theory.parse_spec(spec)
+    assert str(caught.value).startswith(message) and "\n" not in str(caught.value)
+
+
+def test_a_spec_reads_json_defaults() -> None:
+    spec = theory.parse_spec({"tokens": [[0, 0], [1, 1]]})
+    assert (spec.sigma, spec.trials, spec.seed) == (0.5, 100_000, 0)
+    game = spec.game()
+    np.testing.assert_array_equal(game.prior, [0.5, 0.5])
+    np.testing.assert_array_equal(game.reward, np.eye(2))
+
+
+@pytest.mark.parametrize(
+    ("values", "message"),
+    [({"steps": -1}, "steps"), ({"temperature": 0.0}, "temperature"), ({"samples": 0}, "samples")],
+)
+def test_optimize_settings_are_validated(values: dict[str, float], message: str) -> None:
+    with pytest.raises(ConfigError, match=message):
+        build(theory.OptimizeConfig, **values)
 
 
 def test_cli_simulate_prints_json(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -207,3 +238,11 @@ def test_cli_optimize_rejects_bad_flags(capsys: pytest.CaptureFixture[str]) -> N
     assert "must be JSON" in capsys.readouterr().err
     assert cli.main(["theory", "optimize", "--z", "4", "--c", "2", "--init", "one-hot"]) == 2
     assert "z <= c" in capsys.readouterr().err
+    assert cli.main(["theory", "optimize", "--init", "[[0.5, 0.5]]"]) == 2
+    assert "init must be (3, 3)" in capsys.readouterr().err
+    assert cli.main(["theory", "optimize", "--init", "ones"]) == 2
+    assert "--init must be JSON" in capsys.readouterr().err
+    assert cli.main(["theory", "optimize", "--temperature", "0"]) == 2
+    assert "temperature: input should be greater than 0" in capsys.readouterr().err
+    assert cli.main(["theory", "appendix", "--sigma", "-1"]) == 2
+    assert "sigma: input should be greater than 0" in capsys.readouterr().err

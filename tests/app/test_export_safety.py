@@ -25,7 +25,7 @@ def test_csv_round_trip_keeps_text_and_numbers() -> None:
     assert parsed == {"a": "'=1+1", "b": "3", "c": "", "d": "1", "e": "'-5"}
 
 
-def test_hostile_platform_ids_are_exported_neutralised(client, admin) -> None:  # type: ignore[no-untyped-def]
+def test_hostile_platform_ids_are_exported_neutralized(client, admin) -> None:  # type: ignore[no-untyped-def]
     from study_helpers import answer_token_trial, consent_and_start, create_study, enter
 
     study = create_study(client, admin, completion_code=None, trials_per_participant=1)
