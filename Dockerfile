@@ -18,8 +18,10 @@ WORKDIR /srv/protocomm
 COPY pyproject.toml README.md alembic.ini ./
 COPY agents ./agents
 COPY app ./app
-# CPU-only torch wheels (the pinned version with the +cpu local tag).
-RUN pip install --extra-index-url https://download.pytorch.org/whl/cpu . \
+# torch's CPU build: the CPU index's 2.13.0+cpu sorts above PyPI's 2.13.0 (the CUDA build on
+# Linux, several GB, which the service would not use). `--build-arg TORCH_INDEX=` takes PyPI's.
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+RUN pip install ${TORCH_INDEX:+--extra-index-url "$TORCH_INDEX"} . \
     && useradd --create-home --uid 10001 protocomm \
     && mkdir -p /data && chown protocomm /data
 COPY templates ./templates

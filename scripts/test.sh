@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The whole test suite, as README's Quick start and CI run it.
+# The whole test suite, as `make test` (README, "Set-up") and CI run it; arguments go to pytest.
 # Installs the browser the browser tests need when it is missing (Debian's chromium).
 set -euo pipefail
 cd "$(dirname "$0")/.."
