@@ -14,6 +14,7 @@ from sqlalchemy import (
     JSON,
     Boolean,
     DateTime,
+    Float,
     ForeignKey,
     Integer,
     String,
@@ -32,7 +33,7 @@ class Base(DeclarativeBase):
 
 
 class Study(Base):
-    """A caption-collection or token-interpretation study and its design."""
+    """A caption-collection, token-interpretation or reference-game study and its design."""
 
     __tablename__ = "studies"
 
@@ -138,6 +139,9 @@ class Trial(Base):
     token: Mapped[list[float] | None] = mapped_column(JSON, nullable=True)
     # Attention-check instruction for caption trials (the word to type).
     check_word: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    # Game rounds: the participant's role, and the words nearest a 3-D agent token.
+    role: Mapped[str | None] = mapped_column(String(8), nullable=True)
+    words: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
     # The response.
     shown_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     submitted_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
@@ -146,6 +150,50 @@ class Trial(Base):
     labels: Mapped[list[str] | None] = mapped_column(JSON, nullable=True)
 
     participant: Mapped[Participant] = relationship(back_populates="trials")
+
+
+class Round(Base):
+    """One played round of a game study, as logged when it was played (app.services.game):
+    who saw what, what was said and heard, who picked what, and the reward."""
+
+    __tablename__ = "rounds"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    trial_id: Mapped[int] = mapped_column(ForeignKey("trials.id", ondelete="CASCADE"), unique=True)
+    """The round as drawn; unique: a round is played once."""
+    participant_id: Mapped[int] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), index=True
+    )
+    index: Mapped[int] = mapped_column(Integer)
+    role: Mapped[str] = mapped_column(String(8))
+    """The participant's: "speaker" (they wrote, the agent picked) or "listener"."""
+    candidates: Mapped[list[str]] = mapped_column(JSON)
+    """Image ids in the order shown."""
+    candidate_classes: Mapped[list[str]] = mapped_column(JSON)
+    target_image: Mapped[str] = mapped_column(String(16))
+    target_class: Mapped[str] = mapped_column(String(16))
+    held_out: Mapped[bool] = mapped_column(Boolean)
+    """The target's class is one the team never saw in training."""
+    message: Mapped[str | None] = mapped_column(Text, nullable=True)
+    """Speaker rounds: the participant's message, as the listener read it."""
+    message_token: Mapped[list[float] | None] = mapped_column(JSON, nullable=True)
+    """Speaker rounds: the message's 3-D language token."""
+    heard: Mapped[list[float] | None] = mapped_column(JSON, nullable=True)
+    """Speaker rounds: what the agent's listener received (its channel, with the noise)."""
+    agent_token: Mapped[list[float] | None] = mapped_column(JSON, nullable=True)
+    """Listener rounds: the token the agent's speaker sent about the target."""
+    probabilities: Mapped[list[float] | None] = mapped_column(JSON, nullable=True)
+    """Speaker rounds: the agent listener's probability of each candidate."""
+    choice: Mapped[str] = mapped_column(String(16))
+    choice_class: Mapped[str] = mapped_column(String(16))
+    correct: Mapped[bool] = mapped_column(Boolean)
+    reward: Mapped[float] = mapped_column(Float)
+    """The paper's: 1 right, 0.75 wrong but the same group (animal, vehicle), else 0."""
+    shown_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    submitted_at: Mapped[datetime] = mapped_column(DateTime(timezone=True))
+    team_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
+    team_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    pca_version: Mapped[str | None] = mapped_column(String(64), nullable=True)
 
 
 class Secret(Base):

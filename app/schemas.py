@@ -95,7 +95,8 @@ class StudyCreate(BaseModel):
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
 
     name: str = Field(min_length=1, max_length=200)
-    kind: Literal["caption", "token"]
+    kind: Literal["caption", "token", "game"]
+    """``caption`` collection, ``token`` interpretation, or a live reference ``game``."""
     trials_per_participant: int = Field(default=10, ge=1, le=200)
     attention_checks: int = Field(default=0, ge=0, le=20)
     completion_code: str | None = Field(default=None, max_length=100)
@@ -119,6 +120,17 @@ class StudyCreate(BaseModel):
     """Who participants contact with questions (shown on the consent page)."""
     ethics_approval: str | None = Field(default=None, max_length=500)
     """The ethics board and approval number (shown on the consent page)."""
+    roles: Literal["speaker", "listener", "alternate"] | None = None
+    """Game studies, the participant's role: ``speaker`` (they describe the marked picture and
+    the agent picks), ``listener`` (the agent speaks and they pick) or ``alternate`` (blocks)."""
+    block_rounds: int = Field(default=5, ge=1, le=200)
+    """Game studies with alternating roles: rounds per block."""
+    candidates: int = Field(default=2, ge=2, le=5)
+    """Game studies: pictures per round, each of another class (2 as in the paper)."""
+    sigma: float = Field(default=0.0, ge=0.0, le=1.0)
+    """Game studies: channel noise (standard deviation) on the message the agent hears."""
+    bonus_per_point: float | None = Field(default=None, ge=0.0, le=100.0)
+    """Game studies: bonus per point of reward, exported per worker (bonuses.csv); empty: none."""
 
     @field_validator("redirect_url")
     @classmethod
@@ -159,6 +171,8 @@ class StudyCreate(BaseModel):
             raise ValueError("a token-interpretation study needs at least one condition")
         if self.kind == "caption" and any(c.baseline or c.team for c in self.conditions):
             raise ValueError("caption-collection studies have no teams or baseline conditions")
+        if self.kind == "game":
+            self._check_game()
         if self.completion_code and "completion_codes" not in self.model_fields_set:
             self.completion_codes = "fixed"  # naming one code meant everyone's, as before
         if self.completion_codes == "fixed" and not self.completion_code:
@@ -169,6 +183,17 @@ class StudyCreate(BaseModel):
                 "per-participant codes"
             )
         return self
+
+    def _check_game(self) -> None:
+        if not self.conditions:
+            raise ValueError("a game study needs at least one condition (a team or the baseline)")
+        if self.roles is None:
+            raise ValueError("a game study needs roles: speaker, listener or alternate")
+        if self.attention_checks:
+            raise ValueError(
+                "game studies have no attention checks: every round's feedback shows whether "
+                "the participant follows"
+            )
 
     @property
     def resolved_split(self) -> str:

@@ -65,7 +65,7 @@ class FormField:
 
     name: str
     label: str
-    widget: str  # text, textarea, number, select, list, pairs, conditions
+    widget: str  # text, textarea, number, decimal, select, list, pairs, conditions
     hint: str
     options: tuple[str, ...] = ()
     minimum: int | None = None
@@ -84,6 +84,11 @@ LABELS = {
     "split": "Image split",
     "classes": "Classes (caption studies)",
     "pairs": "Held-out pairs (token studies)",
+    "roles": "Roles (game studies)",
+    "block_rounds": "Rounds per block (game studies, alternating roles)",
+    "candidates": "Pictures per round (game studies)",
+    "sigma": "Channel noise σ (game studies)",
+    "bonus_per_point": "Bonus per point (game studies)",
 }
 """Labels where the field name alone says too little; other fields get their name."""
 INPUT_IDS = {"trials_per_participant": "trials"}
@@ -112,6 +117,8 @@ def _widget(name: str, field: FieldInfo) -> tuple[str, tuple[str, ...]]:
         return "select", options if field.is_required() else ("", *options)
     if inner is int:
         return "number", ()
+    if inner is float:
+        return "decimal", ()
     if typing.get_origin(inner) is list:
         (item,) = typing.get_args(inner)
         return ("pairs" if typing.get_origin(item) is tuple else "list"), ()
@@ -199,6 +206,11 @@ def spec_args(form: dict[str, str]) -> dict[str, Any]:
                 args[f.name] = int(value)
             except ValueError as exc:
                 raise Invalid(f"{f.label.lower()} must be a whole number, got {value!r}") from exc
+        elif f.widget == "decimal":
+            try:
+                args[f.name] = float(value)
+            except ValueError as exc:
+                raise Invalid(f"{f.label.lower()} must be a number, got {value!r}") from exc
         elif f.widget == "list":
             args[f.name] = [v.strip() for v in value.split(",") if v.strip()]
         elif f.widget == "pairs":
@@ -314,6 +326,7 @@ def _dashboard(
         "fields": FORM_FIELDS,
         "form": form,
         "token_teams": studies.token_teams(res),
+        "game_teams": studies.game_teams(res),
         "error": error,
         "api_access": request.app.state.settings.api_access,
         "api_keys": api_keys.list_keys(session),
@@ -396,6 +409,7 @@ def _study_context(
         "counts": studies.counts(session, study, include_pilot),
         "entry": str(request.url_for("entry", slug=study.slug)),
         "token_teams": studies.token_teams(res),
+        "game_teams": studies.game_teams(res),
         "caption_teams": studies.caption_teams(res),
         "pilot_max": PILOT_MAX,
     }

@@ -118,19 +118,23 @@ def export_csv(
     include_partial: bool = False,
 ) -> Response:
     """CSV of ``responses`` (one row per answered trial), ``captions`` (one row per image),
-    or ``caption-texts`` (``class,text``, one row per label, as typed: the training file
+    ``caption-texts`` (``class,text``, one row per label, as typed: the training file
     ``protocomm train --captions`` reads; workers who failed an attention check are left
-    out unless ``include_failed_checks``). All three hold completed participants only (responses
-    and captions with their completion codes) unless ``include_partial``."""
+    out unless ``include_failed_checks``), or for game studies ``rounds`` (one row per
+    played round) and ``bonuses`` (one row per worker: points and bonus, for payment).
+    All hold completed participants only (with their completion codes) unless
+    ``include_partial``."""
     study = studies.get_study(session, study_id)
     if what == "caption-texts":
         body = loop.caption_texts_csv(
             session, study, include_pilot, include_failed_checks, include_partial
         )
-    elif what in ("responses", "captions"):
+    elif what in ("responses", "captions", "rounds", "bonuses"):
         body = export.export_csv(session, study, what, include_pilot, include_partial)
     else:
-        raise NotFound("exports are responses.csv, captions.csv and caption-texts.csv")
+        raise NotFound(
+            "exports are responses.csv, captions.csv, caption-texts.csv, rounds.csv and bonuses.csv"
+        )
     filename = f"study-{study.id}-{what}.csv"
     return Response(
         body,

@@ -1,4 +1,5 @@
-"""Participant pages: entry (MTurk / Prolific / direct), consent, instructions, trials, done.
+"""Participant pages: entry (MTurk / Prolific / direct), consent, instructions, trials (or a
+game's rounds and their feedback), done.
 
 Routes are thin; the flow lives in app.services.participants. Pages and image URLs
 carry only opaque keys: no class names of held-out images, dataset ids or answers.
@@ -15,7 +16,7 @@ from sqlalchemy.orm import Session
 from app.config import Settings
 from app.deps import ResourcesDep, SecretsDep, SessionDep, SettingsDep
 from app.models import Study
-from app.services import completion, design, images, participants, plot, richtext, studies
+from app.services import completion, design, game, images, participants, plot, richtext, studies
 from app.services.errors import Invalid, NotFound
 from app.services.participants import Run, TrialContent
 
@@ -61,11 +62,15 @@ def _preview(request: Request, study: Study, res: ResourcesDep, key: str) -> Res
     }
     if study.kind == "token":  # a made-up example map: it helps in no trial
         context["svg"] = plot.communication_plot(*design.preview_map(study))
+    shown = game.game_settings(study.config).candidates if study.kind == "game" else 2
     by_class = {res.image_class(i): i for i in pool}
-    ids = list(by_class.values())[:2]
+    ids = list(by_class.values())[:shown]
     context["image_urls"] = [
         f"/s/{study.slug}/preview/{images.preview_key(key, study.slug, i)}.png" for i in ids
     ]
+    if study.kind == "game":
+        context["game"] = game.game_settings(study.config)
+        return _page(request, "game_preview.html", context)
     return _page(request, "preview.html", context)
 
 
@@ -96,13 +101,19 @@ def _current_page(request: Request, session: Session, p: Run, settings: Settings
     if p.study.status == "closed" and p.state != "declined":  # say so rather than ask
         return _page(request, "closed.html", base, 409)
     if p.state in ("consent", "instructions"):
-        texts = richtext.study_texts(studies.get_study(session, p.study.id).config)
+        config = studies.get_study(session, p.study.id).config
+        texts = richtext.study_texts(config)
+        if p.state == "instructions" and p.study.kind == "game":
+            context = {**base, "texts": texts, "game": game.game_settings(config)}
+            return _page(request, "game_instructions.html", context)
         return _page(request, f"{p.state}.html", {**base, "texts": texts})
     if p.state == "declined":
         return _page(request, "declined.html", base)
     trial = participants.current_trial(session, p)
     if trial is None:  # all answered between requests
         return _done_page(request, session, p, base)
+    if p.study.kind == "game":
+        return _round_page(request, p, trial, settings.max_caption_chars)
     return _trial_page(request, p, trial, settings.max_label_chars)
 
 
@@ -149,6 +160,61 @@ def _trial_page(
     return _page(request, "trial_caption.html", context, status)
 
 
+def _round_page(
+    request: Request,
+    p: Run,
+    trial: TrialContent,
+    max_chars: int,
+    error: str | None = None,
+    message: str = "",
+    status: int = 200,
+) -> Response:
+    """A game round: the participant describes the marked picture, or picks the one the
+    agent's message (a map, and for 3-D tokens its nearest words) refers to."""
+    done, total = participants.progress(p)
+    context: dict[str, Any] = {
+        "study": p.study,
+        "p": p,
+        "trial": trial,
+        "number": done + 1,
+        "total": total,
+        "image_urls": [f"/p/{p.token}/img/{k}.png" for k in trial.image_keys],
+        "keys": trial.image_keys,
+        "new_role": done > 0 and p.trials[done - 1].role != trial.role,
+        "error": error,
+        "message": message,
+        "max_chars": max_chars,
+    }
+    if trial.role == "speaker":
+        assert trial.target_image is not None
+        context["target"] = trial.image_ids.index(trial.target_image)
+        return _page(request, "game_speak.html", context, status)
+    context["svg"] = participants.trial_map(trial)
+    return _page(request, "game_listen.html", context, status)
+
+
+def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) -> Response:
+    """What the partner picked or meant, the reward and the score; a round not played yet
+    sends the participant to their current page."""
+    shown = game.feedback(session, p, trial_id)
+    if shown is None:
+        return RedirectResponse(f"/p/{p.token}", status_code=303)
+    context = {
+        "study": p.study,
+        "p": p,
+        "f": shown,
+        "chosen_url": f"/p/{p.token}/img/{shown.chosen_key}.png",
+        "target_url": f"/p/{p.token}/img/{shown.target_key}.png",
+    }
+    return _page(request, "game_feedback.html", context)
+
+
+@router.get("/p/{token}/feedback/{trial_id}")
+def round_feedback(token: str, trial_id: str, request: Request, session: SessionDep) -> Response:
+    """The page after a game round (a reload shows it again; nothing changes)."""
+    return _feedback_page(request, session, participants.by_token(session, token), trial_id)
+
+
 @router.post("/p/{token}/consent")
 def give_consent(
     token: str,
@@ -177,14 +243,19 @@ def answer(
     trial_id: str,
     request: Request,
     session: SessionDep,
+    res: ResourcesDep,
     settings: SettingsDep,
     choice: Annotated[str | None, Form(max_length=64)] = None,
     label_1: Annotated[str, Form(max_length=2000)] = "",
     label_2: Annotated[str, Form(max_length=2000)] = "",
     label_3: Annotated[str, Form(max_length=2000)] = "",
+    message: Annotated[str | None, Form(max_length=2000)] = None,
 ) -> Response:
-    """Record an answer (committed), then show the next page. Resubmitting changes nothing."""
+    """Record an answer (committed), then show the next page (a game round's feedback).
+    Resubmitting changes nothing."""
     p = participants.by_token(session, token)
+    if p.study.kind == "game":
+        return _play(request, session, res, p, trial_id, settings, choice, message)
     if p.study.kind == "token":
         if choice is None:
             raise Invalid("choose one of the two images")
@@ -199,6 +270,30 @@ def answer(
                 raise
             return _trial_page(request, p, trial, settings.max_label_chars, str(exc), labels, 422)
     return _after_post(request, session, p, settings)
+
+
+def _play(
+    request: Request,
+    session: Session,
+    res: ResourcesDep,
+    p: Run,
+    trial_id: str,
+    settings: Settings,
+    choice: str | None,
+    message: str | None,
+) -> Response:
+    """Play a game round, then show its feedback (a refused message: the round again)."""
+    try:
+        game.play(session, p, trial_id, res, message=message, choice=choice)
+    except Invalid as exc:
+        trial = participants.current_trial(session, p)
+        if trial is None or trial.public_id != trial_id:
+            raise
+        max_chars = settings.max_caption_chars
+        return _round_page(request, p, trial, max_chars, str(exc), message or "", 422)
+    if request.headers.get(INLINE) == "inline":
+        return _feedback_page(request, session, p, trial_id)
+    return RedirectResponse(f"/p/{p.token}/feedback/{trial_id}", status_code=303)
 
 
 @router.get("/p/{token}/img/{key}.png")

@@ -19,6 +19,14 @@ Balance comes from rotation over slots, not from chance:
   class they must interpret lies. Target class (the pair's animal or vehicle) and the
   target's screen position are crossed and balanced within each participant (at most one
   apart) and over slots.
+- Game studies give each round a role (the study's, or alternating blocks that even slots
+  start as speakers and odd ones as listeners). Per role, a team with a held-out pair gets
+  half its rounds (at most one apart; odd slots get an odd round) about the pair's classes,
+  in turn, and the others about its seen classes, dealt out in one long cycle like caption
+  classes; a team trained on every class (and the baseline) gets the cycle of all ten. The
+  target's screen position runs through the k positions in turn, per role. Distractors
+  are other classes: for a held-out target the pair's other class first (the paper's "Out"
+  trials when k = 2), then seen classes; for a seen target, seen classes (the paper's "In").
 
 The presentation order and the images are drawn per participant from the same seed.
 """
@@ -26,7 +34,7 @@ The presentation order and the images are drawn per participant from the same se
 from __future__ import annotations
 
 import secrets
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Collection, Sequence
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
@@ -66,6 +74,8 @@ class TrialSpec:
     labelled_tokens: dict[str, list[float]] | None = None
     token: list[float] | None = None
     check_word: str | None = None
+    role: str | None = None
+    words: list[str] | None = None
     image_keys: list[str] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -85,6 +95,8 @@ class PlanRow:
     """The held-out (animal, vehicle) pair this slot interprets; None for caption studies."""
     classes: list[str]
     """The target class of each non-attention trial, in presentation order."""
+    roles: tuple[str, ...] = ()
+    """Game studies: the participant's role in each round."""
 
 
 @dataclass(frozen=True)
@@ -128,9 +140,13 @@ def caption_classes(classes: Sequence[str], trials: int, slot: int, seed: int) -
     Slot ``s`` takes items ``s * trials ... s * trials + trials - 1`` of the endless cycle
     through the seeded class order.
     """
-    order = seeded_order(classes, seed)
-    start = slot * trials
-    return [order[(start + j) % len(order)] for j in range(trials)]
+    return _cycle(classes, slot * trials, trials, seed)
+
+
+def _cycle(items: Sequence[str], start: int, count: int, seed: int) -> list[str]:
+    """Items ``start ... start + count - 1`` of the endless cycle through the seeded order."""
+    order = seeded_order(items, seed)
+    return [order[(start + j) % len(order)] for j in range(count)]
 
 
 def held_out_pair(pairs: Sequence[Pair], slot: int, seed: int) -> Pair:
@@ -207,8 +223,15 @@ def plan(study: Study, res: Resources, slots: int = 12) -> list[PlanRow]:
     rows = []
     for cond in study.conditions:
         pairs = condition_pairs(study, cond, res) if study.kind == "token" else []
+        holdout = condition_holdout(cond, res) if study.kind == "game" else None
         for slot in range(slots):
-            if study.kind == "caption":
+            if study.kind == "game":
+                rounds = game_order(study, cond.position, slot, holdout)
+                classes = [r.target for r in rounds]
+                rows.append(
+                    PlanRow(cond.name, slot, holdout, classes, tuple(r.role for r in rounds))
+                )
+            elif study.kind == "caption":
                 rows.append(
                     PlanRow(cond.name, slot, None, caption_order(study, cond.position, slot))
                 )
@@ -225,7 +248,19 @@ def participant_trials(study: Study, cond: Condition, slot: int, res: Resources)
     """Every trial of the participant in ``slot`` of group ``cond``, in presentation order."""
     if study.kind == "caption":
         return caption_trials(study, cond, slot, res)
+    if study.kind == "game":
+        from app.services import game  # game builds on this module, so it is imported late
+
+        return game.round_trials(study, cond, slot, res)
     return token_trials(study, cond, slot, res)
+
+
+def participant_images(
+    study: Study, cond: Condition, slot: int, res: Resources
+) -> Callable[[str], str]:
+    """The image drawer of one participant slot: the study's split, the slot's own stream."""
+    rng = design_rng(study_seed(study), cond.position, slot, _IMAGES)
+    return _image_drawer(res, str(study.config["split"]), rng)
 
 
 def _image_drawer(res: Resources, split: str, rng: np.random.Generator) -> Callable[[str], str]:
@@ -260,9 +295,8 @@ def _with_checks(planned: list[T], n_checks: int, rng: np.random.Generator) -> l
 def caption_trials(study: Study, cond: Condition, slot: int, res: Resources) -> list[TrialSpec]:
     """The slot's balanced classes in its own order, plus attention checks."""
     seed = study_seed(study)
-    split = str(study.config["split"])
     classes = list(study.config["classes"])
-    draw = _image_drawer(res, split, design_rng(seed, cond.position, slot, _IMAGES))
+    draw = participant_images(study, cond, slot, res)
     rng = design_rng(seed, cond.position, slot, _CHECKS)
     trials: list[TrialSpec] = []
     for cls in _with_checks(caption_order(study, cond.position, slot), study.attention_checks, rng):
@@ -301,7 +335,7 @@ class TokenSource:
         spoken = self.team.speak(res.image_features([image_id]))  # (1, comm_dim)
         return np.asarray(spoken, dtype=np.float64)[0, :2]
 
-    def labeled(self, hidden: Pair) -> dict[str, list[float]]:
+    def labeled(self, hidden: Collection[str]) -> dict[str, list[float]]:
         """The labeled nodes of a map for a participant who interprets ``hidden``."""
         return {
             c: _rounded(self.class_tokens[c])
@@ -317,14 +351,7 @@ def token_source(study: Study, cond: Condition, res: Resources) -> TokenSource:
         base = res.baseline_tokens()
         tokens = {c: base.tokens[i] for i, c in enumerate(data.CLASSES)}
         return TokenSource(tokens, None, None, None, base.version, pairs)
-    if cond.team_id is None:
-        raise Invalid(f"condition {cond.name!r} has neither a team nor the baseline")
-    team = res.team(cond.team_id)
-    if team.sha256 != cond.team_sha256:
-        raise Unavailable(
-            f"team {team.id} changed since the study was created (checkpoint {team.sha256[:12]} "
-            f"is not {str(cond.team_sha256)[:12]}); restore it or create a new study"
-        )
+    team = condition_team(cond, res)
     tokens = {c: np.asarray(v, dtype=np.float64)[:2] for c, v in (team.class_tokens or {}).items()}
     never_seen = set(team.holdout or ())
     for cls in data.CLASSES:
@@ -333,6 +360,31 @@ def token_source(study: Study, cond: Condition, res: Resources) -> TokenSource:
     pca = res.features.pca_sha256 if res.features is not None else ""
     speak = not team.class_tokens
     return TokenSource(tokens, team, team.id, team.sha256, str(pca), pairs, speak_target=speak)
+
+
+def condition_team(cond: Condition, res: Resources) -> Any:
+    """The team of a team condition, as it was when the study was created.
+
+    Raises: Invalid for a condition without a team; NotFound when it is not installed;
+        Unavailable when its checkpoint changed since.
+    """
+    if cond.team_id is None:
+        raise Invalid(f"condition {cond.name!r} has neither a team nor the baseline")
+    return registered_team(res, cond.team_id, cond.team_sha256)
+
+
+def registered_team(res: Resources, team_id: str, sha256: str | None) -> Any:
+    """The installed team ``team_id`` if its checkpoint is still ``sha256``.
+
+    Raises: NotFound when it is not installed; Unavailable when its checkpoint changed.
+    """
+    team = res.team(team_id)
+    if team.sha256 != sha256:
+        raise Unavailable(
+            f"team {team.id} changed since the study was created (checkpoint {team.sha256[:12]} "
+            f"is not {str(sha256)[:12]}); restore it or create a new study"
+        )
+    return team
 
 
 def _mean_spoken_token(team: Any, res: Resources, cls: str, study: Study) -> np.ndarray:
@@ -354,9 +406,7 @@ def token_trials(study: Study, cond: Condition, slot: int, res: Resources) -> li
     seed = study_seed(study)
     pair, planned = token_order(study, cond.position, slot, source.pairs)
     labeled = source.labeled(pair)
-    draw = _image_drawer(
-        res, str(study.config["split"]), design_rng(seed, cond.position, slot, _IMAGES)
-    )
+    draw = participant_images(study, cond, slot, res)
     rng = design_rng(seed, cond.position, slot, _CHECKS)
     first_check = bool(rng.integers(2))
     trials = []
@@ -408,6 +458,96 @@ def _token_spec(
         labelled_tokens=labeled,
         token=token,
     )
+
+
+# --- reference games --------------------------------------------------------------------
+
+ROLES: tuple[str, str] = ("speaker", "listener")
+"""The participant's roles in a game round: they speak (the agent listens), or they listen."""
+
+
+@dataclass(frozen=True)
+class GameRound:
+    """A game round's design: the participant's role, the classes shown, where the target is."""
+
+    role: str
+    target: str
+    distractors: tuple[str, ...]
+    """The other pictures' classes, in the order they fill the positions left."""
+    target_position: int
+    held_out: bool
+    """The target's class is one of the team's held-out pair."""
+
+    @property
+    def classes(self) -> list[str]:
+        """Every picture's class in screen order."""
+        shown = list(self.distractors)
+        shown.insert(self.target_position, self.target)
+        return shown
+
+
+def condition_holdout(cond: Condition, res: Resources) -> Pair | None:
+    """The held-out pair of a condition's team; None for the baseline and all-class teams.
+
+    Raises: NotFound when the condition's team is not installed.
+    """
+    if cond.source != "team" or cond.team_id is None:
+        return None
+    holdout = res.team(cond.team_id).holdout
+    return (str(holdout[0]), str(holdout[1])) if holdout is not None else None
+
+
+def game_roles(study: Study, slot: int) -> list[str]:
+    """The participant's role in each round: the study's, or blocks of ``block_rounds``."""
+    roles = str(study.config["roles"])
+    if roles != "alternate":
+        return [roles] * study.trials_per_participant
+    block = int(study.config["block_rounds"])
+    return [ROLES[(slot + r // block) % 2] for r in range(study.trials_per_participant)]
+
+
+def game_targets(n: int, slot: int, seed: int, holdout: Pair | None) -> list[tuple[str, bool]]:
+    """(target class, held out) of a slot's ``n`` rounds of one role, before shuffling.
+
+    Slot ``s`` continues where slot ``s - 1`` stopped, in the held-out pair's classes and in
+    the cycle of seen classes, so consecutive participants share them out evenly.
+    """
+    if holdout is None:
+        return [(c, False) for c in _cycle(data.CLASSES, slot * n, n, seed)]
+    odd = n % 2
+    held = n // 2 + odd * (slot % 2)
+    held_before = slot * (n // 2) + odd * (slot // 2)
+    seen_before = slot * n - held_before
+    seen = [c for c in data.CLASSES if c not in holdout]
+    return [(holdout[(held_before + j) % 2], True) for j in range(held)] + [
+        (c, False) for c in _cycle(seen, seen_before, n - held, seed)
+    ]
+
+
+def game_order(study: Study, group: int, slot: int, holdout: Pair | None) -> list[GameRound]:
+    """A slot's game rounds in presentation order (see the module docstring)."""
+    seed = study_seed(study)
+    k = int(study.config["candidates"])
+    roles = game_roles(study, slot)
+    rng = design_rng(seed, group, slot, _ORDER)
+    rounds: dict[int, GameRound] = {}
+    for role in ROLES:
+        mine = [i for i, r in enumerate(roles) if r == role]
+        targets = _shuffled(game_targets(len(mine), slot, seed, holdout), rng)
+        positions = _shuffled([j % k for j in range(len(mine))], rng)
+        for i, (target, held), position in zip(mine, targets, positions, strict=True):
+            others = _distractors(target, held, holdout, k, rng)
+            rounds[i] = GameRound(role, target, others, position, held)
+    return [rounds[i] for i in range(len(roles))]
+
+
+def _distractors(
+    target: str, held: bool, holdout: Pair | None, k: int, rng: np.random.Generator
+) -> tuple[str, ...]:
+    seen = [c for c in data.CLASSES if c != target and c not in (holdout or ())]
+    first = [holdout[1 - holdout.index(target)]] if held and holdout is not None else []
+    picked = rng.choice(len(seen), size=k - 1 - len(first), replace=False)
+    return (*first, *(seen[int(i)] for i in picked))
 
 
 # --- the MTurk preview ---------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""CSV exports of responses and captions, safe to open in a spreadsheet.
+"""CSV exports of responses, captions and game rounds, safe to open in a spreadsheet.
 
 By default only completed participants' answers are exported (the data a study reports);
 ``include_partial`` adds unfinished runs, flagged ``completed=0``. Every row names the
@@ -16,10 +16,10 @@ import json
 from collections.abc import Iterator
 from datetime import datetime
 
-from sqlalchemy import select
+from sqlalchemy import Select, select
 from sqlalchemy.orm import Session, selectinload
 
-from app.models import Participant, Study, Trial
+from app.models import Participant, Round, Study, Trial
 from app.services import completion
 
 RESPONSE_COLUMNS = (
@@ -73,6 +73,66 @@ CAPTION_COLUMNS = (
     "completed",
     "completion_code",
 )
+ROUND_COLUMNS = (
+    "study_id",
+    "participant_id",
+    "worker_id",
+    "group",
+    "round",
+    "role",
+    "held_out",
+    "target_image",
+    "target_class",
+    "candidates",
+    "candidate_classes",
+    "message",
+    "message_token",
+    "heard",
+    "agent_token",
+    "probabilities",
+    "choice",
+    "choice_class",
+    "correct",
+    "reward",
+    "shown_at",
+    "submitted_at",
+    "duration_ms",
+    "team_id",
+    "team_sha256",
+    "pca_version",
+    "pilot",
+    "platform",
+    "assignment_id",
+    "hit_id",
+    "completed",
+    "completion_code",
+)
+"""rounds.csv: one row per played game round (``role`` is the participant's)."""
+BONUS_COLUMNS = (
+    "study_id",
+    "participant_id",
+    "worker_id",
+    "group",
+    "rounds",
+    "points",
+    "bonus_per_point",
+    "bonus",
+    "pilot",
+    "platform",
+    "assignment_id",
+    "hit_id",
+    "completed",
+    "completion_code",
+)
+"""bonuses.csv: one row per game participant, their points and the bonus they earned."""
+JSON_ROUND_COLUMNS = (
+    "candidates",
+    "candidate_classes",
+    "message_token",
+    "heard",
+    "agent_token",
+    "probabilities",
+)
 FORMULA_START = ("=", "+", "-", "@", "\t", "\r")
 
 
@@ -89,7 +149,7 @@ def safe_cell(value: object) -> object:
     return value
 
 
-def duration_ms(trial: Trial) -> int | None:
+def duration_ms(trial: Trial | Round) -> int | None:
     if trial.shown_at is None or trial.submitted_at is None:
         return None
     return round((_aware(trial.submitted_at) - _aware(trial.shown_at)).total_seconds() * 1000)
@@ -110,22 +170,44 @@ def _submitted_trials(
     session: Session, study: Study, include_pilot: bool, include_partial: bool
 ) -> Iterator[tuple[dict[str, object], Participant, Trial]]:
     """Each answered trial with its participant and their export columns."""
-    query = (
-        select(Participant)
-        .where(Participant.study_id == study.id)
-        .options(selectinload(Participant.trials), selectinload(Participant.condition))
-        .order_by(Participant.id)
+    query = _participants(study, include_pilot, include_partial).options(
+        selectinload(Participant.trials)
     )
-    if not include_pilot:
-        query = query.where(Participant.pilot.is_(False))
-    if not include_partial:
-        query = query.where(Participant.state == "done")
     key = completion.code_key(session)
     for participant in session.scalars(query):
         ids = participant_columns(key, study, participant)
         for trial in participant.trials:
             if trial.submitted_at is not None:
                 yield ids, participant, trial
+
+
+def _participants(study: Study, include_pilot: bool, include_partial: bool) -> Select:
+    """The study's participants an export holds (real and finished ones by default)."""
+    query = (
+        select(Participant)
+        .where(Participant.study_id == study.id)
+        .options(selectinload(Participant.condition))
+        .order_by(Participant.id)
+    )
+    if not include_pilot:
+        query = query.where(Participant.pilot.is_(False))
+    if not include_partial:
+        query = query.where(Participant.state == "done")
+    return query
+
+
+def _played_rounds(
+    session: Session, study: Study, include_pilot: bool, include_partial: bool
+) -> Iterator[tuple[dict[str, object], Participant, list[Round]]]:
+    """Each exported participant with their export columns and played rounds in order."""
+    people = list(session.scalars(_participants(study, include_pilot, include_partial)))
+    rounds: dict[int, list[Round]] = {p.id: [] for p in people}
+    query = select(Round).where(Round.participant_id.in_(rounds)).order_by(Round.index)
+    for played in session.scalars(query):
+        rounds[played.participant_id].append(played)
+    key = completion.code_key(session)
+    for participant in people:
+        yield participant_columns(key, study, participant), participant, rounds[participant.id]
 
 
 def participant_columns(key: bytes, study: Study, participant: Participant) -> dict[str, object]:
@@ -197,6 +279,50 @@ def caption_rows(
         }
 
 
+def round_rows(
+    session: Session, study: Study, include_pilot: bool = False, include_partial: bool = False
+) -> Iterator[dict]:
+    for ids, p, played in _played_rounds(session, study, include_pilot, include_partial):
+        for r in played:
+            yield {
+                "study_id": study.id,
+                "participant_id": p.id,
+                "worker_id": worker_id(p),
+                "group": p.condition.name if p.condition else "",
+                "round": r.index,
+                **{c: getattr(r, c) for c in ROUND_COLUMNS if hasattr(Round, c)},
+                **{c: _json(getattr(r, c)) for c in JSON_ROUND_COLUMNS},
+                "duration_ms": duration_ms(r),
+                "pilot": p.pilot,
+                **ids,
+            }
+
+
+def _json(value: object) -> str | None:
+    return None if value is None else json.dumps(value)
+
+
+def bonus_rows(
+    session: Session, study: Study, include_pilot: bool = False, include_partial: bool = False
+) -> Iterator[dict]:
+    """Per participant: rounds played, points (the sum of rewards) and the bonus earned."""
+    per_point = study.config.get("bonus_per_point")
+    for ids, p, played in _played_rounds(session, study, include_pilot, include_partial):
+        points = sum(r.reward for r in played)
+        yield {
+            "study_id": study.id,
+            "participant_id": p.id,
+            "worker_id": worker_id(p),
+            "group": p.condition.name if p.condition else "",
+            "rounds": len(played),
+            "points": points,
+            "bonus_per_point": per_point,
+            "bonus": None if per_point is None else round(points * float(per_point), 2),
+            "pilot": p.pilot,
+            **ids,
+        }
+
+
 def to_csv(rows: Iterator[dict], columns: tuple[str, ...]) -> str:
     """Rows as CSV text with a header; every cell through ``safe_cell``."""
     out = io.StringIO()
@@ -214,10 +340,15 @@ def export_csv(
     include_pilot: bool = False,
     include_partial: bool = False,
 ) -> str:
-    """``what`` is "responses" (token studies) or "captions" (caption studies)."""
+    """``what`` is "responses" (token studies), "captions" (caption studies), "rounds" or
+    "bonuses" (game studies)."""
+    if what == "rounds":
+        return to_csv(round_rows(session, study, include_pilot, include_partial), ROUND_COLUMNS)
+    if what == "bonuses":
+        return to_csv(bonus_rows(session, study, include_pilot, include_partial), BONUS_COLUMNS)
     if what == "responses":
         rows = response_rows(session, study, include_pilot, include_partial)
         return to_csv(rows, RESPONSE_COLUMNS)
     if what == "captions":
         return to_csv(caption_rows(session, study, include_pilot, include_partial), CAPTION_COLUMNS)
-    raise ValueError(f"export must be 'responses' or 'captions', got {what!r}")
+    raise ValueError(f"export must be 'responses', 'captions', 'rounds' or 'bonuses', got {what!r}")

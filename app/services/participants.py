@@ -10,12 +10,12 @@ from __future__ import annotations
 import hashlib
 import logging
 import secrets
-from collections.abc import Collection, Mapping
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import Table, Update, bindparam, func, insert, select, update
+from sqlalchemy import Connection, Table, Update, bindparam, func, insert, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, joinedload
 
@@ -189,6 +189,11 @@ class TrialContent:
     check_word: str | None
     labelled_tokens: dict[str, list[float]] | None
     token: list[float] | None
+    role: str | None
+    words: list[str] | None
+    team_id: str | None
+    team_sha256: str | None
+    pca_version: str | None
 
 
 @dataclass
@@ -281,7 +286,8 @@ def trial_map(trial: TrialContent) -> str:
     svg = _maps.get(trial.public_id)
     if svg is None:
         assert trial.labelled_tokens is not None and trial.token is not None
-        svg = plot.communication_plot(trial.labelled_tokens, trial.token)
+        # A game's 3-D agent token is drawn on its first two dimensions, as its map is.
+        svg = plot.communication_plot(trial.labelled_tokens, trial.token[:2])
         _maps.put(trial.public_id, svg)
     return svg
 
@@ -413,7 +419,7 @@ def _first_unanswered(run: Run) -> int | None:
     return next((i for i, answered in enumerate(run.answered) if not answered), None)
 
 
-def _answerable(run: Run, trial_id: str) -> int | None:
+def answerable(run: Run, trial_id: str) -> int | None:
     """The position of the trial to record, or None when it was already answered.
 
     Raises: Conflict when the study is closed (the answer is not recorded)."""
@@ -433,7 +439,7 @@ def _answerable(run: Run, trial_id: str) -> int | None:
 
 def submit_choice(session: Session, run: Run, trial_id: str, key: str) -> None:
     """Record a token-interpretation answer (``key`` is one of the trial's opaque image keys)."""
-    index = _answerable(run, trial_id)
+    index = answerable(run, trial_id)
     if index is None:
         return
     if run.study.kind != "token":
@@ -474,7 +480,7 @@ def submit_labels(
     session: Session, run: Run, trial_id: str, labels: list[str], max_chars: int
 ) -> None:
     """Record a caption trial's three labels (validated and trimmed)."""
-    index = _answerable(run, trial_id)
+    index = answerable(run, trial_id)
     if index is None:
         return
     if run.study.kind != "caption":
@@ -485,24 +491,47 @@ def submit_labels(
     _finish_trial(session, run, index, _CLAIM_LABELS, {"said": cleaned, "right": passed})
 
 
+RoundLog = Callable[[Connection, datetime], object]
+"""Writes a game round's log row, given the connection and the answer's time."""
+
+
+def submit_round(session: Session, run: Run, index: int, chosen: str, log: RoundLog) -> None:
+    """Record a game round's pick (``chosen``: one of the trial's image ids) with its log
+    row, which ``log(connection, now)`` writes in the same commit (app.services.game).
+
+    The next round's shown time is left to its display: the round's feedback page comes
+    between them.
+    """
+    answer = {"chosen": chosen, "right": chosen == run.trials[index].target_image}
+    _finish_trial(session, run, index, _CLAIM_CHOICE, answer, log)
+
+
 def _finish_trial(
-    session: Session, run: Run, index: int, claim: Update, answer: dict[str, Any]
+    session: Session,
+    run: Run,
+    index: int,
+    claim: Update,
+    answer: dict[str, Any],
+    log: RoundLog | None = None,
 ) -> None:
-    """Claim and store the answer and move the participant on, in one commit."""
+    """Claim and store the answer (and a game round's ``log``) and move the participant on,
+    in one commit."""
     now = utcnow()
     connection = session.connection()
     params = {**answer, "trial": run.trials[index].id, "now": now}
     if connection.execute(claim, params).rowcount != 1:
         _reload(session, run)  # another request recorded this trial first
         return
+    if log is not None:
+        log(connection, now)
     run.answered[index] = True
     following = _first_unanswered(run)
     if following is None:
         connection.execute(_DONE, {"participant": run.id, "now": now})
         run.state = "done"
-    elif run.unshown[following]:
-        # The answer's response shows the next trial at once; recording that here spares
-        # the page view a second write (and fsync) of its own.
+    elif run.unshown[following] and log is None:
+        # The answer's response shows the next trial at once (a game round's shows its
+        # feedback first); recording that here spares the page view a write of its own.
         connection.execute(_SHOWN, {"trial": run.trials[following].id, "now": now})
         run.unshown[following] = False
     session.commit()

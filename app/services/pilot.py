@@ -81,6 +81,8 @@ def run_pilot(
     """
     if n < 1:
         raise Invalid("a pilot needs at least one simulated participant")
+    if study.kind == "game":  # simulated players for live games are not written yet
+        raise Invalid("pilots run caption and token studies; game studies cannot be piloted yet")
     team = res.team(team_id) if team_id else None
     if team is not None and team.comm_dim != 2:
         raise Invalid(f"team {team_id!r} reads {team.comm_dim}-D tokens; the study shows 2-D ones")

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import secrets
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from pydantic import ValidationError
@@ -12,6 +12,7 @@ from sqlalchemy.orm import Session
 
 from app.models import Condition, Participant, Study, Trial
 from app.schemas import STUDY_COLUMNS, ConditionCreate, GroupCounts, StudyCounts, StudyCreate
+from app.services import game
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.resources import Resources
 
@@ -27,8 +28,9 @@ def new_slug() -> str:
 def create_study(session: Session, spec: StudyCreate, resources: Resources) -> Study:
     """Validate the design against what is installed, store the study and commit.
 
-    Raises: Invalid for unknown teams or teams that cannot be plotted in 2-D;
-        Unavailable when the baseline's embedder is not installed.
+    Raises: Invalid for unknown teams, teams a token study cannot plot in 2-D, or teams
+        that cannot play a game study's roles; Unavailable when the baseline's embedder is
+        not installed.
     """
     study = Study(slug=new_slug(), status="open")
     _apply(study, spec)
@@ -50,7 +52,7 @@ def _conditions(spec: StudyCreate, resources: Resources) -> list[Condition]:
     if spec.kind == "caption" and not spec.conditions:
         return [Condition(name="all", source="none", position=0)]
     return [
-        _condition(cond.name, cond.team, cond.baseline, position, resources)
+        _condition(cond.name, cond.team, cond.baseline, position, resources, spec)
         for position, cond in enumerate(spec.conditions)
     ]
 
@@ -145,17 +147,26 @@ def _condition_keys(conditions: list[Condition]) -> list[tuple[str, str, str | N
 
 
 def _condition(
-    name: str, team_id: str | None, baseline: bool, position: int, res: Resources
+    name: str,
+    team_id: str | None,
+    baseline: bool,
+    position: int,
+    res: Resources,
+    spec: StudyCreate,
 ) -> Condition:
     if baseline:
         res.baseline_tokens()  # fails now (503) rather than when the first participant starts
+        if spec.kind == "game":
+            game.check_condition(None, str(spec.roles))
         return Condition(name=name, source="baseline", position=position)
     assert team_id is not None
     try:
         team = res.team(team_id)
     except NotFound as exc:
         raise Invalid(str(exc)) from exc
-    if team.comm_dim != 2:
+    if spec.kind == "game":
+        game.check_condition(team, str(spec.roles))
+    elif team.comm_dim != 2:
         raise Invalid(
             f"team {team_id!r} speaks {team.comm_dim}-D tokens; token interpretation plots 2-D "
             "tokens (the paper's human-study teams, comm_dim 2)"
@@ -250,6 +261,8 @@ class TeamChoice:
     method: str
     holdout: tuple[str, str] | None
     metrics: dict[str, float]
+    roles: tuple[str, ...] = ()
+    """Game studies: the participant roles it can partner (game.partner_roles)."""
 
 
 TOKEN_METRICS = ("self_in", "self_out", "train_reward")
@@ -261,6 +274,18 @@ CAPTION_METRICS = ("caption_in", "caption_out", "label_in", "label_out")
 def token_teams(res: Resources) -> list[TeamChoice]:
     """Teams a token-interpretation study can show: those speaking 2-D tokens."""
     return _choices(res, lambda t: t.comm_dim == 2, TOKEN_METRICS)
+
+
+GAME_METRICS = ("self_in", "self_out", "caption_in", "caption_out")
+"""Its speaker heard by its own listener, and its listener reading captions (in, out)."""
+
+
+def game_teams(res: Resources) -> list[TeamChoice]:
+    """Teams a game study can pair people with, and in which of their roles."""
+    return [
+        replace(choice, roles=game.partner_roles(res.team(choice.id)))
+        for choice in _choices(res, lambda t: bool(game.partner_roles(t)), GAME_METRICS)
+    ]
 
 
 def caption_teams(res: Resources) -> list[TeamChoice]:

@@ -89,6 +89,7 @@ def _example_paths(client: TestClient, admin: dict[str, str], teams: dict[str, s
         "/s/{slug}": preview,
         "slug": caption["slug"],
         "token": page.removeprefix("/p/"),
+        "trial_id": TRIAL_FORM.search(trial_html).group(1).rsplit("/", 1)[1],
         "study_id": str(caption["id"]),
         "what": "captions",
         "image_id": "test-00001",
