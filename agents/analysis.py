@@ -16,7 +16,7 @@ import math
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Protocol, TypeVar
 
 import numpy as np
 from pydantic import Field, model_validator
@@ -48,9 +48,37 @@ class AnalysisConfig:
 
     @model_validator(mode="after")
     def _baseline_is_kept(self) -> AnalysisConfig:
-        if self.baseline is not None and self.baseline in self.exclude:
-            raise ValueError(f"the baseline group {self.baseline!r} cannot also be excluded")
+        check_baseline_kept(self.baseline, self.exclude)
         return self
+
+
+def check_baseline_kept(baseline: str | None, exclude: tuple[str, ...]) -> None:
+    """Raises ValueError (a config validator's error) when the baseline is excluded."""
+    if baseline is not None and baseline in exclude:
+        raise ValueError(f"the baseline group {baseline!r} cannot also be excluded")
+
+
+def check_known_groups(exclude: tuple[str, ...], present: set[str]) -> None:
+    """Raises AnalysisError when ``--exclude`` names a group the export does not have."""
+    unknown = [g for g in exclude if g not in present]
+    if unknown:
+        raise AnalysisError(
+            f"--exclude names unknown group(s) {unknown}; groups: {sorted(present)}"
+        )
+
+
+class Scored(Protocol):
+    """What the statistics need of a trial (a Response, or a game round)."""
+
+    @property
+    def worker(self) -> str: ...
+    @property
+    def correct(self) -> bool: ...
+    @property
+    def duration_ms(self) -> float: ...
+
+
+S = TypeVar("S", bound=Scored)
 
 
 @dataclass(frozen=True)
@@ -129,7 +157,7 @@ def _finite(value: float) -> float | None:
     return None if math.isnan(value) else value
 
 
-def _flag(value: str, column: str, line: int) -> bool:
+def flag_value(value: str, column: str, line: int) -> bool:
     if value in TRUE:
         return True
     if value in FALSE:
@@ -143,13 +171,20 @@ def read_export(path: Path) -> list[Response]:
     Attention-check rows are kept, flagged, and never scored; rows without an answer
     (``correct`` empty) are skipped.
     """
+    return parse_rows(read_csv(path)[1])
+
+
+def read_csv(path: Path) -> tuple[list[str], list[dict[str, str]]]:
+    """An export's column names and rows; a file that cannot be read is an AnalysisError."""
     try:
         with Path(path).open(newline="", encoding="utf-8-sig") as handle:
-            return parse_rows(csv.DictReader(handle))
+            reader = csv.DictReader(handle)
+            rows = list(reader)
+            return list(reader.fieldnames or []), rows
     except FileNotFoundError as exc:
         raise AnalysisError(f"{path} does not exist") from exc
     except IsADirectoryError as exc:
-        raise AnalysisError(f"{path} is a folder, not a responses CSV") from exc
+        raise AnalysisError(f"{path} is a folder, not a CSV export") from exc
     except UnicodeDecodeError as exc:
         raise AnalysisError(f"{path} is not a UTF-8 CSV ({exc.reason})") from exc
 
@@ -174,7 +209,7 @@ def parse_rows(rows: Iterable[Mapping[str, str]]) -> list[Response]:
             Response(
                 group=row["group"].lstrip("'"),
                 worker=row["worker_id"],
-                correct=_flag(row["correct"].strip(), "correct", line),
+                correct=flag_value(row["correct"].strip(), "correct", line),
                 duration_ms=duration,
                 attention=(row.get("attention_check") or "").strip() in TRUE,
             )
@@ -182,7 +217,7 @@ def parse_rows(rows: Iterable[Mapping[str, str]]) -> list[Response]:
     return responses
 
 
-def time_filter(responses: Sequence[Response], sds: float | None) -> list[Response]:
+def time_filter(responses: Sequence[S], sds: float | None) -> list[S]:
     """Keep trials within mean +- ``sds`` standard deviations of duration (all trials)."""
     if sds is None or len(responses) < 2:
         return list(responses)
@@ -204,7 +239,13 @@ def wilson(correct: int, n: int, z: float = 1.959963984540054) -> tuple[float, f
 
 def chi_square(a: tuple[int, int], b: tuple[int, int]) -> ChiSquare:
     """Pearson chi-square (no continuity correction) of two (correct, n) counts."""
-    table = np.array([[a[0], a[1] - a[0]], [b[0], b[1] - b[0]]])  # (2 groups, correct/wrong)
+    return chi_square_table([a, b])
+
+
+def chi_square_table(counts: Sequence[tuple[int, int]]) -> ChiSquare:
+    """Pearson chi-square of a groups x (correct, wrong) table from (correct, n) counts;
+    no continuity correction. NaN when a group or an outcome has no count."""
+    table = np.array([[c, n - c] for c, n in counts])  # (groups, correct/wrong)
     if (table.sum(axis=0) == 0).any() or (table.sum(axis=1) == 0).any():
         return ChiSquare(math.nan, math.nan, 1, int(table.sum()))
     result = stats.chi2_contingency(table, correction=False)
@@ -213,7 +254,7 @@ def chi_square(a: tuple[int, int], b: tuple[int, int]) -> ChiSquare:
     )
 
 
-def group_stats(responses: Sequence[Response], chance: float) -> GroupStats:
+def group_stats(responses: Sequence[Scored], chance: float) -> GroupStats:
     n = len(responses)
     correct = sum(r.correct for r in responses)
     low, high = wilson(correct, n)
@@ -234,12 +275,7 @@ def analyze(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
 
     Raises: AnalysisError when no scored trial is left, or the baseline has none.
     """
-    present = {r.group for r in responses}
-    unknown = [g for g in cfg.exclude if g not in present]
-    if unknown:
-        raise AnalysisError(
-            f"--exclude names unknown group(s) {unknown}; groups: {sorted(present)}"
-        )
+    check_known_groups(cfg.exclude, {r.group for r in responses})
     failed = {r.worker for r in responses if r.attention and not r.correct}
     scored = [r for r in responses if not r.attention and r.group not in cfg.exclude]
     if cfg.drop_failed_checks:
@@ -259,7 +295,7 @@ def analyze(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
             f"the baseline group {cfg.baseline!r} has no responses; groups: {sorted(by_group)}"
         )
     groups = {name: group_stats(by_group[name], cfg.chance) for name in sorted(by_group)}
-    pooled, per_group = _compare_with_baseline(groups, cfg.baseline)
+    pooled, per_group = compare_with_baseline(groups, cfg.baseline)
     return Analysis(
         groups,
         pooled,
@@ -271,7 +307,7 @@ def analyze(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
     )
 
 
-def _compare_with_baseline(
+def compare_with_baseline(
     groups: dict[str, GroupStats], baseline: str | None
 ) -> tuple[ChiSquare | None, dict[str, ChiSquare]]:
     """The baseline against the pooled others and against each; (None, {}) if no pair."""

@@ -278,25 +278,53 @@ def _add_theory(commands: Commands) -> None:
 
 
 def _cmd_analyze(args: argparse.Namespace) -> None:
-    from agents import analysis
+    """A rounds.csv (its columns hold ``round`` and ``role``) gets the game analysis."""
+    from agents import analysis, game_analysis
 
     unfiltered = {"sd_filter": None} if args.no_time_filter else {}
+    columns, rows = analysis.read_csv(Path(args.export))
+    if game_analysis.is_rounds_export(columns):
+        _refuse_flags(
+            args,
+            ("chance", "drop_failed_checks"),
+            "a rounds.csv export: chance is 1/k with k pictures per round, and game studies "
+            "have no attention checks",
+        )
+        rounds_cfg = config.from_args(game_analysis.RoundsConfig, args, **unfiltered)
+        played = game_analysis.analyze_rounds(game_analysis.parse_rows(rows), rounds_cfg)
+        report = game_analysis.format_report
+        print(json.dumps(played.to_json(), indent=2) if args.json else report(played, rounds_cfg))
+        return
+    _refuse_flags(args, ("block_rounds",), "a responses.csv export: it has no rounds")
     cfg = config.from_args(analysis.AnalysisConfig, args, **unfiltered)
-    result = analysis.analyze(analysis.read_export(Path(args.export)), cfg)
-    if args.json:
-        print(json.dumps(result.to_json(), indent=2))
-    else:
-        print(analysis.format_report(result, cfg))
+    result = analysis.analyze(analysis.parse_rows(rows), cfg)
+    print(
+        json.dumps(result.to_json(), indent=2) if args.json else analysis.format_report(result, cfg)
+    )
+
+
+def _refuse_flags(args: argparse.Namespace, names: tuple[str, ...], why: str) -> None:
+    """A flag of the other kind of export is a mistake, not something to ignore."""
+    given = ["--" + name.replace("_", "-") for name in names if getattr(args, name)]
+    if given:
+        verb = "does" if len(given) == 1 else "do"
+        raise UsageError(f"{' and '.join(given)} {verb} not apply to {why}")
 
 
 def _add_analyze(commands: Commands) -> None:
-    from agents import analysis
+    from agents import analysis, game_analysis
 
-    analyze = _command(commands, "analyze", "analyze a study's responses.csv export", _cmd_analyze)
-    analyze.add_argument("export", help="responses CSV exported by the study service")
+    analyze = _command(
+        commands,
+        "analyze",
+        "analyze a study's export: responses.csv (token study) or rounds.csv (game study)",
+        _cmd_analyze,
+    )
+    analyze.add_argument("export", help="responses.csv or rounds.csv exported by the study service")
     config.add_flags(
         analyze, analysis.AnalysisConfig, only=("baseline", "chance", "drop_failed_checks")
     )
+    config.add_flags(analyze, game_analysis.RoundsConfig, only=("block_rounds",))
     analyze.add_argument(
         "--exclude", action="extend", nargs="+", metavar="GROUP", help="leave out these groups"
     )

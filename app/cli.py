@@ -11,6 +11,7 @@ import functools
 import json
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from agents import cli as science
 from agents.errors import UsageError
@@ -46,7 +47,8 @@ def _cmd_serve(args: argparse.Namespace) -> None:
 def _cmd_pilot(args: argparse.Namespace) -> None:
     from app.services.pilot import pilot_from_settings
 
-    report = pilot_from_settings(args.study, args.participants, args.team, args.seed)
+    captions = Path(args.captions) if args.captions else None
+    report = pilot_from_settings(args.study, args.participants, args.team, args.seed, captions)
     print(json.dumps(report.to_json(), indent=2))
 
 
@@ -72,8 +74,17 @@ def add_service_commands(commands: science.Commands) -> None:
     pilot = commands.add_parser("pilot", help="run simulated participants through a study")
     pilot.add_argument("study", help="study id or slug")
     pilot.add_argument("--participants", type=int, default=10)
-    pilot.add_argument("--team", help="answer with this 2-D listener team (default: at random)")
+    pilot.add_argument(
+        "--team",
+        help="answer token trials and game rounds where the agent speaks with this listener "
+        "team (default: at random)",
+    )
     pilot.add_argument("--seed", type=int, default=0)
+    pilot.add_argument(
+        "--captions",
+        help="game studies: a class,text CSV of what simulated participants write where they "
+        "speak (default: bench/data/captions-test.csv)",
+    )
     pilot.set_defaults(run=_cmd_pilot)
     loop = commands.add_parser(
         "evaluate-captions", help="evaluate a listener team with a caption study's labels"

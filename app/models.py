@@ -20,6 +20,7 @@ from sqlalchemy import (
     String,
     Text,
     UniqueConstraint,
+    false,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
@@ -67,6 +68,8 @@ class Condition(Base):
     team_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
     team_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     position: Mapped[int] = mapped_column(Integer, default=0)
+    adapt: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
+    """Game studies: the agent learns each participant's words (app.services.adaptation)."""
 
     study: Mapped[Study] = relationship(back_populates="conditions")
 
@@ -194,6 +197,8 @@ class Round(Base):
     team_id: Mapped[str | None] = mapped_column(String(200), nullable=True)
     team_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     pca_version: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    adaptation_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    """Adaptive conditions: the hash of the partner's memory this round was played with."""
 
 
 class Secret(Base):

@@ -80,6 +80,9 @@ class ConditionCreate(BaseModel):
     name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9][A-Za-z0-9 _.\-]*$")
     team: str | None = Field(default=None, max_length=200)
     baseline: bool = False
+    adapt: bool = False
+    # Game studies: the agent learns each participant's words as they play
+    # (app.services.adaptation); the speaker and alternate roles only.
 
     @model_validator(mode="after")
     def _one_source(self) -> ConditionCreate:
@@ -173,6 +176,8 @@ class StudyCreate(BaseModel):
             raise ValueError("caption-collection studies have no teams or baseline conditions")
         if self.kind == "game":
             self._check_game()
+        elif any(c.adapt for c in self.conditions):
+            raise ValueError("adapt applies to game studies: their agents learn as they play")
         if self.completion_code and "completion_codes" not in self.model_fields_set:
             self.completion_codes = "fixed"  # naming one code meant everyone's, as before
         if self.completion_codes == "fixed" and not self.completion_code:
@@ -193,6 +198,11 @@ class StudyCreate(BaseModel):
             raise ValueError(
                 "game studies have no attention checks: every round's feedback shows whether "
                 "the participant follows"
+            )
+        if self.roles == "listener" and any(c.adapt for c in self.conditions):
+            raise ValueError(
+                "adapt: the agent learns a participant's words in the rounds where they speak, "
+                "and roles 'listener' has none; use roles 'speaker' or 'alternate'"
             )
 
     @property
@@ -222,6 +232,7 @@ class ConditionPublic(BaseModel):
     source: str
     team_id: str | None
     team_sha256: str | None
+    adapt: bool = False
 
 
 class StudyPublic(BaseModel):

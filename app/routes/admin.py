@@ -27,7 +27,7 @@ from app.deps import (
 )
 from app.schemas import ConditionCreate, StudyCreate
 from app.services import api_keys, auth, design, loop, pilot, studies
-from app.services.analysis_view import analyze_study
+from app.services.analysis_view import analyze_game_study, analyze_study, learning_curves
 from app.services.auth import COOKIE, COOKIE_MAX_AGE
 from app.services.errors import Invalid, ServiceError
 
@@ -80,7 +80,8 @@ LABELS = {
     "trials_per_participant": "Trials per participant",
     "completion_code": "Completion code (fixed scheme)",
     "redirect_url": "Redirect URL (Prolific)",
-    "conditions": "Groups: one a line, NAME = baseline or NAME = TEAM_ID",
+    "conditions": "Groups: one a line, NAME = baseline or NAME = TEAM_ID (game studies: end a "
+    "line with “, adapt” for an agent that learns each participant's words)",
     "split": "Image split",
     "classes": "Classes (caption studies)",
     "pairs": "Held-out pairs (token studies)",
@@ -153,8 +154,12 @@ def _form_fields() -> tuple[FormField, ...]:
 FORM_FIELDS = _form_fields()
 
 
+ADAPT = "adapt"
+"""What follows a group line's comma to make its agent adapt (game studies)."""
+
+
 def _parse_conditions(text: str) -> list[ConditionCreate]:
-    """Lines ``NAME = baseline`` or ``NAME = TEAM_ID``."""
+    """Lines ``NAME = baseline`` or ``NAME = TEAM_ID``, either followed by ``, adapt``."""
     conditions = []
     for line in text.splitlines():
         if not line.strip():
@@ -164,12 +169,15 @@ def _parse_conditions(text: str) -> list[ConditionCreate]:
             raise Invalid(
                 f"group line {line.strip()!r} must look like NAME = baseline or NAME = TEAM_ID"
             )
-        source = source.strip()
+        source, comma, flag = (part.strip() for part in source.partition(","))
+        if comma and flag != ADAPT:
+            raise Invalid(f"group line {line.strip()!r}: after the comma only {ADAPT!r} may follow")
+        adapt = bool(comma)
         try:
             if source == "baseline":
-                conditions.append(ConditionCreate(name=name.strip(), baseline=True))
+                conditions.append(ConditionCreate(name=name.strip(), baseline=True, adapt=adapt))
             else:
-                conditions.append(ConditionCreate(name=name.strip(), team=source))
+                conditions.append(ConditionCreate(name=name.strip(), team=source, adapt=adapt))
         except ValidationError as exc:
             raise Invalid(f"group line {line.strip()!r}: {studies.describe(exc)}") from exc
     return conditions
@@ -227,7 +235,8 @@ def form_values(spec: StudyCreate) -> dict[str, str]:
         value = getattr(spec, f.name, None)
         if f.widget == "conditions":
             values[f.name] = "\n".join(
-                f"{c.name} = {'baseline' if c.baseline else c.team}" for c in value or []
+                f"{c.name} = {'baseline' if c.baseline else c.team}{', adapt' if c.adapt else ''}"
+                for c in value or []
             )
         elif f.widget == "pairs":
             values[f.name] = ", ".join(f"{a}-{v}" for a, v in value or [])
@@ -437,6 +446,7 @@ def study_page(
     drop_failed_checks: bool = False,
     include_pilot: str | None = None,
     include_partial: bool = False,
+    block_rounds: int | None = None,
     piloted: int | None = None,
     edited: bool = False,
 ) -> Response:
@@ -468,6 +478,22 @@ def study_page(
                 include_partial=include_partial,
             )
             context.update(result=result, chart=chart, cfg=cfg)
+        except ServiceError as exc:
+            context["analysis_error"] = str(exc)
+    # A game study's analysis needs no choice to run: it shows once rounds are played.
+    if study.kind == "game" and any(g.responses for g in context["counts"].groups.values()):
+        try:
+            rounds, rounds_cfg = analyze_game_study(
+                session,
+                study,
+                baseline or None,
+                tuple(exclude),
+                3.0 if time_filter == "on" else None,
+                block_rounds,
+                include_pilot=pilots,
+                include_partial=include_partial,
+            )
+            context.update(rounds=rounds, rounds_cfg=rounds_cfg, curves=learning_curves(rounds))
         except ServiceError as exc:
             context["analysis_error"] = str(exc)
     return _page(request, "admin_study.html", context)

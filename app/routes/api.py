@@ -19,8 +19,8 @@ from app.schemas import (
     StudyPublic,
 )
 from app.services import export, loop, studies
-from app.services.analysis_view import analyze_study
-from app.services.errors import NotFound
+from app.services.analysis_view import analyze_game_study, analyze_study
+from app.services.errors import Invalid, NotFound
 
 router = APIRouter(prefix="/api/v1/studies", tags=["studies"])
 
@@ -40,7 +40,11 @@ def study_public(study: Study, request: Request) -> StudyPublic:
         created_at=study.created_at,
         conditions=[
             ConditionPublic(
-                name=c.name, source=c.source, team_id=c.team_id, team_sha256=c.team_sha256
+                name=c.name,
+                source=c.source,
+                team_id=c.team_id,
+                team_sha256=c.team_sha256,
+                adapt=c.adapt,
             )
             for c in study.conditions
         ],
@@ -154,13 +158,32 @@ def analysis_json(
     include_pilot: bool = False,
     drop_failed_checks: bool = False,
     include_partial: bool = False,
+    block_rounds: int | None = None,
 ) -> dict[str, object]:
     """The same analysis as `protocomm analyze --json` on this study's responses (completed
     participants, or every run with ``include_partial``); without ``baseline``, each group
-    is only tested against chance (binomial)."""
+    is only tested against chance (binomial). A game study's is that of its rounds.csv
+    (blocks of ``block_rounds``, by default the study's)."""
+    study = studies.get_study(session, study_id)
+    if study.kind == "game":
+        if drop_failed_checks:
+            raise Invalid("drop_failed_checks: game studies have no attention checks")
+        rounds, _rounds_cfg = analyze_game_study(
+            session,
+            study,
+            baseline,
+            tuple(exclude),
+            3.0 if time_filter else None,
+            block_rounds,
+            include_pilot,
+            include_partial,
+        )
+        return rounds.to_json()
+    if block_rounds is not None:
+        raise Invalid("block_rounds applies to game studies only")
     result, _cfg, _chart = analyze_study(
         session,
-        studies.get_study(session, study_id),
+        study,
         baseline,
         tuple(exclude),
         3.0 if time_filter else None,

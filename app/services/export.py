@@ -100,6 +100,7 @@ ROUND_COLUMNS = (
     "team_id",
     "team_sha256",
     "pca_version",
+    "adaptation_sha256",
     "pilot",
     "platform",
     "assignment_id",

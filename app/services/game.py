@@ -19,6 +19,9 @@ participant listens, the agent's token. They are played one at a time:
   a fixed vocabulary (``WORDS``) nearest the token. Maps label the team's seen classes
   only. Nothing on the page (keys, image bytes, order) tells the target before the pick.
 
+In a condition with ``adapt`` the listener also learns the participant's words from the
+rounds they played (``app.services.adaptation``).
+
 A played round is one commit: the trial's claim, so a reload or a second submit plays
 nothing twice, and its row in ``rounds``, the log ``rounds.csv`` exports. The reward is
 the paper's: 1 for the target, 0.75 for a picture of the target's group (animal or
@@ -28,7 +31,7 @@ vehicle), else 0.
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime
 from typing import Any
 
@@ -39,7 +42,7 @@ from sqlalchemy.orm import Session
 from agents import data, language, methods
 from agents.envs.reference import reward_matrix
 from app.models import Condition, Round, Study, Trial
-from app.services import design, participants
+from app.services import adaptation, design, participants
 from app.services.errors import Invalid, NotFound
 from app.services.listener import reads_language
 from app.services.participants import Run, TrialContent
@@ -341,6 +344,7 @@ def play(
         if trial.team_id is not None
         else None
     )
+    memory = adaptation.memory_before(session, run.id, run.token, index, res)
     heard = None
     if trial.role == "speaker":
         text = check_message(message, res.settings.max_caption_chars)
@@ -348,12 +352,27 @@ def play(
         rng = np.random.default_rng([config.seed, run.id, index])
         width = team.comm_dim if team is not None else 3
         heard = listen(res, team, text, trial, classes, config.sigma * rng.standard_normal(width))
+        if memory is not None:
+            heard = adapted(heard, memory, trial, res)
         chosen = trial.image_ids[int(np.argmax(heard.probabilities))]
     else:
         chosen = _picked(trial, choice)
     row = _round_row(run, index, trial, classes, team, chosen, heard)
+    row["adaptation_sha256"] = memory.sha256 if memory is not None else None
     shown = session.scalar(select(Trial.shown_at).where(Trial.id == trial.id))
-    participants.submit_round(session, run, index, chosen, _log(row, shown))
+    log = _RoundLog(row, shown)
+    participants.submit_round(session, run, index, chosen, log)
+    if memory is not None and log.written:
+        played = (str(trial.role), row["heard"], str(trial.target_image))
+        adaptation.remember(run.token, memory, played, res)
+
+
+def adapted(heard: Heard, memory: adaptation.Memory, trial: TrialContent, res: Resources) -> Heard:
+    """An adaptive listener's reading of the message: its team's, and the votes of the
+    participant's earlier rounds (app.services.adaptation)."""
+    pictures = res.image_features(list(trial.image_ids)).astype(np.float64)  # (k, 10)
+    votes = memory.choose(heard.heard, pictures, np.asarray(heard.probabilities))
+    return replace(heard, probabilities=_rounded(votes))
 
 
 def _picked(trial: TrialContent, key: str | None) -> str:
@@ -404,11 +423,20 @@ def _round_row(
     }
 
 
-def _log(row: dict[str, Any], shown: datetime | None) -> participants.RoundLog:
-    def write(connection: Connection, now: datetime) -> None:
-        connection.execute(insert(_R), {**row, "shown_at": shown or now, "submitted_at": now})
+@dataclass
+class _RoundLog:
+    """Writes a round's log row in the commit that claims the round (a
+    ``participants.RoundLog``); ``written`` once this request's claim won."""
 
-    return write
+    row: dict[str, Any]
+    shown: datetime | None
+    written: bool = False
+
+    def __call__(self, connection: Connection, now: datetime) -> None:
+        connection.execute(
+            insert(_R), {**self.row, "shown_at": self.shown or now, "submitted_at": now}
+        )
+        self.written = True
 
 
 def _config(session: Session, run: Run) -> GameSettings:

@@ -1,10 +1,12 @@
 """Simulated participants, run through a study before paying anyone (``protocomm pilot``).
 
 Each simulated participant goes through the same service calls as a real one
-(entry, consent, start, one answer per trial, completion) against the configured
-database, flagged ``pilot`` so exports and counts leave them out unless asked.
-Answers come from a seeded random guesser, or from a registered 2-D listener team
-that reads the unlabelled token shown and the two images' features.
+(entry, consent, start, one answer per trial or round, completion) against the
+configured database, flagged ``pilot`` so exports and counts leave them out unless asked.
+Token trials, and game rounds where the agent speaks, are answered by a seeded random
+guesser or by a registered listener team that reads the token shown and the pictures'
+features. In game rounds where the simulated participant speaks, they write a caption of
+the target's class drawn from a ``class,text`` file (``DEFAULT_CAPTIONS`` unless given).
 """
 
 from __future__ import annotations
@@ -12,18 +14,27 @@ from __future__ import annotations
 import logging
 import uuid
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from sqlalchemy import delete, select
 from sqlalchemy.orm import Session
 
+from agents import data
+from agents.errors import DataError
+from agents.evaluation import load_captions
 from app.models import Participant, Study, Trial
-from app.services import participants
-from app.services.errors import Invalid, NotFound, ServiceError
+from app.services import design, game, participants
+from app.services.errors import Invalid, NotFound, ServiceError, Unavailable
+from app.services.participants import Run, TrialContent
 from app.services.resources import Resources
 
 log = logging.getLogger(__name__)
+
+DEFAULT_CAPTIONS = Path(__file__).resolve().parents[2] / "bench" / "data" / "captions-test.csv"
+"""The project's held-out caption set (10 everyday captions per class): what a simulated
+participant writes in game rounds where they speak, unless the pilot names another file."""
 
 
 @dataclass
@@ -56,14 +67,83 @@ def find_study(session: Session, ref: str) -> Study:
     return study
 
 
+@dataclass(frozen=True)
+class Answers:
+    """How the simulated participants answer."""
+
+    team: Any | None
+    """The listener team that picks where a token is shown; None: a random guesser."""
+    captions: dict[int, list[str]]
+    """Game studies: captions by class index, for the rounds where they speak."""
+
+
 def _choose(trial: Any, res: Resources, team: Any | None, rng: np.random.Generator) -> str:
-    """The opaque image key a simulated participant picks."""
+    """The opaque image key a simulated participant picks: at random, or the picture a
+    listener team reading the trial's token picks (of two, or of k by ``game.pairwise_choice``)."""
     if team is None:
-        return str(trial.image_keys[int(rng.integers(2))])
-    message = np.asarray([trial.token], dtype=np.float32)  # (1, 2)
-    candidates = res.image_features(list(trial.image_ids))[None]  # (1, 2, 10)
-    probs = np.asarray(team.listen(message, candidates))  # (1, 2)
-    return str(trial.image_keys[int(np.argmax(probs[0]))])
+        return str(trial.image_keys[int(rng.integers(len(trial.image_keys)))])
+    candidates = res.image_features(list(trial.image_ids))  # (k, 10)
+    probabilities = game.pairwise_choice(team, np.asarray(trial.token), candidates)  # (k,)
+    return str(trial.image_keys[int(np.argmax(probabilities))])
+
+
+def _answers(study: Study, res: Resources, team_id: str | None, captions: Path | None) -> Answers:
+    """The pilot's answers for ``study``, checked against it.
+
+    Raises: Invalid for a team that cannot read the tokens the study shows, or a caption
+        file that cannot be read or lacks a class; Unavailable when the default caption
+        file is not installed.
+    """
+    team = res.team(team_id) if team_id else None
+    if team is not None:
+        _check_listener(study, res, team)
+    speaks = study.kind == "game" and study.config["roles"] != "listener"
+    return Answers(team, _captions(captions) if speaks else {})
+
+
+def _check_listener(study: Study, res: Resources, team: Any) -> None:
+    """Refuse a listener team that cannot read the tokens the study shows (Invalid)."""
+    if study.kind == "token":
+        if team.comm_dim != 2:
+            raise Invalid(
+                f"team {team.id!r} reads {team.comm_dim}-D tokens; the study shows 2-D ones"
+            )
+        return
+    if study.kind != "game":
+        raise Invalid("a listener team can only answer token-interpretation and game studies")
+    if study.config["roles"] == "speaker":
+        raise Invalid(
+            "in a game study with roles 'speaker' the agent picks every picture, so a pilot "
+            "team has nothing to answer; leave it out (the simulated participants write captions)"
+        )
+    for cond in study.conditions:
+        speaker = design.condition_team(cond, res)  # listener rounds need a team, no baseline
+        if speaker.comm_dim != team.comm_dim:
+            raise Invalid(
+                f"team {team.id!r} reads {team.comm_dim}-D tokens, but the agent of group "
+                f"{cond.name!r} speaks {speaker.comm_dim}-D ones; choose a team of its kind"
+            )
+
+
+def _captions(path: Path | None) -> dict[int, list[str]]:
+    """Captions by class index from a ``class,text`` file (the default's, if None)."""
+    if path is None and not DEFAULT_CAPTIONS.is_file():
+        raise Unavailable(
+            f"the default caption file {DEFAULT_CAPTIONS} is not installed; give a class,text "
+            "file with `protocomm pilot --captions PATH`"
+        )
+    path = path or DEFAULT_CAPTIONS
+    try:
+        captions = load_captions(path)
+    except DataError as exc:
+        raise Invalid(str(exc)) from exc
+    missing = [c for i, c in enumerate(data.CLASSES) if i not in captions]
+    if missing:
+        raise Invalid(
+            f"the caption file {path} has no caption of {', '.join(missing)}: a simulated "
+            "participant needs some for every class"
+        )
+    return captions
 
 
 def run_pilot(
@@ -73,27 +153,28 @@ def run_pilot(
     n: int = 10,
     team_id: str | None = None,
     seed: int = 0,
+    captions: Path | None = None,
 ) -> PilotReport:
     """Run ``n`` simulated participants through ``study``; returns per-group tallies.
 
-    Raises: Invalid for a bad count or team; any service error of a run (a closed study,
-        a missing model) after deleting this pilot's participants, so none is left half-run.
+    Args:
+        team_id: the listener team that answers token trials and the game rounds where the
+            agent speaks; None: a random guesser.
+        captions: game studies, a ``class,text`` file of what simulated participants write
+            where they speak; None: ``DEFAULT_CAPTIONS``.
+    Raises: Invalid for a bad count, team or caption file; any service error of a run (a
+        closed study, a missing model) after deleting this pilot's participants, so none
+        is left half-run.
     """
     if n < 1:
         raise Invalid("a pilot needs at least one simulated participant")
-    if study.kind == "game":  # simulated players for live games are not written yet
-        raise Invalid("pilots run caption and token studies; game studies cannot be piloted yet")
-    team = res.team(team_id) if team_id else None
-    if team is not None and team.comm_dim != 2:
-        raise Invalid(f"team {team_id!r} reads {team.comm_dim}-D tokens; the study shows 2-D ones")
-    if team is not None and study.kind != "token":
-        raise Invalid("a listener team can only answer token-interpretation studies")
+    answers = _answers(study, res, team_id, captions)
     rng = np.random.default_rng(seed)
     report = PilotReport(study.id)
     batch = uuid.uuid4().hex[:8]
     try:
         for i in range(n):
-            _run_one(session, study, res, team, rng, f"pilot-{batch}-{i:03d}", report)
+            _run_one(session, study, res, answers, rng, f"pilot-{batch}-{i:03d}", report)
     except ServiceError:
         session.rollback()
         _delete_batch(session, study, batch)
@@ -114,7 +195,7 @@ def _run_one(
     session: Session,
     study: Study,
     res: Resources,
-    team: Any | None,
+    answers: Answers,
     rng: np.random.Generator,
     worker: str,
     report: PilotReport,
@@ -126,16 +207,36 @@ def _run_one(
     participants.consent(session, run, agree=True)
     participants.start(session, run, res)
     while (trial := participants.current_trial(session, run)) is not None:
-        if study.kind == "token":
-            participants.submit_choice(
-                session, run, trial.public_id, _choose(trial, res, team, rng)
-            )
+        if study.kind == "game":
+            _play_round(session, run, trial, res, answers, rng)
+        elif study.kind == "token":
+            choice = _choose(trial, res, answers.team, rng)
+            participants.submit_choice(session, run, trial.public_id, choice)
         else:
             labels = _pilot_labels(trial, rng)
             limit = res.settings.max_label_chars
             participants.submit_labels(session, run, trial.public_id, labels, limit)
     session.refresh(p)  # the answers were written past the ORM
     _tally(report, p)
+
+
+def _play_round(
+    session: Session,
+    run: Run,
+    trial: TrialContent,
+    res: Resources,
+    answers: Answers,
+    rng: np.random.Generator,
+) -> None:
+    """A game round as the pages play it: a caption of the target's class where the
+    simulated participant speaks, a pick where the agent does."""
+    if trial.role == "speaker":
+        said = answers.captions[data.CLASSES.index(str(trial.target_class))]
+        caption = said[int(rng.integers(len(said)))]
+        game.play(session, run, trial.public_id, res, message=caption)
+    else:
+        choice = _choose(trial, res, answers.team, rng)
+        game.play(session, run, trial.public_id, res, choice=choice)
 
 
 def _pilot_labels(trial: Any, rng: np.random.Generator) -> list[str]:
@@ -157,9 +258,11 @@ def _tally(report: PilotReport, p: Participant) -> None:
             g["correct"] += int(trial.correct)
 
 
-def pilot_from_settings(ref: str, n: int, team_id: str | None, seed: int) -> PilotReport:
+def pilot_from_settings(
+    ref: str, n: int, team_id: str | None, seed: int, captions: Path | None = None
+) -> PilotReport:
     """Run a pilot against the database and models the ``PROTOCOMM_*`` settings name."""
     from app.services.standalone import service_session
 
     with service_session() as (session, res):
-        return run_pilot(session, find_study(session, ref), res, n, team_id, seed)
+        return run_pilot(session, find_study(session, ref), res, n, team_id, seed, captions)

@@ -1,4 +1,4 @@
-"""Server-drawn SVG: the communication-space map and the analysis bar chart.
+"""Server-drawn SVG: the communication-space map, the analysis bar chart and learning curves.
 
 The map holds only what the participant should see: labeled nodes and one unlabelled
 node, the "?" marker. Coordinates are refitted to the drawing, so raw token values (which
@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import xml.etree.ElementTree as ET
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from html import escape
 
@@ -618,3 +618,150 @@ def accuracy_chart(groups: dict[str, tuple[float, float, float]], chance: float 
         )
     parts.append("</svg>")
     return "".join(parts)
+
+
+SERIES_COLORS = ("#0072b2", "#d55e00", "#009e73", "#cc79a7", "#e69f00", "#56b4e9", "#000000")
+"""Okabe and Ito's palette, told apart with color blindness; each series also has its own
+marker shape, so the chart reads in grayscale too."""
+_MARKERS = (
+    "M{x} {y}m-4 0a4 4 0 1 0 8 0a4 4 0 1 0-8 0z",  # circle
+    "M{x} {y}m-3.6-3.6h7.2v7.2h-7.2z",  # square
+    "M{x} {y}m0-5l5 5-5 5-5-5z",  # diamond
+    "M{x} {y}m0-5l4.6 8h-9.2z",  # triangle
+)
+
+
+def learning_curve(
+    blocks: Sequence[str],
+    series: dict[str, dict[int, tuple[float, float, float, int]]],
+    chance: float,
+    title: str,
+) -> str:
+    """A line chart of accuracy per block of rounds with 95% intervals, one line per series.
+
+    ``blocks``: the x axis's labels (e.g. "1-5", "6-10"); ``series``: name -> block index
+    -> (accuracy, low, high, rounds). A block a series has no rounds in breaks its line.
+    Series are shifted a little sideways so that their intervals do not hide each other;
+    each point's tooltip (``<title>``) gives its numbers; the legend is under the x axis,
+    the chance line's label in the right margin.
+    """
+    width, left, right, top, inner_h = 560, 48, 84, 34, 200
+    plot_right, bottom_y = width - right, top + inner_h
+    slot = (plot_right - left) / max(len(blocks), 1)
+    dodge = min(6.0, slot * 0.5 / max(len(series), 1))
+
+    def y_of(value: float) -> float:
+        return round(top + (1 - value) * inner_h, 1)
+
+    def x_of(block: int, index: int) -> float:
+        return round(left + (block + 0.5) * slot + (index - (len(series) - 1) / 2) * dodge, 1)
+
+    legend, legend_h = _legend(list(series), left, width - 16, bottom_y + 46)
+    height = bottom_y + 46 + legend_h
+    summary = "; ".join(
+        f"{name}: " + ", ".join(f"{blocks[b]} {acc:.0%}" for b, (acc, *_) in sorted(pts.items()))
+        for name, pts in series.items()
+    )
+    parts = [
+        f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {width} {height}" '
+        f'class="chart learning" role="img" aria-label="{escape(title)}, accuracy per block '
+        f'of rounds with 95% intervals: {escape(summary)}">',
+        f'<text x="{left}" y="18" class="title" font-weight="bold">{escape(title)}</text>',
+    ]
+    parts += _y_axis(left, plot_right, y_of)
+    parts += _x_axis(blocks, left, slot, bottom_y)
+    chance_y = y_of(chance)
+    parts.append(
+        f'<line x1="{left}" x2="{plot_right}" y1="{chance_y}" y2="{chance_y}" class="chance"/>'
+    )
+    for index, (name, points) in enumerate(series.items()):
+        parts += _series_svg(name, index, points, blocks, x_of, y_of)
+    parts.append(
+        f'<text x="{plot_right + 6}" y="{chance_y + 4}" class="chance-label" fill="#c0392b">'
+        f"chance ({chance:.0%})</text>"
+    )
+    parts += legend
+    parts.append("</svg>")
+    return "".join(parts)
+
+
+def _y_axis(left: float, right: float, y_of: Callable[[float], float]) -> list[str]:
+    parts = []
+    for tick in (0.0, 0.25, 0.5, 0.75, 1.0):
+        y = y_of(tick)
+        parts.append(f'<line x1="{left}" x2="{right}" y1="{y}" y2="{y}" class="grid"/>')
+        parts.append(f'<text x="{left - 6}" y="{y + 4}" text-anchor="end">{tick:.0%}</text>')
+    return parts
+
+
+def _x_axis(blocks: Sequence[str], left: float, slot: float, bottom_y: float) -> list[str]:
+    """Block labels under the axis; every n-th only where they would not fit side by side."""
+    widest = max((label_width(b) for b in blocks), default=0.0)
+    every = max(1, math.ceil(widest / slot))
+    parts = [
+        f'<text x="{round(left + (i + 0.5) * slot, 1)}" y="{bottom_y + 16}" '
+        f'text-anchor="middle">{escape(label)}</text>'
+        for i, label in enumerate(blocks)
+        if i % every == 0
+    ]
+    middle = round(left + len(blocks) * slot / 2, 1)
+    parts.append(f'<text x="{middle}" y="{bottom_y + 32}" text-anchor="middle">rounds</text>')
+    return parts
+
+
+def _series_svg(
+    name: str,
+    index: int,
+    points: dict[int, tuple[float, float, float, int]],
+    blocks: Sequence[str],
+    x_of: Callable[[int, int], float],
+    y_of: Callable[[float], float],
+) -> list[str]:
+    """One series: its line (broken where a block is missing), intervals and markers."""
+    color = SERIES_COLORS[index % len(SERIES_COLORS)]
+    marker = _MARKERS[index % len(_MARKERS)]
+    parts = []
+    run: list[str] = []
+    for block in range(len(blocks) + 1):
+        if block in points:
+            run.append(f"{x_of(block, index)},{y_of(points[block][0])}")
+            continue
+        if len(run) > 1:
+            parts.append(
+                f'<polyline points="{" ".join(run)}" fill="none" stroke="{color}" '
+                'stroke-width="2" class="series-line"/>'
+            )
+        run = []
+    for block, (acc, low, high, n) in sorted(points.items()):
+        x, y = x_of(block, index), y_of(acc)
+        tip = f"{name}, rounds {blocks[block]}: {acc:.1%} [{low:.3f}, {high:.3f}], {n} rounds"
+        parts.append(
+            f'<path d="M{x} {y_of(low)}V{y_of(high)}M{x - 3} {y_of(high)}h6M{x - 3} '
+            f'{y_of(low)}h6" stroke="{color}" stroke-width="1.5" fill="none" class="interval"/>'
+        )
+        parts.append(
+            f'<path d="{marker.format(x=x, y=y)}" fill="{color}" class="point">'
+            f"<title>{escape(tip)}</title></path>"
+        )
+    return parts
+
+
+def _legend(names: list[str], left: float, right: float, top: float) -> tuple[list[str], float]:
+    """Legend entries (line and marker, then the name) left to right, wrapping onto rows;
+    returns the SVG parts and the height they take."""
+    parts, x, row = [], left, 0
+    for index, name in enumerate(names):
+        shown = _cut(name, right - left - 44)  # only a name wider than a row is cut
+        entry = 30 + label_width(shown) + 14
+        if x > left and x + entry > right:
+            x, row = left, row + 1
+        y = top + row * 20
+        color = SERIES_COLORS[index % len(SERIES_COLORS)]
+        marker = _MARKERS[index % len(_MARKERS)].format(x=round(x + 12, 1), y=y)
+        parts.append(
+            f'<line x1="{x}" x2="{round(x + 24, 1)}" y1="{y}" y2="{y}" stroke="{color}" '
+            f'stroke-width="2"/><path d="{marker}" fill="{color}"/>'
+            f'<text x="{round(x + 30, 1)}" y="{y + 4}" class="legend">{escape(shown)}</text>'
+        )
+        x += entry
+    return parts, (row + 1) * 20 if names else 0.0

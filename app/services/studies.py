@@ -52,8 +52,7 @@ def _conditions(spec: StudyCreate, resources: Resources) -> list[Condition]:
     if spec.kind == "caption" and not spec.conditions:
         return [Condition(name="all", source="none", position=0)]
     return [
-        _condition(cond.name, cond.team, cond.baseline, position, resources, spec)
-        for position, cond in enumerate(spec.conditions)
+        _condition(cond, position, resources, spec) for position, cond in enumerate(spec.conditions)
     ]
 
 
@@ -76,9 +75,9 @@ def _stored_settings(study: Study) -> dict[str, Any]:
     }
     values.update({name: getattr(study, name) for name in STUDY_COLUMNS})
     values["conditions"] = [
-        {"name": c.name, "baseline": True}
+        {"name": c.name, "baseline": True, "adapt": c.adapt}
         if c.source == "baseline"
-        else {"name": c.name, "team": c.team_id}
+        else {"name": c.name, "team": c.team_id, "adapt": c.adapt}
         for c in study.conditions
         if c.source != "none"
     ]
@@ -142,23 +141,21 @@ def update_study(
     return study
 
 
-def _condition_keys(conditions: list[Condition]) -> list[tuple[str, str, str | None, str | None]]:
-    return [(c.name, c.source, c.team_id, c.team_sha256) for c in conditions]
+def _condition_keys(
+    conditions: list[Condition],
+) -> list[tuple[str, str, str | None, str | None, bool]]:
+    return [(c.name, c.source, c.team_id, c.team_sha256, bool(c.adapt)) for c in conditions]
 
 
 def _condition(
-    name: str,
-    team_id: str | None,
-    baseline: bool,
-    position: int,
-    res: Resources,
-    spec: StudyCreate,
+    cond: ConditionCreate, position: int, res: Resources, spec: StudyCreate
 ) -> Condition:
-    if baseline:
+    name, team_id, adapt = cond.name, cond.team, cond.adapt
+    if cond.baseline:
         res.baseline_tokens()  # fails now (503) rather than when the first participant starts
         if spec.kind == "game":
             game.check_condition(None, str(spec.roles))
-        return Condition(name=name, source="baseline", position=position)
+        return Condition(name=name, source="baseline", position=position, adapt=adapt)
     assert team_id is not None
     try:
         team = res.team(team_id)
@@ -172,7 +169,12 @@ def _condition(
             "tokens (the paper's human-study teams, comm_dim 2)"
         )
     return Condition(
-        name=name, source="team", team_id=team.id, team_sha256=team.sha256, position=position
+        name=name,
+        source="team",
+        team_id=team.id,
+        team_sha256=team.sha256,
+        position=position,
+        adapt=adapt,
     )
 
 

@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import csv
 import json
+import math
 from pathlib import Path
 
 import pytest
+from scipy import stats
 
 from agents import analysis, cli
 from agents.config import build
@@ -75,6 +77,21 @@ def test_time_filter_drops_outliers_and_can_be_switched_off(tmp_path: Path) -> N
     off = analysis.analyze(responses, analysis.AnalysisConfig("BERT", sd_filter=None))
     assert on.dropped_by_time == 2 and on.groups["BERT"].samples == 100
     assert off.dropped_by_time == 0 and off.groups["BERT"].samples == 102
+
+
+def test_a_table_of_conditions_is_tested_as_scipy_does() -> None:
+    counts = [(393, 597), (1045, 1496), (40, 100)]  # (correct, n) per group
+    table = [[c, n - c] for c, n in counts]
+    expected = stats.chi2_contingency(table, correction=False)
+    three = analysis.chi_square_table(counts)
+    assert (three.chi2, three.p, three.dof, three.n) == (
+        pytest.approx(expected.statistic),
+        pytest.approx(expected.pvalue),
+        2,
+        2193,
+    )
+    assert analysis.chi_square_table(counts[:2]).chi2 == pytest.approx(3.21, abs=0.005)
+    assert math.isnan(analysis.chi_square_table([(5, 5), (7, 7)]).chi2)  # nobody was wrong
 
 
 def test_accuracy_interval_and_binomial_test() -> None:

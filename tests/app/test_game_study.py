@@ -544,19 +544,3 @@ def test_the_papers_reward() -> None:
     assert game.reward("cat", "cat") == 1.0
     assert game.reward("cat", "dog") == 0.75 and game.reward("ship", "truck") == 0.75
     assert game.reward("cat", "truck") == 0.0
-
-
-def test_a_pilot_of_a_game_study_is_refused_with_a_sentence(
-    client: TestClient, admin: dict[str, str]
-) -> None:
-    from sqlalchemy.orm import Session
-
-    from app.services.errors import Invalid
-    from app.services.pilot import find_study, run_pilot
-
-    made = create_game(client, admin, conditions=[{"name": "b", "baseline": True}])
-    app = client.app
-    with Session(app.state.engine) as session:  # type: ignore[attr-defined]
-        study = find_study(session, made["slug"])
-        with pytest.raises(Invalid, match="game studies cannot be piloted yet"):
-            run_pilot(session, study, app.state.resources, 3)  # type: ignore[attr-defined]

@@ -184,5 +184,8 @@ def test_a_newcomer_creates_a_game_study_with_two_groups(game_server, browser, s
     assert browser.find_element(By.ID, "setting-bonus_per_point").text == "0.02"
     assert len(browser.find_elements(By.CSS_SELECTOR, "#design tr")) == 1 + 2 * 12
     assert browser.find_element(By.ID, "export-rounds").is_displayed()
-    assert not browser.find_elements(By.ID, "pilot-form")
     shot("game-study")
+    # A pilot from the page: simulated participants pick at random where the agent speaks.
+    type_into(browser, "pilot-participants", "2")
+    click(browser, "#run-pilot")
+    assert "2 simulated participant(s) ran" in browser.find_element(By.ID, "piloted").text
