@@ -131,6 +131,22 @@ def _after_post(request: Request, session: Session, p: Run, settings: Settings) 
     return RedirectResponse(f"/p/{p.token}", status_code=303)
 
 
+def _task_context(p: Run, trial: TrialContent, max_chars: int, error: str | None) -> dict[str, Any]:
+    """What every trial or round page shows: progress, the pictures by opaque key, the error."""
+    done, total = participants.progress(p)
+    return {
+        "study": p.study,
+        "p": p,
+        "trial": trial,
+        "number": done + 1,
+        "total": total,
+        "image_urls": [f"/p/{p.token}/img/{k}.png" for k in trial.image_keys],
+        "keys": trial.image_keys,
+        "error": error,
+        "max_chars": max_chars,
+    }
+
+
 def _trial_page(
     request: Request,
     p: Run,
@@ -140,19 +156,8 @@ def _trial_page(
     values: list[str] | None = None,
     status: int = 200,
 ) -> Response:
-    done, total = participants.progress(p)
-    context: dict[str, Any] = {
-        "study": p.study,
-        "p": p,
-        "trial": trial,
-        "number": done + 1,
-        "total": total,
-        "image_urls": [f"/p/{p.token}/img/{k}.png" for k in trial.image_keys],
-        "keys": trial.image_keys,
-        "error": error,
-        "values": values or ["", "", ""],
-        "max_chars": max_chars,
-    }
+    context = _task_context(p, trial, max_chars, error)
+    context["values"] = values or ["", "", ""]
     if p.study.kind == "token":
         assert trial.labelled_tokens is not None and trial.token is not None
         context["svg"] = participants.trial_map(trial)
@@ -171,20 +176,10 @@ def _round_page(
 ) -> Response:
     """A game round: the participant describes the marked picture, or picks the one the
     agent's message (a map, and for 3-D tokens its nearest words) refers to."""
-    done, total = participants.progress(p)
-    context: dict[str, Any] = {
-        "study": p.study,
-        "p": p,
-        "trial": trial,
-        "number": done + 1,
-        "total": total,
-        "image_urls": [f"/p/{p.token}/img/{k}.png" for k in trial.image_keys],
-        "keys": trial.image_keys,
-        "new_role": done > 0 and p.trials[done - 1].role != trial.role,
-        "error": error,
-        "message": message,
-        "max_chars": max_chars,
-    }
+    context = _task_context(p, trial, max_chars, error)
+    done = context["number"] - 1
+    context["new_role"] = done > 0 and p.trials[done - 1].role != trial.role
+    context["message"] = message
     if trial.role == "speaker":
         assert trial.target_image is not None
         context["target"] = trial.image_ids.index(trial.target_image)
