@@ -8,13 +8,17 @@ test-split image of its class: the committed teams (models/teams) then play as t
 from __future__ import annotations
 
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
+from fastapi.testclient import TestClient
+from service_fixtures import make_settings
 
 from agents import data, features, registry
+from app.main import create_app
 
 REPO = Path(__file__).resolve().parents[2]
 LISTENS_AND_SPEAKS = "teams/proto-bert-direct-cat-truck-s0"
@@ -50,3 +54,23 @@ def game_models(installed: tuple[Path, Path], tmp_path_factory: pytest.TempPathF
     for team in GAME_TEAMS:
         shutil.copytree(REPO / "models" / team, models / team)
     return models
+
+
+def app_on(installed: tuple[Path, Path], models: Path, url: str, embedder: object) -> TestClient:
+    """The service on ``models`` and the database ``url``, sharing the session's MiniLM."""
+    app = create_app(make_settings(installed, url, models_dir=models))
+    app.state.resources._embedder = embedder
+    return TestClient(app)
+
+
+@pytest.fixture(name="client")
+def game_client(
+    installed: tuple[Path, Path],
+    game_models: Path,
+    database_url: str,
+    embedder: object,
+) -> Iterator[TestClient]:
+    """``client``: the service on the game models (committed teams hearing real features)."""
+    with app_on(installed, game_models, database_url, embedder) as test_client:
+        yield test_client
+    test_client.app.state.engine.dispose()  # type: ignore[attr-defined]

@@ -11,20 +11,22 @@ from __future__ import annotations
 
 import csv
 import io
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from game_fixtures import LISTENS_AND_SPEAKS, game_models  # noqa: F401
-from service_fixtures import make_settings
+from game_fixtures import (  # noqa: F401 - game_client (client) and game_models are fixtures
+    LISTENS_AND_SPEAKS,
+    app_on,
+    game_client,
+    game_models,
+)
 from sqlalchemy import select
 from study_helpers import ADMIN_TOKEN
 from test_game_study import create_game, export, next_round, refusal, rounds_of, send, start
 from test_game_study import trial_of as round_of
 
-from app.main import create_app
 from app.models import Participant, Round
 from app.services import adaptation, game, participants
 from app.services.lru import LruCache
@@ -45,24 +47,6 @@ PRIVATE = {
 """One private word per class, none of them a class name or related to one."""
 ROUNDS, BLOCK, PEOPLE = 30, 10, 12
 sqlite_only = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
-
-
-def app_on(installed: tuple[Path, Path], models: Path, url: str, embedder: object) -> TestClient:
-    app = create_app(make_settings(installed, url, models_dir=models))
-    app.state.resources._embedder = embedder  # share the session's loaded MiniLM
-    return TestClient(app)
-
-
-@pytest.fixture
-def client(
-    installed: tuple[Path, Path],
-    game_models: Path,  # noqa: F811 - the imported fixture, by name
-    database_url: str,
-    embedder: object,
-) -> Iterator[TestClient]:
-    with app_on(installed, game_models, database_url, embedder) as test_client:
-        yield test_client
-    test_client.app.state.engine.dispose()  # type: ignore[attr-defined]
 
 
 def private_captions(tmp_path: Path) -> Path:

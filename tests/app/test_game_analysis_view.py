@@ -13,10 +13,13 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
-from game_fixtures import LISTENS_AND_SPEAKS, game_models  # noqa: F401
+from game_fixtures import (  # noqa: F401 - game_client (client) and game_models are fixtures
+    LISTENS_AND_SPEAKS,
+    game_client,
+    game_models,
+)
 from study_helpers import ADMIN_TOKEN, CHOICE
-from test_game_study import (  # noqa: F401 - client is a fixture, found by name
-    client,
+from test_game_study import (
     create_game,
     describe,
     export,

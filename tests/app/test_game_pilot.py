@@ -7,41 +7,29 @@ from __future__ import annotations
 import csv
 import io
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from game_fixtures import LISTENS_AND_SPEAKS, SPEAKS_2D, game_models  # noqa: F401
-from service_fixtures import make_settings
+from game_fixtures import (  # noqa: F401 - game_client (client) and game_models are fixtures
+    LISTENS_AND_SPEAKS,
+    SPEAKS_2D,
+    game_client,
+    game_models,
+)
 from study_helpers import ADMIN_TOKEN
 from test_game_study import create_game
 
 from agents import data
 from agents.evaluation import load_captions
 from app import cli
-from app.main import create_app
 from app.services import game
 from app.services.errors import Invalid
 from app.services.pilot import DEFAULT_CAPTIONS, find_study, run_pilot
 
 CAPTIONS = Path(__file__).resolve().parents[1] / "data" / "captions.csv"
 sqlite_only = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
-
-
-@pytest.fixture
-def client(
-    installed: tuple[Path, Path],
-    game_models: Path,  # noqa: F811 - the imported fixture, by name
-    database_url: str,
-    embedder: object,
-) -> Iterator[TestClient]:
-    app = create_app(make_settings(installed, database_url, models_dir=game_models))
-    app.state.resources._embedder = embedder  # share the session's loaded MiniLM
-    with TestClient(app) as test_client:
-        yield test_client
-    app.state.engine.dispose()
 
 
 def rounds_csv(client: TestClient, admin: dict[str, str], study: dict, **params: str) -> list:

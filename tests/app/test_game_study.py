@@ -10,19 +10,22 @@ import json
 import math
 import re
 from collections import Counter
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
 from fastapi.testclient import TestClient
-from game_fixtures import LISTENS_AND_SPEAKS, ONE_HOT, SPEAKS_2D, game_models  # noqa: F401
-from service_fixtures import make_settings
+from game_fixtures import (  # noqa: F401 - game_client (client) and game_models are fixtures
+    LISTENS_AND_SPEAKS,
+    ONE_HOT,
+    SPEAKS_2D,
+    game_client,
+    game_models,
+)
 from sqlalchemy import func, select
 from study_helpers import ADMIN_TOKEN, CHOICE, TRIAL_FORM, enter
 
 from agents import data, language
-from app.main import create_app
 from app.models import Round, Study, Trial
 from app.services import design, game
 
@@ -30,22 +33,6 @@ FEEDBACK = re.compile(r'href="(/p/[^"]+)" autofocus>(Next round|Finish)<')
 SVG = re.compile(r"<svg\b.*?</svg>", re.DOTALL)
 IMAGE_URL = re.compile(r'src="(/p/[^"]+\.png)"')
 sqlite_only = pytest.mark.parametrize("database_url", ["sqlite"], indirect=True)
-
-
-@pytest.fixture
-def client(
-    installed: tuple[Path, Path],
-    game_models: Path,  # noqa: F811 - the imported fixture, by name
-    database_url: str,
-    embedder: object,
-) -> Iterator[TestClient]:
-    """The service on the game models (committed teams hearing real features)."""
-    settings = make_settings(installed, database_url, models_dir=game_models)
-    app = create_app(settings)
-    app.state.resources._embedder = embedder  # share the session's loaded MiniLM
-    with TestClient(app) as test_client:
-        yield test_client
-    app.state.engine.dispose()
 
 
 def create_game(client: TestClient, admin: dict[str, str], **spec: object) -> dict:
