@@ -67,6 +67,7 @@ from bench.serve_load import (  # noqa: E402
     TRIAL_FORM,
     WORDS,
     Stats,
+    begin,
     drop_database,
     make_database,
     percentiles,
@@ -103,14 +104,7 @@ async def player(
     """One participant's whole game, as a browser makes it; ``think_s`` is the mean pause
     before each submit and each *Next round* (uniform, 0.5 to 1.5 times it)."""
     rng = np.random.default_rng(zlib.crc32(worker.encode()))
-    entry = await st.call(conn, "GET /s/{slug}", "GET", f"/s/{slug}?workerId={worker}")
-    if entry is None or entry.status_code != 303:
-        return
-    page = entry.headers["location"]
-    await st.call(
-        conn, "POST consent", "POST", f"{page}/consent", data={"agree": "yes"}, headers=INLINE
-    )
-    shown = await st.call(conn, "POST start", "POST", f"{page}/start", headers=INLINE)
+    shown = await begin(conn, slug, worker, st)
     while shown is not None and shown.status_code == 200:
         form = TRIAL_FORM.search(shown.text)
         if form is None:  # the done page

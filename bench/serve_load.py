@@ -114,18 +114,24 @@ class Stats:
         return response
 
 
-async def participant(conn: Connection, slug: str, worker: str, kind: str, st: Stats) -> None:
-    """One whole run as the browser's study.js makes it: entry, then one request per form
-    (consent, start, each answer), each answered with the next page."""
-    rng = np.random.default_rng(zlib.crc32(worker.encode()))
+async def begin(conn: Connection, slug: str, worker: str, st: Stats) -> Reply | None:
+    """Entry, consent and start, one request each as study.js makes them; returns the
+    first task page, or None where the entry did not redirect to a run."""
     entry = await st.call(conn, "GET /s/{slug}", "GET", f"/s/{slug}?workerId={worker}")
     if entry is None or entry.status_code != 303:
-        return
+        return None
     page = entry.headers["location"]
     await st.call(
         conn, "POST consent", "POST", f"{page}/consent", data={"agree": "yes"}, headers=INLINE
     )
-    shown = await st.call(conn, "POST start", "POST", f"{page}/start", headers=INLINE)
+    return await st.call(conn, "POST start", "POST", f"{page}/start", headers=INLINE)
+
+
+async def participant(conn: Connection, slug: str, worker: str, kind: str, st: Stats) -> None:
+    """One whole run as the browser's study.js makes it: entry, then one request per form
+    (consent, start, each answer), each answered with the next page."""
+    rng = np.random.default_rng(zlib.crc32(worker.encode()))
+    shown = await begin(conn, slug, worker, st)
     for _ in range(500):
         if shown is None or shown.status_code != 200:
             return
