@@ -81,6 +81,8 @@ class TeamConfig:
     """MADDPG updates after every 50 episodes."""
     critic_target: maddpg.CriticTarget = "td"
     """MADDPG critic target: "td" (the paper's, through target networks) or "monte-carlo"."""
+    tau: Annotated[float, Field(gt=0, le=1)] = 1e-4
+    """MADDPG soft-update rate of the target networks (the paper's human-agent 1e-4)."""
     listener_grounding: Annotated[float, Field(ge=0)] = 1.0
     """MADDPG only: weight of the listener's loss on the grounding pairs (each pair's label
     message, through the noisy channel, must pick its image against another training
@@ -123,13 +125,14 @@ class TeamConfig:
 
     @property
     def maddpg_config(self) -> maddpg.MADDPGConfig:
-        # The paper's TD targets with tau = 1e-4: the target critics barely move in 400
-        # updates, so the speaker learns its messages from the grounding loss, the
+        # With the paper's tau = 1e-4 the target critics barely move in 400 to 1,000
+        # updates: grounded speakers learn their messages from the grounding loss, the
         # listener from its critic (its step is terminal, so its target is the reward).
         return maddpg.MADDPGConfig(
             episodes=self.episodes,
             updates_per_round=self.updates_per_round,
             critic_target=self.critic_target,
+            tau=self.tau,
         )
 
     @property
@@ -145,9 +148,25 @@ def team_name(cfg: TeamConfig, trainer: Trainer = "maddpg") -> str:
     return f"{cfg.method}{trained_by}-{where}-s{cfg.seed}"
 
 
+HUMAN_STUDY_TAU = 0.01
+"""The human-study recipe's soft-update rate: the paper's agent-only value, not its printed
+human-agent 1e-4. The free tokens learn only through the speaker's critic, whose target at
+t = 0 is the target critic at t = 1; with 1e-4 that target stays near its random start for
+all 1,000 updates and the listener ends near chance (Self In 47-63%). docs/results.md has
+the measurements."""
+
+
 def human_study_config(seed: int) -> TeamConfig:
-    """The paper's human-study recipe: c = 2, all ten classes, sigma 0.2, 50,000 episodes."""
-    return TeamConfig(method="proto-free", comm_dim=2, sigma=0.2, episodes=50_000, seed=seed)
+    """The human-study recipe: c = 2, all ten classes, sigma 0.2, 50,000 episodes, and
+    :data:`HUMAN_STUDY_TAU`."""
+    return TeamConfig(
+        method="proto-free",
+        comm_dim=2,
+        sigma=0.2,
+        episodes=50_000,
+        seed=seed,
+        tau=HUMAN_STUDY_TAU,
+    )
 
 
 @dataclass(frozen=True)

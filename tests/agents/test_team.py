@@ -149,7 +149,7 @@ def test_holdouts_are_normalized_and_configs_round_trip_through_json() -> None:
     assert teams.TeamConfig(**config.as_json(cfg)) == cfg
     assert list(asdict(cfg)) == [
         "method", "holdout", "seed", "z", "comm_dim", "sigma", "reward", "temperature",
-        "episodes", "grounding_examples", "updates_per_round", "critic_target",
+        "episodes", "grounding_examples", "updates_per_round", "critic_target", "tau",
         "listener_grounding",
     ]  # fmt: skip
 
@@ -249,3 +249,18 @@ def test_loading_something_that_is_not_a_team_is_refused(tmp_path: Path) -> None
         teams.load_team("teams/broken", tmp_path)
     with pytest.raises(registry.ArtifactError, match="not a team id"):
         teams.load_team("features/cifar10", tmp_path)
+
+
+def test_human_study_recipe_learns_where_the_printed_tau_does_not() -> None:
+    """Issue 20's fix, at 20,000 of the recipe's 50,000 episodes on the committed features:
+    with the printed human-agent tau (1e-4) the listener stays at chance; with the
+    recipe's (0.01) the team understands itself (seed 0: 51% and 70% when measured)."""
+    from agents import sweep
+
+    context = sweep.load_context(None, None)
+    recipe = replace(teams.human_study_config(seed=0), episodes=20_000)
+    assert recipe.tau == teams.HUMAN_STUDY_TAU == 0.01
+    printed = replace(recipe, tau=1e-4)
+    new, _ = sweep.run_team(recipe, context, trials=500)
+    old, _ = sweep.run_team(printed, context, trials=500)
+    assert old["self_in"] < 0.56 < 0.65 < new["self_in"]
