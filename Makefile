@@ -9,10 +9,11 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml clients/python/pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install -q --upgrade pip
 	$(BIN)/python -m pip install -q -e '.[dev]' $(if $(TORCH_INDEX),--extra-index-url $(TORCH_INDEX))
+	$(BIN)/python -m pip install -q -e clients/python  # the Python client: its tests and bench/ use it
 	touch $(STAMP)
 
 .PHONY: install serve test lint
@@ -22,9 +23,10 @@ serve: $(STAMP)
 	$(BIN)/protocomm serve --host $${HOST:-127.0.0.1} --port $${PORT:-8000} --workers $${WORKERS:-1}
 
 lint: $(STAMP)
-	$(BIN)/ruff check agents app tests bench
-	$(BIN)/ruff format --check agents app tests bench
+	$(BIN)/ruff check agents app tests bench clients/python
+	$(BIN)/ruff format --check agents app tests bench clients/python
 	$(BIN)/mypy agents app
+	$(BIN)/mypy --strict clients/python/src
 	$(BIN)/lint-imports
 
 test: $(STAMP)

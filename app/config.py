@@ -82,9 +82,15 @@ class Settings(BaseSettings):
     (2 workers, 32 clients) 4 threads saved 427-501 answers/s on SQLite and 296-324 on
     PostgreSQL where anyio's default 40 saved 312-356 and 218-235 (interleaved runs)."""
     torch_threads: int = Field(default=0, ge=0)
-    """Torch threads per worker for Sentence-BERT; 0: the cores shared among the
-    ``WEB_CONCURRENCY`` workers (uvicorn's variable for ``--workers``; `protocomm serve`
-    sets it)."""
+    """Threads per worker for Sentence-BERT (torch's, or ONNX Runtime's with the ``onnx``
+    encoders); 0: the cores shared among the ``WEB_CONCURRENCY`` workers (uvicorn's variable
+    for ``--workers``; `protocomm serve` sets it)."""
+    encoder: Literal["onnx", "onnx-int8", "torch"] = "onnx"
+    """What runs Sentence-BERT (MiniLM): ``onnx``, ONNX Runtime on an export of the packaged
+    weights, made on first use and cached in ``<data_dir>/onnx`` (checked by sha256; the
+    embeddings of ``torch`` within 1e-5); ``onnx-int8``, that export quantized to int8
+    (faster, but tokens drift: docs/benchmarks.md); ``torch``, a TorchScript trace of the
+    torch model. Where ONNX Runtime cannot run, one warning says why and ``torch`` runs."""
     header_timeout_s: float = Field(default=10.0, gt=0)
     """Seconds a client has to send a request's headers, from the connection's opening (or
     a later request's first byte); then 408 and the connection is closed (slowloris)."""
@@ -105,6 +111,11 @@ class Settings(BaseSettings):
     extra_turk_submit_origins: list[str] = Field(default_factory=list)
     """Origins accepted as MTurk's ``turkSubmitTo`` besides MTurk's own (live and sandbox),
     e.g. a local stand-in for tests, as JSON: ``'["http://localhost:8100"]'``."""
+    cors_origins: list[str] = Field(default_factory=list)
+    """Origins of the experiment pages (jsPsych on JATOS, Pavlovia, a lab's own site) whose
+    scripts may call the listener, embed, image, speaker and teams endpoints (CORS), as
+    JSON: ``'["https://lab.example.org"]'``, or ``'["*"]'`` for any page. Empty: no
+    cross-origin access. Admin and participant routes never answer other origins."""
     trusted_proxies: list[str] = Field(default_factory=list)
     """Addresses (or networks, or ``*``) of the reverse proxies whose ``X-Forwarded-For`` and
     ``X-Forwarded-Proto`` are believed, as JSON: ``'["127.0.0.1"]'``. Empty: no forwarded
@@ -183,6 +194,19 @@ class Settings(BaseSettings):
             raise ValueError(
                 "PROTOCOMM_EXTRA_TURK_SUBMIT_ORIGINS lists origins (scheme://host[:port], no "
                 f"path), got {bad}"
+            )
+        return [origin.lower() for origin in value]
+
+    @field_validator("cors_origins")
+    @classmethod
+    def _cors_origins(cls, value: list[str]) -> list[str]:
+        if value == ["*"]:
+            return value
+        bad = [origin for origin in value if not ORIGIN.match(origin)]
+        if bad:
+            raise ValueError(
+                "PROTOCOMM_CORS_ORIGINS lists the origins of experiment pages (scheme://host"
+                f'[:port], no path or trailing slash), or is ["*"] for any page, got {bad}'
             )
         return [origin.lower() for origin in value]
 

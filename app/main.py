@@ -29,8 +29,9 @@ from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 from app import db, middleware
 from app.config import Settings
+from app.cors import ApiCORS
 from app.middleware import ASGIApp, Message, Receive, Scope, Send
-from app.routes import admin, api, api_keys, listener, participant
+from app.routes import admin, api, api_keys, listener, participant, turns
 from app.schemas import ErrorItem, ErrorResponse
 from app.services.api_keys import ApiKeys
 from app.services.auth import load_secrets
@@ -92,7 +93,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.resources = Resources.load(settings)
     app.state.templates = Jinja2Templates(directory=str(settings.templates_dir))
     app.mount("/static", StaticFiles(directory=str(settings.static_dir)), name="static")
-    for module in (participant, admin, api, api_keys, listener):
+    for module in (participant, admin, api, api_keys, listener, turns):
         app.include_router(module.router, responses=ERROR_RESPONSES)
     _install_docs(app)
     _install_favicon(app, settings)
@@ -108,6 +109,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     middleware.install(app)
     app.add_middleware(NoStore)
     app.add_middleware(HeadAsGet)
+    if settings.cors_origins:  # around every layer that answers, so refusals carry it too
+        app.add_middleware(ApiCORS, origins=settings.cors_origins)
     if settings.trusted_proxies:  # outermost: every layer sees the real client and scheme
         app.add_middleware(ProxyHeadersMiddleware, trusted_hosts=settings.trusted_proxies)
     # Everything loaded so far (models, teams, features: millions of objects) lives as long

@@ -44,8 +44,8 @@ from collections import Counter, defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import httpx
 import numpy as np
+import protocomm_client as pc
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 
@@ -59,7 +59,6 @@ from agents import data  # noqa: E402
 from app.models import Participant, Round, Trial  # noqa: E402
 from bench.http1 import Connection, Reply  # noqa: E402
 from bench.serve_load import (  # noqa: E402
-    ADMIN,
     CHOICE,
     INLINE,
     NOUNS,
@@ -201,14 +200,14 @@ def create_study(base: str, args: argparse.Namespace, adapt: bool) -> str:
         "completion_code": "BENCH",
         "conditions": conditions,
     }
-    with httpx.Client(base_url=base, headers=ADMIN, timeout=60) as http:
-        response = http.post("/api/v1/studies", json=body)
-    if response.status_code != 201:
-        raise SystemExit(f"the server refused the game study: {response.json()['detail']}")
-    created = response.json()
-    if any(c.get("adapt", False) != adapt for c in created["conditions"]):
-        raise SystemExit(f"the server ignored adapt={adapt}: {created['conditions']}")
-    return str(created["slug"])
+    try:
+        with pc.Client(base, key=TOKEN) as client:
+            created = client.create_study(body)
+    except pc.ClientError as exc:
+        raise SystemExit(f"the server refused the game study: {exc.detail}") from None
+    if any(c.adapt != adapt for c in created.conditions):
+        raise SystemExit(f"the server ignored adapt={adapt}: {created.conditions}")
+    return created.slug
 
 
 @dataclass

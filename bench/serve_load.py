@@ -33,8 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import httpx
 import numpy as np
+import protocomm_client as pc
 from sqlalchemy import create_engine, select, text
 from sqlalchemy.orm import Session
 
@@ -50,7 +50,6 @@ from bench.http1 import Connection, Reply  # noqa: E402
 
 PG_ADMIN_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/test"
 TOKEN = "bench-admin-token-0123456789"
-ADMIN = {"Authorization": f"Bearer {TOKEN}"}
 INLINE = {"X-Next-Page": "inline"}  # what static/study.js sends: the next page, not a redirect
 TRIAL_FORM = re.compile(r'action="(/p/[^"]+/trial/[^"]+)"')
 CHOICE = re.compile(r'name="choice" value="([^"]+)"')
@@ -398,38 +397,29 @@ def drop_database(name: str | None) -> None:
 
 
 def setup_studies(base: str, trials: int) -> dict[str, str]:
-    with httpx.Client(base_url=base, headers=ADMIN, timeout=60) as http:
-        token = http.post(
-            "/api/v1/studies",
-            json={
-                "name": "bench token",
-                "kind": "token",
-                "trials_per_participant": trials,
-                "attention_checks": 1,
-                "completion_code": "BENCH",
-                "conditions": [{"name": "BERT", "baseline": True}],
-            },
+    with pc.Client(base, key=TOKEN) as client:
+        token = client.create_study(
+            name="bench token",
+            kind="token",
+            trials_per_participant=trials,
+            attention_checks=1,
+            completion_code="BENCH",
+            conditions=[{"name": "BERT", "baseline": True}],
         )
-        caption = http.post(
-            "/api/v1/studies",
-            json={
-                "name": "bench captions",
-                "kind": "caption",
-                "trials_per_participant": trials,
-                "attention_checks": 1,
-                "completion_code": "BENCH",
-            },
+        caption = client.create_study(
+            name="bench captions",
+            kind="caption",
+            trials_per_participant=trials,
+            attention_checks=1,
+            completion_code="BENCH",
         )
-        for r in (token, caption):
-            r.raise_for_status()
-        return {"token": token.json()["slug"], "caption": caption.json()["slug"]}
+    return {"token": token.slug, "caption": caption.slug}
 
 
 def image_pairs(base: str, n: int) -> list[list[str]]:
-    with httpx.Client(base_url=base, timeout=60) as http:
-        cats = http.get("/api/v1/images", params={"class": "cat", "limit": n}).json()["images"]
-        trucks = http.get("/api/v1/images", params={"class": "truck", "limit": n}).json()
-    return [[a["id"], b["id"]] for a, b in zip(cats, trucks["images"], strict=False)]
+    with pc.Client(base) as client:
+        cats, trucks = client.images("cat", limit=n), client.images("truck", limit=n)
+    return [[a.id, b.id] for a, b in zip(cats, trucks, strict=False)]
 
 
 def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object) -> Stats:

@@ -3,12 +3,16 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Annotated
 
 from fastapi import APIRouter, Request, Response
 from pydantic import BaseModel, ConfigDict, Field
 
-from app.deps import AdminDep, SessionDep
+from app.config import ORIGIN
+from app.deps import AdminDep, SessionDep, SettingsDep
 from app.services import api_keys
+
+Origin = Annotated[str, Field(pattern=ORIGIN.pattern, max_length=200)]
 
 router = APIRouter(prefix="/api/v1/api-keys", tags=["api keys"])
 
@@ -18,12 +22,18 @@ class ApiKeyCreate(BaseModel):
 
     label: str = Field(min_length=1, max_length=api_keys.MAX_LABEL_CHARS)
     """Who or what uses the key (a lab, a script)."""
+    origins: list[Origin] | None = Field(default=None, max_length=20)
+    """A browser key: the origins (``https://lab.example.org``) of the experiment pages that
+    may use it, each also in ``PROTOCOMM_CORS_ORIGINS``; requests from other pages, or with
+    no ``Origin``, are refused. None: a key for any client (a script, a server)."""
 
 
 class ApiKeyPublic(BaseModel):
     id: str
     label: str
     created_at: datetime
+    origins: list[str] | None = None
+    """A browser key's page origins; None for a key any client may use."""
 
 
 class ApiKeyCreated(ApiKeyPublic):
@@ -32,9 +42,15 @@ class ApiKeyCreated(ApiKeyPublic):
 
 
 @router.post("", status_code=201)
-def create(body: ApiKeyCreate, session: SessionDep, _: AdminDep) -> ApiKeyCreated:
-    """A new API key; the answer is the only time the key itself is shown."""
-    info, key = api_keys.create_key(session, body.label)
+def create(
+    body: ApiKeyCreate, session: SessionDep, settings: SettingsDep, _: AdminDep
+) -> ApiKeyCreated:
+    """A new API key (a browser key with ``origins``); the answer is the only time the key
+    itself is shown."""
+    origins = body.origins
+    if origins is not None:
+        origins = api_keys.check_origins(origins, settings.cors_origins)
+    info, key = api_keys.create_key(session, body.label, origins)
     return ApiKeyCreated(**vars(info), key=key)
 
 

@@ -47,13 +47,16 @@ CHARGED = "captions_charged"
 
 def known_client(request: Request) -> ApiClient | None:
     """The client, when that needs no lookup: the API is open, or the request carries a key
-    this worker knows (configured, or found lately). None: ``checked_client`` decides."""
+    this worker knows (configured, or found lately) and may use from its page (a browser
+    key). None: ``checked_client`` decides."""
     address = address_key(request.client.host if request.client else "unknown")
     if request.app.state.settings.api_access == "open":
         return ApiClient(None, address)
     token = bearer_token(request)
-    key_id = request.app.state.api_keys.known(token) if token else None
-    return ApiClient(key_id, address) if key_id else None
+    grant = request.app.state.api_keys.known(token) if token else None
+    if grant is None or not grant.admits(request.headers.get("origin")):
+        return None
+    return ApiClient(grant.id, address)
 
 
 def checked_client(request: Request) -> ApiClient:
@@ -63,8 +66,16 @@ def checked_client(request: Request) -> ApiClient:
         return client
     address = address_key(request.client.host if request.client else "unknown")
     token = bearer_token(request)
-    if token and (key_id := request.app.state.api_keys.identify(token)):
-        return ApiClient(key_id, address)
+    if token and (grant := request.app.state.api_keys.identify(token)):
+        origin = request.headers.get("origin")
+        if not grant.admits(origin):
+            raise HTTPException(
+                status_code=403,
+                detail="this browser key works only from pages of "
+                f"{', '.join(grant.origins or ())}, and this request came from "
+                f"{origin or 'no page (it sent no Origin header)'}",
+            )
+        return ApiClient(grant.id, address)
     verdict = authenticate(request, request.app.state.secrets)  # counts a failure
     if verdict.admin:
         return ApiClient(ADMIN, address)

@@ -185,9 +185,12 @@ class Resources:
                 from agents import language
 
                 try:
-                    embedder = language.load_embedder("bert", self.settings.models_dir)
+                    embedder = language.load_embedder(
+                        "bert", self.settings.models_dir, self._sentence_encoder()
+                    )
                     assert isinstance(embedder, language.BertEmbedder)
-                    embedder.encoder.model  # noqa: B018 - loads the weights now, not mid-request
+                    backend = embedder.encoder.load()  # now, not mid-request
+                    log.info("Sentence-BERT runs on %s", backend)
                 except (registry.ArtifactError, language.LanguageError, OSError) as exc:
                     self.missing["language"] = Missing(
                         "language embedder", "protocomm language build", str(exc)
@@ -196,6 +199,18 @@ class Resources:
                 self.missing.pop("language", None)
                 self._embedder = embedder
             return self._embedder
+
+    def _sentence_encoder(self) -> Any:
+        """MiniLM as the settings ask for it (``PROTOCOMM_ENCODER``), its ONNX export cached
+        in the data directory, on the worker's share of the cores."""
+        from agents import language
+
+        config = language.EncoderConfig(
+            backend=self.settings.encoder,
+            threads=self.settings.resolved_torch_threads,
+            cache_dir=self.settings.data_dir / "onnx",
+        )
+        return language.SentenceEncoder(config)
 
     def caption_batcher(self) -> EncodeBatcher:
         """The Sentence-BERT embedder behind a micro-batcher and an LRU cache of captions."""
@@ -236,6 +251,9 @@ class Resources:
             "features": self.features is not None,
             "teams": sorted(self.teams),
             "embedder": "loaded" if self._embedder is not None else "not loaded yet",
+            "encoder": (
+                self._embedder.encoder.backend if self._embedder is not None else "not loaded yet"
+            ),
             "missing": [
                 {"what": m.what, "fix": m.fix, "detail": m.detail} for m in self.missing.values()
             ],
