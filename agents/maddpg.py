@@ -16,7 +16,8 @@ runs ``updates_per_round`` gradient updates for every agent:
   with target actors acting greedily (argmax for one-hot outputs), or, with
   ``critic_target="monte-carlo"``, to the episode's observed discounted return-to-go;
 * actor i: ``-Q_i(o, a_1..mu_i(o_i)..a_N)`` with agent i's action re-sampled through its
-  straight-through Gumbel-softmax (or tanh) and the others' taken from the buffer, plus
+  straight-through Gumbel-softmax (or tanh) and the others' taken from the buffer (or,
+  with ``others_actions="policy"``, from their current greedy policies), plus
   a small penalty on raw outputs and any extra loss the caller's hook returns (e.g. the
   supervised grounding loss);
 * targets: soft updates ``theta' <- tau * theta + (1 - tau) * theta'``.
@@ -65,6 +66,7 @@ RoundCallback = Callable[[int, float], None]
 
 
 CriticTarget = Literal["td", "monte-carlo"]
+OthersActions = Literal["buffer", "policy"]
 
 
 @settings
@@ -97,6 +99,11 @@ class MADDPGConfig:
     """"td": r + gamma * Q'(o', mu'(o')), the classic target through the target networks;
     "monte-carlo": the observed discounted return-to-go of the episode, which needs no
     bootstrapping (short episodes such as the two-step reference game)."""
+    others_actions: OthersActions = "buffer"
+    """The other agents' actions in agent i's actor update: "buffer", those of the sampled
+    transitions (Lowe et al.'s Algorithm 1); "policy", the other agents' current greedy
+    policies on the sampled observations, as maddpg-pytorch (which the paper builds on)
+    does. The particle worlds use "policy" (docs/results.md, issue 20)."""
 
     @property
     def rounds(self) -> int:
@@ -270,6 +277,12 @@ class _Learner:
         extra_loss: ExtraLoss | None,
     ) -> None:
         actor = self.actors[i]
+        if self.cfg.others_actions == "policy":
+            with torch.no_grad():
+                actions = [
+                    a if j == i else other(obs[j], greedy=True)
+                    for j, (other, a) in enumerate(zip(self.actors, actions))
+                ]
         out = actor.policy(obs[i], generator)
         joint = [out.action if j == i else a for j, a in enumerate(actions)]
         loss = -self.critics[i](torch.cat(obs, -1), torch.cat(joint, -1)).mean()

@@ -40,6 +40,9 @@ class TrainingConfig:
     """Transitions per MADDPG update."""
     tau: Annotated[float, Field(gt=0, le=1)] = 0.01
     """Agent-only soft-update rate."""
+    others_actions: maddpg.OthersActions = "policy"
+    """The other agents' actions in each actor update: their current greedy policies, as
+    in maddpg-pytorch, or "buffer" (the sampled ones; the tables before issue 20)."""
     threads: Annotated[int, Field(ge=1)] = 1
     """Torch threads while a team trains (these MLPs are fastest on one)."""
 
@@ -147,6 +150,7 @@ def _train_team(
         batch_size=training.batch_size,
         buffer_size=training.buffer_size,
         tau=training.tau,
+        others_actions=training.others_actions,
     )
     keeper = BestCheckpoint(actors, eval_env, row.best_checkpoint_every.get(method), training)
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import typing
+
 import pytest
 import torch
 from pydantic import ValidationError
@@ -150,3 +152,33 @@ def test_combined_hooks_add_up_per_agent() -> None:
     assert float(extra(0, actor, generator)) == 3.0  # type: ignore[arg-type]
     assert float(extra(1, actor, generator)) == 5.0  # type: ignore[arg-type]
     assert extra(2, actor, generator) is None
+
+
+def _listener_after_one_update(others_actions: maddpg.OthersActions, scramble: bool) -> Actor:
+    """The listener after one actor update on one fixed batch, with the speaker's stored
+    messages replaced by random one-hots when ``scramble``."""
+    env = SignallingGame()
+    torch.manual_seed(0)
+    actors = _actors(env)
+    learner = maddpg._Learner(actors, maddpg.MADDPGConfig(others_actions=others_actions))
+    buffer = maddpg.ReplayBuffer(64, [K, K + 1], [K, K])
+    maddpg.rollout(env, actors, 32, torch.Generator().manual_seed(1), buffer=buffer)
+    batch = buffer.sample(64, torch.Generator().manual_seed(2))
+    speaker_actions = batch.actions[0]
+    if scramble:
+        random = torch.randint(K, (64,), generator=torch.Generator().manual_seed(3))
+        speaker_actions = torch.nn.functional.one_hot(random, K).float()
+    actions = [speaker_actions, batch.actions[1]]
+    learner._update_actor(1, batch.obs, actions, torch.Generator().manual_seed(4), None)
+    return actors[1]
+
+
+@pytest.mark.parametrize("others_actions", ["buffer", "policy"])
+def test_policy_others_actions_ignore_the_stored_ones(others_actions: str) -> None:
+    """Issue 20: with "policy" (maddpg-pytorch's rule) an actor update reads the other
+    agents' current greedy actions, so what the buffer stored for them changes nothing;
+    with "buffer" (Lowe et al.'s) it does."""
+    kind = typing.cast(maddpg.OthersActions, others_actions)
+    stored, scrambled = (_listener_after_one_update(kind, scramble) for scramble in (False, True))
+    same = [torch.equal(a, b) for a, b in zip(stored.parameters(), scrambled.parameters())]
+    assert all(same) == (others_actions == "policy")
