@@ -6,11 +6,13 @@ API clients posting captions to the zero-shot listener; prints requests/s and p5
 per endpoint, raw batched ``SentenceTransformer.encode`` throughput, and the service's own
 encoder's, measured in the same run (with the predict endpoint's throughput as a ratio of
 each), and checks in the database that every
-acknowledged response is stored exactly once. Bounded in count and time.
+acknowledged response is stored exactly once. Bounded in count and time. Each ``--encoder``
+(``PROTOCOMM_ENCODER``: ``onnx``, ``onnx-int8``, ``torch``) runs every configuration once,
+side by side against the same raw ``SentenceTransformer.encode``.
 
     PROTOCOMM_DATA_DIR=/work/data .venv/bin/python bench/serve_load.py \\
         [--db sqlite postgres] [--workers 1 2] [--clients 32] [--participants 256] \\
-        [--predict 1024] [--rounds 3] [--predict-clients 32 64]
+        [--predict 1024] [--rounds 3] [--predict-clients 32 64] [--encoder onnx torch]
 
 The last line is ``lost: N, duplicated: M, 5xx: K`` summed over every configuration.
 """
@@ -240,11 +242,13 @@ def run_watching_spread(server: LiveServer, phase: Coroutine[Any, Any, float]) -
     return wall, spread[0]
 
 
-def load_embedder() -> object:
-    """The service's own Sentence-BERT + PCA embedder, loaded in this process."""
+def load_embedder(backend: str) -> object:
+    """The service's own Sentence-BERT + PCA embedder on ``backend``, loaded in this process
+    (on torch's threads: the two cores), its ONNX export cached where the server's is."""
     from agents import language
 
-    embedder = language.load_embedder("bert", REPO / "models")
+    config = language.EncoderConfig(backend=backend)  # type: ignore[arg-type]
+    embedder = language.load_embedder("bert", REPO / "models", language.SentenceEncoder(config))
     for encode in raw_encoders(embedder).values():
         encode(captions(RAW_BATCH, 99))  # warm-up
     return embedder
@@ -255,12 +259,13 @@ RAW_BATCH = 64
 
 def raw_encoders(embedder: Any) -> dict[str, Callable[[list[str]], object]]:
     """The baselines, called directly with batches of ``RAW_BATCH``: the library call the
-    target names, and the service's own encoder (a trace of the same model, plus the PCA)."""
+    target names (torch), and the service's own encoder (ONNX Runtime or a trace of the same
+    model, plus the PCA)."""
     return {
         "SentenceTransformer.encode": lambda texts: embedder.encoder.library_encode(
             texts, RAW_BATCH
         ),
-        "the service's encoder": embedder.embed,
+        f"the service's encoder ({embedder.encoder.backend})": embedder.embed,
     }
 
 
@@ -422,7 +427,9 @@ def image_pairs(base: str, n: int) -> list[list[str]]:
     return [[a.id, b.id] for a, b in zip(cats, trucks, strict=False)]
 
 
-def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object) -> Stats:
+def run_config(
+    db: str, workers: int, encoder: str, args: argparse.Namespace, embedder: object
+) -> Stats:
     st = Stats()
     with tempfile.TemporaryDirectory() as folder:
         url, pg_name = make_database(db, Path(folder))
@@ -430,6 +437,7 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             Path(os.environ.get("PROTOCOMM_DATA_DIR", data.data_dir())), REPO / "models", url, TOKEN
         )
         env["PROTOCOMM_PRELOAD_EMBEDDER"] = "true"
+        env["PROTOCOMM_ENCODER"] = encoder
         server = LiveServer(env, workers=workers, log_path=Path(folder) / "server.log")
         try:
             server.start(timeout_s=300)
@@ -444,8 +452,8 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             client_ms = (time.process_time() - client0) * 1000
             saves = sum(len(v) for k, v in st.latency.items() if k.startswith("POST save"))
             print(
-                f"\n== {db}, {workers} worker(s): {args.participants} participants "
-                f"x {args.trials + 1} trials, {args.clients} concurrent clients =="
+                f"\n== {db}, {workers} worker(s), encoder {encoder}: {args.participants} "
+                f"participants x {args.trials + 1} trials, {args.clients} concurrent clients =="
             )
             print(
                 f"whole studies: {saves} saved responses in {wall:.1f} s = "
@@ -466,7 +474,7 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
             pairs = image_pairs(base, 20)
             low = Stats()
             asyncio.run(
-                run_predict(server.port, pairs, captions(40, 1), 1, low, "predict 1 client")
+                run_predict(server.port, pairs, captions(100, 1), 1, low, "predict 1 client")
             )
             rounds = predict_rounds(server, pairs, args, embedder, st)
             st.latency["predict 1 client"] = low.latency["predict 1 client"]
@@ -475,6 +483,8 @@ def run_config(db: str, workers: int, args: argparse.Namespace, embedder: object
                 print(f"  {name:26s} n={len(values):5d}  {percentiles(values)}")
             for line in rounds:
                 print(line)
+            lone = float(np.median(low.latency["predict 1 client"])) * 1000
+            print(f"lone-caption predict (1 client, encoder {encoder}): p50 {lone:.1f} ms")
         finally:
             server.stop()
         st.lost, st.duplicated = verify(url, st)
@@ -500,15 +510,23 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--predict-clients", nargs="+", type=int, default=[32, 64], help="concurrent API clients"
     )
+    parser.add_argument(
+        "--encoder",
+        nargs="+",
+        default=["onnx"],
+        choices=["onnx", "onnx-int8", "torch"],
+        help="the server's PROTOCOMM_ENCODER; each runs every configuration",
+    )
     args = parser.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     print(f"load: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at start")
-    embedder = load_embedder()
+    embedders = {encoder: load_embedder(encoder) for encoder in args.encoder}
     lost = dup = errors = 0
     for db in args.db:
         for workers in args.workers:
-            st = run_config(db, workers, args, embedder)
-            lost, dup, errors = lost + st.lost, dup + st.duplicated, errors + st.errors_5xx
+            for encoder, embedder in embedders.items():
+                st = run_config(db, workers, encoder, args, embedder)
+                lost, dup, errors = lost + st.lost, dup + st.duplicated, errors + st.errors_5xx
     print(f"load: {os.getloadavg()[0]:.1f} at the end")
     print(f"lost: {lost}, duplicated: {dup}, 5xx: {errors}")
     return 0 if lost == dup == errors == 0 else 1

@@ -13,7 +13,8 @@ from agents.cli import main
 
 @pytest.fixture(scope="module")
 def encoder() -> language.SentenceEncoder:
-    return language.SentenceEncoder()
+    """The torch backend (the trace); the ONNX one is tested in test_onnx_encoder.py."""
+    return language.SentenceEncoder(language.EncoderConfig(backend="torch"))
 
 
 def _distance(a: np.ndarray, b: np.ndarray) -> float:
@@ -43,7 +44,7 @@ def test_a_failed_trace_falls_back_to_sentence_transformers(encoder, monkeypatch
     def refuse(*args, **kwargs):
         raise RuntimeError("tracing is not supported here")
 
-    untraced = language.SentenceEncoder()
+    untraced = language.SentenceEncoder(language.EncoderConfig(backend="torch"))
     untraced.__dict__["model"] = encoder.model  # the loaded model, without loading it again
     monkeypatch.setattr(language.torch.jit, "trace", refuse)
     assert untraced.traced is None

@@ -90,6 +90,31 @@ def test_torch_threads_share_the_cores_among_the_workers(
     assert Settings(torch_threads=4).resolved_torch_threads == 4  # PROTOCOMM_TORCH_THREADS
 
 
+def test_the_encoder_setting_picks_minilms_backend(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from pydantic import ValidationError
+
+    from agents import language
+    from app.services.resources import Resources
+
+    assert Settings().encoder == "onnx"
+    monkeypatch.setenv("PROTOCOMM_ENCODER", "torch")
+    monkeypatch.setenv("PROTOCOMM_TORCH_THREADS", "3")
+    settings = Settings(data_dir=tmp_path)
+    encoder = Resources(settings)._sentence_encoder()
+    assert encoder.config == language.EncoderConfig(
+        backend="torch", threads=3, cache_dir=tmp_path / "onnx"
+    )
+    monkeypatch.setenv("PROTOCOMM_ENCODER", "tensorrt")
+    with pytest.raises(ValidationError, match="onnx-int8"):
+        Settings()
+
+
+def test_health_names_the_encoder_that_runs(client: TestClient) -> None:
+    assert client.get("/health").json()["encoder"] == "onnx"  # the default, loaded in the fixture
+
+
 def test_migrations_upgrade_and_downgrade(tmp_path: Path) -> None:
     url = f"sqlite:///{tmp_path / 'm.db'}"
     engine = db.make_engine(url)
