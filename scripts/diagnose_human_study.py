@@ -10,10 +10,10 @@ Every 100 rollout rounds (5,000 episodes) it prints, as one JSON line at the end
 * ``use``: how often shuffling the messages changes the listener's pick.
 
 Trainer variants that the project does not ship are patches applied here, by name:
-``bn`` (input batch-norm in every network, as maddpg-pytorch's ``norm_in``),
-``others_policy`` (the other agents' actions from their current greedy policies in the
-actor update, as maddpg-pytorch does), ``mask_idle`` (an actor learns only from the step
-where its output reaches the world). Usage::
+``bn`` (input batch-norm in every network, as maddpg-pytorch's ``norm_in``) and
+``mask_idle`` (an actor learns only from the step where its output reaches the world).
+The trainer's own settings go through ``--set``, e.g. ``--set others_actions=policy`` for
+maddpg-pytorch's actor update. Usage::
 
     python scripts/diagnose_human_study.py --seed 0 --set tau=0.01 --patch mask_idle
 """
@@ -48,12 +48,6 @@ def patch(names: set[str], learners: list[Any]) -> None:
     update = maddpg._Learner._update_actor
 
     def update_actor(self: Any, i: int, obs: Any, actions: Any, *rest: Any) -> None:
-        if "others_policy" in names:
-            with torch.no_grad():
-                actions = [
-                    a if j == i else self.actors[j](obs[j], greedy=True)
-                    for j, a in enumerate(actions)
-                ]
         if "mask_idle" in names:
             phase = obs[1][:, -1]  # the listener's phase flag: 0 at t = 0, 1 at t = 1
             keep = phase > 0.5 if i == 1 else phase < 0.5
@@ -84,9 +78,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
-    parser.add_argument(
-        "--patch", action="append", default=[], choices=["bn", "others_policy", "mask_idle"]
-    )
+    parser.add_argument("--patch", action="append", default=[], choices=["bn", "mask_idle"])
     args = parser.parse_args()
     torch.set_num_threads(1)
     learners: list[Any] = []
