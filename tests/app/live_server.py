@@ -59,12 +59,16 @@ def free_port() -> int:
 
 
 @contextlib.contextmanager
-def serve_in_thread(app: Any) -> Iterator[str]:
-    """Run ``app`` under uvicorn on a free loopback port in a background thread; yields its URL."""
+def serve_in_thread(app: Any, **uvicorn_kwargs: Any) -> Iterator[str]:
+    """Run ``app`` under uvicorn on a free loopback port in a background thread; yields its URL.
+
+    ``uvicorn_kwargs`` go to ``uvicorn.Config`` (e.g. ``ConnectionLimits.uvicorn_kwargs()``).
+    """
     import uvicorn
 
     port = free_port()
-    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning"))
+    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", **uvicorn_kwargs)
+    server = uvicorn.Server(config)
     thread = threading.Thread(target=server.run, daemon=True)
     thread.start()
     deadline = time.monotonic() + 20

@@ -18,8 +18,7 @@ from pathlib import Path
 import httpx
 import protocomm_client as pc
 import pytest
-import uvicorn
-from live_server import free_port
+from live_server import free_port, serve_in_thread
 from service_fixtures import make_settings
 from study_helpers import ADMIN_TOKEN, answer_token_trial, consent_and_start, enter
 
@@ -39,22 +38,8 @@ class Live:
 @contextlib.contextmanager
 def _serve(app: object, limits: ConnectionLimits) -> Iterator[Live]:
     """The app under uvicorn, as `protocomm serve` runs it (its HTTP protocol and limits)."""
-    port = free_port()
-    config = uvicorn.Config(
-        app, host="127.0.0.1", port=port, log_level="warning", **limits.uvicorn_kwargs()
-    )
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.monotonic() + 20
-    while not server.started:
-        assert time.monotonic() < deadline, "uvicorn did not start within 20 s"
-        time.sleep(0.05)
-    try:
-        yield Live(f"http://127.0.0.1:{port}", port)
-    finally:
-        server.should_exit = True
-        thread.join(timeout=10)
+    with serve_in_thread(app, **limits.uvicorn_kwargs()) as url:
+        yield Live(url, int(url.rsplit(":", 1)[1]))
 
 
 def _live(installed, tmp_path, embedder, **overrides: object) -> contextlib.AbstractContextManager:
