@@ -518,6 +518,8 @@ def main(argv: list[str] | None = None) -> int:
         help="the server's PROTOCOMM_ENCODER; each runs every configuration",
     )
     args = parser.parse_args(argv)
+    if not data.is_imported(Path(os.environ.get("PROTOCOMM_DATA_DIR", data.data_dir()))):
+        parser.error("CIFAR-10 is not imported, so no study can run: `protocomm data import PATH`")
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     print(f"load: {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores at start")
     embedders = {encoder: load_embedder(encoder) for encoder in args.encoder}
