@@ -67,6 +67,9 @@ RoundCallback = Callable[[int, float], None]
 
 CriticTarget = Literal["td", "monte-carlo"]
 OthersActions = Literal["buffer", "policy"]
+Exploration = Literal["gaussian", "ou"]
+OU_THETA, OU_SIGMA = 0.15, 0.2
+"""maddpg-pytorch's OUNoise: mean reversion and step std of the unscaled process."""
 
 
 @settings
@@ -93,8 +96,18 @@ class MADDPGConfig:
     """Gradient-norm clip for every network."""
     logit_penalty: Annotated[float, Field(ge=0)] = 1e-3
     """Weight of the mean squared raw policy outputs in the policy loss."""
+    exploration: Exploration = "gaussian"
+    """Noise on continuous outputs during rollouts: "gaussian", drawn afresh every step;
+    "ou", an Ornstein-Uhlenbeck process per episode and output (theta 0.15, sigma 0.2,
+    starting at 0), as maddpg-pytorch's OUNoise: correlated over about 7 steps, so a
+    particle it pushes actually travels."""
     exploration_noise: Annotated[float, Field(ge=0)] = 0.1
-    """Std of Gaussian noise added to continuous outputs during rollouts."""
+    """Scale of that noise at the start (the std, for "gaussian")."""
+    exploration_noise_final: Annotated[float, Field(ge=0)] | None = None
+    """Scale after ``exploration_decay_episodes``, reached linearly (maddpg-pytorch: 0.3 to
+    0 over 25,000 episodes); None keeps ``exploration_noise`` throughout."""
+    exploration_decay_episodes: Annotated[int, Field(ge=1)] = 25_000
+    """Episodes over which the scale goes from ``exploration_noise`` to the final one."""
     critic_target: CriticTarget = "td"
     """"td": r + gamma * Q'(o', mu'(o')), the classic target through the target networks;
     "monte-carlo": the observed discounted return-to-go of the episode, which needs no
@@ -105,10 +118,22 @@ class MADDPGConfig:
     policies on the sampled observations, as maddpg-pytorch (which the paper builds on)
     does. The particle worlds use "policy" (docs/results.md, issue 20)."""
 
+    critic_norm_in: bool = False
+    """Batch-normalize each critic's input, as maddpg-pytorch does (its actors' inputs too:
+    ``nets.Actor(norm_in=True)``, chosen where the actors are made)."""
+
     @property
     def rounds(self) -> int:
         """Rollout rounds: ceil(episodes / episodes_per_update)."""
         return -(-self.episodes // self.episodes_per_update)
+
+    def noise_scale(self, episodes_done: int) -> float:
+        """The exploration scale for episodes starting after ``episodes_done``."""
+        final = self.exploration_noise_final
+        if final is None:
+            return self.exploration_noise
+        left = max(0.0, 1.0 - episodes_done / self.exploration_decay_episodes)
+        return final + (self.exploration_noise - final) * left
 
 
 @dataclass
@@ -201,6 +226,11 @@ def _continuous_mask(actor: Actor) -> torch.Tensor:
     return torch.cat([comm_part, action_part])
 
 
+def _set_training(actors: Sequence[Actor], training: bool) -> None:
+    for actor in actors:
+        actor.train(training)
+
+
 def soft_update(target: nn.Module, source: nn.Module, tau: float) -> None:
     """``target <- tau * source + (1 - tau) * target`` for every parameter."""
     with torch.no_grad():
@@ -229,7 +259,7 @@ class _Learner:
         self.cfg = cfg
         obs_total = sum(a.obs_dim for a in actors)
         act_total = sum(a.comm_dim + a.action_dim for a in actors)
-        self.critics = [Critic(obs_total + act_total) for _ in actors]
+        self.critics = [Critic(obs_total + act_total, norm_in=cfg.critic_norm_in) for _ in actors]
         self.target_actors = [copy.deepcopy(a).requires_grad_(False) for a in actors]
         self.target_critics = [copy.deepcopy(c).requires_grad_(False) for c in self.critics]
         self.actor_opts = [torch.optim.Adam(a.parameters(), lr=cfg.lr) for a in actors]
@@ -307,12 +337,15 @@ def rollout(
     buffer: ReplayBuffer | None = None,
     greedy: bool = False,
     gamma: float = 0.95,
+    exploration: Exploration = "gaussian",
 ) -> torch.Tensor:
     """Play ``batch`` episodes; store transitions in ``buffer`` if given.
 
+    ``exploration_noise`` scales the ``exploration`` noise added to continuous outputs.
     Returns: (batch,) episode returns (undiscounted sums of the shared reward).
     """
     masks = [_continuous_mask(a) for a in actors]
+    ou_states = [torch.zeros(batch, a.comm_dim + a.action_dim) for a in actors]
     obs = env.reset(batch, generator)
     returns = torch.zeros(batch)
     steps: list[
@@ -323,10 +356,14 @@ def rollout(
     with torch.no_grad():
         while not done:
             actions = []
-            for actor, o, mask in zip(actors, obs, masks):
+            for actor, o, mask, ou in zip(actors, obs, masks, ou_states):
                 action = actor(o, generator, greedy=greedy)  # (batch, comm + action)
                 if exploration_noise > 0 and bool(mask.any()):
-                    noise = exploration_noise * torch.randn(action.shape, generator=generator)
+                    draw = torch.randn(action.shape, generator=generator)
+                    if exploration == "ou":
+                        ou += OU_SIGMA * draw - OU_THETA * ou  # in place: the episode's process
+                        draw = ou
+                    noise = exploration_noise * draw
                     action = torch.where(mask, (action + noise).clamp(-1.0, 1.0), action)
                 actions.append(action)
             next_obs, reward, done = env.step(actions)
@@ -363,6 +400,7 @@ def train(
         The trained actors, their critics and the reward curve.
     """
     check_agents(env, actors)
+    _set_training(actors, False)
     started = time.perf_counter()
     learner = _Learner(actors, cfg)
     buffer = ReplayBuffer(
@@ -373,14 +411,24 @@ def train(
     result = TrainResult(list(actors), learner.critics)
     for round_index in range(cfg.rounds):
         batch = min(cfg.episodes_per_update, cfg.episodes - round_index * cfg.episodes_per_update)
+        scale = cfg.noise_scale(round_index * cfg.episodes_per_update)
         returns = rollout(
-            env, actors, batch, generator, cfg.exploration_noise, buffer, gamma=cfg.gamma
+            env,
+            actors,
+            batch,
+            generator,
+            scale,
+            buffer,
+            gamma=cfg.gamma,
+            exploration=cfg.exploration,
         )
         result.rewards.append(float(returns.mean()))
         if buffer.size >= cfg.batch_size:
+            _set_training(actors, True)  # batch statistics of any input norm
             for _ in range(cfg.updates_per_round):
                 learner.update(buffer, generator, extra_loss)
                 result.updates += 1
+            _set_training(actors, False)  # rollouts and callbacks: its running statistics
         if on_round is not None:
             on_round(round_index, result.rewards[-1])
     result.wall_s = time.perf_counter() - started

@@ -68,6 +68,9 @@ class Actor(nn.Module):
         action_kind: "discrete" (one-hot over action_dim), "continuous" (tanh) or "none".
         temperature: Gumbel-softmax temperature for discrete actions.
         hidden: width of every hidden layer (the paper's 64).
+        norm_in: batch-normalize the observations first, as maddpg-pytorch's MLPNetwork
+            does by default (``norm_in=True``); batch statistics while training, running
+            ones in ``eval()`` mode.
     """
 
     def __init__(
@@ -78,6 +81,7 @@ class Actor(nn.Module):
         action_kind: ActionKind = "none",
         temperature: float = 1.0,
         hidden: int = HIDDEN,
+        norm_in: bool = False,
     ) -> None:
         super().__init__()
         if obs_dim < 1:
@@ -88,6 +92,7 @@ class Actor(nn.Module):
             raise ValueError("an actor must speak, act, or both")
         self.obs_dim, self.action_dim, self.action_kind = obs_dim, action_dim, action_kind
         self.temperature = temperature
+        self.norm_in = nn.BatchNorm1d(obs_dim) if norm_in else None
         self.base = base(obs_dim, hidden)
         self.head = head
         self.comm_dim: int = getattr(head, "out_dim", 0)
@@ -103,7 +108,7 @@ class Actor(nn.Module):
             raise ValueError(
                 f"observations must be (batch, {self.obs_dim}), got {tuple(obs.shape)}"
             )
-        hidden = self.base(obs)  # (batch, hidden)
+        hidden = self.base(obs if self.norm_in is None else self.norm_in(obs))  # (batch, hidden)
         parts, comm_raw, action_raw = [], None, None
         if self.head is not None and self.comm_net is not None:
             comm_raw = self.comm_net(hidden)  # (batch, head.in_dim)
@@ -124,12 +129,14 @@ class Actor(nn.Module):
 
 
 class Critic(nn.Module):
-    """Centralised Q(all observations, all actions) -> (batch,)."""
+    """Centralised Q(all observations, all actions) -> (batch,); ``norm_in`` as the Actor's."""
 
-    def __init__(self, in_dim: int, hidden: int = HIDDEN) -> None:
+    def __init__(self, in_dim: int, hidden: int = HIDDEN, norm_in: bool = False) -> None:
         super().__init__()
+        self.norm_in = nn.BatchNorm1d(in_dim) if norm_in else None
         self.net = mlp(in_dim, 1, hidden, layers=3)
 
     def forward(self, observations: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """(batch, sum obs_dim), (batch, sum action_dim) -> (batch,)."""
-        return self.net(torch.cat([observations, actions], dim=-1)).squeeze(-1)
+        joint = torch.cat([observations, actions], dim=-1)
+        return self.net(joint if self.norm_in is None else self.norm_in(joint)).squeeze(-1)

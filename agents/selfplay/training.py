@@ -43,6 +43,21 @@ class TrainingConfig:
     others_actions: maddpg.OthersActions = "policy"
     """The other agents' actions in each actor update: their current greedy policies, as
     in maddpg-pytorch, or "buffer" (the sampled ones; the tables before issue 20)."""
+    exploration: maddpg.Exploration = "gaussian"
+    """Noise on the continuous outputs (forces, continuous messages) in training rollouts:
+    "gaussian", drawn afresh every step, or "ou", maddpg-pytorch's Ornstein-Uhlenbeck
+    process (a variant measured in docs/results.md, not the tables' recipe)."""
+    exploration_noise: Annotated[float, Field(ge=0)] = 0.1
+    """The noise's scale at the start (maddpg-pytorch's init_noise_scale is 0.3)."""
+    exploration_noise_final: Annotated[float, Field(ge=0)] = 0.1
+    """Its scale after ``exploration_decay_episodes``, reached linearly (maddpg-pytorch's
+    final_noise_scale is 0; equal to the start: constant)."""
+    exploration_decay_episodes: Annotated[int, Field(ge=1)] = 25_000
+    """Episodes over which the scale goes from start to final (maddpg-pytorch's
+    n_exploration_eps, longer than every row's training)."""
+    norm_in: bool = False
+    """Batch-normalize every actor's and critic's input, as maddpg-pytorch's MLPNetwork
+    does by default (a variant measured in docs/results.md, not the tables' recipe)."""
     threads: Annotated[int, Field(ge=1)] = 1
     """Torch threads while a team trains (these MLPs are fastest on one)."""
 
@@ -85,13 +100,19 @@ def make_head(method: Method, z: int, c: int, generator: torch.Generator) -> tor
 
 
 def make_team(
-    env: particle.ParticleWorld, method: Method, z: int, generator: torch.Generator
+    env: particle.ParticleWorld,
+    method: Method,
+    z: int,
+    generator: torch.Generator,
+    norm_in: bool = False,
 ) -> list[nets.Actor]:
     """One actor per agent of ``env``; speaking agents get a ``method`` head."""
     actors = []
     for spec in env.agents:
         head = make_head(method, z, spec.comm_dim, generator) if spec.comm_dim else None
-        actors.append(nets.Actor(spec.obs_dim, head, spec.action_dim, spec.action_kind))
+        actors.append(
+            nets.Actor(spec.obs_dim, head, spec.action_dim, spec.action_kind, norm_in=norm_in)
+        )
     return actors
 
 
@@ -142,7 +163,7 @@ def _train_team(
     env = particle.make_world(world, channel_noise=True)
     eval_env = particle.make_world(world, channel_noise=False)
     generator = torch.Generator().manual_seed(seed)
-    actors = make_team(env, method, row.z, generator)
+    actors = make_team(env, method, row.z, generator, training.norm_in)
     episodes = training.episodes(row)
     cfg = maddpg.MADDPGConfig(
         episodes=episodes,
@@ -151,6 +172,11 @@ def _train_team(
         buffer_size=training.buffer_size,
         tau=training.tau,
         others_actions=training.others_actions,
+        exploration=training.exploration,
+        exploration_noise=training.exploration_noise,
+        exploration_noise_final=training.exploration_noise_final,
+        exploration_decay_episodes=training.exploration_decay_episodes,
+        critic_norm_in=training.norm_in,
     )
     keeper = BestCheckpoint(actors, eval_env, row.best_checkpoint_every.get(method), training)
 
@@ -215,6 +241,7 @@ def save_team(row: Row, actors: Sequence[nets.Actor], score: TeamScore) -> regis
         "method": score.method,
         "seed": score.seed,
         "episodes": score.episodes,
+        "norm_in": any(actor.norm_in is not None for actor in actors),
     }
     return registry.save(
         TEAM_KIND,
@@ -231,12 +258,14 @@ def load_team(
     """Rebuild a saved team; raises ArtifactError when it is not installed."""
     meta, tensors = registry.load(f"{TEAM_KIND}/{team_name(row, method, seed, episodes)}")
     env = particle.make_world(row.world_for(method), channel_noise=False)
-    actors = make_team(env, method, row.z, torch.Generator().manual_seed(seed))
+    norm_in = bool(meta.config.get("norm_in", False))  # teams before issue 20 have none
+    actors = make_team(env, method, row.z, torch.Generator().manual_seed(seed), norm_in)
     for i, actor in enumerate(actors):
         prefix = f"agent{i}."
         actor.load_state_dict(
             {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
         )
+        actor.eval()  # an input norm uses the running statistics it was saved with
     metrics = meta.metrics
     score = TeamScore(
         row.key, method, seed, episodes, float(metrics["reward"]), float(metrics["wall_s"])

@@ -45,17 +45,19 @@ class SignallingGame:
         return [speaker, self.heard], reward, True
 
 
-def _actors(env: SignallingGame, temperature: float = 1.0) -> list[Actor]:
-    speaker = Actor(K, comm.OneHotHead(K, temperature))
-    listener = Actor(K + 1, None, K, "discrete", temperature)
+def _actors(env: SignallingGame, temperature: float = 1.0, norm_in: bool = False) -> list[Actor]:
+    speaker = Actor(K, comm.OneHotHead(K, temperature), norm_in=norm_in)
+    listener = Actor(K + 1, None, K, "discrete", temperature, norm_in=norm_in)
     return [speaker, listener]
 
 
-def test_tiny_signalling_game_is_solved() -> None:
+@pytest.mark.parametrize("norm_in", [False, True])
+def test_tiny_signalling_game_is_solved(norm_in: bool) -> None:
+    """Also with maddpg-pytorch's input batch-norm on every actor and critic."""
     env = SignallingGame()
     check_env(env)
     torch.manual_seed(0)
-    actors = _actors(env)
+    actors = _actors(env, norm_in=norm_in)
     cfg = maddpg.MADDPGConfig(
         episodes=3000,
         episodes_per_update=10,
@@ -63,12 +65,78 @@ def test_tiny_signalling_game_is_solved() -> None:
         buffer_size=2000,
         tau=0.01,
         critic_target="monte-carlo",
+        critic_norm_in=norm_in,
     )
     generator = torch.Generator().manual_seed(0)
     result = maddpg.train(env, actors, cfg, generator)
+    assert not any(a.training for a in actors)  # left as rollouts and evaluation use them
     greedy = maddpg.rollout(env, actors, 1000, generator, greedy=True)
     assert result.updates > 0
     assert float(greedy.mean()) > 0.95  # chance is 1/2
+    if norm_in:
+        assert all(a.norm_in is not None and a.norm_in.num_batches_tracked > 0 for a in actors)
+        assert all(c.norm_in is not None for c in result.critics)
+
+
+class Mover:
+    """One agent that only pushes (one continuous output, no reward); it records what it
+    was sent, step by step: (steps, batch)."""
+
+    horizon = 60
+
+    def __init__(self) -> None:
+        self.agents = (AgentSpec("mover", 1, 0, 1, "continuous"),)
+
+    def reset(self, batch: int, generator: torch.Generator) -> list[torch.Tensor]:
+        self.sent: list[torch.Tensor] = []
+        return [torch.zeros(batch, 1)]
+
+    def step(self, actions: list[torch.Tensor]) -> tuple[list[torch.Tensor], torch.Tensor, bool]:
+        self.sent.append(actions[0][:, 0].clone())
+        batch = actions[0].shape[0]
+        return [torch.zeros(batch, 1)], torch.zeros(batch), len(self.sent) >= self.horizon
+
+
+def _pushes(exploration: maddpg.Exploration) -> torch.Tensor:
+    """(steps, episodes) exploration noise alone: the actor's own output is 0."""
+    env = Mover()
+    check_env(env)
+    actor = Actor(1, None, 1, "continuous")
+    assert actor.action_net is not None
+    torch.nn.init.zeros_(actor.action_net[-1].weight)
+    torch.nn.init.zeros_(actor.action_net[-1].bias)  # tanh(0) = 0
+    maddpg.rollout(
+        env, [actor], 400, torch.Generator().manual_seed(0), 0.3, exploration=exploration
+    )
+    return torch.stack(env.sent)
+
+
+def _lag_one_correlation(pushes: torch.Tensor) -> float:
+    late = pushes[20:]  # past the OU process's start at 0
+    return float(torch.corrcoef(torch.stack([late[:-1].flatten(), late[1:].flatten()]))[0, 1])
+
+
+def test_ou_exploration_is_maddpg_pytorchs_correlated_noise() -> None:
+    """Issue 20: "ou" is an Ornstein-Uhlenbeck process per episode (theta 0.15, sigma 0.2,
+    scaled by 0.3 here): consecutive pushes correlate at 1 - theta, with the stationary
+    std 0.3 * 0.2 / sqrt(2 theta - theta^2); "gaussian" draws afresh every step."""
+    ou, gaussian = _pushes("ou"), _pushes("gaussian")
+    assert _lag_one_correlation(ou) == pytest.approx(0.85, abs=0.03)
+    assert abs(_lag_one_correlation(gaussian)) < 0.03
+    stationary = 0.3 * 0.2 / (2 * 0.15 - 0.15**2) ** 0.5
+    assert float(ou[30:].std()) == pytest.approx(stationary, rel=0.1)
+    assert float(gaussian.std()) == pytest.approx(0.3, rel=0.05)
+    assert float(ou[0].abs().max()) <= 0.3 * 0.2 * 5  # it starts at 0: one step of noise
+
+
+def test_exploration_scale_decays_linearly_when_a_final_scale_is_set() -> None:
+    constant = maddpg.MADDPGConfig(exploration_noise=0.2)
+    assert constant.noise_scale(0) == constant.noise_scale(10**6) == 0.2
+    decaying = maddpg.MADDPGConfig(
+        exploration_noise=0.3, exploration_noise_final=0.1, exploration_decay_episodes=1000
+    )
+    scales = [decaying.noise_scale(n) for n in (0, 500, 1000, 5000)]
+    assert scales == pytest.approx([0.3, 0.2, 0.1, 0.1])
 
 
 def test_rewards_are_recorded_per_round() -> None:
@@ -115,6 +183,8 @@ def test_defaults_are_the_papers_human_agent_settings() -> None:
         ("lr", -1.0, "lr: input should be greater than 0"),
         ("gamma", 2.0, "gamma: input should be less than or equal to 1"),
         ("critic_target", "mc", "critic_target: input should be 'td' or 'monte-carlo'"),
+        ("exploration", "uniform", "exploration: input should be 'gaussian' or 'ou'"),
+        ("exploration_noise_final", -0.1, "exploration_noise_final: input should be greater"),
     ],
 )
 def test_bad_configs_are_refused(field: str, value: object, message: str) -> None:

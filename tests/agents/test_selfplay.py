@@ -67,6 +67,49 @@ def test_a_tiny_team_trains_and_scores() -> None:
     assert again == pytest.approx(score.reward)  # evaluation is deterministic
 
 
+def test_maddpg_pytorchs_exploration_and_input_norm_are_options() -> None:
+    """Issue 20: the recipe takes the other agents' current actions and Gaussian noise of
+    std 0.1 on raw inputs; maddpg-pytorch's OU exploration and input norms are variants."""
+    recipe = training.TrainingConfig()
+    assert (recipe.others_actions, recipe.exploration, recipe.norm_in) == (
+        "policy",
+        "gaussian",
+        False,
+    )
+    assert recipe.exploration_noise == recipe.exploration_noise_final == 0.1
+    variant = training.TrainingConfig(
+        eval_episodes=8,
+        episode_scale=0.006,
+        batch_size=64,
+        exploration="ou",
+        exploration_noise=0.3,
+        exploration_noise_final=0.0,
+        norm_in=True,
+    )
+    actors, score = training.train_team(rows.ROWS_BY_KEY["9p-c9"], "proto", 0, variant)
+    assert all(a.norm_in is not None and not a.training for a in actors)
+    _, plain = training.train_team(rows.ROWS_BY_KEY["9p-c9"], "proto", 0, TINY_TRAINING)
+    assert score.reward != plain.reward  # the options change the team
+
+
+def test_saved_teams_keep_their_input_norm(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A team saved with input norms loads with them and their running statistics, and
+    scores the same; a team saved without (before issue 20) loads without."""
+    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(tmp_path / "models"))
+    row = rows.ROWS_BY_KEY["9p-c9"]
+    env = particle.make_world(row.world, channel_noise=False)
+    for seed, norm_in in ((0, True), (1, False)):
+        quick = training.TrainingConfig(
+            eval_episodes=8, episode_scale=0.006, batch_size=64, norm_in=norm_in
+        )
+        actors, score = training.train_team(row, "proto", seed, quick)
+        training.save_team(row, actors, score)
+        loaded, _ = training.load_team(row, "proto", seed, score.episodes)
+        assert all((a.norm_in is not None) == norm_in and not a.training for a in loaded)
+        again = training.evaluate(env, loaded, 8, seed + training.EVAL_SEED_OFFSET)
+        assert again == pytest.approx(score.reward)
+
+
 def test_best_checkpoint_restores_the_best_weights() -> None:
     row = rows.ROWS_BY_KEY["9p-c3"]
     env = particle.make_world(row.world, channel_noise=False)
