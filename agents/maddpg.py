@@ -260,7 +260,9 @@ class _Learner:
         obs_total = sum(a.obs_dim for a in actors)
         act_total = sum(a.comm_dim + a.action_dim for a in actors)
         self.critics = [Critic(obs_total + act_total, norm_in=cfg.critic_norm_in) for _ in actors]
-        self.target_actors = [copy.deepcopy(a).requires_grad_(False) for a in actors]
+        # Targets run only inside updates: batch statistics of any input norm, as
+        # maddpg-pytorch's (its soft update, like ours, moves parameters, not statistics).
+        self.target_actors = [copy.deepcopy(a).requires_grad_(False).train() for a in actors]
         self.target_critics = [copy.deepcopy(c).requires_grad_(False) for c in self.critics]
         self.actor_opts = [torch.optim.Adam(a.parameters(), lr=cfg.lr) for a in actors]
         self.critic_opts = [torch.optim.Adam(c.parameters(), lr=cfg.lr) for c in self.critics]

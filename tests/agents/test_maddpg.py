@@ -252,3 +252,28 @@ def test_policy_others_actions_ignore_the_stored_ones(others_actions: str) -> No
     stored, scrambled = (_listener_after_one_update(kind, scramble) for scramble in (False, True))
     same = [torch.equal(a, b) for a, b in zip(stored.parameters(), scrambled.parameters())]
     assert all(same) == (others_actions == "policy")
+
+
+def test_target_actors_normalize_with_batch_statistics() -> None:
+    """With input norms, target actors run inside updates as the actors do there (batch
+    statistics): at tau = 1 they act exactly as the actors, whatever mode the actors were
+    in when the learner copied them."""
+    env = SignallingGame()
+    torch.manual_seed(0)
+    actors = _actors(env, norm_in=True)
+    for actor in actors:
+        actor.eval()  # as maddpg.train leaves them between updates
+    cfg = maddpg.MADDPGConfig(batch_size=32, tau=1.0, critic_norm_in=True)
+    learner = maddpg._Learner(actors, cfg)
+    buffer = maddpg.ReplayBuffer(64, [K, K + 1], [K, K])
+    maddpg.rollout(env, actors, 32, torch.Generator().manual_seed(1), buffer=buffer)
+    for actor in actors:
+        actor.train()
+    learner.update(buffer, torch.Generator().manual_seed(2), None)
+    batch = buffer.sample(32, torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        for actor, target, obs in zip(actors, learner.target_actors, batch.obs):
+            mine, theirs = actor.policy(obs, greedy=True), target.policy(obs, greedy=True)
+            for raw, target_raw in zip(mine[1:], theirs[1:]):  # the outputs before argmax
+                if raw is not None:
+                    assert torch.allclose(raw, target_raw, atol=1e-6)
