@@ -464,14 +464,16 @@ def _cmd_sweep_reference(args: argparse.Namespace) -> None:
 
 def _cmd_sweep_selfplay(args: argparse.Namespace) -> None:
     from agents import runner
-    from agents.selfplay import sweep, tables, training
+    from agents.selfplay import oracle, rows, sweep, tables, training
 
     cfg = config.from_args(
         sweep.SweepConfig, args, training=config.from_args(training.TrainingConfig, args)
     )
     executor = config.from_args(runner.ExecutorConfig, args)
     scores = sweep.run_sweep(cfg, Path(args.out), executor, describe=sweep.describe_team)
-    print(tables.format_tables(tables.summarize(scores), cfg.rows))
+    floors = {key: oracle.oracle_score(rows.ROWS_BY_KEY[key]) for key in cfg.rows}
+    print(tables.format_tables(tables.summarize(scores, floors), cfg.rows))
+    print(tables.CHANNEL_USE_LEGEND)
     print(f"teams recorded in {args.out}")
 
 

@@ -16,6 +16,12 @@ same seeds and count, the noiseless evaluation world):
   the seeker's first message and sends its position (before that, the midpoint of both
   landmarks); discrete tokens cannot carry a position, so this figure is for the
   continuous team.
+
+And one floor, **silent**: the mover never hears the target and steers to the one point
+best under the prior (the prior-weighted geometric median of the landmarks; the square's
+center in the uniform world). A team that scores about this has learned the prior but
+not to use the channel; in the symmetric worlds the point is the origin, where the
+listener starts, so the floor is exactly -200 there.
 """
 
 from __future__ import annotations
@@ -32,6 +38,8 @@ from agents.selfplay.training import EVAL_SEED_OFFSET
 
 BLIND_FORCE_STEPS = 21
 """Grid points per axis when searching the best blind first force in [-1, 1]^2."""
+WEISZFELD_ITERATIONS = 200
+"""Iterations of Weiszfeld's algorithm for the silent point (converged far below 1e-6)."""
 
 GoalRule = Callable[[torch.Tensor], torch.Tensor]
 """Maps a target index (batch,) to the point the listener steers to (batch, 2)."""
@@ -46,6 +54,8 @@ class OracleScore:
     """Told the target, no channel: an upper bound on any team."""
     channel: float
     """Through the row's channel with a perfect code (the first step blind)."""
+    silent: float
+    """Never told: steers to the point best under the prior (the level of not communicating)."""
     one_hot_tokens: float | None = None
     """Rows whose one-hot agents have fewer tokens than landmarks (9-points, c = 3): the
     speaker names the target's cluster, the listener steers to its middle landmark.
@@ -129,11 +139,17 @@ def best_blind_force(env: particle.TargetWorld, goal_of: GoalRule) -> torch.Tens
 
 
 def uniform_world_return(
-    env: particle.UniformWorld, batch: int, generator: torch.Generator, through_channel: bool
+    env: particle.UniformWorld,
+    batch: int,
+    generator: torch.Generator,
+    through_channel: bool,
+    silent: bool = False,
 ) -> torch.Tensor:
     """(batch,) returns of the oracle team in the uniform world.
 
-    Told: the seeker steers to the target from the first step. Channel (continuous code):
+    Silent: the seeker steers to the square's center (the landmarks' spawn distribution
+    is symmetric about it), ignoring the channel. Told: the seeker steers to the target
+    from the first step. Channel (continuous code):
     the seeker sends the target id (+1 / -1 in dimension 0); the observer sends a point
     in dimensions 0-1 (scaled by the half width) and what it is in dimension 2 (0.5: the
     landmarks' midpoint, before it knows the id; 1: the target); the seeker waits for
@@ -157,6 +173,8 @@ def uniform_world_return(
             goal = heard[:, :2] * scale
             force = best_force(physics, seeker_position, seeker_velocity, goal)
             force = torch.where((heard[:, 2] > 0).unsqueeze(-1), force, torch.zeros(2))
+        elif silent:
+            force = best_force(physics, seeker_position, seeker_velocity, torch.zeros(batch, 2))
         else:
             force = best_force(physics, seeker_position, seeker_velocity, env.target)
         seeker = torch.cat([seeker_speech, force], dim=-1)
@@ -164,6 +182,17 @@ def uniform_world_return(
         _, reward, done = env.step([seeker, observer])
         returns += reward
     return returns
+
+
+def silent_point(landmarks: torch.Tensor, probs: torch.Tensor) -> torch.Tensor:
+    """(2,) the point of least expected distance to the target under the prior: the
+    prior-weighted geometric median of the landmarks (Weiszfeld's algorithm)."""
+    point = (probs.unsqueeze(-1) * landmarks).sum(dim=0)
+    for _ in range(WEISZFELD_ITERATIONS):
+        distance = torch.linalg.vector_norm(landmarks - point, dim=-1).clamp(min=1e-9)
+        weights = probs / distance
+        point = (weights.unsqueeze(-1) * landmarks).sum(dim=0) / weights.sum()
+    return point
 
 
 def cluster_middle(landmarks: torch.Tensor, groups: int) -> GoalRule:
@@ -191,6 +220,7 @@ def oracle_score(row: Row, seeds: int = 5, episodes: int = 500) -> OracleScore:
             row.key,
             told=median(lambda g: uniform_world_return(env, episodes, g, False)),
             channel=median(lambda g: uniform_world_return(env, episodes, g, True)),
+            silent=median(lambda g: uniform_world_return(env, episodes, g, False, silent=True)),
         )
 
     def through_code(goal_of: GoalRule) -> float:
@@ -198,11 +228,17 @@ def oracle_score(row: Row, seeds: int = 5, episodes: int = 500) -> OracleScore:
         return median(lambda g: target_world_return(env, episodes, g, goal_of, True, blind))
 
     exact = env.landmarks.__getitem__
+    point = silent_point(env.landmarks, env.cfg.target_probs)
+
+    def somewhere(index: torch.Tensor) -> torch.Tensor:
+        return point.expand(len(index), 2)
+
     few_tokens = row.one_hot_c < env.landmarks.shape[0]
     return OracleScore(
         row.key,
         told=median(lambda g: target_world_return(env, episodes, g, exact, False)),
         channel=through_code(exact),
+        silent=median(lambda g: target_world_return(env, episodes, g, somewhere, False)),
         one_hot_tokens=(
             through_code(cluster_middle(env.landmarks, row.one_hot_c)) if few_tokens else None
         ),

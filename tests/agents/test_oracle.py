@@ -90,3 +90,27 @@ def test_no_perturbed_control_beats_the_told_oracle() -> None:
 
     best = returns(0.0)
     assert bool((returns(0.3) <= best + 1e-4).all())
+
+
+def test_the_silent_floor_is_the_origin_in_symmetric_worlds_and_better_with_a_skewed_prior(
+    scores: dict[str, oracle.OracleScore],
+) -> None:
+    for key in ("tri-unif", "9p-c3", "9p-c9", "9p-s05"):
+        assert scores[key].silent == pytest.approx(-200.0)
+    skewed = scores["tri-skew"]
+    assert -200.0 < skewed.silent < skewed.channel - 100
+    assert scores["uniform"].silent < scores["uniform"].channel - 100
+
+
+def test_no_point_of_a_grid_is_closer_in_expectation_than_the_silent_point() -> None:
+    env = particle.TargetWorld(ROWS_BY_KEY["tri-skew"].world, channel_noise=False)
+    probs = env.cfg.target_probs
+    point = oracle.silent_point(env.landmarks, probs)
+
+    def expected_distance(points: torch.Tensor) -> torch.Tensor:
+        distances = torch.cdist(points.float(), env.landmarks.float())
+        return (distances * probs).sum(dim=-1)
+
+    axis = torch.linspace(-200.0, 200.0, 81)
+    grid = torch.cartesian_prod(axis, axis)
+    assert float(expected_distance(point.unsqueeze(0))[0]) <= float(expected_distance(grid).min())

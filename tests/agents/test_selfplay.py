@@ -14,7 +14,7 @@ from pydantic import ValidationError
 from agents import cli, comm, config, maddpg, runner
 from agents.envs import particle
 from agents.errors import ConfigError, DataError
-from agents.selfplay import figures, rows, sweep, tables, training
+from agents.selfplay import figures, oracle, rows, sweep, tables, training
 
 TINY_TRAINING = training.TrainingConfig(eval_episodes=8, episode_scale=0.006, batch_size=64)
 TINY = sweep.SweepConfig(rows=("9p-c9",), seeds=1, training=TINY_TRAINING)
@@ -272,3 +272,17 @@ def test_interpolation_ends_at_the_tokens_own_destinations() -> None:
     assert len(means) == 10 and all(m.shape == (3, 2) for m in means.values())
     # The endpoints of pair (0, 1) and pair (0, 2) both force token 0: same destination.
     assert torch.allclose(means[(0, 1)][0], means[(0, 2)][0])
+
+
+def test_cells_count_the_teams_that_talk_and_those_below_the_silent_floor() -> None:
+    floor = oracle.OracleScore("tri-unif", told=-30.0, channel=-33.0, silent=-200.0)
+    rewards = [-60.0, -140.0, -190.0, -205.0, -420.0]  # talk, talk, silent, silent, below
+    scores = [
+        training.TeamScore("tri-unif", "proto", seed, 10, reward, 1.0)
+        for seed, reward in enumerate(rewards)
+    ]
+    cell = tables.summarize(scores, {"tri-unif": floor})[("tri-unif", "proto")]
+    assert (cell.talking, cell.below_floor) == (2, 1)
+    assert tables.summarize(scores)[("tri-unif", "proto")].talking is None
+    text = tables.format_tables({("tri-unif", "proto"): cell}, ("tri-unif",))
+    assert "-190.0 (" in text and "talk=2 below=1" in text
