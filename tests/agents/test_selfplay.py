@@ -110,6 +110,23 @@ def test_saved_teams_keep_their_input_norm(tmp_path: Path, monkeypatch: pytest.M
         assert again == pytest.approx(score.reward)
 
 
+@pytest.mark.slow
+def test_input_norms_get_a_9_points_one_hot_listener_talking_in_500_episodes() -> None:
+    """Issue 20's measured fix, small: after a tenth of the training (seed 0) the raw-input
+    listener of 9-points c = 3 one-hot still waits at the origin (-204.8 measured), with
+    input norms it already steers by the message (-159.2)."""
+    row = rows.ROWS_BY_KEY["9p-c3"]
+    floor = oracle.oracle_score(row)
+
+    def channel_use(norm_in: bool) -> int:
+        quick = training.TrainingConfig(episode_scale=0.1, eval_episodes=200, norm_in=norm_in)
+        _, score = training.train_team(row, "one-hot", 0, quick)
+        return tables.channel_use(score.reward, floor)
+
+    assert channel_use(norm_in=False) == 0
+    assert channel_use(norm_in=True) == 1
+
+
 def test_best_checkpoint_restores_the_best_weights() -> None:
     row = rows.ROWS_BY_KEY["9p-c3"]
     env = particle.make_world(row.world, channel_noise=False)
