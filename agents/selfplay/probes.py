@@ -20,7 +20,7 @@ from agents.envs.base import AgentSpec, Env
 
 class ShuffledMessages:
     """``env``, except that the messages of the agents in ``senders`` come from another
-    episode of the batch (episode i hears what episode i + 1 was told, every step).
+    episode of the batch (episode i hears what the speaker of episode i + 1 sent, every step).
 
     Episodes of a batch are drawn independently, so the neighbour's message is one the
     same speaker sends about an unrelated target.
