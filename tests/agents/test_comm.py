@@ -33,7 +33,9 @@ def test_prototype_emits_one_of_its_tokens() -> None:
     head = comm.PrototypeHead(10, 3, generator=torch.Generator().manual_seed(0))
     tokens = head(_logits(), torch.Generator().manual_seed(3))
     vocabulary = head.vocabulary()
-    distances = torch.cdist(tokens.detach(), vocabulary)  # (batch, z)
+    # cdist's default matrix-product formula loses ~sqrt(eps) = 2e-4 at distance 0.
+    exact = "donot_use_mm_for_euclid_dist"
+    distances = torch.cdist(tokens.detach(), vocabulary, compute_mode=exact)  # (batch, z)
     assert torch.allclose(distances.min(dim=1).values, torch.zeros(64), atol=1e-6)
 
 

@@ -36,7 +36,9 @@ def test_traced_encode_gives_what_sentence_transformers_gives(encoder):
     mine = encoder.encode(texts)  # three batches of 64, longest first, back in order
     theirs = encoder.model.encode(texts, batch_size=64, convert_to_numpy=True)
     np.testing.assert_array_equal(mine, theirs)
-    np.testing.assert_array_equal(encoder.encode(texts[7:8]), theirs[7:8])
+    # Alone, the caption is padded to another length than in its batch of 64, so the matrix
+    # products take other shapes; on some CPUs (AVX2) that moves the last bits (8e-8 seen).
+    np.testing.assert_allclose(encoder.encode(texts[7:8]), theirs[7:8], rtol=0, atol=1e-6)
     assert encoder.encode([]).shape == (0, 384)
 
 

@@ -108,7 +108,9 @@ def test_no_point_of_a_grid_is_closer_in_expectation_than_the_silent_point() -> 
     point = oracle.silent_point(env.landmarks, probs)
 
     def expected_distance(points: torch.Tensor) -> torch.Tensor:
-        distances = torch.cdist(points.float(), env.landmarks.float())
+        distances = torch.cdist(
+            points, env.landmarks.float(), compute_mode="donot_use_mm_for_euclid_dist"
+        )
         return (distances * probs).sum(dim=-1)
 
     axis = torch.linspace(-200.0, 200.0, 81)
