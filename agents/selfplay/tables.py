@@ -11,7 +11,7 @@ from __future__ import annotations
 import math
 import statistics
 from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from agents.selfplay.oracle import OracleScore
 from agents.selfplay.rows import ROWS_BY_KEY, Method
@@ -70,7 +70,7 @@ def summarize(
         cell = Cell(statistics.median(values), se, len(values))
         if floors is not None and key[0] in floors:
             uses = [channel_use(value, floors[key[0]]) for value in values]
-            cell = Cell(cell.median, cell.stderr, cell.teams, uses.count(1), uses.count(-1))
+            cell = replace(cell, talking=uses.count(1), below_floor=uses.count(-1))
         cells[key] = cell
     return cells
 
