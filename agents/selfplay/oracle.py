@@ -29,6 +29,7 @@ from __future__ import annotations
 import statistics
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 
@@ -42,6 +43,8 @@ WEISZFELD_ITERATIONS = 200
 """Iterations of Weiszfeld's algorithm for the silent point (converged far below 1e-6)."""
 
 GoalRule = Callable[[torch.Tensor], torch.Tensor]
+UniformMode = Literal["told", "channel", "silent"]
+"""How the uniform world's oracle seeker learns the target (see uniform_world_return)."""
 """Maps a target index (batch,) to the point the listener steers to (batch, 2)."""
 
 
@@ -142,14 +145,13 @@ def uniform_world_return(
     env: particle.UniformWorld,
     batch: int,
     generator: torch.Generator,
-    through_channel: bool,
-    silent: bool = False,
+    mode: UniformMode,
 ) -> torch.Tensor:
     """(batch,) returns of the oracle team in the uniform world.
 
-    Silent: the seeker steers to the square's center (the landmarks' spawn distribution
-    is symmetric about it), ignoring the channel. Told: the seeker steers to the target
-    from the first step. Channel (continuous code):
+    "silent": the seeker steers to the square's center (the landmarks' spawn distribution
+    is symmetric about it), ignoring the channel. "told": the seeker steers to the target
+    from the first step. "channel" (continuous code):
     the seeker sends the target id (+1 / -1 in dimension 0); the observer sends a point
     in dimensions 0-1 (scaled by the half width) and what it is in dimension 2 (0.5: the
     landmarks' midpoint, before it knows the id; 1: the target); the seeker waits for
@@ -161,7 +163,7 @@ def uniform_world_return(
     while not done:
         seeker_position, seeker_velocity = env.position[:, 0], env.velocity[:, 0]
         seeker_speech, observer_speech = torch.zeros(batch, c), torch.zeros(batch, c)
-        if through_channel:
+        if mode == "channel":
             seeker_speech[:, 0] = env.target_index.float() * 2.0 - 1.0
             heard_id = env.messages[:, 1, 0]  # (batch,) what the observer was told
             knows = heard_id != 0
@@ -173,7 +175,7 @@ def uniform_world_return(
             goal = heard[:, :2] * scale
             force = best_force(physics, seeker_position, seeker_velocity, goal)
             force = torch.where((heard[:, 2] > 0).unsqueeze(-1), force, torch.zeros(2))
-        elif silent:
+        elif mode == "silent":
             force = best_force(physics, seeker_position, seeker_velocity, torch.zeros(batch, 2))
         else:
             force = best_force(physics, seeker_position, seeker_velocity, env.target)
@@ -218,9 +220,9 @@ def oracle_score(row: Row, seeds: int = 5, episodes: int = 500) -> OracleScore:
     if isinstance(env, particle.UniformWorld):
         return OracleScore(
             row.key,
-            told=median(lambda g: uniform_world_return(env, episodes, g, False)),
-            channel=median(lambda g: uniform_world_return(env, episodes, g, True)),
-            silent=median(lambda g: uniform_world_return(env, episodes, g, False, silent=True)),
+            told=median(lambda g: uniform_world_return(env, episodes, g, "told")),
+            channel=median(lambda g: uniform_world_return(env, episodes, g, "channel")),
+            silent=median(lambda g: uniform_world_return(env, episodes, g, "silent")),
         )
 
     def through_code(goal_of: GoalRule) -> float:

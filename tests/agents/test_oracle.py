@@ -37,7 +37,7 @@ def test_the_listener_ends_on_its_target(through_channel: bool) -> None:
 
 def test_the_seeker_ends_on_its_target() -> None:
     env = particle.UniformWorld(ROWS_BY_KEY["uniform"].world, channel_noise=False)
-    oracle.uniform_world_return(env, 64, torch.Generator().manual_seed(3), through_channel=True)
+    oracle.uniform_world_return(env, 64, torch.Generator().manual_seed(3), "channel")
     final_distance = torch.linalg.vector_norm(env.position[:, 0] - env.target, dim=-1)
     assert float(final_distance.max()) < 1e-3
 
