@@ -159,6 +159,24 @@ def accuracy(records: list[Interaction]) -> float:
     return float(np.mean([r.correct for r in records])) if records else float("nan")
 
 
+def accuracy_by_pair_group(records: list[Interaction]) -> dict[str, float]:
+    """Accuracy on the trials whose target and distractor lie in different groups (animal
+    vs vehicle: the only pairs the paper's human study shows) and in the same group."""
+    across = [r for r in records if data.is_vehicle(r.target) != data.is_vehicle(r.distractor)]
+    within = [r for r in records if data.is_vehicle(r.target) == data.is_vehicle(r.distractor)]
+    return {"across": accuracy(across), "within": accuracy(within)}
+
+
+def self_accuracy_by_pair_group(
+    team: Team, features: np.ndarray, labels: np.ndarray, trials: int = TRIALS, seed: int = 0
+) -> dict[str, float]:
+    """Self accuracy over all ten classes, split by :func:`accuracy_by_pair_group`, for a
+    team trained on all classes (the human-study models)."""
+    batch = draw_trials(labels, tuple(range(len(data.CLASSES))), trials, seed)
+    records = play(team, features, labels, batch, team.speak(features[batch.target]))
+    return {"all": accuracy(records), **accuracy_by_pair_group(records)}
+
+
 def evaluate(
     team: Team,
     features: np.ndarray,

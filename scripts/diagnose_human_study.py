@@ -16,6 +16,9 @@ The trainer's own settings go through ``--set``, e.g. ``--set others_actions=pol
 maddpg-pytorch's actor update. Usage::
 
     python scripts/diagnose_human_study.py --seed 0 --set tau=0.01 --patch mask_idle
+
+``--teams ID ...`` trains nothing: it prints each committed team's Self accuracy over all
+ten classes, split into animal-vs-vehicle pairs and same-group pairs.
 """
 
 from __future__ import annotations
@@ -28,7 +31,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from agents import grounding, maddpg, nets, sweep
+from agents import evaluation, grounding, maddpg, nets, sweep
 from agents import team as teams
 from agents.config import fields, parse_options, replace
 from agents.envs.reference import listener_observation
@@ -79,8 +82,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     parser.add_argument("--patch", action="append", default=[], choices=["bn", "mask_idle"])
+    parser.add_argument("--teams", nargs="+", metavar="ID", help="committed teams to split")
     args = parser.parse_args()
     torch.set_num_threads(1)
+    if args.teams:
+        split_by_pair_group(args.teams)
+        return
     learners: list[Any] = []
     patch(set(args.patch), learners)
     team_fields = fields(teams.TeamConfig)
@@ -126,6 +133,16 @@ def main() -> None:
             }
         )
     )
+
+
+def split_by_pair_group(team_ids: list[str]) -> None:
+    """One JSON line per team: Self accuracy on all, across-group and same-group pairs."""
+    features, labels = sweep.load_context(None, None).test
+    for team_id in team_ids:
+        split = evaluation.self_accuracy_by_pair_group(
+            teams.load_team(team_id), features, labels, trials=5000
+        )
+        print(json.dumps({"team": team_id, **{k: round(v, 3) for k, v in split.items()}}))
 
 
 class Probe:

@@ -92,3 +92,31 @@ def test_bert_teams_read_labels_captions_and_binary_words() -> None:
     results = evaluation.evaluate(team, features, labels, captions, embedder.embed, trials=50)
     for row in ("label", "self", "caption", "binary"):
         assert {f"{row}_in", f"{row}_out"} <= set(results)
+
+
+def _record(target: int, distractor: int, correct: bool) -> evaluation.Interaction:
+    return evaluation.Interaction(target, distractor, 0, ("a", "b"), (0.5,), (0.5,), 1 - correct, 0)
+
+
+def test_pair_groups_split_animal_vehicle_pairs_from_same_group_pairs() -> None:
+    cat, dog, truck = (data.CLASSES.index(c) for c in ("cat", "dog", "truck"))
+    records = [
+        _record(cat, truck, True),
+        _record(truck, dog, True),
+        _record(cat, dog, False),
+        _record(dog, cat, True),
+    ]
+    assert evaluation.accuracy_by_pair_group(records) == {"across": 1.0, "within": 0.5}
+    assert np.isnan(evaluation.accuracy_by_pair_group(records[:2])["within"])
+
+
+def test_the_committed_maddpg_human_study_team_names_only_the_group() -> None:
+    """Issue 20's measured reason: the MADDPG human-study team tells an animal from a
+    vehicle but picks near chance between two animals or two vehicles."""
+    from agents import features
+
+    test = features.load_features()
+    team = teams.load_team("teams/proto-free-all-s0")
+    split = evaluation.self_accuracy_by_pair_group(team, test.test, test.test_labels, 2000)
+    assert split["across"] > 0.9 and split["within"] < 0.65
+    assert split["across"] > split["all"] > split["within"]
