@@ -10,6 +10,7 @@ from dataclasses import dataclass
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, Response
+from fastapi.responses import RedirectResponse
 from sqlalchemy.orm import Session
 
 from app.config import Settings
@@ -163,3 +164,26 @@ def require_admin(request: Request, response: Response, secrets: SecretsDep) -> 
 
 
 AdminDep = Annotated[None, Depends(require_admin)]
+
+
+class LoginRequired(Exception):
+    """An admin page was asked for without a valid login (app.main answers
+    :func:`login_redirect`)."""
+
+
+def login_redirect() -> Response:
+    """To the login page, dropping a cookie that no longer opens a session."""
+    response = RedirectResponse("/admin/login", status_code=303)
+    response.delete_cookie(COOKIE)  # ended or unknown: the browser need not send it again
+    return response
+
+
+def require_admin_page(request: Request, secrets: SecretsDep) -> None:
+    # A plain def, as require_admin: authenticate may query the database. Listed before a
+    # page's form, so a missing login redirects rather than failing the form's validation.
+    if not is_admin(request, secrets):
+        raise LoginRequired
+
+
+AdminPageDep = Annotated[None, Depends(require_admin_page)]
+"""An experimenter's page: without a login, a redirect to the login page (not a 401)."""

@@ -30,6 +30,7 @@ from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 from app import db, middleware
 from app.config import Settings
 from app.cors import ApiCORS
+from app.deps import LoginRequired, login_redirect
 from app.middleware import ASGIApp, Message, Receive, Scope, Send
 from app.routes import admin, api, api_keys, listener, participant, turns
 from app.schemas import ErrorItem, ErrorResponse
@@ -314,6 +315,10 @@ def _install_error_handlers(app: FastAPI) -> None:
             context={"message": _printable(detail)},
             status_code=status,
         )
+
+    @app.exception_handler(LoginRequired)
+    async def login_required(request: Request, exc: LoginRequired) -> Response:
+        return login_redirect()
 
     @app.exception_handler(ServiceError)
     async def service_error(request: Request, exc: ServiceError) -> Response:

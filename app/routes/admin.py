@@ -17,10 +17,11 @@ from pydantic import ValidationError
 from pydantic.fields import FieldInfo
 
 from app.deps import (
+    AdminPageDep,
     ResourcesDep,
     SecretsDep,
     SessionDep,
-    is_admin,
+    login_redirect,
     remember_device,
     set_private_cookie,
     throttle_key,
@@ -48,12 +49,6 @@ def _page(request: Request, name: str, context: dict[str, Any], status: int = 20
         status_code=status,
         headers={"Cache-Control": "no-store"},
     )
-
-
-def _login_redirect() -> Response:
-    response = RedirectResponse("/admin/login", status_code=303)
-    response.delete_cookie(COOKIE)  # ended or unknown: the browser need not send it again
-    return response
 
 
 # --- the study form, generated from StudyCreate ---------------------------------------------
@@ -311,9 +306,7 @@ def login(
 def logout(request: Request, session: SessionDep) -> Response:
     if cookie := request.cookies.get(COOKIE):
         auth.close_session(session, cookie)
-    response = RedirectResponse("/admin/login", status_code=303)
-    response.delete_cookie(COOKIE)
-    return response
+    return login_redirect()
 
 
 # --- the studies list and the new-study form ------------------------------------------------
@@ -347,19 +340,15 @@ def _dashboard(
 
 @router.get("/admin")
 def dashboard(
-    request: Request, session: SessionDep, secrets: SecretsDep, res: ResourcesDep
+    request: Request, session: SessionDep, _admin: AdminPageDep, res: ResourcesDep
 ) -> Response:
-    if not is_admin(request, secrets):
-        return _login_redirect()
     return _dashboard(request, session, res, _defaults())
 
 
 @router.post("/admin/studies")
 def create_from_form(
-    request: Request, session: SessionDep, secrets: SecretsDep, res: ResourcesDep, form: FormDep
+    request: Request, session: SessionDep, _admin: AdminPageDep, res: ResourcesDep, form: FormDep
 ) -> Response:
-    if not is_admin(request, secrets):
-        return _login_redirect()
     try:
         study = studies.create_study(session, StudyCreate(**spec_args(form)), res)
     except ValidationError as exc:
@@ -371,11 +360,9 @@ def create_from_form(
 
 @router.post("/admin/api-keys")
 def create_api_key(
-    request: Request, session: SessionDep, secrets: SecretsDep, res: ResourcesDep, form: FormDep
+    request: Request, session: SessionDep, _admin: AdminPageDep, res: ResourcesDep, form: FormDep
 ) -> Response:
     """A new API key, shown on the page this once."""
-    if not is_admin(request, secrets):
-        return _login_redirect()
     try:
         _, key = api_keys.create_key(session, form.get("label", ""))
     except ServiceError as exc:
@@ -387,10 +374,8 @@ def create_api_key(
 
 @router.post("/admin/api-keys/{key_id}/revoke")
 def revoke_api_key(
-    key_id: str, request: Request, session: SessionDep, secrets: SecretsDep, res: ResourcesDep
+    key_id: str, request: Request, session: SessionDep, _admin: AdminPageDep, res: ResourcesDep
 ) -> Response:
-    if not is_admin(request, secrets):
-        return _login_redirect()
     try:
         api_keys.revoke_key(session, key_id)
     except ServiceError as exc:
@@ -438,7 +423,7 @@ def study_page(
     study_id: int,
     request: Request,
     session: SessionDep,
-    secrets: SecretsDep,
+    _admin: AdminPageDep,
     res: ResourcesDep,
     baseline: str | None = None,
     exclude: Annotated[list[str], Query()] = [],  # noqa: B006 - FastAPI query list default
@@ -450,8 +435,6 @@ def study_page(
     piloted: int | None = None,
     edited: bool = False,
 ) -> Response:
-    if not is_admin(request, secrets):
-        return _login_redirect()
     study = studies.get_study(session, study_id)
     pilots = _flag(include_pilot)
     context = _study_context(request, session, res, study, pilots)
@@ -504,13 +487,11 @@ def edit_settings(
     study_id: int,
     request: Request,
     session: SessionDep,
-    secrets: SecretsDep,
+    _admin: AdminPageDep,
     res: ResourcesDep,
     form: FormDep,
 ) -> Response:
     """Change the settings of a study nobody has started (the page's settings form)."""
-    if not is_admin(request, secrets):
-        return _login_redirect()
     study = studies.get_study(session, study_id)
     try:
         studies.update_study(session, study, spec_args(form), res)
@@ -527,13 +508,11 @@ def run_pilot(
     study_id: int,
     request: Request,
     session: SessionDep,
-    secrets: SecretsDep,
+    _admin: AdminPageDep,
     res: ResourcesDep,
     form: FormDep,
 ) -> Response:
     """Run simulated participants through the study (``protocomm pilot`` from the page)."""
-    if not is_admin(request, secrets):
-        return _login_redirect()
     study = studies.get_study(session, study_id)
     try:
         n = int(form.get("participants", "").strip() or 0)
@@ -561,11 +540,9 @@ def study_status(
     study_id: int,
     request: Request,
     session: SessionDep,
-    secrets: SecretsDep,
+    _admin: AdminPageDep,
     status: Annotated[str, Form()] = "",  # optional so a missing login redirects, not 422
 ) -> Response:
-    if not is_admin(request, secrets):
-        return _login_redirect()
     studies.set_status(session, studies.get_study(session, study_id), status)
     return RedirectResponse(f"/admin/studies/{study_id}", status_code=303)
 
@@ -575,13 +552,11 @@ def evaluate_team(
     study_id: int,
     request: Request,
     session: SessionDep,
-    secrets: SecretsDep,
+    _admin: AdminPageDep,
     res: ResourcesDep,
     team: Annotated[str, Form()] = "",  # optional so a missing login redirects, not 422
 ) -> Response:
     """Evaluate a listener team with this caption study's labels; shows the scores."""
-    if not is_admin(request, secrets):
-        return _login_redirect()
     study = studies.get_study(session, study_id)
     context = _study_context(request, session, res, study)
     context["eval_team"] = team

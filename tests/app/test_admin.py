@@ -19,6 +19,24 @@ def test_admin_pages_need_login(client: TestClient) -> None:
     )
 
 
+def test_every_admin_page_redirects_to_the_login_without_one(client: TestClient) -> None:
+    """Each page and form of the admin router, with no login and an empty form: a redirect
+    to the login page (never a 422 for the missing fields, never the page)."""
+    from app.routes import admin
+
+    public = {"/", "/admin/login", "/admin/logout"}
+    pages = [r for r in admin.router.routes if getattr(r, "path", "") not in public]
+    assert len(pages) >= 9
+    for route in pages:
+        path = route.path.replace("{study_id}", "1").replace("{key_id}", "k")  # type: ignore[attr-defined]
+        for method in route.methods:  # type: ignore[attr-defined]
+            answer = client.request(method, path, follow_redirects=False)
+            assert (answer.status_code, answer.headers.get("location")) == (
+                303,
+                "/admin/login",
+            ), f"{method} {path}"
+
+
 def test_create_study_by_form_and_analyze(client: TestClient, admin: dict[str, str]) -> None:
     assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
     response = client.post(
