@@ -111,20 +111,25 @@ def test_saved_teams_keep_their_input_norm(tmp_path: Path, monkeypatch: pytest.M
 
 
 @pytest.mark.slow
-def test_input_norms_get_a_9_points_one_hot_listener_talking_in_500_episodes() -> None:
-    """Issue 20's measured fix, small: after a tenth of the training (seed 0) the raw-input
-    listener of 9-points c = 3 one-hot still waits at the origin (-204.8 measured), with
-    input norms it already steers by the message (-159.2)."""
+def test_input_norms_get_9_points_one_hot_listeners_talking_in_500_episodes() -> None:
+    """Issue 20's measured fix, small: after a tenth of the training, seeds 0-3, more
+    9-points c = 3 one-hot listeners steer by the message with input norms than without.
+    One seed alone is not a test: its trajectory moves with the CPU's float kernels.
+    Measured on an Intel Xeon (AVX-512): without norms 0 of 4 talk (-200.4, -210.0, -199.7,
+    -200.2), with norms 3 of 4 (-183.8, -143.9, -181.5, -132.2); on an AMD EPYC (AVX2)
+    without norms 1 of 4 (-204.8, -202.7, -160.2, -196.9), with norms seeds 0-1 -159.2, -101.6.
+    """
     row = rows.ROWS_BY_KEY["9p-c3"]
     floor = oracle.oracle_score(row)
 
-    def channel_use(norm_in: bool) -> int:
+    def returns(norm_in: bool) -> list[float]:
         quick = training.TrainingConfig(episode_scale=0.1, eval_episodes=200, norm_in=norm_in)
-        _, score = training.train_team(row, "one-hot", 0, quick)
-        return tables.channel_use(score.reward, floor)
+        return [training.train_team(row, "one-hot", seed, quick)[1].reward for seed in range(4)]
 
-    assert channel_use(norm_in=False) == 0
-    assert channel_use(norm_in=True) == 1
+    plain, normed = returns(norm_in=False), returns(norm_in=True)
+    talking = [sum(tables.channel_use(r, floor) for r in rs) for rs in (plain, normed)]
+    assert talking[1] >= 2 and talking[1] > talking[0], (plain, normed)
+    assert sum(normed) > sum(plain) + 4 * 20, (plain, normed)  # 20 better per team on average
 
 
 def test_best_checkpoint_restores_the_best_weights() -> None:
