@@ -43,9 +43,9 @@ WEISZFELD_ITERATIONS = 200
 """Iterations of Weiszfeld's algorithm for the silent point (converged far below 1e-6)."""
 
 GoalRule = Callable[[torch.Tensor], torch.Tensor]
+"""Maps a target index (batch,) to the point the listener steers to (batch, 2)."""
 UniformMode = Literal["told", "channel", "silent"]
 """How the uniform world's oracle seeker learns the target (see uniform_world_return)."""
-"""Maps a target index (batch,) to the point the listener steers to (batch, 2)."""
 
 
 @dataclass(frozen=True)
