@@ -127,7 +127,7 @@ def test_input_norms_get_9_points_one_hot_listeners_talking_in_500_episodes() ->
         return [training.train_team(row, "one-hot", seed, quick)[1].reward for seed in range(4)]
 
     plain, normed = returns(norm_in=False), returns(norm_in=True)
-    talking = [sum(tables.channel_use(r, floor) for r in rs) for rs in (plain, normed)]
+    talking = [[tables.channel_use(r, floor) for r in rs].count(1) for rs in (plain, normed)]
     assert talking[1] >= 2 and talking[1] > talking[0], (plain, normed)
     assert sum(normed) > sum(plain) + 4 * 20, (plain, normed)  # 20 better per team on average
 
