@@ -36,6 +36,7 @@ from app.routes import admin, api, api_keys, listener, participant, turns
 from app.schemas import ErrorItem, ErrorResponse
 from app.services.api_keys import ApiKeys
 from app.services.auth import load_secrets
+from app.services.disclosure import OpenStudies
 from app.services.errors import ServiceError
 from app.services.quota import CaptionQuota
 from app.services.resources import Resources
@@ -101,6 +102,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     _install_error_handlers(app)
     app.state.login_throttle = LoginThrottle()
     app.state.api_keys = ApiKeys(settings.api_keys, sessions)
+    app.state.open_studies = OpenStudies(sessions)
     app.state.caption_quota = CaptionQuota(
         settings.caption_quota_per_key, settings.caption_quota_per_address, settings.quota_storage
     )

@@ -283,7 +283,9 @@ class ListenerRequest(BaseModel):
 class ListenerResponse(BaseModel):
     choice: str
     probabilities: list[float]
-    token: list[float]
+    token: list[float] | None
+    """The caption's 3-D language token; null for clients that are not experimenters while
+    an open study shows the Sentence-BERT-PCA baseline (app.services.disclosure)."""
     team: str
 
 

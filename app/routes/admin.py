@@ -355,6 +355,7 @@ def create_from_form(
         return _dashboard(request, session, res, form, studies.describe(exc), 422)
     except ServiceError as exc:
         return _dashboard(request, session, res, form, str(exc), exc.status)
+    request.app.state.open_studies.forget()
     return RedirectResponse(f"/admin/studies/{study.id}", status_code=303)
 
 
@@ -500,6 +501,7 @@ def edit_settings(
         context = _study_context(request, session, res, study)
         context.update(form=form, edit_error=str(exc))
         return _page(request, "admin_study.html", context, exc.status)
+    request.app.state.open_studies.forget()
     return RedirectResponse(f"/admin/studies/{study_id}?edited=true", status_code=303)
 
 
@@ -544,6 +546,7 @@ def study_status(
     status: Annotated[str, Form()] = "",  # optional so a missing login redirects, not 422
 ) -> Response:
     studies.set_status(session, studies.get_study(session, study_id), status)
+    request.app.state.open_studies.forget()
     return RedirectResponse(f"/admin/studies/{study_id}", status_code=303)
 
 

@@ -57,7 +57,9 @@ def create(
     spec: StudyCreate, request: Request, session: SessionDep, res: ResourcesDep, _: AdminDep
 ) -> StudyPublic:
     """Create a study with its conditions (groups)."""
-    return study_public(studies.create_study(session, spec, res), request)
+    study = studies.create_study(session, spec, res)
+    request.app.state.open_studies.forget()
+    return study_public(study, request)
 
 
 @router.get("")
@@ -88,6 +90,7 @@ def edit(
     """Change a study's settings, validated as for a new study; 409 once a participant
     started (pilot runs aside: an edit deletes them, they followed the old design)."""
     study = studies.update_study(session, studies.get_study(session, study_id), changes, res)
+    request.app.state.open_studies.forget()
     return study_public(study, request)
 
 
@@ -97,6 +100,7 @@ def change_status(
 ) -> StudyPublic:
     """Open, pause (no new participants) or close (no more responses) a study."""
     study = studies.set_status(session, studies.get_study(session, study_id), change.status)
+    request.app.state.open_studies.forget()
     return study_public(study, request)
 
 

@@ -26,6 +26,9 @@ from app.schemas import (
     TeamInfo,
 )
 from app.services import images, listener
+from app.services.api_keys import Grant
+from app.services.auth import COOKIE
+from app.services.disclosure import EVERYTHING, Access
 from app.services.errors import Invalid, NotFound, ServiceError
 from app.services.quota import ADMIN, ApiClient, QuotaExceeded
 from app.services.resources import Resources
@@ -45,26 +48,38 @@ CHARGED = "captions_charged"
 """Set in a request's state once its captions are counted (by the fast path)."""
 
 
+def _address(request: Request) -> str:
+    return address_key(request.client.host if request.client else "unknown")
+
+
+def _keyed(grant: Grant, address: str) -> ApiClient:
+    """A client with a valid key: an experimenter's unless it is a browser key, which a
+    page carries in its own source for anyone to read."""
+    return ApiClient(grant.id, address, experimenter=grant.origins is None)
+
+
 def known_client(request: Request) -> ApiClient | None:
-    """The client, when that needs no lookup: the API is open, or the request carries a key
-    this worker knows (configured, or found lately) and may use from its page (a browser
-    key). None: ``checked_client`` decides."""
-    address = address_key(request.client.host if request.client else "unknown")
-    if request.app.state.settings.api_access == "open":
-        return ApiClient(None, address)
+    """The client, when that needs no lookup: a request without credentials to the open
+    API, or one with a key this worker knows (configured, or found lately) and may use from
+    its page (a browser key). None: ``checked_client`` decides."""
     token = bearer_token(request)
+    if token is None and COOKIE not in request.cookies:
+        if request.app.state.settings.api_access == "open":
+            return ApiClient(None, _address(request))
+        return None
     grant = request.app.state.api_keys.known(token) if token else None
     if grant is None or not grant.admits(request.headers.get("origin")):
         return None
-    return ApiClient(grant.id, address)
+    return _keyed(grant, _address(request))
 
 
 def checked_client(request: Request) -> ApiClient:
-    """The client with a valid API key or admin credentials, or 401 (429 when the client's
-    failed admin logins are throttled). Queries the database: call it from a thread."""
+    """The client with a valid API key or admin credentials; on the open API, anyone else as
+    a public client. Otherwise 401 (429 when the client's failed admin logins are
+    throttled). Queries the database: call it from a thread."""
     if (client := known_client(request)) is not None:
         return client
-    address = address_key(request.client.host if request.client else "unknown")
+    address = _address(request)
     token = bearer_token(request)
     if token and (grant := request.app.state.api_keys.identify(token)):
         origin = request.headers.get("origin")
@@ -75,10 +90,12 @@ def checked_client(request: Request) -> ApiClient:
                 f"{', '.join(grant.origins or ())}, and this request came from "
                 f"{origin or 'no page (it sent no Origin header)'}",
             )
-        return ApiClient(grant.id, address)
+        return _keyed(grant, address)
     verdict = authenticate(request, request.app.state.secrets)  # counts a failure
     if verdict.admin:
-        return ApiClient(ADMIN, address)
+        return ApiClient(ADMIN, address, experimenter=True)
+    if request.app.state.settings.api_access == "open":
+        return ApiClient(None, address)  # credentials that open nothing: the open API's
     if verdict.retry_after:
         raise HTTPException(
             status_code=429,
@@ -103,6 +120,45 @@ async def api_client(request: Request) -> ApiClient:
 ApiClientDep = Annotated[ApiClient, Depends(api_client)]
 
 
+def access_now(request: Request, client: ApiClient) -> Access | None:
+    """What ``client`` may be told, when that needs no lookup; None when what open studies
+    use must be read again (``disclosure.OpenStudies.current``, from a thread)."""
+    if client.experimenter:
+        return EVERYTHING
+    in_use = request.app.state.open_studies.cached()
+    return Access(everything=False, in_use=in_use) if in_use is not None else None
+
+
+async def _access(request: Request, client: ApiClient) -> Access:
+    if (access := access_now(request, client)) is not None:
+        return access
+    in_use = await run_in_threadpool(request.app.state.open_studies.current)
+    return Access(everything=False, in_use=in_use)
+
+
+async def api_access(request: Request, client: ApiClientDep) -> Access:
+    return await _access(request, client)
+
+
+AccessDep = Annotated[Access, Depends(api_access)]
+"""What the request may be told of the teams, tokens and images open studies hide."""
+
+
+async def listing_access(request: Request) -> Access:
+    """As ``api_access`` for an answer open to everyone (the list of teams): credentials
+    that open nothing get the public view, not a refusal."""
+    client = known_client(request)
+    if client is None:
+        try:
+            client = await run_in_threadpool(checked_client, request)
+        except HTTPException:
+            client = ApiClient(None, _address(request))
+    return await _access(request, client)
+
+
+TeamsAccessDep = Annotated[Access, Depends(listing_access)]
+
+
 def charge(request: Request, client: ApiClient, captions: int) -> None:
     """Count a request's captions against its client's quotas, or refuse it (429)."""
     if getattr(request.state, CHARGED, False):
@@ -120,25 +176,35 @@ PREDICT_PATH = "/api/v1/listener/predict"
 
 @router.post(PREDICT_PATH)
 async def predict(
-    body: ListenerRequest, request: Request, res: ResourcesDep, client: ApiClientDep
+    body: ListenerRequest,
+    request: Request,
+    res: ResourcesDep,
+    client: ApiClientDep,
+    access: AccessDep,
 ) -> ListenerResponse:
     """Which of two images a caption refers to, according to a team's listener.
 
     ``PredictFastPath`` answers the requests that succeed; this route, the others.
     """
     charge(request, client, 1)
-    return await predict_one(res, body, client)
+    return await predict_one(res, body, client, access)
 
 
-async def predict_one(res: Resources, body: ListenerRequest, client: ApiClient) -> ListenerResponse:
+async def predict_one(
+    res: Resources, body: ListenerRequest, client: ApiClient, access: Access
+) -> ListenerResponse:
     item = (body.caption, body.image_ids, body.team)
-    (result,) = await listener.predict(res, [item], client.fair_share)
+    (result,) = await listener.predict(res, [item], access, client.fair_share)
     return ListenerResponse(**vars(result))
 
 
 @router.post("/api/v1/listener/predict/batch")
 async def predict_batch(
-    body: ListenerBatchRequest, request: Request, res: ResourcesDep, client: ApiClientDep
+    body: ListenerBatchRequest,
+    request: Request,
+    res: ResourcesDep,
+    client: ApiClientDep,
+    access: AccessDep,
 ) -> ListenerBatchResponse:
     """Many predictions at once (one embedding batch, one listener call per team)."""
     if len(body.items) > res.settings.max_batch:
@@ -147,15 +213,21 @@ async def predict_batch(
         )
     charge(request, client, len(body.items))
     items = [(i.caption, i.image_ids, i.team) for i in body.items]
-    results = await listener.predict(res, items, client.fair_share)
+    results = await listener.predict(res, items, access, client.fair_share)
     return ListenerBatchResponse(results=[ListenerResponse(**vars(r)) for r in results])
 
 
 @router.post("/api/v1/embed")
 async def embed(
-    body: EmbedRequest, request: Request, res: ResourcesDep, client: ApiClientDep
+    body: EmbedRequest,
+    request: Request,
+    res: ResourcesDep,
+    client: ApiClientDep,
+    access: AccessDep,
 ) -> EmbedResponse:
-    """Texts -> 3-D tokens (Sentence-BERT + the fixed PCA)."""
+    """Texts -> 3-D tokens (Sentence-BERT + the fixed PCA); refused (403) to clients that are
+    not experimenters while an open study shows the Sentence-BERT-PCA baseline."""
+    access.check_language()
     texts = [listener.check_caption(t, res.settings.max_caption_chars) for t in body.texts]
     charge(request, client, len(texts))
     tokens, version = await listener.embed(res, texts, client.fair_share)  # (n, 3), batched
@@ -168,17 +240,20 @@ async def embed(
 def list_images(
     request: Request,
     res: ResourcesDep,
-    _: ApiClientDep,
+    access: AccessDep,
     class_name: Annotated[str, Query(alias="class")],
     split: str = "test",
     limit: Annotated[int, Query(ge=1, le=1000)] = 20,
     offset: Annotated[int, Query(ge=0)] = 0,
 ) -> ImageList:
-    """Stable image ids of one class, so clients can pick target/distractor pairs."""
+    """Stable image ids of one class, so clients can pick target/distractor pairs: its
+    public pictures (experimenters: every picture; the others are kept for studies)."""
     if class_name not in data.CLASSES:
         raise NotFound(f"unknown class {class_name!r}; classes: {', '.join(data.CLASSES)}")
-    labels = res.split(split).labels
-    (indices,) = np.nonzero(labels == data.CLASSES.index(class_name))
+    shown = res.split(split).labels == data.CLASSES.index(class_name)
+    if not access.everything:
+        shown &= res.public_pictures(split)
+    (indices,) = np.nonzero(shown)
     chosen = indices[offset : offset + limit]
     return ImageList(
         images=[
@@ -198,9 +273,12 @@ def list_images(
     response_class=Response,
     responses={200: {"content": {"image/png": {}}, "description": "The image"}},
 )
-def image_png(image_id: str, res: ResourcesDep, _: ApiClientDep) -> Response:
-    """A CIFAR-10 image by its stable id, as PNG."""
-    shared = "public" if res.settings.api_access == "open" else "private"  # keyed: no proxy
+def image_png(image_id: str, res: ResourcesDep, access: AccessDep) -> Response:
+    """A CIFAR-10 image by its stable id, as PNG: a public picture (experimenters: any)."""
+    listener.check_images(res, [image_id], access)
+    # A keyed answer, or one only an experimenter gets, must not be kept by a shared cache.
+    open_to_all = res.settings.api_access == "open" and res.is_public(image_id)
+    shared = "public" if open_to_all else "private"
     return Response(
         images.png_bytes(res.image(image_id)),
         media_type="image/png",
@@ -209,8 +287,9 @@ def image_png(image_id: str, res: ResourcesDep, _: ApiClientDep) -> Response:
 
 
 @router.get("/api/v1/teams")
-def teams(res: ResourcesDep) -> list[TeamInfo]:
-    """Registered teams with their method, checkpoint hash and held-out classes."""
+def teams(res: ResourcesDep, access: TeamsAccessDep) -> list[TeamInfo]:
+    """Registered teams with their method, checkpoint hash and held-out classes: those this
+    client may use (a team that an open study uses is listed only to experimenters)."""
     return [
         TeamInfo(
             id=t.id,
@@ -220,6 +299,7 @@ def teams(res: ResourcesDep) -> list[TeamInfo]:
             comm_dim=t.comm_dim,
         )
         for t in res.teams.values()
+        if access.allows_team(t.id)
     ]
 
 
@@ -254,15 +334,16 @@ class PredictFastPath:
         try:
             parsed = ListenerRequest.model_validate_json(body)
             client = known_client(request)  # None: a key to look up, or admin credentials
+            access = await _access(request, client) if client is not None else None
             if client is not None:
                 request.app.state.caption_quota.charge(client, 1)  # a refusal counts nothing
         except (ValidationError, ServiceError):
             client = None
-        if client is None:
+        if client is None or access is None:
             await self.app(scope, replay(messages, receive), send)
             return
         try:
-            answer = await predict_one(self.resources(), parsed, client)
+            answer = await predict_one(self.resources(), parsed, client, access)
         except ServiceError:
             setattr(request.state, CHARGED, True)  # the route answers it, counting it once
             await self.app(scope, replay(messages, receive), send)

@@ -8,7 +8,7 @@ from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.deps import ResourcesDep
-from app.routes.listener import ApiClientDep, charge
+from app.routes.listener import AccessDep, ApiClientDep, charge
 from app.schemas import ImageId
 from app.services import turns
 
@@ -29,8 +29,9 @@ class ChooseResponse(BaseModel):
     choice: str
     probabilities: list[float]
     """Of each candidate, in the order sent."""
-    token: list[float]
-    """The caption's 3-D language token."""
+    token: list[float] | None
+    """The caption's 3-D language token; null for clients that are not experimenters while
+    an open study shows the Sentence-BERT-PCA baseline."""
     team: str
 
 
@@ -58,18 +59,26 @@ class MapResponse(BaseModel):
 
 @router.post("/api/v1/listener/choose")
 async def choose(
-    body: ChooseRequest, request: Request, res: ResourcesDep, client: ApiClientDep
+    body: ChooseRequest,
+    request: Request,
+    res: ResourcesDep,
+    client: ApiClientDep,
+    access: AccessDep,
 ) -> ChooseResponse:
     """Which of k pictures (2 to 10) a caption describes, by a team's listener, which hears
     every pair of pictures in both orders (as in the live game); counts one caption."""
     charge(request, client, 1)
-    answer = await turns.choose(res, body.caption, body.image_ids, body.team, client.fair_share)
+    answer = await turns.choose(
+        res, body.caption, body.image_ids, body.team, access, client.fair_share
+    )
     return ChooseResponse(**vars(answer))
 
 
 @router.post("/api/v1/speaker/map")
-async def speaker_map(body: MapRequest, res: ResourcesDep, _: ApiClientDep) -> MapResponse:
+async def speaker_map(body: MapRequest, res: ResourcesDep, access: AccessDep) -> MapResponse:
     """A team's token about the target picture, drawn on a map of its class tokens that
     leaves every candidate's class (and the team's held-out classes) unlabeled."""
-    drawn = await run_in_threadpool(turns.speaker_map, res, body.team, body.image_ids, body.target)
+    drawn = await run_in_threadpool(
+        turns.speaker_map, res, body.team, body.image_ids, body.target, access
+    )
     return MapResponse(**vars(drawn))

@@ -264,8 +264,11 @@ def participant_images(
 
 
 def _image_drawer(res: Resources, split: str, rng: np.random.Generator) -> Callable[[str], str]:
-    """Draws images of a class without repeats within a participant (until the class runs out)."""
+    """Draws study pictures (``app.services.pools``) of a class without repeats within a
+    participant (until the class runs out)."""
     labels = res.split(split).labels
+    # Public pictures get a class no label has, so no class draws them.
+    labels = np.where(res.public_pictures(split), -1, labels)
     # Per class: a permutation of its images, taken from the end; and how many are left.
     # (Kept as numpy arrays: a list of every index of a class cost a participant's start
     # about 2 ms per class shown.)

@@ -13,6 +13,12 @@ class NotFound(ServiceError):
     status = 404
 
 
+class Forbidden(ServiceError):
+    """The request is understood but not for this client (its key does not open it)."""
+
+    status = 403
+
+
 class Invalid(ServiceError):
     status = 422
 

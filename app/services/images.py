@@ -57,10 +57,12 @@ def preview_key(signing_key: str, slug: str, image_id: str) -> str:
 
 
 def preview_pool(res: Resources, split: str) -> list[str]:
-    """The few images a preview may show: the first five of each class."""
+    """The few images a preview may show: the first five public pictures of each class
+    (anyone may open a preview, so it shows no study picture)."""
     labels = res.split(split).labels
+    public = res.public_pictures(split)
     pool: list[str] = []
     for index in range(len(data.CLASSES)):
-        (found,) = np.nonzero(labels == index)
+        (found,) = np.nonzero((labels == index) & public)
         pool.extend(f"{split}-{int(i):05d}" for i in found[:PREVIEW_PER_CLASS])
     return pool

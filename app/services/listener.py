@@ -20,6 +20,7 @@ from fastapi.concurrency import run_in_threadpool
 
 from agents import data, methods
 from app.services.batching import FollowUp
+from app.services.disclosure import Access
 from app.services.errors import Invalid, NotFound, Unavailable
 from app.services.resources import TEAMS_FIX, Resources
 from app.services.text import plain_text
@@ -37,7 +38,8 @@ _LISTEN_ONE_AT_A_TIME = threading.Lock()
 class Prediction:
     choice: str
     probabilities: list[float]
-    token: list[float]
+    token: list[float] | None
+    """The caption's language token; None where the client may not see language tokens."""
     team: str
 
 
@@ -59,18 +61,27 @@ def default_rank(team: Any) -> tuple[bool, bool, bool]:
     )
 
 
-def pick_team(res: Resources, team_id: str | None) -> Any:
-    """The named team, the configured default, or the best-ranked team that reads language."""
-    if team_id:
+def pick_team(res: Resources, team_id: str | None, access: Access) -> Any:
+    """The named team, the configured default, or the best-ranked team that reads language
+    among those ``access`` allows.
+
+    Raises: NotFound for an unknown team or one ``access`` withholds (the configured default
+        too); Unavailable when no team reads language; Invalid for a team that cannot read.
+    """
+    if team_id or res.settings.default_team:
+        team_id = team_id or res.settings.default_team
+        access.check_team(team_id)
         team = res.team(team_id)
-    elif res.settings.default_team:
-        team = res.team(res.settings.default_team)
     else:
-        readers = [t for t in res.teams.values() if reads_language(t) and t.embedder == "bert"]
+        readers = [
+            t
+            for t in res.teams.values()
+            if reads_language(t) and t.embedder == "bert" and access.allows_team(t.id)
+        ]
         if not readers:
             raise Unavailable(
-                f"no registered team reads language ({', '.join(methods.reading('bert'))}): "
-                f"run `{TEAMS_FIX}` or name a team"
+                f"no registered team that this client may use reads language "
+                f"({', '.join(methods.reading('bert'))}): run `{TEAMS_FIX}` or name a team"
             )
         team = max(readers, key=default_rank)
     if not reads_language(team):
@@ -90,17 +101,32 @@ def check_caption(caption: str, max_chars: int) -> str:
     return text
 
 
-def check_pair(res: Resources, image_ids: list[str]) -> None:
+def check_pair(res: Resources, image_ids: list[str], access: Access) -> None:
     if len(image_ids) != 2 or image_ids[0] == image_ids[1]:
         raise Invalid("image_ids must name two different images, e.g. ['test-00001', 'test-05001']")
+    check_images(res, image_ids, access)
+
+
+def check_images(res: Resources, image_ids: list[str], access: Access) -> None:
+    """Images that exist and that ``access`` may see (public pictures, unless everything).
+
+    Raises: NotFound, as for an id that names no image.
+    """
     for image_id in image_ids:
         try:
             data.parse_image_id(image_id)
         except ValueError as exc:
             raise NotFound(str(exc)) from exc
     res.image_features(image_ids)  # raises NotFound for ids past the end of a split
+    if not access.everything:
+        for image_id in image_ids:
+            if not res.is_public(image_id):
+                raise NotFound(f"no public image {image_id!r}; {PUBLIC_IMAGES}")
 
 
+PUBLIC_IMAGES = (
+    "GET /api/v1/images lists the public pictures of a class (the others are kept for studies)"
+)
 Item = tuple[str, list[str], str | None]
 """(caption, [image a, image b], team or None)."""
 Listened = tuple[np.ndarray, np.ndarray]
@@ -115,6 +141,8 @@ class _Checked:
     captions: list[str]
     teams: list[Any]
     candidates: np.ndarray  # (n, 2, 10)
+    show_tokens: bool
+    """Whether the answers carry the captions' language tokens (``Access.language_tokens``)."""
 
     def by_team(self) -> list[tuple[Any, list[int]]]:
         """(team, the rows it listens to), one entry per team."""
@@ -137,7 +165,7 @@ class _Checked:
             Prediction(
                 choice=image_ids[int(np.argmax(probs[i]))],
                 probabilities=[round(float(p), 6) for p in probs[i]],
-                token=[round(float(v), 6) for v in tokens[i]],
+                token=[round(float(v), 6) for v in tokens[i]] if self.show_tokens else None,
                 team=self.teams[i].id,
             )
             for i, (_, image_ids, _) in enumerate(self.items)
@@ -157,14 +185,14 @@ def listen_many(
     return list(zip(np.split(tokens, ends), np.split(probs, ends), strict=True))
 
 
-def _check(res: Resources, items: list[Item]) -> _Checked:
+def _check(res: Resources, items: list[Item], access: Access) -> _Checked:
     max_chars = res.settings.max_caption_chars
     captions = [check_caption(caption, max_chars) for caption, _, _ in items]
-    teams = [pick_team(res, team_id) for _, _, team_id in items]
+    teams = [pick_team(res, team_id, access) for _, _, team_id in items]
     for _, image_ids, _ in items:
-        check_pair(res, image_ids)
+        check_pair(res, image_ids, access)
     candidates = np.stack([res.image_features(ids) for _, ids, _ in items])  # (n, 2, 10)
-    return _Checked(items, captions, teams, candidates)
+    return _Checked(items, captions, teams, candidates, access.language_tokens)
 
 
 def _predict_checked(res: Resources, checked: _Checked, client: Hashable) -> list[Prediction]:
@@ -184,8 +212,11 @@ def _predict_checked(res: Resources, checked: _Checked, client: Hashable) -> lis
     return checked.predictions(done)
 
 
-async def predict(res: Resources, items: list[Item], client: Hashable = None) -> list[Prediction]:
-    """Batch prediction: (caption, [image a, image b], team or None) per item.
+async def predict(
+    res: Resources, items: list[Item], access: Access, client: Hashable = None
+) -> list[Prediction]:
+    """Batch prediction: (caption, [image a, image b], team or None) per item, with the
+    teams, images and tokens ``access`` allows.
 
     ``client`` (an API key, an address) is whom the caption batcher shares batches among.
 
@@ -194,7 +225,7 @@ async def predict(res: Resources, items: list[Item], client: Hashable = None) ->
     waits for it, holding no thread; other teams (or a batcher not loaded yet) run in the
     thread pool.
     """
-    checked = _check(res, items)
+    checked = _check(res, items, access)
     batcher = res.loaded_caption_batcher()
     if batcher is None or any(t.embedder != "bert" for t in checked.teams):
         return await run_in_threadpool(_predict_checked, res, checked, client)

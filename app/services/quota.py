@@ -23,10 +23,13 @@ ADMIN = "admin"
 
 @dataclass(frozen=True)
 class ApiClient:
-    """Who sends an API request: its key's id (None without one) and its address."""
+    """Who sends an API request: its key's id (None without one), its address, and
+    whether it is an experimenter (the admin token or login, or a key without origins),
+    whom the API tells what open studies hide (``app.services.disclosure``)."""
 
     key: str | None
     address: str
+    experimenter: bool = False
 
     @property
     def fair_share(self) -> str:

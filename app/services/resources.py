@@ -17,6 +17,7 @@ import numpy as np
 
 from agents import data, registry
 from app.config import Settings
+from app.services import pools
 from app.services.batching import EncodeBatcher
 from app.services.errors import NotFound, Unavailable
 
@@ -57,6 +58,7 @@ class Resources:
     _embedder: Any = None
     _baseline: BaselineTokens | None = None
     _batcher: EncodeBatcher | None = None
+    _public: dict[str, np.ndarray] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
     # --- loading ----------------------------------------------------------------------
@@ -127,6 +129,17 @@ class Resources:
         if name not in self.splits:
             raise Unavailable("CIFAR-10 is not imported: run `protocomm data import PATH`")
         return self.splits[name]
+
+    def public_pictures(self, split: str) -> np.ndarray:
+        """(n,) bool: which images of ``split`` are public (``app.services.pools``)."""
+        if split not in self._public:
+            self._public[split] = pools.public_mask(self.split(split).labels)
+        return self._public[split]
+
+    def is_public(self, image_id: str) -> bool:
+        """Whether the image is a public picture, not one kept for studies."""
+        split, index = self._parse(image_id)
+        return bool(self.public_pictures(split)[index])
 
     def image(self, image_id: str) -> np.ndarray:
         """The (32, 32, 3) uint8 image with a stable id like ``test-00042``."""

@@ -19,6 +19,7 @@ from fastapi.concurrency import run_in_threadpool
 from agents import data, language
 from app.services import game, listener, plot
 from app.services.design import SPEAK_SAMPLE
+from app.services.disclosure import Access
 from app.services.errors import Invalid
 from app.services.resources import Resources
 
@@ -37,7 +38,7 @@ class Choice:
 
     choice: str
     probabilities: list[float]
-    token: list[float]
+    token: list[float] | None
     team: str
 
 
@@ -52,24 +53,32 @@ class SpokenMap:
     pca_version: str
 
 
-def check_candidates(res: Resources, image_ids: list[str]) -> None:
-    """2 to ``MAX_CANDIDATES`` different images that exist. Raises: Invalid, NotFound."""
+def check_candidates(res: Resources, image_ids: list[str], access: Access) -> None:
+    """2 to ``MAX_CANDIDATES`` different images that exist and ``access`` may see.
+
+    Raises: Invalid, NotFound."""
     if not 2 <= len(image_ids) <= MAX_CANDIDATES or len(set(image_ids)) != len(image_ids):
         raise Invalid(
             f"image_ids must name 2 to {MAX_CANDIDATES} different images, "
             "e.g. ['test-00001', 'test-05001', 'test-07002']"
         )
-    res.image_features(image_ids)  # raises NotFound for unknown ids
+    listener.check_images(res, image_ids, access)
 
 
 async def choose(
-    res: Resources, caption: str, image_ids: list[str], team_id: str | None, client: object
+    res: Resources,
+    caption: str,
+    image_ids: list[str],
+    team_id: str | None,
+    access: Access,
+    client: object,
 ) -> Choice:
     """The team's listener (``team_id``, or the default listener) picks among ``image_ids``
-    the picture ``caption`` describes. ``client`` is whom the caption batcher shares among."""
+    the picture ``caption`` describes, with the teams, images and tokens ``access`` allows.
+    ``client`` is whom the caption batcher shares among."""
     text = listener.check_caption(caption, res.settings.max_caption_chars)
-    team = listener.pick_team(res, team_id)
-    check_candidates(res, image_ids)
+    team = listener.pick_team(res, team_id, access)
+    check_candidates(res, image_ids, access)
     if team.embedder == "bert":  # batched and cached with the other API requests' captions
         tokens, _ = await listener.embed(res, [text], client)
     else:
@@ -79,7 +88,7 @@ async def choose(
     return Choice(
         choice=image_ids[int(np.argmax(probabilities))],
         probabilities=[round(float(p), 6) for p in probabilities],
-        token=[round(float(v), 6) for v in token],
+        token=[round(float(v), 6) for v in token] if access.language_tokens else None,
         team=team.id,
     )
 
@@ -96,7 +105,9 @@ def _listen(res: Resources, team: Any, token: np.ndarray, image_ids: list[str]) 
     return game.pairwise_choice(team, message, res.image_features(image_ids))  # (k,)
 
 
-def speaker_map(res: Resources, team_id: str, image_ids: list[str], target: int) -> SpokenMap:
+def speaker_map(
+    res: Resources, team_id: str, image_ids: list[str], target: int, access: Access
+) -> SpokenMap:
     """The team's token about ``image_ids[target]`` on a map of its class tokens, leaving
     unlabeled every candidate's class and the team's held-out classes.
 
@@ -104,9 +115,14 @@ def speaker_map(res: Resources, team_id: str, image_ids: list[str], target: int)
     two PCA dimensions; its token is the target class's).
 
     Raises: Invalid for a 3-D team, a target out of range or too few labeled classes;
-        NotFound for unknown teams or images.
+        NotFound for unknown teams or images, or those ``access`` withholds; Forbidden for
+        the baseline while ``access`` withholds language tokens.
     """
-    check_candidates(res, image_ids)
+    if team_id == BASELINE:
+        access.check_language()
+    else:
+        access.check_team(team_id)
+    check_candidates(res, image_ids, access)
     if not 0 <= target < len(image_ids):
         raise Invalid(f"target is the index of the target in image_ids: 0 to {len(image_ids) - 1}")
     hidden = {res.image_class(image_id) for image_id in image_ids}

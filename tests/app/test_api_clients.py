@@ -20,7 +20,7 @@ from test_predict_fast_path import RouteStandIn, in_app
 from app.main import create_app
 from app.routes.listener import PREDICT_PATH, PredictFastPath
 
-PAIR = ["test-00001", "test-00012"]
+PAIR = ["test-00001", "test-00008"]
 KEY = "lab-key-0123456789abcdef"
 OTHER_KEY = "other-lab-key-0123456789"
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}

@@ -157,7 +157,7 @@ def test_api_clients_wait_for_the_batcher_without_holding_route_threads(
     app = client.app
     assert isinstance(app, FastAPI)
     batcher = app.state.resources.caption_batcher()
-    pair = ["test-00001", "test-00012"]
+    pair = ["test-00001", "test-00008"]
 
     async def many() -> list[httpx.Response]:
         anyio.to_thread.current_default_thread_limiter().total_tokens = 1

@@ -98,7 +98,7 @@ def test_overlong_fields_are_4xx(client: TestClient, admin: dict[str, str], team
 
 @pytest.mark.parametrize("text", ODD_TEXTS)
 def test_odd_unicode_never_5xx(client: TestClient, teams: dict[str, str], text: str) -> None:
-    body = {"caption": text, "image_ids": ["test-00001", "test-00012"], "team": teams["zero-shot"]}
+    body = {"caption": text, "image_ids": ["test-00001", "test-00008"], "team": teams["zero-shot"]}
     response = client.post("/api/v1/listener/predict", json=body)
     assert response.status_code in (200, 422), response.text
     if response.status_code == 200:

@@ -14,8 +14,9 @@ from fastapi.testclient import TestClient
 from app.middleware import Message, Receive, Scope, Send
 from app.routes.listener import PREDICT_PATH, PredictFastPath
 from app.services import listener
+from app.services.disclosure import EVERYTHING
 
-PAIR = ["test-00001", "test-00012"]
+PAIR = ["test-00001", "test-00008"]
 
 
 class RouteStandIn:
@@ -74,7 +75,9 @@ def test_valid_requests_never_reach_the_route_and_others_arrive_intact(
     ]
     answers = _post_all(fast, [(valid, "application/json; charset=utf-8"), *refused])
     assert answers[0].status_code == 200
-    (expected,) = asyncio.run(listener.predict(resources, [("a fluffy kitten", PAIR, None)]))
+    (expected,) = asyncio.run(
+        listener.predict(resources, [("a fluffy kitten", PAIR, None)], EVERYTHING)
+    )
     assert answers[0].json() == vars(expected)
     assert [a.status_code for a in answers[1:]] == [418] * len(refused)
     assert route.bodies == [body for body, _ in refused]
@@ -98,6 +101,6 @@ def test_the_whole_app_answers_the_same_either_way(
     assert routed.status_code == 422
     # The token and the choice are the listener's, whichever way the request went.
     item = (body["caption"], PAIR, body["team"])
-    (expected,) = asyncio.run(listener.predict(app.state.resources, [item]))
+    (expected,) = asyncio.run(listener.predict(app.state.resources, [item], EVERYTHING))
     assert fast.json()["choice"] == expected.choice
     np.testing.assert_allclose(fast.json()["token"], expected.token, atol=1e-6)

@@ -23,7 +23,7 @@ from app.schemas import ErrorResponse
 
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 JSON = {"content-type": "application/json"}
-PAIR = '["test-00001", "test-00012"]'
+PAIR = '["test-00001", "test-00008"]'
 STUDY = '{"name": "x", "kind": "token", "conditions": [{"name": "B", "baseline": true}], '
 
 NON_FINITE = ["NaN", "Infinity", "-Infinity", "1e400", "-1e400"]
@@ -76,9 +76,10 @@ def test_a_lone_surrogate_in_any_string_is_refused_with_422(client: TestClient) 
         _assert_error_body(response, 422)
     key = client.post("/api/v1/embed", content='{"\\udfff": 1}', headers=JSON)
     _assert_error_body(key, 422)
-    # A correctly paired surrogate (an emoji) is ordinary text.
+    # A correctly paired surrogate (an emoji) is ordinary text. (An experimenter embeds: the
+    # open study shows the baseline, whose tokens the public API then withholds.)
     emoji = client.post(
-        "/api/v1/embed", content='{"texts": ["a cat \\ud83d\\ude00"]}', headers=JSON
+        "/api/v1/embed", content='{"texts": ["a cat \\ud83d\\ude00"]}', headers={**JSON, **ADMIN}
     )
     assert emoji.status_code == 200, emoji.text
 

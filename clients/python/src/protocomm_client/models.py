@@ -10,11 +10,12 @@ from typing import Any
 @dataclass(frozen=True)
 class Prediction:
     """A listener's answer: the picked image id, each candidate's probability (in the order
-    sent), the caption's 3-D language token and the team that listened."""
+    sent), the caption's 3-D language token (None when the service withholds it: for a
+    client that is not an experimenter while a study shows the baseline) and the team."""
 
     choice: str
     probabilities: list[float]
-    token: list[float]
+    token: list[float] | None
     team: str
 
     @classmethod
