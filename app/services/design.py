@@ -7,26 +7,39 @@ and their slot in it (0, 1, 2, ... in order of starting, see
 (``plan``) and re-derived from the seed. They are drawn when the participant starts and
 stored whole; a reload shows the same trial.
 
-Balance comes from rotation over slots, not from chance:
+Nothing a participant sees after a trial may make a later one predictable: game feedback
+shows where the target was and its class, and a token participant who reads some maps
+confidently knows some answers. So answers are balanced across participants, never
+exactly within one (``balanced_levels``): the participants who share a design (same
+group, same role pattern or held-out pair) are numbered in order of slot and taken in
+blocks of m, m the levels of a variable; trial j of a block gets its own seeded random
+permutation of the m levels over the block's members. Within a participant each trial's
+level is uniform and independent of every other trial's; every complete block has each
+level exactly once per trial index, so the totals of complete blocks balance exactly.
 
-- Caption studies deal the study's classes (permuted once by the seed) out as one long
-  cycle, ``trials_per_participant`` consecutive classes per slot: any number of
-  consecutive participants of a group sees every class equally often (at most one apart),
-  and each participant sees each class at most once more than any other.
+- Caption studies have no answers. They deal the study's classes (permuted once by the
+  seed) out as one long cycle, ``trials_per_participant`` consecutive classes per slot:
+  any number of consecutive participants of a group sees every class equally often (at
+  most one apart), and each participant sees each class at most once more than any other.
 - Token studies give each participant ONE held-out pair (the study's pairs, permuted once
   by the seed, rotated over slots; a team trained with a holdout has only its own pair).
   Their maps label every class but that pair, so nothing on their pages shows where a
-  class they must interpret lies. Target class (the pair's animal or vehicle) and the
-  target's screen position are crossed and balanced within each participant (at most one
-  apart) and over slots.
+  class they must interpret lies. The target class (the pair's animal or vehicle) and the
+  target's screen position are balanced over the participants of the same pair (blocks of
+  two), each by its own stream.
 - Game studies give each round a role (the study's, or alternating blocks that even slots
-  start as speakers and odd ones as listeners). Per role, a team with a held-out pair gets
-  half its rounds (at most one apart; odd slots get an odd round) about the pair's classes,
-  in turn, and the others about its seen classes, dealt out in one long cycle like caption
-  classes; a team trained on every class (and the baseline) gets the cycle of all ten. The
-  target's screen position runs through the k positions in turn, per role. Distractors
-  are other classes: for a held-out target the pair's other class first (the paper's "Out"
-  trials when k = 2), then seen classes; for a seen target, seen classes (the paper's "In").
+  start as speakers and odd ones as listeners; participants of the same parity share a
+  design, so every balance holds per role). The target's screen position is balanced
+  over blocks of k. Per role, a team with a held-out pair gets half its rounds (at most
+  one apart, alternating over the participants who share the design) showing both of the
+  pair's classes ("Out" rounds, placed at random), the others seen classes only ("In"
+  rounds). Every picture of a round is equally likely to be the target: in an Out round
+  the target is the pair's animal, its vehicle or one of the k - 2 seen pictures (one
+  variable of k levels; with k = 2 exactly the paper's Out trial, the pair's classes
+  against each other); a seen target's class is balanced over the seen classes (blocks
+  of eight, counted over the role's seen targets; all ten for a team trained on every
+  class and the baseline). The other pictures are random classes (seen ones, but the
+  pair's in an Out round) in random order.
 
 The presentation order and the images are drawn per participant from the same seed.
 """
@@ -53,7 +66,7 @@ PREVIEW_LABELS = 8
 """Labeled points on the preview's made-up example map (as many as a trial's map)."""
 
 # Independent random streams drawn from one study seed.
-_SHARED, _ORDER, _IMAGES, _CHECKS, _PREVIEW = range(5)
+_SHARED, _ORDER, _IMAGES, _CHECKS, _PREVIEW, _POSITIONS, _TARGETS, _OUT_TARGETS = range(8)
 
 T = TypeVar("T")
 Pair = tuple[str, str]
@@ -155,29 +168,19 @@ def held_out_pair(pairs: Sequence[Pair], slot: int, seed: int) -> Pair:
     return order[slot % len(order)]
 
 
-def pair_trials(pair: Pair, trials: int, slot: int, n_pairs: int) -> list[PairTrial]:
-    """A slot's token trials before shuffling: target class and position crossed.
+def balanced_levels(m: int, count: int, unit: int, key: Sequence[int]) -> list[int]:
+    """One participant's levels (0 .. m - 1) of one variable at trials 0 .. count - 1:
+    balanced across participants, independent within one.
 
-    Trial ``k`` takes the pair's classes in turn (``c0`` at even ``k``) and the target's
-    positions in the pattern p, not p, not p, p (p = ``first_at_start``), so every prefix,
-    and the whole, is balanced in class, in position and in their combination (at most
-    one apart). When ``trials`` is odd one class and one position get the extra trial;
-    which alternates over slots: the class so that every run of consecutive slots, and
-    every pair's own participants, stay balanced; the position in the pattern 0, 1, 1, 0.
+    ``unit`` numbers the participants who share a design (0, 1, 2, ... in order of slot);
+    those of block ``unit // m`` share the stream ``(*key, block)``, which draws one random
+    permutation of the m levels per trial, and each takes its own member's entry. So every
+    complete block has each level exactly once per trial, and a participant's levels are
+    independent and uniform: no count of the levels they met tells the next one.
     """
-    rotation, index = divmod(slot, n_pairs)
-    animal_extra = (rotation + index) % 2 == 0
-    first_extra = (slot + slot // 2) % 2 == 0
-    # With trials % 4 == 3 the odd trial's position is the opposite of p0's.
-    first_at_start = first_extra != (trials % 4 == 3)
-    animal, vehicle = pair
-    c0, c1 = (animal, vehicle) if animal_extra else (vehicle, animal)
-    planned = []
-    for k in range(trials):
-        target, distractor = (c0, c1) if k % 2 == 0 else (c1, c0)
-        flipped = (k % 2) != ((k // 2) % 2)
-        planned.append(PairTrial(target, distractor, first_at_start != flipped))
-    return planned
+    block, member = divmod(unit, m)
+    rng = np.random.default_rng([*key, block])
+    return [int(rng.permutation(m)[member]) for _ in range(count)]
 
 
 def caption_order(study: Study, group: int, slot: int) -> list[str]:
@@ -192,11 +195,23 @@ def caption_order(study: Study, group: int, slot: int) -> list[str]:
 def token_order(
     study: Study, group: int, slot: int, pairs: Sequence[Pair]
 ) -> tuple[Pair, list[PairTrial]]:
-    """A slot's held-out pair and its non-attention token trials in presentation order."""
+    """A slot's held-out pair and its non-attention token trials in presentation order.
+
+    The target class and the target's position are balanced over the slots of the same
+    pair (``balanced_levels``, blocks of two).
+    """
     seed = study_seed(study)
     pair = held_out_pair(pairs, slot, seed)
-    planned = pair_trials(pair, study.trials_per_participant, slot, len(pairs))
-    return pair, _shuffled(planned, design_rng(seed, group, slot, _ORDER))
+    # The slots of one pair: those of the same slot % len(pairs) (see held_out_pair).
+    shared, unit = slot % len(pairs), slot // len(pairs)
+    key = (seed, group, shared)
+    trials = study.trials_per_participant
+    targets = balanced_levels(2, trials, unit, (*key, _TARGETS))
+    places = balanced_levels(2, trials, unit, (*key, _POSITIONS))
+    return pair, [
+        PairTrial(pair[t], pair[1 - t], target_first=place == 0)
+        for t, place in zip(targets, places, strict=True)
+    ]
 
 
 def _shuffled(items: list[T], rng: np.random.Generator) -> list[T]:
@@ -506,22 +521,12 @@ def game_roles(study: Study, slot: int) -> list[str]:
     return [ROLES[(slot + r // block) % 2] for r in range(study.trials_per_participant)]
 
 
-def game_targets(n: int, slot: int, seed: int, holdout: Pair | None) -> list[tuple[str, bool]]:
-    """(target class, held out) of a slot's ``n`` rounds of one role, before shuffling.
-
-    Slot ``s`` continues where slot ``s - 1`` stopped, in the held-out pair's classes and in
-    the cycle of seen classes, so consecutive participants share them out evenly.
-    """
-    if holdout is None:
-        return [(c, False) for c in _cycle(data.CLASSES, slot * n, n, seed)]
-    odd = n % 2
-    held = n // 2 + odd * (slot % 2)
-    held_before = slot * (n // 2) + odd * (slot // 2)
-    seen_before = slot * n - held_before
-    seen = [c for c in data.CLASSES if c not in holdout]
-    return [(holdout[(held_before + j) % 2], True) for j in range(held)] + [
-        (c, False) for c in _cycle(seen, seen_before, n - held, seed)
-    ]
+def _game_unit(study: Study, slot: int) -> tuple[int, int]:
+    """(design, unit): which participants share the slot's role pattern (alternating roles:
+    the slots of its parity), and the slot's index among them."""
+    if str(study.config["roles"]) == "alternate":
+        return slot % 2, slot // 2
+    return 0, slot
 
 
 def game_order(study: Study, group: int, slot: int, holdout: Pair | None) -> list[GameRound]:
@@ -529,25 +534,57 @@ def game_order(study: Study, group: int, slot: int, holdout: Pair | None) -> lis
     seed = study_seed(study)
     k = int(study.config["candidates"])
     roles = game_roles(study, slot)
+    shared, unit = _game_unit(study, slot)
+    key = (seed, group, shared)
+    positions = balanced_levels(k, len(roles), unit, (*key, _POSITIONS))
     rng = design_rng(seed, group, slot, _ORDER)
     rounds: dict[int, GameRound] = {}
-    for role in ROLES:
-        mine = [i for i, r in enumerate(roles) if r == role]
-        targets = _shuffled(game_targets(len(mine), slot, seed, holdout), rng)
-        positions = _shuffled([j % k for j in range(len(mine))], rng)
-        for i, (target, held), position in zip(mine, targets, positions, strict=True):
-            others = _distractors(target, held, holdout, k, rng)
-            rounds[i] = GameRound(role, target, others, position, held)
+    for r, role in enumerate(ROLES):
+        mine = [i for i, played in enumerate(roles) if played == role]
+        shown = _role_rounds(len(mine), unit, (*key, r), holdout, k, rng)
+        for i, (target, others) in zip(mine, shown, strict=True):
+            held = holdout is not None and target in holdout
+            rounds[i] = GameRound(role, target, others, positions[i], held)
     return [rounds[i] for i in range(len(roles))]
 
 
-def _distractors(
-    target: str, held: bool, holdout: Pair | None, k: int, rng: np.random.Generator
-) -> tuple[str, ...]:
-    seen = [c for c in data.CLASSES if c != target and c not in (holdout or ())]
-    first = [holdout[1 - holdout.index(target)]] if held and holdout is not None else []
-    picked = rng.choice(len(seen), size=k - 1 - len(first), replace=False)
-    return (*first, *(seen[int(i)] for i in picked))
+def _role_rounds(
+    n: int, unit: int, key: tuple[int, ...], holdout: Pair | None, k: int, rng: np.random.Generator
+) -> list[tuple[str, tuple[str, ...]]]:
+    """(target, distractors) of one role's ``n`` rounds, in playing order."""
+    if holdout is None:
+        targets = balanced_levels(len(data.CLASSES), n, unit, (*key, _TARGETS))
+        return [_shown(data.CLASSES[t], (), data.CLASSES, k, rng) for t in targets]
+    seen = [c for c in data.CLASSES if c not in holdout]
+    n_out = n // 2 + (n % 2) * (unit % 2)
+    out = {int(i) for i in rng.choice(n, size=n_out, replace=False)}
+    # Which picture of an Out round is the target: 0 and 1 the pair's classes, else a seen one.
+    picks = iter(balanced_levels(k, n_out, unit, (*key, _OUT_TARGETS)))
+    # Enough seen targets for every round; the In rounds and the Out rounds that pick a seen
+    # picture take them in turn.
+    seen_targets = iter(seen[t] for t in balanced_levels(len(seen), n, unit, (*key, _TARGETS)))
+    rounds = []
+    for j in range(n):
+        pick = next(picks) if j in out else None
+        if pick is None:
+            rounds.append(_shown(next(seen_targets), (), seen, k, rng))
+        elif pick < 2:
+            rounds.append(_shown(holdout[pick], (holdout[1 - pick],), seen, k, rng))
+        else:
+            rounds.append(_shown(next(seen_targets), holdout, seen, k, rng))
+    return rounds
+
+
+def _shown(
+    target: str, fixed: Sequence[str], pool: Sequence[str], k: int, rng: np.random.Generator
+) -> tuple[str, tuple[str, ...]]:
+    """A round's target and its k - 1 distractors: ``fixed``, then random classes of
+    ``pool`` (never the target), in random order (so where a class sits tells nothing)."""
+    others = [c for c in pool if c != target]
+    picked = [
+        others[int(i)] for i in rng.choice(len(others), size=k - 1 - len(fixed), replace=False)
+    ]
+    return target, tuple(_shuffled([*fixed, *picked], rng))
 
 
 # --- the MTurk preview ---------------------------------------------------------------------

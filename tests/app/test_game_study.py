@@ -9,7 +9,6 @@ import io
 import json
 import math
 import re
-from collections import Counter
 from pathlib import Path
 
 import numpy as np
@@ -437,9 +436,10 @@ def test_listener_pages_tell_nothing_of_the_target_but_the_agents_message(
         "smallest key": [],
         "smallest file": [],
     }
+    positions: list[list[int]] = []  # per participant (slots 0, 1, ...), per round
     for n in range(people):
         page, html = start(client, study["slug"], f"solver-{n}")
-        positions: Counter[int] = Counter()
+        positions.append([])
         for _ in range(rounds):
             trial = trial_of(client, html)
             keys = CHOICE.findall(html)
@@ -448,7 +448,7 @@ def test_listener_pages_tell_nothing_of_the_target_but_the_agents_message(
             public = {client.get(f"/images/{i}.png").content for i in trial.image_ids}
             assert len(pictures) == k and not set(pictures) & public
             right = trial.image_ids.index(str(trial.target_image))
-            positions[right] += 1
+            positions[-1].append(right)
             skeletons.add(skeleton(html, trial, page.rsplit("/", 1)[1]))
             tricks["first"].append(right == 0)
             tricks["last"].append(right == k - 1)
@@ -456,8 +456,10 @@ def test_listener_pages_tell_nothing_of_the_target_but_the_agents_message(
             sizes = [len(p) for p in pictures]
             tricks["smallest file"].append(right == sizes.index(min(sizes)))
             html = next_round(client, send(client, html, choice=keys[0]))
-        # Each position holds the target equally often, at most one apart.
-        assert max(positions.values()) - min(positions[i] for i in range(k)) <= 1
+    # In every round each block of k participants has the target once in each position.
+    for block in range(0, people, k):
+        for r in range(rounds):
+            assert sorted(p[r] for p in positions[block : block + k]) == list(range(k))
     assert len(skeletons) == 1  # every page is the same but for the agent's message
     for name, hits in tricks.items():
         n = len(hits)
@@ -474,30 +476,25 @@ def game_study(**config: object) -> Study:
     )
 
 
+@pytest.mark.parametrize("k", [2, 3])
 @pytest.mark.parametrize("rounds", [6, 7])
-def test_design_balances_held_out_rounds_classes_and_positions(rounds: int) -> None:
+def test_design_shows_the_held_out_pair_in_half_the_rounds(rounds: int, k: int) -> None:
+    """The rounds' make-up; their balance over participants is tests/app/test_design.py's."""
     holdout = ("cat", "truck")
-    study = game_study(candidates=3, rounds=rounds)
-    seen_targets: Counter[str] = Counter()
-    held: Counter[str] = Counter()
+    study = game_study(candidates=k, rounds=rounds)
     for slot in range(8):
         planned = design.game_order(study, 0, slot, holdout)
         assert planned == design.game_order(study, 0, slot, holdout)  # a pure function
-        assert abs(sum(r.held_out for r in planned) - rounds / 2) <= 0.5
-        positions = Counter(r.target_position for r in planned)
-        assert max(positions.values()) - min(positions[i] for i in range(3)) <= 1
+        out = [r for r in planned if set(holdout) <= set(r.classes)]
+        # Half the rounds (odd slots get an odd one) show the pair; the rest none of it.
+        assert len(out) == rounds // 2 + (rounds % 2) * (slot % 2)
         for r in planned:
-            assert len(set(r.classes)) == 3 and r.classes[r.target_position] == r.target
-            if r.held_out:
-                assert r.target in holdout and r.distractors[0] in holdout
-                assert not set(r.distractors[1:]) & set(holdout)
-                held[r.target] += 1
-            else:
+            assert len(set(r.classes)) == k and r.classes[r.target_position] == r.target
+            assert r.held_out == (r.target in holdout)
+            if r not in out:
                 assert not set(r.classes) & set(holdout)
-                seen_targets[r.target] += 1
-    # Over consecutive slots the seen classes and the pair's classes come up evenly.
-    assert len(seen_targets) == 8 and max(seen_targets.values()) - min(seen_targets.values()) <= 1
-    assert abs(held["cat"] - held["truck"]) <= 1
+        if k == 2:  # the paper's Out trials: the pair's classes against each other
+            assert all(r.held_out and set(r.classes) == set(holdout) for r in out)
 
 
 def test_design_alternates_role_blocks_by_slot() -> None:
