@@ -283,7 +283,7 @@ def _image_drawer(res: Resources, split: str, rng: np.random.Generator) -> Calla
     participant (until the class runs out)."""
     labels = res.split(split).labels
     # Public pictures get a class no label has, so no class draws them.
-    labels = np.where(res.public_pictures(split), -1, labels)
+    labels = np.where(res.study_pictures(split), labels, -1)
     # Per class: a permutation of its images, taken from the end; and how many are left.
     # (Kept as numpy arrays: a list of every index of a class cost a participant's start
     # about 2 ms per class shown.)

@@ -136,6 +136,10 @@ class Resources:
             self._public[split] = pools.public_mask(self.split(split).labels)
         return self._public[split]
 
+    def study_pictures(self, split: str) -> np.ndarray:
+        """(n,) bool: which images of ``split`` studies show (the public ones' complement)."""
+        return ~self.public_pictures(split)
+
     def is_public(self, image_id: str) -> bool:
         """Whether the image is a public picture, not one kept for studies."""
         split, index = self._parse(image_id)
