@@ -134,6 +134,31 @@ def set_private_cookie(
     )
 
 
+def set_framed_cookie(
+    request: Request, response: Response, name: str, value: str, max_age: int, path: str
+) -> None:
+    """A cookie scripts cannot read that a page in a cross-site frame (MTurk's HIT) keeps.
+
+    On https: ``SameSite=None; Secure; Partitioned``. None, or the frame's requests carry
+    no cookie; Partitioned (CHIPS), so browsers that partition or block third-party cookies
+    still keep it, in a jar of its own for the framing site, where no other site's page can
+    send it. On plain http (local use) browsers refuse ``SameSite=None``: Lax.
+    """
+    secure = request.url.scheme == "https"
+    response.set_cookie(
+        name,
+        value,
+        max_age=max_age,
+        path=path,
+        httponly=True,
+        samesite="none" if secure else "lax",
+        secure=secure,
+    )
+    if secure:  # Starlette writes Partitioned only on Python 3.14 and later
+        header, cookie = response.raw_headers[-1]
+        response.raw_headers[-1] = (header, cookie + b"; Partitioned")
+
+
 def remember_device(request: Request, response: Response, secrets: Secrets) -> None:
     """Give a client that just proved the token a device cookie, unless it holds one."""
     if not secrets.device_id(request.cookies.get(DEVICE_COOKIE, "")):

@@ -14,7 +14,7 @@ from fastapi.responses import RedirectResponse, Response
 from sqlalchemy.orm import Session
 
 from app.config import Settings
-from app.deps import ResourcesDep, SecretsDep, SessionDep, SettingsDep
+from app.deps import ResourcesDep, SecretsDep, SessionDep, SettingsDep, set_framed_cookie
 from app.models import Study
 from app.services import completion, design, game, images, participants, plot, richtext, studies
 from app.services.errors import Invalid, NotFound
@@ -42,14 +42,26 @@ def entry(
     secrets: SecretsDep,
     settings: SettingsDep,
 ) -> Response:
-    """The link a platform opens; MTurk's preview shows the task and records nothing."""
+    """The link a platform opens; MTurk's preview shows the task and records nothing.
+
+    An admitted entry leaves the run's cookie, scoped to this link, so the browser can come
+    back to the run; a re-entry that proves no claim to the run sees a refusal (409)."""
     study = studies.get_study_by_slug(session, slug)
     ids = participants.parse_entry(dict(request.query_params), settings.turk_submit_origins)
     if ids is None or ids.preview:
         return _preview(request, study, res, secrets.signing_key)
     salt = secrets.worker_salt if settings.hash_worker_ids else None
-    participant = participants.enter(session, study, ids, salt)
-    return RedirectResponse(f"/p/{participant.token}", status_code=303)
+    browser = participants.Browser(secrets.signing_key, request.cookies)
+    try:
+        participant = participants.enter(session, study, ids, salt, browser)
+    except participants.NotThisBrowser:
+        texts = richtext.study_texts(study.config)
+        return _page(request, "elsewhere.html", {"study": study, "texts": texts}, 409)
+    response = RedirectResponse(f"/p/{participant.token}", status_code=303)
+    name, value = browser.cookie(participant.token)
+    max_age = participants.RUN_COOKIE_MAX_AGE
+    set_framed_cookie(request, response, name, value, max_age, path=f"/s/{study.slug}")
+    return response
 
 
 def _preview(request: Request, study: Study, res: ResourcesDep, key: str) -> Response:

@@ -1,17 +1,21 @@
 """The participant flow: entry, consent, instructions, trials, completion.
 
 A worker takes a study once: the entry link finds their earlier run (by platform
-worker id, optionally hashed) and resumes it. Every answer is committed before the
-route acknowledges it; a repeated submission of an answered trial changes nothing.
+worker id, optionally hashed). A worker id is no secret (every requester the worker worked
+for sees it, and it is often public), so it resumes the run only from the browser that
+started it (its run cookie) or with the assignment the run was recorded for; anyone else is
+refused and sees nothing of it. Every answer is committed before the route
+acknowledges it; a repeated submission of an answered trial changes nothing.
 """
 
 from __future__ import annotations
 
 import hashlib
+import hmac
 import logging
 import secrets
 from collections.abc import Callable, Collection, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from datetime import datetime
 from typing import Any
 
@@ -34,6 +38,11 @@ log = logging.getLogger(__name__)
 MTURK_PREVIEW = "ASSIGNMENT_ID_NOT_AVAILABLE"
 MAX_ID_CHARS = 200
 STUDY_CLOSED = "this study is closed and no longer accepts responses; nothing was recorded"
+RUN_COOKIE_PREFIX = "protocomm_run_"
+RUN_COOKIE_MAX_AGE = 30 * 24 * 3600
+"""Seconds a browser keeps a run's cookie: longer than any HIT or Prolific session lasts."""
+RUN_COOKIE_LABEL = b"protocomm run cookies"
+"""Domain separation: the signing key's HMACs for run cookies are used for nothing else."""
 
 
 @dataclass(frozen=True)
@@ -87,21 +96,57 @@ def parse_entry(
     )
 
 
+class NotThisBrowser(Conflict):
+    """A re-entry that proves neither the run's browser nor its assignment: someone who knows
+    the worker id, or the worker in another browser without their assignment."""
+
+
+@dataclass(frozen=True)
+class Browser:
+    """The run cookies an entering browser holds. Each marks a run as started (or continued)
+    in this browser; its name and value are an HMAC of the run's token, which only the
+    redirect from an admitted entry reveals, so no one can make one for another run.
+    One cookie per run: several people (a lab computer) or several studies can share a
+    browser without one run's cookie replacing another's."""
+
+    signing_key: str
+    cookies: Mapping[str, str] = field(default_factory=dict)
+
+    def cookie(self, token: str) -> tuple[str, str]:
+        """The name and value of the cookie that marks this browser as ``token``'s run's."""
+        key = hmac.new(self.signing_key.encode(), RUN_COOKIE_LABEL, hashlib.sha256).digest()
+        digest = hmac.new(key, token.encode(), hashlib.sha256).hexdigest()
+        return RUN_COOKIE_PREFIX + digest[:16], digest[16:]
+
+    def started(self, token: str) -> bool:
+        """Whether this browser holds ``token``'s run cookie."""
+        name, value = self.cookie(token)
+        return hmac.compare_digest(self.cookies.get(name, ""), value)
+
+
 def hash_id(value: str, salt: str) -> str:
     """A salted SHA-256 of a platform id (hex, 32 chars) for studies that store no raw ids."""
     return hashlib.sha256(f"{salt}:{value}".encode()).hexdigest()[:32]
 
 
 def enter(
-    session: Session, study: Study, ids: PlatformIds, salt: str | None, pilot: bool = False
+    session: Session,
+    study: Study,
+    ids: PlatformIds,
+    salt: str | None,
+    browser: Browser | None = None,
+    pilot: bool = False,
 ) -> Participant:
     """Find this worker's run of the study or start a new one (committed).
 
     Args:
         salt: hash platform ids with this salt; None stores them raw. MTurk's assignment
             and HIT ids stay raw: the submit back to MTurk and approving the work need them.
+        browser: the entering browser's run cookies; None for none (a pilot's simulated
+            participants need none: the service itself enters them).
     Raises: Conflict for a new worker when the study is closed or paused (a returning one
-        finds their run: their code, or a page saying the study is closed).
+        finds their run: their code, or a page saying the study is closed); NotThisBrowser
+        for a returning worker id from another browser without the run's assignment.
     """
     if ids.preview:
         raise Invalid("preview mode records nothing; there is no participant to create")
@@ -115,7 +160,7 @@ def enter(
     key = f"{ids.platform}:{protect(ids.worker)}"
     existing = _find(session, study, key)
     if existing is not None:
-        return _keep_assignment(session, existing, ids)
+        return _resume(session, existing, ids, task_id(ids.assignment), browser)
     if study.status == "closed":
         raise Conflict(STUDY_CLOSED)
     if study.status == "paused":
@@ -134,7 +179,10 @@ def enter(
     session.add(participant)
     try:
         session.commit()
-    except IntegrityError:  # the same worker entered twice at once: resume the other run
+    except IntegrityError:
+        # The same worker entered twice at once (a double click): the other request's run,
+        # made a moment ago and still untouched, is this browser's run too. Only a request
+        # in flight at the run's first instant gets here, and never a finished run.
         session.rollback()
         existing = _find(session, study, key)
         if existing is None:
@@ -143,16 +191,58 @@ def enter(
     return participant
 
 
-def _keep_assignment(session: Session, participant: Participant, ids: PlatformIds) -> Participant:
-    """A returning MTurk worker may hold a new assignment (they returned the HIT and took it
-    again): the finished run is submitted to that one."""
+def _resume(
+    session: Session,
+    participant: Participant,
+    ids: PlatformIds,
+    assignment: str | None,
+    browser: Browser | None,
+) -> Participant:
+    """The run for a returning worker id, when the entry proves it is theirs: the browser
+    holds the run's cookie, or the entry carries the (non-empty) assignment the run was
+    recorded for (MTurk's assignmentId, Prolific's SESSION_ID, hashed as it was stored).
+
+    Args:
+        assignment: the entry's assignment as the run would store it.
+    Raises: NotThisBrowser otherwise; nothing is shown or changed.
+    """
+    recorded = participant.assignment_id
+    same_browser = browser is not None and browser.started(participant.token)
+    same_assignment = bool(assignment and recorded and hmac.compare_digest(assignment, recorded))
+    if not (same_browser or same_assignment or ids.platform == "pilot"):
+        log.warning(
+            "refused a re-entry of participant %d of study %d: neither its browser nor its "
+            "assignment",
+            participant.id,
+            participant.study_id,
+        )
+        raise NotThisBrowser(
+            "this study was started in another browser: continue it there, or contact the "
+            "researcher"
+        )
+    if same_browser:
+        _keep_assignment(session, participant, ids)
+    return participant
+
+
+def _keep_assignment(session: Session, participant: Participant, ids: PlatformIds) -> None:
+    """A worker back in their run's browser may hold a new MTurk assignment (they returned
+    the HIT and took it again): the finished run is submitted to that one. Only the run's
+    own browser may do this, or anyone who knows the worker id would take over the run."""
     if ids.platform == "mturk" and ids.assignment and ids.submit_to:
         held = (participant.assignment_id, participant.turk_submit_to)
         if held != (ids.assignment, ids.submit_to):
+            log.info(
+                "participant %d of study %d, back in its browser, now submits to assignment "
+                "%s (was %s)",
+                participant.id,
+                participant.study_id,
+                ids.assignment,
+                participant.assignment_id,
+            )
             participant.assignment_id, participant.hit_id = ids.assignment, ids.hit
             participant.turk_submit_to = ids.submit_to
             session.commit()
-    return participant
 
 
 def _find(session: Session, study: Study, key: str) -> Participant | None:

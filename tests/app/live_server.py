@@ -62,7 +62,8 @@ def free_port() -> int:
 def serve_in_thread(app: Any, **uvicorn_kwargs: Any) -> Iterator[str]:
     """Run ``app`` under uvicorn on a free loopback port in a background thread; yields its URL.
 
-    ``uvicorn_kwargs`` go to ``uvicorn.Config`` (e.g. ``ConnectionLimits.uvicorn_kwargs()``).
+    ``uvicorn_kwargs`` go to ``uvicorn.Config`` (e.g. ``ConnectionLimits.uvicorn_kwargs()``;
+    with ``ssl_certfile`` and ``ssl_keyfile`` it serves https).
     """
     import uvicorn
 
@@ -77,7 +78,7 @@ def serve_in_thread(app: Any, **uvicorn_kwargs: Any) -> Iterator[str]:
             raise RuntimeError("uvicorn did not start within 20 s")
         time.sleep(0.05)
     try:
-        yield f"http://127.0.0.1:{port}"
+        yield f"{'https' if 'ssl_certfile' in uvicorn_kwargs else 'http'}://127.0.0.1:{port}"
     finally:
         server.should_exit = True
         thread.join(timeout=10)

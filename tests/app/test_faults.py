@@ -14,6 +14,7 @@ import sqlite3
 import threading
 from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
+from http.cookiejar import CookieJar
 from pathlib import Path
 
 import httpx
@@ -89,16 +90,18 @@ def test_concurrent_entry_of_one_worker_makes_one_participant(
 
 
 class Walker:
-    """One simulated participant over real HTTP; remembers every acknowledged answer."""
+    """One simulated participant over real HTTP; remembers every acknowledged answer, and
+    keeps its cookies as a browser does (a direct link resumes only in its run's browser)."""
 
     def __init__(self, base: str, slug: str, worker: str) -> None:
         self.slug, self.worker, self.base = slug, worker, base
         self.acked: dict[str, str] = {}  # trial public id -> chosen key
         self.rng = random.Random(worker)
+        self.cookies = CookieJar()
 
     def run(self, stop_after: int | None = None) -> None:
         """Enter (or resume) and answer trials until done, or until ``stop_after`` answers."""
-        with httpx.Client(base_url=self.base, timeout=20) as http:
+        with httpx.Client(base_url=self.base, timeout=20, cookies=self.cookies) as http:
             entry = http.get(f"/s/{self.slug}", params={"participant": self.worker})
             assert entry.status_code == 303, entry.text
             page = entry.headers["location"]

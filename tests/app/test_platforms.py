@@ -276,6 +276,202 @@ def test_an_mturk_worker_is_not_sent_to_the_prolific_redirect(
     assert "mturk-submit" in done and "prolific" not in done
 
 
+# --- re-entry ---------------------------------------------------------------------------
+# A worker id is no secret: it resumes a run only from the run's browser (its cookie) or with
+# the assignment the run was recorded for. Another TestClient is another browser.
+
+LIVE = "https://www.mturk.com"
+REFUSED = "Please continue where you started"
+
+
+def another_browser(client: TestClient, base_url: str = "http://testserver") -> TestClient:
+    return TestClient(client.app, base_url=base_url)
+
+
+def refused(browser: TestClient, slug: str, secrets: tuple[str, ...], **params: str) -> None:
+    """The entry is answered with the refusal page: no run, no code, no cookie, no token."""
+    response = browser.get(f"/s/{slug}", params=params, follow_redirects=False)
+    assert response.status_code == 409, response.text
+    assert REFUSED in response.text and "contact the researcher" in response.text
+    assert "location" not in response.headers and "set-cookie" not in response.headers
+    assert "/p/" not in response.text and "completion-code" not in response.text
+    for secret in secrets:
+        assert secret not in response.text
+    assert response.headers["cache-control"] == "no-store"
+
+
+def recorded(client: TestClient, study: dict) -> list[tuple]:
+    return [
+        (p.worker_key, p.state, p.assignment_id, p.hit_id, p.turk_submit_to)
+        for p in participants_of(client, study)
+    ]
+
+
+@pytest.mark.parametrize("state", ["finished", "started"])
+def test_mturk_reentry_with_a_known_worker_id_shows_nothing_and_changes_nothing(
+    client: TestClient, admin: dict[str, str], caplog: pytest.LogCaptureFixture, state: str
+) -> None:
+    study = per_participant(
+        client, admin, trials_per_participant=2, researcher_contact="Dr Ada <ada@lab.example>"
+    )
+    slug = study["slug"]
+    page = enter(client, slug, workerId="VICTIM", assignmentId="A1", hitId="H1", turkSubmitTo=LIVE)
+    if state == "finished":
+        code = code_on(finish(client, page, 2))
+    else:  # one answer of two
+        consent_and_start(client, page)
+        answer_token_trial(client, page)
+        code = completion.participant_code(
+            completion.derive_key(client.app.state.secrets.completion_key),  # type: ignore[attr-defined]
+            study["id"],
+            "mturk:VICTIM",
+        )
+    before = recorded(client, study)
+    rows = export(client, admin, study, "responses", include_partial="true")
+    token = page.removeprefix("/p/")
+    attacker = another_browser(client)
+    attempts = [
+        {"assignmentId": "OTHER", "hitId": "H2", "turkSubmitTo": LIVE},
+        {"assignmentId": "OTHER", "hitId": "H1", "turkSubmitTo": SANDBOX},
+        {"assignmentId": "OTHER"},
+        {"hitId": "H1", "turkSubmitTo": LIVE},
+        {},
+    ]
+    with caplog.at_level("WARNING", logger="app.services.participants"):
+        for params in attempts:
+            refused(attacker, slug, (code, token), workerId="VICTIM", **params)
+    assert caplog.text.count("refused a re-entry") == len(attempts)
+    page_shown = attacker.get(f"/s/{slug}", params={"workerId": "VICTIM"})
+    assert 'id="researcher-contact"' in page_shown.text and "ada@lab.example" in page_shown.text
+    assert recorded(client, study) == before
+    assert export(client, admin, study, "responses", include_partial="true") == rows
+    assert rows[0]["assignment_id"] == "A1" and rows[0]["hit_id"] == "H1"
+    # Nor once the study is closed: the refusal, not the finished run's code.
+    set_status(client, admin, study, "closed")
+    refused(attacker, slug, (code, token), workerId="VICTIM", assignmentId="OTHER")
+    assert recorded(client, study) == before
+
+
+def test_mturk_worker_returns_in_their_browser_or_with_their_assignment(
+    client: TestClient, admin: dict[str, str], caplog: pytest.LogCaptureFixture
+) -> None:
+    study = per_participant(client, admin, trials_per_participant=1)
+    slug = study["slug"]
+    page = enter(client, slug, workerId="W", assignmentId="A1", hitId="H1", turkSubmitTo=LIVE)
+    done = finish(client, page, 1)
+    # The same assignment opened in another browser (say, from the worker's MTurk dashboard
+    # on a phone) continues the run; it changes nothing, not even the submit host.
+    ids = {"workerId": "W", "assignmentId": "A1", "hitId": "H1"}
+    assert enter(another_browser(client), slug, **ids, turkSubmitTo=SANDBOX) == page
+    phone = another_browser(client)
+    assert enter(phone, slug, **ids, turkSubmitTo=LIVE) == page
+    assert code_on(phone.get(page).text) == code_on(done)
+    assert recorded(client, study) == [("mturk:W", "done", "A1", "H1", LIVE)]
+    # MTurk's return-and-accept in the run's browser: a new assignment, which the run is now
+    # submitted to (and exported with).
+    with caplog.at_level("INFO", logger="app.services.participants"):
+        again = enter(client, slug, workerId="W", assignmentId="A2", hitId="H2", turkSubmitTo=LIVE)
+    assert again == page
+    assert "now submits to assignment A2 (was A1)" in caplog.text
+    assert dict(HIDDEN.findall(client.get(page).text))["assignmentId"] == "A2"
+    assert recorded(client, study) == [("mturk:W", "done", "A2", "H2", LIVE)]
+    (row,) = export(client, admin, study, "responses")
+    assert (row["assignment_id"], row["hit_id"]) == ("A2", "H2")
+    # The phone was admitted with A1 and holds the run's cookie too; the old assignment no
+    # longer opens the run from a third browser.
+    assert enter(phone, slug, workerId="W") == page
+    refused(another_browser(client), slug, (code_on(done),), workerId="W", assignmentId="A1")
+
+
+@pytest.mark.parametrize("hashed", [False, True])
+def test_prolific_reentry_needs_the_session_or_the_browser(
+    installed,
+    database_url,
+    embedder,
+    hashed: bool,  # type: ignore[no-untyped-def]
+) -> None:
+    app = create_app(make_settings(installed, database_url, hash_worker_ids=hashed))
+    app.state.resources._embedder = embedder
+    admin = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+    with TestClient(app) as client:
+        study = per_participant(client, admin, trials_per_participant=1, redirect_url=PROLIFIC_DONE)
+        slug = study["slug"]
+        ids = {"PROLIFIC_PID": "PID1", "STUDY_ID": "ST1", "SESSION_ID": "SESS1"}
+        page = enter(client, slug, **ids)
+        code = code_on(finish(client, page, 1))
+        before = recorded(client, study)
+        rows = export(client, admin, study, "responses")
+        attacker = another_browser(client)
+        for params in ({"SESSION_ID": "SESS2", "STUDY_ID": "ST1"}, {"STUDY_ID": "ST1"}, {}):
+            refused(attacker, slug, (code, page, PROLIFIC_DONE), PROLIFIC_PID="PID1", **params)
+        assert recorded(client, study) == before
+        assert export(client, admin, study, "responses") == rows
+        # The same session (the participant opening the study again from Prolific) continues
+        # from any browser; compared hashed when the ids are stored hashed.
+        assert enter(another_browser(client), slug, **ids) == page
+        assert enter(client, slug, PROLIFIC_PID="PID1") == page  # the run's own browser
+        assert recorded(client, study) == before
+    app.state.engine.dispose()
+    (row,) = rows
+    if hashed:
+        assert "SESS1" not in {row["assignment_id"], row["worker_id"]}
+    else:
+        assert (row["worker_id"], row["assignment_id"], row["hit_id"]) == ("PID1", "SESS1", "ST1")
+
+
+def test_a_direct_link_resumes_only_in_its_browser(
+    client: TestClient, admin: dict[str, str]
+) -> None:
+    study = per_participant(client, admin, trials_per_participant=2)
+    slug = study["slug"]
+    alice = enter(client, slug, participant="alice")
+    consent_and_start(client, alice)
+    answer_token_trial(client, alice)
+    bob = enter(client, slug, participant="bob")  # the same lab computer, the next person
+    refused(another_browser(client), slug, (alice,), participant="alice")
+    assert enter(client, slug, participant="alice") == alice  # each run keeps its cookie
+    assert enter(client, slug, participant="bob") == bob
+    assert "Question 2 of 2" in client.get(alice).text
+    assert [state for _, state, *_ in recorded(client, study)] == ["task", "consent"]
+
+
+def test_run_cookies_are_kept_in_mturks_frame_on_https(
+    client: TestClient, admin: dict[str, str]
+) -> None:
+    study = create_study(client, admin, trials_per_participant=1)
+    slug = study["slug"]
+    framed = another_browser(client, "https://testserver")
+    ids = {"workerId": "W", "assignmentId": "A1", "hitId": "H1", "turkSubmitTo": LIVE}
+    entry = framed.get(f"/s/{slug}", params=ids, follow_redirects=False)
+    assert entry.status_code == 303
+    (cookie,) = entry.headers.get_list("set-cookie")
+    name, *attributes = [part.strip() for part in cookie.split(";")]
+    assert name.startswith("protocomm_run_")
+    assert {a.lower() for a in attributes} == {
+        "httponly",
+        "max-age=2592000",
+        f"path=/s/{slug}".lower(),
+        "samesite=none",
+        "secure",
+        "partitioned",
+    }
+    # The cookie comes back to the entry link only: a new assignment in this browser is
+    # MTurk's return-and-accept.
+    page = entry.headers["location"]
+    assert "protocomm_run_" not in framed.get(page).request.headers.get("cookie", "")
+    again = {**ids, "assignmentId": "A2"}
+    assert (
+        framed.get(f"/s/{slug}", params=again, follow_redirects=False).headers["location"] == page
+    )
+    assert recorded(client, study)[0][2] == "A2"
+    # On plain http (local use) browsers refuse SameSite=None without Secure: Lax.
+    local = another_browser(client).get(
+        f"/s/{slug}", params={"participant": "P"}, follow_redirects=False
+    )
+    attributes = {a.strip().lower() for a in local.headers["set-cookie"].split(";")[1:]}
+    assert "samesite=lax" in attributes and not {"secure", "partitioned"} & attributes
+
+
 # --- completion codes -------------------------------------------------------------------
 
 

@@ -84,6 +84,8 @@ def browser(tmp_path: Path) -> Iterator[object]:
         options.add_argument(flag)
     options.add_argument(f"--user-data-dir={tmp_path / 'profile'}")
     options.add_argument("--window-size=1280,1000")
+    # Every server here is on the loopback; the https ones use a self-signed certificate.
+    options.accept_insecure_certs = True
     downloads = tmp_path / "downloads"
     downloads.mkdir()
     options.add_experimental_option(

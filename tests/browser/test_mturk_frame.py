@@ -3,12 +3,17 @@
 A stand-in for MTurk (a small http.server on ``localhost``, while the study service runs on
 ``127.0.0.1``: another origin and another site) serves the HIT page that frames the entry
 link, and records what the finished assignment posts to its ``/mturk/externalSubmit``.
+The run cookie's test serves both over https (a self-signed certificate, as MTurk and a
+deployment use https): only there may a cross-site frame keep a cookie.
 Screenshots go to test-artifacts/browser/.
 """
 
 from __future__ import annotations
 
+import contextlib
 import html
+import ssl
+import subprocess
 import threading
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -70,11 +75,15 @@ def _stand_in_handler(stand_in: StandIn) -> type[BaseHTTPRequestHandler]:
     return Handler
 
 
-@pytest.fixture
-def mturk() -> Iterator[StandIn]:
+@contextlib.contextmanager
+def _serve_stand_in(certificate: tuple[Path, Path] | None = None) -> Iterator[StandIn]:
     port = free_port()
-    stand_in = StandIn(f"http://localhost:{port}")
+    stand_in = StandIn(f"{'https' if certificate else 'http'}://localhost:{port}")
     server = ThreadingHTTPServer(("127.0.0.1", port), _stand_in_handler(stand_in))
+    if certificate:
+        context = ssl.SSLContext(ssl.PROTOCOL_TLS_SERVER)
+        context.load_cert_chain(*certificate)
+        server.socket = context.wrap_socket(server.socket, server_side=True)
     thread = threading.Thread(target=server.serve_forever, daemon=True)
     thread.start()
     yield stand_in
@@ -82,20 +91,66 @@ def mturk() -> Iterator[StandIn]:
     thread.join(timeout=10)
 
 
-@pytest.fixture
-def service(installed, embedder, teams, tmp_path: Path, mturk: StandIn) -> Iterator[str]:  # type: ignore[no-untyped-def]
+@contextlib.contextmanager
+def _serve_study(  # type: ignore[no-untyped-def]
+    installed, embedder, database: Path, mturk: StandIn, **tls: Path
+) -> Iterator[str]:
     """The app under uvicorn on 127.0.0.1, framable by the stand-in and submitting to it."""
     from app.main import create_app
 
     settings = make_settings(
         installed,
-        f"sqlite:///{tmp_path / 'frame.db'}",
+        f"sqlite:///{database}",
         frame_ancestors=["'self'", mturk.origin],
         extra_turk_submit_origins=[mturk.origin],
     )
     app = create_app(settings)
     app.state.resources._embedder = embedder
-    with serve_in_thread(app) as url:
+    with serve_in_thread(app, **tls) as url:
+        yield url
+
+
+@pytest.fixture
+def mturk() -> Iterator[StandIn]:
+    with _serve_stand_in() as stand_in:
+        yield stand_in
+
+
+@pytest.fixture
+def service(installed, embedder, teams, tmp_path: Path, mturk: StandIn) -> Iterator[str]:  # type: ignore[no-untyped-def]
+    with _serve_study(installed, embedder, tmp_path / "frame.db", mturk) as url:
+        yield url
+
+
+@pytest.fixture
+def certificate(tmp_path: Path) -> tuple[Path, Path]:
+    """A self-signed certificate for localhost and 127.0.0.1 (the browser accepts it)."""
+    cert, key = tmp_path / "cert.pem", tmp_path / "key.pem"
+    subprocess.run(
+        ["openssl", "req", "-x509", "-newkey", "rsa:2048", "-nodes", "-days", "1"]
+        + ["-keyout", str(key), "-out", str(cert), "-subj", "/CN=localhost"]
+        + ["-addext", "subjectAltName=DNS:localhost,IP:127.0.0.1"],
+        check=True,
+        capture_output=True,
+    )
+    return cert, key
+
+
+@pytest.fixture
+def tls_mturk(certificate: tuple[Path, Path]) -> Iterator[StandIn]:
+    with _serve_stand_in(certificate) as stand_in:
+        yield stand_in
+
+
+@pytest.fixture
+def tls_service(  # type: ignore[no-untyped-def]
+    installed, embedder, teams, tmp_path: Path, tls_mturk: StandIn, certificate
+) -> Iterator[str]:
+    cert, key = certificate
+    database = tmp_path / "tls.db"
+    with _serve_study(
+        installed, embedder, database, tls_mturk, ssl_certfile=cert, ssl_keyfile=key
+    ) as url:
         yield url
 
 
@@ -222,3 +277,52 @@ def test_admin_pages_refuse_to_be_framed(
     shot("admin-refused-in-frame")
     browser.get(f"{service}/admin/login")  # the same page on its own loads
     assert browser.find_elements(By.ID, "token")
+
+
+def test_a_worker_back_in_the_frame_keeps_their_run_and_no_other_page_can_use_it(
+    tls_service: str, tls_mturk: StandIn, browser: WebDriver, shot, admin: dict[str, str]
+) -> None:  # type: ignore[no-untyped-def]
+    """MTurk's return-and-accept: the run's cookie, kept in MTurk's frame (SameSite=None,
+    Partitioned), brings the worker back to their run under the new assignment. The same
+    cookie is not sent when the entry link is opened on its own (another top-level site's
+    jar), so there a new assignment is refused."""
+    with httpx.Client(base_url=tls_service, headers=admin, verify=False) as api:
+        study = api.post(
+            "/api/v1/studies",
+            json={
+                "name": "Framed HIT",
+                "kind": "token",
+                "trials_per_participant": 1,
+                "conditions": [{"name": "BERT", "baseline": True}],
+            },
+        ).json()
+    entry = f"{tls_service}/s/{study['slug']}"
+
+    def link(assignment: str) -> str:
+        ids = {"workerId": "BACKW1", "assignmentId": assignment, "hitId": "HIT8"}
+        return f"{entry}?{urlencode({**ids, 'turkSubmitTo': tls_mturk.origin})}"
+
+    def hit(assignment: str) -> str:
+        return tls_mturk.hit_page(link(assignment))
+
+    in_frame(browser, hit("BACKA1"))
+    click(browser, "#agree")
+    click(browser, "#start")
+    click(browser, "#pick-1")
+    code = browser.find_element(By.ID, "completion-code").text
+    # The worker returns the HIT and accepts it again: a new assignment, the same run.
+    in_frame(browser, hit("BACKA2"))
+    assert browser.find_element(By.ID, "completion-code").text == code
+    assigned = browser.find_element(By.CSS_SELECTOR, '#mturk-submit input[name="assignmentId"]')
+    assert assigned.get_attribute("value") == "BACKA2"
+    browser.switch_to.default_content()
+    shot("returned-in-frame")
+    # The entry link opened by itself (not in MTurk's frame): the frame's cookie stays in
+    # the frame's jar, so this is another browser as far as the run is concerned.
+    browser.get(link("BACKA3"))
+    assert "Please continue where you started" in browser.page_source
+    assert code not in browser.page_source
+    shot("refused-outside-frame")
+    with httpx.Client(base_url=tls_service, headers=admin, verify=False) as api:
+        export = api.get(f"/api/v1/studies/{study['id']}/export/responses.csv").text
+    assert "BACKA2" in export and "BACKA1" not in export and "BACKA3" not in export
