@@ -19,16 +19,17 @@ from app.services.errors import ServiceError
 
 
 def _service_errors_are_usage_errors(run: science.Run) -> science.Run:
-    """The service's one-sentence errors (ServiceError, a database it cannot use) become
-    UsageErrors, which the CLI prints with exit 2."""
+    """The service's one-sentence errors (ServiceError, a setting or a database it cannot
+    use) become UsageErrors, which the CLI prints with exit 2."""
 
     @functools.wraps(run)
     def wrapped(args: argparse.Namespace) -> None:
+        from app.config import InvalidSettings
         from app.db import UnusableDatabase  # alembic and SQLAlchemy: only for these commands
 
         try:
             run(args)
-        except (ServiceError, UnusableDatabase) as exc:
+        except (ServiceError, InvalidSettings, UnusableDatabase) as exc:
             raise UsageError(str(exc)) from exc
 
     return wrapped

@@ -6,11 +6,11 @@ import ipaddress
 import os
 import re
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import limits.storage
 import limits.util
-from pydantic import Field, field_validator, model_validator
+from pydantic import Field, ValidationError, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
 from agents import data, registry
@@ -68,7 +68,10 @@ class Settings(BaseSettings):
     ``'["a-key-of-16-or-more-characters"]'``."""
     caption_quota_per_key: str = ""
     """Captions one API key may send, as ``limits`` rates (``"600/minute"``, several joined
-    by ``;``); a batch of 256 counts 256. Empty: no quota. The admin token has none."""
+    by ``;``). The unit is a caption heard over one pair of pictures: a predict counts 1, a
+    batch of 256 counts 256, an embed of n texts n, a choose among k pictures k(k-1)/2 (its
+    listener hears every pair: 45 for 10), a speaker map 1. Empty: no quota. The admin token
+    has none."""
     caption_quota_per_address: str = ""
     """Captions one client address may send (an IPv6 client: its /64), as for
     ``caption_quota_per_key``; with or without a key. Empty: no quota."""
@@ -104,6 +107,12 @@ class Settings(BaseSettings):
     send buffer full); then the connection is dropped."""
     max_connections: int = Field(default=500, ge=1)
     """Open connections each worker serves; a request on one more gets 503 and Retry-After."""
+    max_header_bytes: int = Field(default=64 * 1024, ge=1024)
+    """Bytes a request's line and headers may take (64 KiB; nginx reads 32 KiB by default);
+    a request with more gets 431 and the connection is closed, and headers that never end
+    are cut off there (a worker would otherwise keep all of them in memory)."""
+    max_headers: int = Field(default=100, ge=1)
+    """Headers one request may carry (as gunicorn and Apache allow); one more: 431, close."""
     frame_ancestors: list[str] = Field(default_factory=lambda: list(MTURK_FRAME_ANCESTORS))
     """Who may show the participant pages in a frame (CSP ``frame-ancestors`` sources):
     MTurk's worker and sandbox sites, which frame an ExternalQuestion HIT. Admin pages are
@@ -117,9 +126,10 @@ class Settings(BaseSettings):
     JSON: ``'["https://lab.example.org"]'``, or ``'["*"]'`` for any page. Empty: no
     cross-origin access. Admin and participant routes never answer other origins."""
     trusted_proxies: list[str] = Field(default_factory=list)
-    """Addresses (or networks, or ``*``) of the reverse proxies whose ``X-Forwarded-For`` and
-    ``X-Forwarded-Proto`` are believed, as JSON: ``'["127.0.0.1"]'``. Empty: no forwarded
-    header is believed, and the client is the connection's own address."""
+    """Addresses (or networks, or ``*``) of the reverse proxies whose ``X-Forwarded-For``,
+    ``X-Forwarded-Proto`` and ``X-Forwarded-Host`` are believed, as JSON:
+    ``'["127.0.0.1"]'``. Empty: no forwarded header is believed, the client is the
+    connection's own address and the host is the ``Host`` header."""
     templates_dir: Path = REPO_ROOT / "templates"
     """The Jinja2 pages (the checkout's templates/; the Docker image sets its own)."""
     static_dir: Path = REPO_ROOT / "static"
@@ -240,3 +250,38 @@ class Settings(BaseSettings):
     def resolved_database_url(self) -> str:
         """The database URL, defaulting to a SQLite file in the data directory."""
         return self.database_url or f"sqlite:///{self.data_dir / 'protocomm.db'}"
+
+
+class InvalidSettings(ValueError):
+    """A ``PROTOCOMM_*`` variable the service cannot use; the message says which and why, in
+    one sentence (pydantic's own takes a paragraph per variable)."""
+
+
+def read_settings(**overrides: Any) -> Settings:
+    """``Settings`` from the environment, and ``overrides``.
+
+    Raises:
+        InvalidSettings: every variable that was refused, and why.
+    """
+    try:
+        return Settings(**overrides)
+    except ValidationError as exc:
+        raise InvalidSettings("; ".join(_problem(error) for error in exc.errors())) from exc
+    except ValueError as exc:  # pydantic-settings: a list or dict variable that is not JSON
+        found = re.search(r'field "(\w+)"', str(exc))
+        if found is None:
+            raise InvalidSettings(str(exc)) from exc
+        raise InvalidSettings(
+            f"PROTOCOMM_{found[1].upper()} is not JSON ({exc.__cause__}); write it as a JSON "
+            """list: '["..."]'"""
+        ) from exc
+
+
+def _problem(error: Any) -> str:
+    """One validation error as a clause that names its variable (never its value: it may be a
+    secret)."""
+    message = str(error["msg"]).removeprefix("Value error, ")
+    if not error["loc"]:  # a check across fields, which names them itself
+        return message
+    name = f"PROTOCOMM_{str(error['loc'][0]).upper()}"
+    return message if name in message else f"{name}: {message[:1].lower()}{message[1:]}"

@@ -10,6 +10,11 @@ answers a late request 408 before closing it; a response the client stops readin
 abandoned after a deadline too (nginx's ``send_timeout``). Its connection cap answers 503 with
 ``Retry-After`` in the service's JSON error shape (uvicorn's ``limit_concurrency`` answers
 plain text).
+
+Request headers are capped in size and number (431, then close). httptools, unlike h11, has
+no limit of its own: it joins a header's pieces in memory as they come, so one client's
+16 MiB of headers were read whole and answered, and eight 48 MiB ones at once took
+hundreds of MiB of a worker's memory.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ from uvicorn.protocols.http.httptools_impl import (
 )
 
 from app.config import Settings
-from app.middleware import send_json
+from app.middleware import ASGIApp, Receive, Scope, Send, send_json
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +51,8 @@ class ConnectionLimits:
     keep_alive_timeout_s: float
     send_timeout_s: float
     max_connections: int
+    max_header_bytes: int
+    max_headers: int
 
     @classmethod
     def from_settings(cls, settings: Settings) -> ConnectionLimits:
@@ -55,6 +62,8 @@ class ConnectionLimits:
             keep_alive_timeout_s=settings.keep_alive_timeout_s,
             send_timeout_s=settings.send_timeout_s,
             max_connections=settings.max_connections,
+            max_header_bytes=settings.max_header_bytes,
+            max_headers=settings.max_headers,
         )
 
     def uvicorn_kwargs(self) -> dict[str, Any]:
@@ -76,7 +85,8 @@ def _json_error(status: int, detail: str, extra: list[tuple[bytes, bytes]]) -> b
 
 
 class LimitedHttpProtocol(HttpToolsProtocol):
-    """uvicorn's HTTP/1.1 protocol with read deadlines and a connection cap (``limits``)."""
+    """uvicorn's HTTP/1.1 protocol with read deadlines, header caps and a connection cap
+    (``limits``)."""
 
     limits: ClassVar[ConnectionLimits]  # set on the subclass ConnectionLimits.uvicorn_kwargs makes
 
@@ -87,6 +97,7 @@ class LimitedHttpProtocol(HttpToolsProtocol):
         self.write_timer: TimerHandle | None = None
         self.running: RequestResponseCycle | None = None  # self.cycle: the latest parsed
         self.reading_headers = False
+        self.header_bytes: int | None = 0  # read since the last request ended; None: a body
 
     # The connection's life
 
@@ -115,6 +126,16 @@ class LimitedHttpProtocol(HttpToolsProtocol):
             self.write_timer.cancel()
             self.write_timer = None
 
+    def data_received(self, data: bytes) -> None:
+        # Counted before the parser sees them, checked after: headers that ended in ``data``
+        # were measured exactly by on_headers_complete. Headers still unfinished are cut off
+        # within one read (at most about 256 kB, asyncio's and uvloop's) past the cap.
+        if self.header_bytes is not None:
+            self.header_bytes += len(data)
+        super().data_received(data)
+        if self.header_bytes is not None and self.header_bytes > self.limits.max_header_bytes:
+            self._refuse_unfinished(431, self._too_large_detail())
+
     # Parser callbacks: headers, then body
 
     def on_message_begin(self) -> None:
@@ -125,14 +146,20 @@ class LimitedHttpProtocol(HttpToolsProtocol):
 
     def on_headers_complete(self) -> None:
         self.reading_headers = False
+        self.header_bytes = None
         self._arm(self.limits.body_timeout_s, self._body_late)
         # The connection itself is among self.connections.
         busy = len(self.connections) > self.limits.max_connections
-        self.app = self._too_busy if busy else self.config.loaded_app
+        oversized = self._oversized_headers()
+        if oversized is not None:
+            self.app = _refusal(431, oversized)
+        else:
+            self.app = self._too_busy if busy else self.config.loaded_app
         super().on_headers_complete()
 
     def on_message_complete(self) -> None:
         self._disarm()
+        self.header_bytes = 0
         super().on_message_complete()
 
     def _start_asgi_task(self, cycle: RequestResponseCycle, app: Any) -> None:
@@ -158,18 +185,38 @@ class LimitedHttpProtocol(HttpToolsProtocol):
         self.read_timer = None
         if self.transport.is_closing():
             return
-        # Answer a begun request, unless a response to an earlier (pipelined) one is on the
-        # wire; a connection that sent nothing at all is simply closed.
-        idle = self.cycle is None or self.cycle.response_complete
-        if self.reading_headers and idle:
-            log.info(
-                "closing %s: request headers not received within %g s",
-                self.client,
-                self.limits.header_timeout_s,
-            )
+        # A connection that sent nothing at all is simply closed.
+        if self.reading_headers:
             detail = f"the request headers did not arrive within {self.limits.header_timeout_s:g} s"
-            self.transport.write(_json_error(408, detail, self.server_state.default_headers))
+            self._refuse_unfinished(408, detail)
         self.transport.close()
+
+    def _refuse_unfinished(self, status: int, detail: str) -> None:
+        """Answer a request whose headers have not all arrived, and close its connection
+        (without the answer while a response to an earlier, pipelined request is on the
+        wire: it would be cut into)."""
+        if self.transport.is_closing():
+            return
+        log.info("closing %s: %s", self.client, detail)
+        if self.cycle is None or self.cycle.response_complete:
+            self.transport.write(_json_error(status, detail, self.server_state.default_headers))
+        self.transport.close()
+
+    # Header caps
+
+    def _too_large_detail(self) -> str:
+        return f"the request line and headers take more than {self.limits.max_header_bytes} bytes"
+
+    def _oversized_headers(self) -> str | None:
+        """Why the headers just parsed are refused (too many, too large), or None."""
+        if len(self.headers) > self.limits.max_headers:
+            return (
+                f"the request carries {len(self.headers)} headers, more than the "
+                f"{self.limits.max_headers} allowed"
+            )
+        # As sent: "name: value\r\n" per header; the request line is the URL and about 16 more.
+        size = len(self.url) + 16 + sum(len(name) + len(value) + 4 for name, value in self.headers)
+        return self._too_large_detail() if size > self.limits.max_header_bytes else None
 
     def _body_late(self) -> None:
         self.read_timer = None
@@ -214,3 +261,14 @@ class LimitedHttpProtocol(HttpToolsProtocol):
         )
         extra = [(b"connection", b"close"), (b"retry-after", b"%d" % BUSY_RETRY_AFTER_S)]
         await send_json(send, 503, json.dumps({"detail": detail}).encode(), extra)
+
+
+def _refusal(status: int, detail: str) -> ASGIApp:
+    """An ASGI app that answers ``status`` with ``detail`` and closes the connection."""
+    log.info("refused a request: %s", detail)
+    body = json.dumps({"detail": detail}).encode()
+
+    async def refuse(_scope: Scope, _receive: Receive, send: Send) -> None:
+        await send_json(send, status, body, [(b"connection", b"close")])
+
+    return refuse

@@ -20,7 +20,7 @@ from typing import Any, Self
 from alembic import command
 from alembic.config import Config
 from sqlalchemy import URL, Engine, create_engine, event, make_url, text
-from sqlalchemy.exc import InterfaceError, OperationalError
+from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError
 from sqlalchemy.orm import Session, sessionmaker
 
 log = logging.getLogger(__name__)
@@ -31,8 +31,8 @@ _PG_MIGRATION_LOCK = 727_274_001  # any constant; serializes migrations across r
 
 def make_engine(url: str) -> Engine:
     """An engine for ``url``; SQLite gets foreign keys and a busy timeout for several workers."""
-    if url.startswith("sqlite"):
-        path = url.split("///", 1)[-1]
+    if make_url(url).get_backend_name() == "sqlite":
+        path = make_url(url).database or ""  # sqlite:// and sqlite:///:memory: are in memory
         on_disk = bool(path) and path != ":memory:"
         if on_disk:
             Path(path).parent.mkdir(parents=True, exist_ok=True)
@@ -300,8 +300,10 @@ def open_database(url: str, upgrade: bool = True) -> Engine:
     """An engine for ``url`` whose database answers (and, with ``upgrade``, is migrated).
 
     Raises:
-        UnusableDatabase: PostgreSQL unreachable, a wrong password, an unknown role or
-            database; a SQLite file or directory the server may not write.
+        UnusableDatabase: a URL that is malformed, names another kind of database or a
+            driver that is not installed (see ``database_url``); PostgreSQL unreachable, a
+            wrong password, an unknown role or database; a SQLite file or directory the
+            server may not write, a file that is not a SQLite database.
 
     Example::
 
@@ -309,6 +311,7 @@ def open_database(url: str, upgrade: bool = True) -> Engine:
         # UnusableDatabase: the database at 127.0.0.1:5439 cannot be reached: connection
         # refused; is PostgreSQL running and listening there? (PROTOCOMM_DATABASE_URL)
     """
+    parsed = database_url(url)
     try:
         engine = make_engine(url)
         if upgrade:
@@ -316,12 +319,65 @@ def open_database(url: str, upgrade: bool = True) -> Engine:
         else:
             with engine.connect():
                 pass
-    except (OSError, OperationalError, InterfaceError) as exc:
-        raise UnusableDatabase(start_failure(make_url(url), exc)) from exc
+    except (OSError, DBAPIError) as exc:
+        raise UnusableDatabase(start_failure(parsed, exc)) from exc
     return engine
 
 
 _SETTING = "PROTOCOMM_DATABASE_URL"
+_URL_FORMS = "sqlite:///PATH or postgresql+psycopg://USER:PASSWORD@HOST:5432/DB"
+_BACKENDS = ("sqlite", "postgresql")
+
+
+def database_url(url: str) -> URL:
+    """``url`` parsed, when it names a database the service can use: SQLite or PostgreSQL
+    through a synchronous driver that is installed.
+
+    Raises:
+        UnusableDatabase: what is wrong with ``url``, which is shown with its password
+            hidden.
+
+    Example::
+
+        database_url("mysql://app@db.internal/study")
+        # UnusableDatabase: PROTOCOMM_DATABASE_URL ('mysql://app@db.internal/study') names a
+        # mysql database; the service uses sqlite:///PATH or postgresql+psycopg://...
+    """
+    shown = f"{_SETTING} ({_without_password(url)!r})"
+    try:
+        parsed = make_url(url)
+    except (ArgumentError, ValueError) as exc:
+        # make_url's only ValueError is int() of the port.
+        why = "its port is not a number" if isinstance(exc, ValueError) else "no scheme://"
+        raise UnusableDatabase(
+            f"{shown} is not a database URL ({why}); write it as {_URL_FORMS}"
+        ) from exc
+    backend = parsed.get_backend_name()
+    if backend not in _BACKENDS:
+        raise UnusableDatabase(f"{shown} names a {backend} database; the service uses {_URL_FORMS}")
+    driver = parsed.drivername.partition("+")[2]  # empty: the dialect's default
+    try:
+        dialect = parsed.get_dialect()
+        driver = driver or dialect.driver
+        dialect.import_dbapi()
+    except (NoSuchModuleError, ImportError) as exc:
+        raise UnusableDatabase(
+            f"{shown} asks for the {backend} driver {driver!r}, which is not installed; "
+            f"write it as {_URL_FORMS} (psycopg comes with the service)"
+        ) from exc
+    if dialect.is_async:
+        raise UnusableDatabase(
+            f"{shown} asks for {driver}, an asyncio driver the service cannot use; "
+            f"write it as {_URL_FORMS}"
+        )
+    return parsed
+
+
+def _without_password(url: str) -> str:
+    """``url`` with what stands between ``user:`` and ``@`` starred out."""
+    return re.sub(r"(://[^:/@]*):[^@]*@", r"\1:***@", url, count=1)
+
+
 _PG_CAUSES: list[tuple[str, str]] = [
     # (pattern in libpq's message, the sentence after "the database at HOST:PORT ")
     (
@@ -358,6 +414,10 @@ _PG_CAUSES: list[tuple[str, str]] = [
 ]
 
 
+_NOT_SQLITE = ("file is not a database", "database disk image is malformed")
+"""sqlite3's messages for a file that is not (or no longer) a SQLite database."""
+
+
 def start_failure(url: URL, exc: BaseException) -> str:
     """One sentence saying why ``url``'s database cannot be used and what to check."""
     cause = getattr(exc, "orig", None) or exc
@@ -381,6 +441,12 @@ def start_failure(url: URL, exc: BaseException) -> str:
 
 
 def _sqlite_failure(path: str, cause: BaseException) -> str:
+    if isinstance(cause, sqlite3.DatabaseError) and str(cause) in _NOT_SQLITE:
+        return (
+            f"the file {path} is not a SQLite database ({cause}): it holds something else, "
+            f"or is encrypted or damaged; set {_SETTING} to the service's database file, or "
+            "to a path where none exists yet"
+        )
     folder = os.path.dirname(os.path.abspath(path))
     if isinstance(cause, OSError):
         what = f"{(cause.strerror or str(cause)).lower()} on {cause.filename or path}"

@@ -25,10 +25,11 @@ from fastapi.openapi.docs import get_redoc_html, get_swagger_ui_html
 from fastapi.responses import FileResponse, HTMLResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from fastapi.templating import Jinja2Templates
-from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
+from starlette.exceptions import HTTPException
+from starlette.routing import BaseRoute, Match, Mount
 
 from app import db, middleware
-from app.config import Settings
+from app.config import Settings, read_settings
 from app.cors import ApiCORS
 from app.deps import LoginRequired, login_redirect
 from app.middleware import ASGIApp, Message, Receive, Scope, Send
@@ -65,8 +66,12 @@ cached."""
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
-    """Build the service for ``settings`` (default: read from ``PROTOCOMM_*`` variables)."""
-    settings = settings or Settings()
+    """Build the service for ``settings`` (default: read from ``PROTOCOMM_*`` variables).
+
+    Raises:
+        app.config.InvalidSettings, app.db.UnusableDatabase: one sentence each.
+    """
+    settings = settings or read_settings()
     torch.set_num_threads(settings.resolved_torch_threads)
     engine = db.open_database(settings.resolved_database_url, upgrade=settings.auto_migrate)
     sessions = db.session_factory(engine)
@@ -112,8 +117,9 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(HeadAsGet)
     if settings.cors_origins:  # around every layer that answers, so refusals carry it too
         app.add_middleware(ApiCORS, origins=settings.cors_origins)
-    if settings.trusted_proxies:  # outermost: every layer sees the real client and scheme
-        app.add_middleware(ProxyHeadersMiddleware, trusted_hosts=settings.trusted_proxies)
+    # Outermost: every layer sees the real client and scheme, and no forwarded host but a
+    # trusted proxy's (with none trusted, it only drops X-Forwarded-Host).
+    app.add_middleware(middleware.ForwardedHeaders, trusted_hosts=settings.trusted_proxies)
     # Everything loaded so far (models, teams, features: millions of objects) lives as long
     # as the process; left to the collector, each full collection walked all of it and
     # stalled every request for hundreds of milliseconds (the load benchmark's p99).
@@ -305,6 +311,33 @@ def _error_items(exc: RequestValidationError) -> list[ErrorItem]:
     return items
 
 
+PROBED_METHODS = ("DELETE", "GET", "PATCH", "POST", "PUT")
+"""The methods the service's routes use, tried one by one for a 405's ``Allow``."""
+
+
+def path_methods(routes: list[BaseRoute], scope: Scope) -> set[str]:
+    """Every method that ``scope``'s path answers, HEAD wherever GET (HeadAsGet).
+
+    Starlette's 405 lists only the methods of the first route of the path, so ``GET
+    /api/v1/studies`` and ``POST /api/v1/studies``, two routes, each named only its own.
+    The routes are asked whether they take each method, so included routers and path
+    parameters match as they do for a request.
+    """
+    # A mount's app sees its own root_path; the app's is kept in app_root_path.
+    root_path = scope.get("app_root_path", scope.get("root_path", ""))
+    methods = set()
+    for method in PROBED_METHODS:
+        probe = {"type": "http", "path": scope["path"], "root_path": root_path, "method": method}
+        for route in routes:
+            match, _ = route.matches(probe)
+            if isinstance(route, Mount) and match != Match.NONE:
+                return {"GET", "HEAD"}  # the mounts are StaticFiles: they read, nothing else
+            if match == Match.FULL:
+                methods.add(method)
+                break
+    return methods | {"HEAD"} if "GET" in methods else methods
+
+
 def _install_error_handlers(app: FastAPI) -> None:
     def answer(request: Request, status: int, detail: str, errors: list[ErrorItem]) -> Response:
         if _wants_json(request):
@@ -323,6 +356,14 @@ def _install_error_handlers(app: FastAPI) -> None:
     @app.exception_handler(ServiceError)
     async def service_error(request: Request, exc: ServiceError) -> Response:
         return answer(request, exc.status, str(exc), [])
+
+    @app.exception_handler(405)
+    async def method_not_allowed(request: Request, exc: HTTPException) -> Response:
+        allowed = ", ".join(sorted(path_methods(app.router.routes, request.scope)))
+        detail = f"{request.method} is not allowed here; {request.url.path} answers {allowed}"
+        response = answer(request, 405, detail, [])
+        response.headers["Allow"] = allowed
+        return response
 
     @app.exception_handler(RequestValidationError)
     async def invalid_request(request: Request, exc: RequestValidationError) -> Response:

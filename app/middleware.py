@@ -16,6 +16,7 @@ from urllib.parse import urlsplit
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse, Response
 from sqlalchemy.exc import DataError, InterfaceError, OperationalError
+from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 from app.services.auth import COOKIE
 
@@ -138,12 +139,13 @@ def _origin_of(value: str) -> str:
 class CrossSiteGuard:
     """Refuse (403) cross-site form posts to the experimenters' pages (CSRF).
 
-    A state-changing request to ``/admin/...`` (login included), or one to the API that is
-    authenticated by the admin cookie rather than a bearer token, must not come from another
-    site: browsers mark it with ``Sec-Fetch-Site: cross-site`` or an ``Origin``/``Referer``
-    naming another host, and such requests are refused. Together with the SameSite=Strict
-    cookie this is the OWASP "verify origin with standard headers" defence. Requests with
-    none of these headers are not from a browser and cannot carry a victim's cookie.
+    A state-changing request to ``/admin/...`` (login included), or one to the API that
+    carries the admin cookie, must not come from another site: browsers mark it with
+    ``Sec-Fetch-Site: cross-site`` or an ``Origin``/``Referer`` naming another host, and such
+    requests are refused. Together with the SameSite=Strict cookie this is the OWASP "verify
+    origin with standard headers" defence. Requests with none of these headers are not from
+    a browser and cannot carry a victim's cookie. The host is the ``Host`` header, or
+    ``X-Forwarded-Host`` where ``ForwardedHeaders`` left it (from a trusted proxy).
     """
 
     def __init__(self, app: ASGIApp) -> None:
@@ -162,10 +164,10 @@ class CrossSiteGuard:
         path: str = scope["path"]
         if path == "/admin" or path.startswith("/admin/"):
             return True
-        headers = dict(scope["headers"])
-        cookie = headers.get(b"cookie", b"").decode("latin-1")
-        bearer = headers.get(b"authorization", b"").lower().startswith(b"bearer ")
-        return path.startswith("/api/") and f"{COOKIE}=" in cookie and not bearer
+        # With the cookie, a bearer header does not exempt a request: the cookie is checked
+        # first (app.deps.authenticate), and a page's script can add any bearer header.
+        cookie = dict(scope["headers"]).get(b"cookie", b"").decode("latin-1")
+        return path.startswith("/api/") and f"{COOKIE}=" in cookie
 
     @staticmethod
     def _cross_site(headers: dict[str, str]) -> bool:
@@ -179,6 +181,25 @@ class CrossSiteGuard:
             return True
         origin = _origin_of(claimed)
         return not origin or origin.split("://", 1)[1] != host.lower()
+
+
+class ForwardedHeaders:
+    """uvicorn's ProxyHeadersMiddleware (``X-Forwarded-For`` and ``-Proto`` from the trusted
+    proxies only), which also drops ``X-Forwarded-Host`` from everyone else: the CSRF check
+    compares a request's ``Origin`` with it, so a client naming its own would pass."""
+
+    def __init__(self, app: ASGIApp, trusted_hosts: list[str]) -> None:
+        # The ignores: uvicorn types the ASGI messages in full, this module as mappings.
+        self.proxy = ProxyHeadersMiddleware(app, trusted_hosts)  # type: ignore[arg-type]
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        headers = scope.get("headers", ())
+        if any(name == b"x-forwarded-host" for name, _ in headers):
+            client = scope.get("client")
+            if (client[0] if client else None) not in self.proxy.trusted_hosts:
+                kept = [(name, value) for name, value in headers if name != b"x-forwarded-host"]
+                scope = {**scope, "headers": kept}
+        await self.proxy(scope, receive, send)  # type: ignore[arg-type]
 
 
 class SecurityHeaders:

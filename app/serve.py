@@ -28,7 +28,7 @@ from typing import Any
 import uvicorn
 
 from agents.errors import UsageError
-from app.config import Settings
+from app.config import InvalidSettings, read_settings
 from app.connection_limits import ConnectionLimits
 
 log = logging.getLogger(__name__)
@@ -47,7 +47,7 @@ class ServeOptions:
     """Read deadlines and the connection cap; None: from the ``PROTOCOMM_*`` settings."""
 
     def uvicorn_kwargs(self) -> dict[str, Any]:
-        limits = self.limits or ConnectionLimits.from_settings(Settings())
+        limits = self.limits or ConnectionLimits.from_settings(read_settings())
         return {
             "factory": True,
             "log_level": self.log_level,
@@ -64,16 +64,16 @@ class StartFailure(UsageError):
     a setting, a database it cannot use)."""
 
 
-def _settings() -> Settings:
+def _limits() -> ConnectionLimits:
     try:
-        return Settings()
-    except ValueError as exc:  # pydantic's ValidationError: a bad PROTOCOMM_* variable
+        return ConnectionLimits.from_settings(read_settings())
+    except InvalidSettings as exc:
         raise StartFailure(str(exc)) from exc
 
 
 def _loaded(config: uvicorn.Config) -> uvicorn.Config:
     """``config`` with its app built (database, secrets, models). The app factory's
-    start-up checks raise ValueErrors with one sentence (bad settings,
+    start-up checks raise ValueErrors with one sentence (app.config.InvalidSettings,
     app.db.UnusableDatabase); they become StartFailures, without a traceback."""
     try:
         config.load()
@@ -86,16 +86,20 @@ def serve(options: ServeOptions) -> None:
     """Serve until stopped; each worker sizes its torch threads by ``WEB_CONCURRENCY``."""
     if options.workers < 1:
         raise StartFailure(f"--workers must be at least 1, got {options.workers}")
+    if not 1 <= options.port <= 65535:
+        raise StartFailure(f"--port must be 1 to 65535, got {options.port}")
     os.environ["WEB_CONCURRENCY"] = str(options.workers)
     if options.limits is None:
-        options = replace(options, limits=ConnectionLimits.from_settings(_settings()))
+        options = replace(options, limits=_limits())
+    # Before the app loads (seconds): uvicorn finds a taken port or an unknown host only
+    # after, and says so in a log line with exit status 3.
+    _refuse_a_taken_port(options.host, options.port)
     if options.workers == 1:
         config = uvicorn.Config(
             APP, host=options.host, port=options.port, **options.uvicorn_kwargs()
         )
         uvicorn.Server(_loaded(config)).run()
         return
-    _refuse_a_taken_port(options.host, options.port)
     sockets = [_listening_socket(options.host, options.port) for _ in range(options.workers)]
     supervisor = Supervisor(sockets, options)
     signal.signal(signal.SIGTERM, supervisor.stop)

@@ -3,6 +3,8 @@ listener picks among k pictures, or its speaker's token is drawn on a map."""
 
 from __future__ import annotations
 
+import math
+
 from fastapi import APIRouter, Request
 from fastapi.concurrency import run_in_threadpool
 from pydantic import BaseModel, ConfigDict, Field
@@ -61,15 +63,20 @@ async def choose(
     body: ChooseRequest, request: Request, res: ResourcesDep, client: ApiClientDep
 ) -> ChooseResponse:
     """Which of k pictures (2 to 10) a caption describes, by a team's listener, which hears
-    every pair of pictures in both orders (as in the live game); counts one caption."""
-    charge(request, client, 1)
+    every pair of pictures in both orders (as in the live game); counts k(k-1)/2 captions
+    against the quotas, one per pair heard, as that many predicts would."""
+    charge(request, client, math.comb(len(body.image_ids), 2))
     answer = await turns.choose(res, body.caption, body.image_ids, body.team, client.fair_share)
     return ChooseResponse(**vars(answer))
 
 
 @router.post("/api/v1/speaker/map")
-async def speaker_map(body: MapRequest, res: ResourcesDep, _: ApiClientDep) -> MapResponse:
+async def speaker_map(
+    body: MapRequest, request: Request, res: ResourcesDep, client: ApiClientDep
+) -> MapResponse:
     """A team's token about the target picture, drawn on a map of its class tokens that
-    leaves every candidate's class (and the team's held-out classes) unlabeled."""
+    leaves every candidate's class (and the team's held-out classes) unlabeled; counts one
+    against the quotas."""
+    charge(request, client, 1)
     drawn = await run_in_threadpool(turns.speaker_map, res, body.team, body.image_ids, body.target)
     return MapResponse(**vars(drawn))

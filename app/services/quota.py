@@ -1,6 +1,8 @@
 """Caption quotas of the listener, embed API: captions per key and per address, in a window.
 
-A batch of 256 captions counts 256. The counts live in the ``limits`` storage named by
+The unit is a caption heard over one pair of pictures (or embedded): a predict counts 1, a
+batch of 256 captions 256, a choose among k pictures k(k-1)/2 (its listener hears every
+pair), and a speaker map 1. The counts live in the ``limits`` storage named by
 ``PROTOCOMM_QUOTA_STORAGE``: ``memory://`` (the default) counts in each worker process on
 its own, ``redis://host:6379`` shares the counts among every worker and replica.
 """
@@ -64,8 +66,9 @@ class CaptionQuota:
         self._limiter = MovingWindowRateLimiter(storage_from_string(storage))
 
     def charge(self, client: ApiClient, captions: int) -> None:
-        """Count ``captions`` against ``client``'s quotas, or count nothing and raise
-        ``QuotaExceeded`` (``Invalid`` when one request alone is more than a quota allows)."""
+        """Count ``captions`` (units, as the module says) against ``client``'s quotas, or
+        count nothing and raise ``QuotaExceeded`` (``Invalid`` when one request alone is
+        more than a quota allows)."""
         if client.key == ADMIN:
             return
         rates = [(rate, "address", client.address) for rate in self.per_address]
@@ -74,8 +77,9 @@ class CaptionQuota:
         for rate, kind, _ in rates:
             if captions > rate.amount:
                 raise Invalid(
-                    f"this request carries {captions} captions, more than the quota of "
-                    f"{rate} per {kind} allows at once: send at most {rate.amount}"
+                    f"this request counts {captions} captions (one per caption and pair of "
+                    f"pictures heard), more than the quota of {rate} per {kind} allows at "
+                    f"once: send at most {rate.amount}"
                 )
         for rate, kind, who in rates:
             if not self._limiter.test(rate, kind, who, cost=captions):

@@ -8,15 +8,16 @@ from contextlib import contextmanager
 from sqlalchemy.orm import Session
 
 from app import db
-from app.config import Settings
+from app.config import Settings, read_settings
 from app.services.resources import Resources
 
 
 @contextmanager
 def service_session(settings: Settings | None = None) -> Iterator[tuple[Session, Resources]]:
     """A session on the configured (migrated) database and the installed resources."""
-    settings = settings or Settings(preload_embedder=False)
-    # Raises db.UnusableDatabase (one sentence, exit 2 in the CLI) for a database it cannot use.
+    # Raises InvalidSettings or db.UnusableDatabase (one sentence, exit 2 in the CLI) for
+    # a setting or a database it cannot use.
+    settings = settings or read_settings(preload_embedder=False)
     engine = db.open_database(settings.resolved_database_url, upgrade=settings.auto_migrate)
     try:
         res = Resources.load(settings)

@@ -142,6 +142,32 @@ def test_caption_quota_per_address_counts_every_caption(
     assert http.get("/images/test-00001.png").status_code == 200  # images carry no captions
 
 
+def test_a_choose_counts_each_pair_of_pictures_and_a_map_counts_one(
+    make_client: MakeClient, teams: dict[str, str]
+) -> None:
+    """A choose's listener hears every pair of its k pictures: it counted one caption, so a
+    flood of 10-picture chooses did 45 predicts' work per unit of quota (and pushed a lone
+    predict to 1.1 s p99); a speaker map counted nothing."""
+    ten = [f"test-{i:05d}" for i in range(0, 80, 8)]  # one picture of each class
+    choose = {"caption": "a red truck", "image_ids": ten, "team": teams["zero-shot"]}
+    drawn = {"team": teams["human"], "image_ids": ten[:2], "target": 0}
+    http = make_client(caption_quota_per_address="50/minute")
+    assert http.post("/api/v1/listener/choose", json=choose).status_code == 200  # 45
+    three = {**choose, "image_ids": ten[:3]}
+    assert http.post("/api/v1/listener/choose", json=three).status_code == 200  # 3 pairs: 48
+    assert http.post("/api/v1/speaker/map", json=drawn).status_code == 200  # 49
+    assert http.post("/api/v1/speaker/map", json=drawn).status_code == 200  # 50
+    refused = http.post("/api/v1/speaker/map", json=drawn)
+    assert refused.status_code == 429 and "per address" in refused.json()["detail"]
+    pair = {**choose, "image_ids": ten[:2]}
+    assert http.post("/api/v1/listener/choose", json=pair).status_code == 429
+    # A 10-picture choose is more than a quota of 44 allows at once.
+    small = make_client(caption_quota_per_address="44/minute")
+    too_big = small.post("/api/v1/listener/choose", json=choose)
+    assert too_big.status_code == 422
+    assert too_big.json()["detail"].startswith("this request counts 45 captions")
+
+
 def test_caption_quota_per_key_is_each_keys_own_and_the_admin_has_none(
     make_client: MakeClient, teams: dict[str, str]
 ) -> None:

@@ -4,6 +4,7 @@ favicon, and HEAD answers wherever GET does."""
 from __future__ import annotations
 
 import re
+from collections import defaultdict
 from io import BytesIO
 from pathlib import Path
 
@@ -108,15 +109,17 @@ def _get_paths(client: TestClient, examples: dict[str, str]) -> list[str]:
             files_there = sorted(p for p in Path(files.directory).iterdir() if p.is_file())
             paths.extend(f"{route.path}/{file.name}" for file in files_there)
         elif "GET" in (route.methods or ()):
-            template = route.path_format
-            if template in examples:
-                paths.append(examples[template])
-                continue
-            names = re.findall(r"{(\w+)}", template)
-            missing = [n for n in names if n not in examples]
-            assert not missing, f"add an example value for {missing} of {template}"
-            paths.append(template.format(**{n: examples[n] for n in names}))
+            paths.append(_concrete_path(route.path_format, examples))
     return paths
+
+
+def _concrete_path(template: str, examples: dict[str, str]) -> str:
+    if template in examples:
+        return examples[template]
+    names = re.findall(r"{(\w+)}", template)
+    missing = [n for n in names if n not in examples]
+    assert not missing, f"add an example value for {missing} of {template}"
+    return template.format(**{n: examples[n] for n in names})
 
 
 def test_head_answers_wherever_get_does(
@@ -140,3 +143,27 @@ def test_head_on_a_post_only_route_is_refused_like_get(client: TestClient) -> No
     got, head = client.get("/api/v1/embed"), client.head("/api/v1/embed")
     assert head.status_code == got.status_code == 405
     assert head.headers["allow"] == got.headers["allow"]
+
+
+def test_a_405_allows_every_method_of_its_path(
+    client: TestClient, admin: dict[str, str], teams: dict[str, str]
+) -> None:
+    """Starlette's 405 named the methods of the path's first route only: a PATCH to
+    /api/v1/studies (GET and POST, two routes) was told `Allow: POST`."""
+    examples = {**_example_paths(client, admin, teams), "key_id": "0123456789ab"}
+    declared: dict[str, set[str]] = defaultdict(set)
+    for route in iter_route_contexts(client.app.routes):  # type: ignore[attr-defined]
+        if not isinstance(route.original_route, Mount) and route.methods:
+            declared[route.path_format] |= set(route.methods)
+    assert declared["/api/v1/studies"] == {"GET", "POST"}
+    for template, methods in declared.items():
+        path = _concrete_path(template, examples)
+        refused = next(m for m in ("PUT", "DELETE", "PATCH", "POST", "GET") if m not in methods)
+        response = client.request(refused, path, headers=admin)
+        allowed = methods | {"HEAD"} if "GET" in methods else methods
+        assert response.status_code == 405, (refused, path)
+        assert response.headers["allow"] == ", ".join(sorted(allowed)), (refused, path)
+    studies = client.patch("/api/v1/studies", headers=admin).json()["detail"]
+    assert studies == "PATCH is not allowed here; /api/v1/studies answers GET, HEAD, POST"
+    static = client.post("/static/style.css")
+    assert static.status_code == 405 and static.headers["allow"] == "GET, HEAD"

@@ -16,11 +16,20 @@ from sqlalchemy import select
 from study_helpers import ADMIN_TOKEN, CHOICE, TRIAL_FORM, create_study
 
 from agents import data
+from app.config import Settings
+from app.main import create_app
 from app.models import Trial
 from app.services.auth import COOKIE, DEVICE_COOKIE
 from app.services.throttle import LoginThrottle
 
 PARAMS = {"study_id": "1", "what": "responses", "key_id": "0123456789ab"}
+
+STUDY_SPEC = {
+    "name": "x",
+    "kind": "token",
+    "completion_code": "C",
+    "conditions": [{"name": "A", "baseline": True}],
+}
 
 
 def _admin_routes(client: TestClient) -> list[tuple[str, str]]:
@@ -106,14 +115,8 @@ def test_admin_forms_refuse_cross_site_posts(client: TestClient, admin: dict[str
             response = client.post(path, data=body, headers=headers, follow_redirects=False)
             assert response.status_code == 403, (path, headers)
             assert "cross-site" in response.json()["detail"]
-        # The JSON API too, when the browser's cookie (not a bearer token) would authenticate.
-        spec = {
-            "name": "x",
-            "kind": "token",
-            "completion_code": "C",
-            "conditions": [{"name": "A", "baseline": True}],
-        }
-        assert client.post("/api/v1/studies", json=spec, headers=headers).status_code == 403
+        # The JSON API too, when the browser's cookie would authenticate.
+        assert client.post("/api/v1/studies", json=STUDY_SPEC, headers=headers).status_code == 403
     assert client.get("/api/v1/studies", headers=admin).json() == []
     # Login CSRF: a foreign page cannot log a browser in either.
     evil_login = client.post(
@@ -125,15 +128,52 @@ def test_admin_forms_refuse_cross_site_posts(client: TestClient, admin: dict[str
     response = client.post("/admin/studies", data=form, headers=same, follow_redirects=False)
     assert response.status_code == 303
     # Bearer clients are not browsers: no Origin needed, and a foreign one does not matter.
-    spec = {
-        "name": "x",
-        "kind": "token",
-        "completion_code": "C",
-        "conditions": [{"name": "A", "baseline": True}],
-    }
     client.cookies.clear()
     with_bearer = {**admin, "Origin": "https://elsewhere.example"}
-    assert client.post("/api/v1/studies", json=spec, headers=with_bearer).status_code == 201
+    assert client.post("/api/v1/studies", json=STUDY_SPEC, headers=with_bearer).status_code == 201
+
+
+def test_the_admin_cookie_is_guarded_even_beside_a_bearer_header(
+    client: TestClient, admin: dict[str, str]
+) -> None:
+    """The cookie authenticates before a bearer header is looked at, and a page's script may
+    add any bearer header to a request its browser sends with the cookie."""
+    assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
+    for bearer in ("Bearer anything", f"Bearer {ADMIN_TOKEN}"):
+        hostile = {"Authorization": bearer, "Origin": "https://evil.example"}
+        response = client.post("/api/v1/studies", json=STUDY_SPEC, headers=hostile)
+        assert response.status_code == 403, bearer
+        assert "cross-site" in response.json()["detail"]
+    same = {**admin, "Origin": "http://testserver"}
+    assert client.post("/api/v1/studies", json=STUDY_SPEC, headers=same).status_code == 201
+
+
+@pytest.mark.parametrize(
+    ("peer", "trusted"), [("203.0.113.9", False), ("10.1.2.3", True)], ids=["client", "proxy"]
+)
+def test_a_forwarded_host_is_believed_only_from_a_trusted_proxy(
+    settings: Settings, embedder: object, peer: str, trusted: bool
+) -> None:
+    """Origin is compared with X-Forwarded-Host (the host a proxy was asked for) only when the
+    connection comes from PROTOCOMM_TRUSTED_PROXIES; anyone else naming its own site there
+    is compared with Host, and refused."""
+    app = create_app(settings.model_copy(update={"trusted_proxies": ["10.0.0.0/8"]}))
+    app.state.resources._embedder = embedder
+    with TestClient(app, client=(peer, 50000)) as http:
+        assert http.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
+        form = {"name": "F", "kind": "token", "conditions": "A = baseline", "completion_code": "C"}
+        evil = {"Origin": "https://evil.example", "X-Forwarded-Host": "evil.example"}
+        response = http.post("/admin/studies", data=form, headers=evil, follow_redirects=False)
+        assert response.status_code == (303 if trusted else 403)
+        # Behind the proxy, the page the form came from is the proxy's host.
+        proxied = {"Origin": "https://study.example.org", "X-Forwarded-Host": "study.example.org"}
+        response = http.post("/admin/studies", data=form, headers=proxied, follow_redirects=False)
+        assert response.status_code == (303 if trusted else 403)
+        # Direct, the Host header is the site.
+        direct = {"Origin": "http://testserver"}
+        response = http.post("/admin/studies", data=form, headers=direct, follow_redirects=False)
+        assert response.status_code == 303
+    app.state.engine.dispose()
 
 
 def _set_cookies(response: httpx.Response) -> dict[str, str]:

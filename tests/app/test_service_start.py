@@ -220,6 +220,12 @@ def _read_only_sqlite_directory(tmp_path: Path) -> str:
     return f"sqlite:///{_unwritable_directory(tmp_path) / 'study.db'}"
 
 
+def _not_a_sqlite_file(tmp_path: Path) -> str:
+    notes = tmp_path / "notes.db"
+    notes.write_text("a text file, not a database\n" * 100)
+    return f"sqlite:///{notes}"
+
+
 START_FAILURES = [
     pytest.param(_closed_port, "cannot be reached: connection refused", id="closed-port"),
     pytest.param(
@@ -236,6 +242,24 @@ START_FAILURES = [
         "cannot write the SQLite database",
         id="read-only-sqlite-directory",
     ),
+    # These gave tracebacks (and exit 1), or an int() error for the port.
+    pytest.param(_not_a_sqlite_file, "notes.db is not a SQLite database", id="not-sqlite"),
+    pytest.param(
+        lambda _: "postgresql://:bad",
+        "('postgresql://:bad') is not a database URL (its port is not a number)",
+        id="malformed-url",
+    ),
+    pytest.param(
+        lambda _: "mysql://u:secret@db.example/study",
+        "('mysql://u:***@db.example/study') names a mysql database; the service uses sqlite",
+        id="mysql",
+    ),
+    pytest.param(lambda _: "foo://", "('foo://') names a foo database", id="unknown-scheme"),
+    pytest.param(
+        lambda _: "postgresql+nosuchdriver://u@127.0.0.1/test",
+        "asks for the postgresql driver 'nosuchdriver', which is not installed",
+        id="unknown-driver",
+    ),
 ]
 
 
@@ -249,12 +273,13 @@ def _start_env(tmp_path: Path, url: str) -> dict[str, str]:
     }
 
 
-def _assert_one_sentence(stderr: str, expected: str) -> None:
+def _assert_one_sentence(stderr: str, expected: str, names: str = "PROTOCOMM_DATABASE_URL") -> None:
     assert "Traceback" not in stderr, stderr
     lines = stderr.strip().splitlines()
     assert len(lines) == 1, stderr
     assert lines[0].startswith("protocomm: error: ") and expected in lines[0], stderr
-    assert "PROTOCOMM_DATABASE_URL" in lines[0]
+    assert names in lines[0]
+    assert "secret" not in lines[0]  # a password is never repeated
 
 
 @pytest.mark.parametrize(("database", "expected"), START_FAILURES)
@@ -287,6 +312,8 @@ def test_serve_names_why_the_database_cannot_be_used(
             2,
             id="read-only-sqlite-directory-2-workers",
         ),
+        pytest.param(_not_a_sqlite_file, "is not a SQLite database", 2, id="not-sqlite-2-workers"),
+        pytest.param(lambda _: "mysql://u@h/db", "names a mysql database", 1, id="mysql-process"),
     ],
 )
 def test_serve_process_exits_2_with_the_cause(
@@ -306,6 +333,87 @@ def test_serve_process_exits_2_with_the_cause(
     )
     assert done.returncode == 2, done.stderr
     _assert_one_sentence(done.stderr, expected)
+
+
+@pytest.mark.parametrize(
+    ("variables", "args", "expected", "names"),
+    [
+        pytest.param(
+            {"PROTOCOMM_THREADS": "0", "PROTOCOMM_API_ACCESS": "everyone"},
+            [],
+            "PROTOCOMM_API_ACCESS: input should be 'open' or 'keys'; PROTOCOMM_THREADS: input "
+            "should be greater than or equal to 1",
+            "PROTOCOMM_THREADS",
+            id="bad-settings",
+        ),
+        pytest.param(
+            {"PROTOCOMM_TRUSTED_PROXIES": "127.0.0.1"},
+            [],
+            "PROTOCOMM_TRUSTED_PROXIES is not JSON",
+            "PROTOCOMM_TRUSTED_PROXIES",
+            id="setting-not-json",
+        ),
+        pytest.param({}, ["--port", "99999"], "--port must be 1 to 65535", "--port", id="port"),
+        pytest.param(
+            {},
+            ["--host", "no-such-host.invalid"],
+            "cannot listen on no-such-host.invalid:",
+            "no-such-host.invalid",
+            id="unknown-host",
+        ),
+    ],
+)
+def test_serve_names_a_bad_setting_port_or_host(
+    variables: dict[str, str],
+    args: list[str],
+    expected: str,
+    names: str,
+    tmp_path: Path,
+    capfd: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """pydantic's paragraphs per variable, and uvicorn's own log line with exit status 3 for
+    a port or host it cannot bind, become one sentence and exit 2."""
+    from app import cli
+
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    for name, value in {**_start_env(tmp_path, url), **variables}.items():
+        monkeypatch.setenv(name, value)
+    monkeypatch.setenv("WEB_CONCURRENCY", "1")
+    assert cli.main(["serve", "--port", str(free_port()), "--log-level", "warning", *args]) == 2
+    _assert_one_sentence(capfd.readouterr().err, expected, names)
+
+
+def test_serve_with_one_worker_refuses_a_taken_port(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from app import cli
+
+    for name, value in _start_env(tmp_path, f"sqlite:///{tmp_path / 'study.db'}").items():
+        monkeypatch.setenv(name, value)
+    monkeypatch.setenv("WEB_CONCURRENCY", "1")
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        assert cli.main(["serve", "--port", str(port), "--log-level", "warning"]) == 2
+    expected = f"cannot listen on 127.0.0.1:{port}: Address already in use"
+    _assert_one_sentence(capfd.readouterr().err, expected, expected)
+
+
+def test_other_commands_name_a_bad_setting_or_database(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """`protocomm pilot` (and evaluate-captions) open the database through the same checks."""
+    from app import cli
+
+    for name, value in _start_env(tmp_path, "mysql://u@h/db").items():
+        monkeypatch.setenv(name, value)
+    assert cli.main(["pilot", "1"]) == 2
+    _assert_one_sentence(capfd.readouterr().err, "names a mysql database")
+    monkeypatch.setenv("PROTOCOMM_THREADS", "none")
+    assert cli.main(["pilot", "1"]) == 2
+    _assert_one_sentence(capfd.readouterr().err, "PROTOCOMM_THREADS: input should be", "")
 
 
 @pytest.fixture(scope="module")

@@ -3,16 +3,19 @@
 The issue's probes as written: 50 slowloris sockets, and 13 requests that declare a
 900 kB body and send 9 bytes, used to stay open for good. Each must now be answered 408
 and closed within its deadline while a normal client keeps getting answers; idle
-connections are closed; one request past the connection cap gets 503.
+connections are closed; one request past the connection cap gets 503; headers past the
+caps (16 MiB of them, 10,000 of them) get 431.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import socket
 import time
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
@@ -283,3 +286,74 @@ def test_a_request_past_the_connection_cap_gets_503_with_retry_after(
     assert over.headers["connection"] == "close"
     assert over.json() == {"detail": "the server has more than 5 open connections; retry in 1 s"}
     assert after.status_code == 200
+
+
+# --- header caps: 431 and a closed connection ----------------------------------------------
+
+MIB = 1 << 20
+
+
+def _send_and_read(port: int, raw: bytes) -> tuple[bytes, bool]:
+    """Send ``raw`` (as much as the server takes) and read until the server closes; returns
+    (what it sent back, whether it closed within 10 s). A blocking socket: what arrived
+    before a reset stays readable, which asyncio's streams do not promise."""
+    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
+        with contextlib.suppress(ConnectionError):  # the server closes mid-send
+            for start in range(0, len(raw), MIB):
+                sock.sendall(raw[start : start + MIB])
+        reply = b""
+        try:
+            while chunk := sock.recv(65536):
+                reply += chunk
+        except ConnectionError:
+            pass
+        except TimeoutError:
+            return reply, False
+        return reply, True
+
+
+def _get_with(headers: list[tuple[bytes, bytes]], close: bool = True) -> bytes:
+    lines = [b"GET /health HTTP/1.1", b"host: 127.0.0.1"]
+    lines += [b"%s: %s" % header for header in headers]
+    lines += [b"connection: close"] if close else []
+    return b"\r\n".join(lines) + b"\r\n\r\n"
+
+
+def _statuses(reply: bytes) -> list[int]:
+    return [int(part.split(b" ", 1)[0]) for part in reply.split(b"HTTP/1.1 ")[1:]]
+
+
+def test_oversized_request_headers_get_431_and_the_connection_closes(server: LiveServer) -> None:
+    """httptools has no header limit: 16 MiB of headers were read whole and answered 200, and
+    eight 48 MiB at once grew a worker by hundreds of MiB. Now each is cut off at 64 KiB."""
+    too_large = "the request line and headers take more than 65536 bytes"
+    reply, closed = _send_and_read(server.port, _get_with([(b"x-big", b"a" * 16 * MIB)]))
+    assert closed and _status_and_detail(reply) == (431, too_large)
+    # An unfinished header is cut off too, whether or not it would ever end.
+    reply, closed = _send_and_read(server.port, SLOWLORIS_HEAD + b"x-big: " + b"a" * MIB)
+    assert closed and _status_and_detail(reply) == (431, too_large)
+    with ThreadPoolExecutor(8) as pool:
+        flood = _get_with([(b"x-big", b"a" * 48 * MIB)])
+        replies = list(pool.map(lambda _: _send_and_read(server.port, flood), range(8)))
+    assert all(closed and _status_and_detail(r) == (431, too_large) for r, closed in replies)
+    # Within the cap: a 60 kB header, and keep-alive requests pipelined before it.
+    fits = _get_with([], close=False) * 3 + _get_with([(b"x-big", b"a" * 60_000)])
+    reply, closed = _send_and_read(server.port, fits)
+    assert closed and _statuses(reply) == [200] * 4
+    assert httpx.get(f"{server.url}/health", timeout=5).status_code == 200
+
+
+def test_more_than_100_request_headers_get_431_and_the_connection_closes(
+    server: LiveServer,
+) -> None:
+    """10,000 one-byte headers were answered; 100 headers (host and connection among them) are
+    the most a request may carry."""
+    hundred = [(b"x-%d" % i, b"v") for i in range(98)]
+    reply, closed = _send_and_read(server.port, _get_with(hundred))
+    assert closed and _statuses(reply) == [200]
+    detail = "the request carries 101 headers, more than the 100 allowed"
+    reply, closed = _send_and_read(server.port, _get_with([*hundred, (b"x-one-more", b"v")]))
+    assert closed and _status_and_detail(reply) == (431, detail)
+    many = [(b"x-%d" % i, b"v") for i in range(10_000)]
+    reply, closed = _send_and_read(server.port, _get_with(many, close=False))
+    assert closed and _statuses(reply) == [431]  # closed although it asked to be kept alive
