@@ -167,6 +167,7 @@ class _Slot:
     delay_s: float = 0.0  # before the next start
     restart_at: float = 0.0
     start_failure: str | None = None  # why the latest start failed; None: it did not
+    reported: bool = False  # the latest worker said whether it started
     reports: Connection | None = None  # from the worker: None once started, or why it failed
 
 
@@ -213,19 +214,26 @@ class Supervisor:
         slot.worker.start()
         writer.close()
         slot.started_at = now
+        slot.reported = False
 
     def _read_reports(self) -> None:
         for slot in self.slots:
             try:
                 while slot.reports is not None and slot.reports.poll():
                     slot.start_failure = slot.reports.recv()
+                    slot.reported = True
             except EOFError:  # the worker is gone
                 slot.reports.close()  # type: ignore[union-attr]
                 slot.reports = None
 
     def _restart_the_dead(self, now: float) -> None:
+        # A worker whose start failed waits for the others to say how theirs went: when every
+        # start fails (a bad setting, the database), the server ends with the reason alone.
+        starting = any(s.worker is not None and not s.reported for s in self.slots)
         for i, slot in enumerate(self.slots):
             if slot.worker is not None and not slot.worker.is_alive():
+                if slot.worker.exitcode == START_FAILED and starting:
+                    continue
                 lived = now - slot.started_at
                 slot.delay_s = next_restart_delay(slot.delay_s, lived)
                 slot.restart_at = now + slot.delay_s
