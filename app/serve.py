@@ -196,9 +196,10 @@ class Supervisor:
                 else:  # all waiting out their back-off
                     time.sleep(0.5)
                 self._read_reports()
-                self._restart_the_dead(time.monotonic())
-                if all(slot.start_failure for slot in self.slots):
+                # Before any restart: when every worker's latest start failed, the server ends.
+                if all(slot.reported and slot.start_failure for slot in self.slots):
                     raise StartFailure(self.slots[0].start_failure)
+                self._restart_the_dead(time.monotonic())
         finally:
             self._stop_workers()
 
