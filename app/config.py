@@ -78,6 +78,9 @@ class Settings(BaseSettings):
     quota_storage: str = "memory://"
     """Where the quotas count (a ``limits`` storage URI): ``memory://`` counts in each worker
     on its own; ``redis://host:6379`` shares the counts among workers and replicas."""
+    redis_url: str | None = None
+    """Games between people: a Redis server (``redis://host:6379``) that carries the live
+    announcements between workers and hosts; empty: the pages' streams poll the database."""
     threads: int = Field(default=4, ge=1)
     """Threads per worker running the routes' database work (requests beyond wait in order).
 
@@ -153,6 +156,15 @@ class Settings(BaseSettings):
                 f"a caption quota reads like 600/minute or 20/second;600/minute, got {value!r}"
             ) from None
         return value
+
+    @field_validator("redis_url")
+    @classmethod
+    def _redis_url(cls, value: str | None) -> str | None:
+        if value and not value.startswith(("redis://", "rediss://", "unix://")):
+            raise ValueError(
+                f"PROTOCOMM_REDIS_URL is a Redis URL such as redis://127.0.0.1:6379, got {value!r}"
+            )
+        return value or None
 
     @field_validator("quota_storage")
     @classmethod

@@ -33,12 +33,13 @@ from app.config import Settings, read_settings
 from app.cors import ApiCORS
 from app.deps import LoginRequired, login_redirect
 from app.middleware import ASGIApp, Message, Receive, Scope, Send
-from app.routes import admin, api, api_keys, listener, participant, turns
+from app.routes import admin, api, api_keys, listener, live, participant, turns
 from app.schemas import ErrorItem, ErrorResponse
 from app.services.api_keys import ApiKeys
 from app.services.auth import load_secrets
 from app.services.disclosure import OpenStudies
 from app.services.errors import ServiceError
+from app.services.live import announcer
 from app.services.quota import CaptionQuota
 from app.services.resources import Resources
 from app.services.throttle import LoginThrottle
@@ -80,7 +81,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     @asynccontextmanager
     async def lifespan(_app: FastAPI) -> AsyncIterator[None]:
         anyio.to_thread.current_default_thread_limiter().total_tokens = settings.threads
-        yield
+        await announcer.start(settings.redis_url)
+        try:
+            yield
+        finally:
+            await announcer.stop()
 
     app = FastAPI(
         lifespan=lifespan,
@@ -100,7 +105,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.resources = Resources.load(settings)
     app.state.templates = Jinja2Templates(directory=str(settings.templates_dir))
     app.mount("/static", StaticFiles(directory=str(settings.static_dir)), name="static")
-    for module in (participant, admin, api, api_keys, listener, turns):
+    for module in (participant, live, admin, api, api_keys, listener, turns):
         app.include_router(module.router, responses=ERROR_RESPONSES)
     _install_docs(app)
     _install_favicon(app, settings)

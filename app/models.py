@@ -107,6 +107,17 @@ class Participant(Base):
     consented_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
     completed_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    # Games between people (app.services.game.pairs): the pair and seat once paired, when the
+    # participant entered the lobby and was last seen live, how long they waited, and how
+    # their game ended ("paired", "released", "fallback", "partner_left", "left").
+    pair_id: Mapped[int | None] = mapped_column(
+        ForeignKey("pairs.id", ondelete="SET NULL"), nullable=True, index=True
+    )
+    seat: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    lobby_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    live_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    wait_s: Mapped[float | None] = mapped_column(Float, nullable=True)
+    outcome: Mapped[str | None] = mapped_column(String(16), nullable=True)
 
     study: Mapped[Study] = relationship()
     condition: Mapped[Condition | None] = relationship()
@@ -198,6 +209,56 @@ class Round(Base):
     team_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     pca_version: Mapped[str | None] = mapped_column(String(64), nullable=True)
     adaptation_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
+    partner_source: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    """Who the partner was: "agent" (an agent condition), "human", "fallback" (the fallback
+    team after the lobby's wait) or "takeover" (the fallback team after the partner left)."""
+    pair_id: Mapped[int | None] = mapped_column(Integer, nullable=True, index=True)
+    speaker_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    """Games between people: the participant who spoke, and the one who listened."""
+    listener_id: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    message_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    """Games between people: when the speaker's message was sent."""
+
+
+class Pair(Base):
+    """Two participants of a ``partner: human`` group playing each other
+    (app.services.game.pairs). ``number`` is the pair's row of the group's design."""
+
+    __tablename__ = "pairs"
+    __table_args__ = (UniqueConstraint("condition_id", "pilot", "number"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    condition_id: Mapped[int] = mapped_column(ForeignKey("conditions.id", ondelete="CASCADE"))
+    pilot: Mapped[bool] = mapped_column(Boolean, default=False)
+    number: Mapped[int] = mapped_column(Integer)
+    state: Mapped[str] = mapped_column(String(16), default="playing")
+    """"playing", "done", "takeover" (the fallback team plays the missing seat) or "ended"."""
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    ended_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+
+
+class GameEvent(Base):
+    """The append-only log of games between people: lobby, pairing, messages, picks,
+    presence, takeovers. ``id`` is the sequence number a reconnecting page resumes from."""
+
+    __tablename__ = "game_events"
+    __table_args__ = (UniqueConstraint("pair_id", "once"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True)
+    study_id: Mapped[int] = mapped_column(ForeignKey("studies.id", ondelete="CASCADE"), index=True)
+    pair_id: Mapped[int | None] = mapped_column(
+        ForeignKey("pairs.id", ondelete="CASCADE"), nullable=True, index=True
+    )
+    participant_id: Mapped[int | None] = mapped_column(
+        ForeignKey("participants.id", ondelete="CASCADE"), nullable=True, index=True
+    )
+    kind: Mapped[str] = mapped_column(String(24))
+    round: Mapped[int | None] = mapped_column(Integer, nullable=True)
+    once: Mapped[str | None] = mapped_column(String(32), nullable=True)
+    """A key that may occur once per pair ("message:3", "pick:3"): a second submit fails."""
+    at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    data: Mapped[dict[str, Any] | None] = mapped_column(JSON, nullable=True)
     """Adaptive conditions: the hash of the partner's memory this round was played with."""
 
 

@@ -83,9 +83,26 @@ class ConditionCreate(BaseModel):
     adapt: bool = False
     # Game studies: the agent learns each participant's words as they play
     # (app.services.adaptation); the speaker and alternate roles only.
+    partner: Literal["agent", "human"] = "agent"
+    # Game studies: "human" pairs the group's participants to play each other
+    # (app.services.game.pairs); "agent" plays the group's team or the baseline.
+    fallback: str | None = Field(default=None, max_length=200)
+    # A "human" group's fallback team: plays a participant nobody arrived for in time
+    # (wait_policy "fallback") or whose partner left (dropout_policy "takeover").
 
     @model_validator(mode="after")
     def _one_source(self) -> ConditionCreate:
+        if self.partner == "human":
+            if self.team is not None or self.baseline or self.adapt:
+                raise ValueError(
+                    f"condition {self.name!r} pairs people (partner: human): it names no team "
+                    "or baseline (name a fallback team instead) and cannot adapt"
+                )
+            return self
+        if self.fallback is not None:
+            raise ValueError(
+                f"condition {self.name!r}: only a partner: human group has a fallback team"
+            )
         if self.baseline == (self.team is not None):
             raise ValueError("a condition names exactly one of `team` or `baseline: true`")
         return self
@@ -134,6 +151,18 @@ class StudyCreate(BaseModel):
     """Game studies: channel noise (standard deviation) on the message the agent hears."""
     bonus_per_point: float | None = Field(default=None, ge=0.0, le=100.0)
     """Game studies: bonus per point of reward, exported per worker (bonuses.csv); empty: none."""
+    max_wait_s: int = Field(default=120, ge=5, le=3600)
+    """Games between people: the longest anyone waits in the lobby for a partner (seconds)."""
+    wait_policy: Literal["release", "fallback"] = "release"
+    """Games between people, when nobody arrives in time: ``release`` (finish with a code and
+    the waiting pay) or ``fallback`` (play the group's fallback team)."""
+    waiting_pay: float | None = Field(default=None, ge=0.0, le=100.0)
+    """Games between people: pay for a participant released from the lobby (bonuses.csv)."""
+    grace_s: int = Field(default=30, ge=5, le=600)
+    """Games between people: how long a partner may be away before the dropout policy applies."""
+    dropout_policy: Literal["end", "takeover"] = "end"
+    """Games between people, when a partner leaves: ``end`` (the other finishes with a code and
+    pro-rata pay) or ``takeover`` (the group's fallback team plays the missing seat)."""
 
     @field_validator("redirect_url")
     @classmethod
@@ -199,11 +228,31 @@ class StudyCreate(BaseModel):
                 "game studies have no attention checks: every round's feedback shows whether "
                 "the participant follows"
             )
+        self._check_people()
         if self.roles == "listener" and any(c.adapt for c in self.conditions):
             raise ValueError(
                 "adapt: the agent learns a participant's words in the rounds where they speak, "
                 "and roles 'listener' has none; use roles 'speaker' or 'alternate'"
             )
+
+    def _check_people(self) -> None:
+        people = [c for c in self.conditions if c.partner == "human"]
+        if not people:
+            return
+        if self.roles != "alternate":
+            raise ValueError(
+                "people play each other in turns: a study with a partner: human group needs "
+                f"roles 'alternate' (got {self.roles!r})"
+            )
+        uses: list[tuple[str, str, str]] = [(self.wait_policy, "fallback", "wait_policy")]
+        uses.append((self.dropout_policy, "takeover", "dropout_policy"))
+        for policy, needs, name in uses:
+            missing = [c.name for c in people if policy == needs and c.fallback is None]
+            if missing:
+                raise ValueError(
+                    f"{name} {needs!r} plays the group's fallback team, and {missing[0]!r} "
+                    "names none: add `fallback: TEAM` to the group or choose another policy"
+                )
 
     @property
     def resolved_split(self) -> str:
@@ -233,6 +282,8 @@ class ConditionPublic(BaseModel):
     team_id: str | None
     team_sha256: str | None
     adapt: bool = False
+    partner: str = "agent"
+    """"human" for a group whose participants play each other (its team: the fallback)."""
 
 
 class StudyPublic(BaseModel):

@@ -75,11 +75,12 @@ function show(page, { newEntry }) {
   if (!main) throw new Error("no page in the answer");
   document.title = page.title;
   document.querySelector("main").replaceWith(main);
-  const refresh = page.querySelector('meta[http-equiv="refresh"]');
+  const refresh = page.querySelector('head > meta[http-equiv="refresh"]'); // not a <noscript> one
   if (refresh) document.head.append(refresh); // the done page's return to the platform
   if (newEntry) history.pushState({ study: "page" }, "", location.href);
   window.scrollTo(0, 0);
   keepLabels(main);
+  followLive(main);
   focusPage(main);
 }
 
@@ -100,6 +101,52 @@ async function showCurrent() {
     console.warn(error);
     location.reload();
   }
+}
+
+// Games between people: a waiting page (data-live) follows its event stream. The partner
+// away or back shows or hides the notice; any other event (paired, a message, a pick, the
+// game's end) shows what the server says is current, a pick on the speaker's page its
+// round's feedback (data-go). The browser's EventSource reconnects by itself and resumes
+// after the last event it received (Last-Event-ID).
+let stream = null;
+
+function followLive(main) {
+  if (stream) stream.close();
+  stream = null;
+  const live = main.querySelector("[data-live]");
+  if (!live || !window.EventSource) return;
+  const countdown = main.querySelector("#countdown");
+  if (countdown) tick(countdown);
+  stream = new EventSource(live.dataset.live);
+  stream.addEventListener("game", async (message) => {
+    const event = JSON.parse(message.data);
+    const away = main.querySelector("#partner-away");
+    if (event.kind === "away" || event.kind === "back") {
+      if (away) away.hidden = event.kind === "back";
+      if (away && event.kind === "away") announce(away.textContent.trim());
+      return;
+    }
+    stream.close();
+    const next = event.kind === "pick" && live.dataset.go ? live.dataset.go : location.href;
+    try {
+      const { page } = await fetchPage(next);
+      show(page, { newEntry: false });
+    } catch (error) {
+      console.warn(error);
+      location.assign(next);
+    }
+  });
+}
+
+// The lobby's countdown, one second at a time (the server's figure is the truth).
+function tick(countdown) {
+  let left = Number(countdown.dataset.seconds);
+  const timer = setInterval(() => {
+    if (!countdown.isConnected) return clearInterval(timer);
+    left = Math.max(0, left - 1);
+    countdown.textContent = String(left);
+    if (left === 0) clearInterval(timer);
+  }, 1000);
 }
 
 document.addEventListener("submit", async (event) => {
@@ -143,3 +190,4 @@ if (document.querySelector("main form[data-inline]") && history.state === null) 
 }
 
 keepLabels(document.querySelector("main"));
+followLive(document.querySelector("main"));

@@ -30,6 +30,7 @@ from app.services.api_keys import Grant
 from app.services.auth import COOKIE
 from app.services.disclosure import EVERYTHING, Access
 from app.services.errors import Invalid, NotFound, ServiceError
+from app.services.live import announcer
 from app.services.quota import ADMIN, ApiClient, QuotaExceeded
 from app.services.resources import Resources
 
@@ -39,7 +40,7 @@ router = APIRouter(tags=["listener"])
 @router.get("/health")
 def health(res: ResourcesDep) -> dict[str, object]:
     """``ok`` when everything is installed; otherwise ``degraded`` and what to run."""
-    return res.health()
+    return {**res.health(), "live": announcer.state}
 
 
 # --- who may call: API keys and caption quotas (PROTOCOMM_API_ACCESS, ..._QUOTA_...) ------

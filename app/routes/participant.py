@@ -15,8 +15,18 @@ from sqlalchemy.orm import Session
 
 from app.config import Settings
 from app.deps import ResourcesDep, SecretsDep, SessionDep, SettingsDep, set_framed_cookie
-from app.models import Study
-from app.services import completion, design, game, images, participants, plot, richtext, studies
+from app.models import Participant, Study
+from app.services import (
+    completion,
+    design,
+    game,
+    images,
+    pairs,
+    participants,
+    plot,
+    richtext,
+    studies,
+)
 from app.services.errors import Invalid, NotFound
 from app.services.participants import Run, TrialContent
 
@@ -121,12 +131,39 @@ def _current_page(request: Request, session: Session, p: Run, settings: Settings
         return _page(request, f"{p.state}.html", {**base, "texts": texts})
     if p.state == "declined":
         return _page(request, "declined.html", base)
+    if p.state == "lobby" or p.pair_id is not None:  # a person waits, or plays a person
+        p = base["p"] = _kept_going(request, session, p)
+        if p.state == "done":
+            return _done_page(request, session, p, base)
+        if p.state == "lobby":
+            return _lobby_page(request, session, p)
     trial = participants.current_trial(session, p)
     if trial is None:  # all answered between requests
         return _done_page(request, session, p, base)
     if p.study.kind == "game":
-        return _round_page(request, p, trial, settings.max_caption_chars)
+        return _round_page(request, session, p, trial, settings.max_caption_chars)
     return _trial_page(request, p, trial, settings.max_label_chars)
+
+
+def _kept_going(request: Request, session: Session, p: Run) -> Run:
+    """A page is a sign of life: note it, do what is due (pairing, a partner who left), and
+    read the run again."""
+    pairs.touch(session, p)
+    pairs.keep_going(session, p, request.app.state.resources)
+    return participants.by_token(session, p.token)
+
+
+def _live(session: Session, p: Run) -> dict[str, Any]:
+    """What a live page needs: its event stream, from the latest event it already shows."""
+    return {"live_url": f"/p/{p.token}/events?after={pairs.last_seq(session, p)}"}
+
+
+def _lobby_page(request: Request, session: Session, p: Run) -> Response:
+    study = studies.get_study(session, p.study.id)
+    lobby_at = session.get(Participant, p.id).lobby_at  # type: ignore[union-attr]
+    left = pairs.seconds_left(study, lobby_at)
+    context = {"study": p.study, "p": p, "seconds_left": round(left), **_live(session, p)}
+    return _page(request, "game_lobby.html", context)
 
 
 def _done_page(request: Request, session: Session, p: Run, base: dict[str, Any]) -> Response:
@@ -179,6 +216,7 @@ def _trial_page(
 
 def _round_page(
     request: Request,
+    session: Session,
     p: Run,
     trial: TrialContent,
     max_chars: int,
@@ -192,12 +230,34 @@ def _round_page(
     done = context["number"] - 1
     context["new_role"] = done > 0 and p.trials[done - 1].role != trial.role
     context["message"] = message
+    if pairs.plays_a_person(p, trial):
+        return _person_round_page(request, session, p, trial, context, status)
     if trial.role == "speaker":
         assert trial.target_image is not None
         context["target"] = trial.image_ids.index(trial.target_image)
         return _page(request, "game_speak.html", context, status)
     context["svg"] = participants.trial_map(trial)
     return _page(request, "game_listen.html", context, status)
+
+
+def _person_round_page(
+    request: Request,
+    session: Session,
+    p: Run,
+    trial: TrialContent,
+    context: dict[str, Any],
+    status: int,
+) -> Response:
+    """A round against the partner: the speaker writes, then waits for the pick; the listener
+    waits for the message, then picks. Waiting pages follow the event stream (or refresh)."""
+    state = pairs.round_state(session, p, context["number"] - 1)
+    context.update(_live(session, p), sent=state.message, partner_away=state.partner_away)
+    if trial.role == "speaker":
+        assert trial.target_image is not None
+        context["target"] = trial.image_ids.index(trial.target_image)
+        context["feedback_url"] = f"/p/{p.token}/feedback/{trial.public_id}"
+        return _page(request, "game_speak_person.html", context, status)
+    return _page(request, "game_listen_person.html", context, status)
 
 
 def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) -> Response:
@@ -212,6 +272,7 @@ def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) ->
         "f": shown,
         "chosen_url": f"/p/{p.token}/img/{shown.chosen_key}.png",
         "target_url": f"/p/{p.token}/img/{shown.target_key}.png",
+        "partner": "person" if shown.played.partner_source == "human" else "agent",
     }
     return _page(request, "game_feedback.html", context)
 
@@ -290,14 +351,21 @@ def _play(
     message: str | None,
 ) -> Response:
     """Play a game round, then show its feedback (a refused message: the round again)."""
+    current = participants.current_trial(session, p)
+    person = current is not None and pairs.plays_a_person(p, current)
     try:
-        game.play(session, p, trial_id, res, message=message, choice=choice)
+        if person:
+            pairs.play(session, p, trial_id, res, message=message, choice=choice)
+        else:
+            game.play(session, p, trial_id, res, message=message, choice=choice)
     except Invalid as exc:
         trial = participants.current_trial(session, p)
         if trial is None or trial.public_id != trial_id:
             raise
         max_chars = settings.max_caption_chars
-        return _round_page(request, p, trial, max_chars, str(exc), message or "", 422)
+        return _round_page(request, session, p, trial, max_chars, str(exc), message or "", 422)
+    if person and current is not None and current.role == "speaker":
+        return _after_post(request, session, p, settings)  # the page that waits for the pick
     if request.headers.get(INLINE) == "inline":
         return _feedback_page(request, session, p, trial_id)
     return RedirectResponse(f"/p/{p.token}/feedback/{trial_id}", status_code=303)

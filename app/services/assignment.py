@@ -27,7 +27,7 @@ def assign_group(session: Session, study: Study, pilot: bool = False) -> Conditi
 
 
 def _per_condition(session: Session, study: Study, pilot: bool, done: bool) -> dict[int, int]:
-    state = Participant.state == "done" if done else Participant.state == "task"
+    state = Participant.state == "done" if done else Participant.state.in_(("task", "lobby"))
     rows = session.execute(
         select(Participant.condition_id, func.count())
         .where(

@@ -67,6 +67,8 @@ PREVIEW_LABELS = 8
 
 # Independent random streams drawn from one study seed.
 _SHARED, _ORDER, _IMAGES, _CHECKS, _PREVIEW, _POSITIONS, _TARGETS, _OUT_TARGETS = range(8)
+SPEAKER_ORDER = 8
+"""The stream of a paired game's speaker screen orders (app.services.pairs)."""
 
 T = TypeVar("T")
 Pair = tuple[str, str]
@@ -509,7 +511,7 @@ def condition_holdout(cond: Condition, res: Resources) -> Pair | None:
 
     Raises: NotFound when the condition's team is not installed.
     """
-    if cond.source != "team" or cond.team_id is None:
+    if cond.team_id is None:  # the baseline; a human group without a fallback team
         return None
     holdout = res.team(cond.team_id).holdout
     return (str(holdout[0]), str(holdout[1])) if holdout is not None else None

@@ -184,7 +184,7 @@ def round_trials(
     team = design.condition_team(cond, res) if cond.source == "team" else None
     view = speaker_view(study, cond, res) if any(r.role == "listener" for r in rounds) else None
     draw = design.participant_images(study, cond, slot, res)
-    language_version = _language_version(team, res)
+    embedder_version = language_version(team, res)
     specs = []
     for planned in rounds:
         images = [draw(c) for c in planned.classes]
@@ -194,7 +194,7 @@ def round_trials(
             target_class=planned.target,
             team_id=team.id if team is not None else None,
             team_sha256=team.sha256 if team is not None else None,
-            pca_version=language_version,
+            pca_version=embedder_version,
             role=planned.role,
         )
         if planned.role == "listener":
@@ -207,7 +207,7 @@ def round_trials(
     return specs
 
 
-def _language_version(team: Any | None, res: Resources) -> str | None:
+def language_version(team: Any | None, res: Resources) -> str | None:
     """The version of the embedder a team (None: the baseline) reads messages with."""
     if team is not None and not reads_language(team):
         return None
@@ -359,12 +359,21 @@ def play(
         chosen = _picked(trial, choice)
     row = _round_row(run, index, trial, classes, team, chosen, heard)
     row["adaptation_sha256"] = memory.sha256 if memory is not None else None
+    row["partner_source"] = partner_source(run)
     shown = session.scalar(select(Trial.shown_at).where(Trial.id == trial.id))
     log = _RoundLog(row, shown)
     participants.submit_round(session, run, index, chosen, log)
     if memory is not None and log.written:
         played = (str(trial.role), row["heard"], str(trial.target_image))
         adaptation.remember(run.token, memory, played, res)
+
+
+def partner_source(run: Run) -> str:
+    """Who an agent round's partner is: the condition's agent, or a human group's fallback
+    team (after the lobby's wait: "fallback"; after the partner left: "takeover")."""
+    if run.pair_id is not None:
+        return "takeover"
+    return "fallback" if run.outcome == "fallback" else "agent"
 
 
 def adapted(heard: Heard, memory: adaptation.Memory, trial: TrialContent, res: Resources) -> Heard:

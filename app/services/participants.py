@@ -301,6 +301,9 @@ class Run:
     trials: tuple[TrialContent, ...]
     answered: list[bool]
     unshown: list[bool]  # no shown time recorded yet
+    pair_id: int | None = None
+    """Games between people: the participant's pair (app.services.pairs)."""
+    outcome: str | None = None
 
 
 _P: Table = Participant.__table__  # type: ignore[assignment]
@@ -314,6 +317,8 @@ _STATE = (
         _P.c.id,
         _P.c.state,
         _P.c.pilot,
+        _P.c.pair_id,
+        _P.c.outcome,
         *(_S.c[name].label(f"study_{name}") for name in StudyView.__dataclass_fields__),
         _T.c.id.label("trial_id"),
         _T.c.submitted_at.is_not(None).label("answered"),
@@ -403,6 +408,8 @@ def by_token(session: Session, token: str) -> Run:
         trials=trials,
         answered=[bool(row.answered) for row in trial_rows],
         unshown=[bool(row.unshown) for row in trial_rows],
+        pair_id=first.pair_id,
+        outcome=first.outcome,
     )
 
 
@@ -456,21 +463,32 @@ def start(session: Session, run: Run, res: Resources) -> None:
         _reload(session, run)  # a simultaneous start of the same run won the race
         return
     now, specs = claimed
-    connection = session.connection()
+    store_trials(session.connection(), run.id, specs, now)
+    session.commit()
+    _reload(session, run)
+
+
+def store_trials(
+    connection: Connection,
+    participant_id: int,
+    specs: list[design.TrialSpec],
+    now: datetime,
+    first_index: int = 0,
+) -> None:
+    """Insert a participant's trials from ``first_index`` on (not committed); the first is
+    shown at once (the response that stored it shows it)."""
     rows = [
         {
             **vars(spec),
-            "participant_id": run.id,
+            "participant_id": participant_id,
             "index": index,
             "public_id": secrets.token_urlsafe(12),
-            "shown_at": now if index == 0 else None,  # the response shows the first at once
+            "shown_at": now if index == first_index else None,
         }
-        for index, spec in enumerate(specs)
+        for index, spec in enumerate(specs, start=first_index)
     ]
     if rows:
         connection.execute(insert(_T), rows)
-    session.commit()
-    _reload(session, run)
 
 
 def _claim_slot(
@@ -485,6 +503,11 @@ def _claim_slot(
     slot = session.connection().execute(_START, params).scalar_one_or_none()
     if slot is None:
         return None
+    if condition.source == "human":  # their rounds are drawn when they are paired
+        session.connection().execute(
+            update(_P).where(_P.c.id == run.id).values(state="lobby", lobby_at=now, live_at=now)
+        )
+        return now, []
     return now, design.participant_trials(study, condition, slot, res)
 
 

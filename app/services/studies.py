@@ -74,14 +74,16 @@ def _stored_settings(study: Study) -> dict[str, Any]:
         for name, field in StudyCreate.model_fields.items()
     }
     values.update({name: getattr(study, name) for name in STUDY_COLUMNS})
-    values["conditions"] = [
-        {"name": c.name, "baseline": True, "adapt": c.adapt}
-        if c.source == "baseline"
-        else {"name": c.name, "team": c.team_id, "adapt": c.adapt}
-        for c in study.conditions
-        if c.source != "none"
-    ]
+    values["conditions"] = [_stored_condition(c) for c in study.conditions if c.source != "none"]
     return values
+
+
+def _stored_condition(c: Condition) -> dict[str, Any]:
+    if c.source == "baseline":
+        return {"name": c.name, "baseline": True, "adapt": c.adapt}
+    if c.source == "human":
+        return {"name": c.name, "partner": "human", "fallback": c.team_id}
+    return {"name": c.name, "team": c.team_id, "adapt": c.adapt}
 
 
 def describe(exc: ValidationError) -> str:
@@ -151,6 +153,8 @@ def _condition(
     cond: ConditionCreate, position: int, res: Resources, spec: StudyCreate
 ) -> Condition:
     name, team_id, adapt = cond.name, cond.team, cond.adapt
+    if cond.partner == "human":
+        return _people(cond, position, res)
     if cond.baseline:
         res.baseline_tokens()  # fails now (503) rather than when the first participant starts
         if spec.kind == "game":
@@ -176,6 +180,20 @@ def _condition(
         position=position,
         adapt=adapt,
     )
+
+
+def _people(cond: ConditionCreate, position: int, res: Resources) -> Condition:
+    """A group whose participants play each other; its team is the fallback, which plays
+    either role in their place (so it must both speak and listen)."""
+    made = Condition(name=cond.name, source="human", position=position)
+    if cond.fallback is not None:
+        try:
+            team = res.team(cond.fallback)
+        except NotFound as exc:
+            raise Invalid(f"fallback of {cond.name!r}: {exc}") from exc
+        game.check_condition(team, "alternate")
+        made.team_id, made.team_sha256 = team.id, team.sha256
+    return made
 
 
 MAX_ID = 2**31 - 1  # ids are 32-bit integers; a larger one overflows SQLite's binding

@@ -1,0 +1,105 @@
+"""The live side of games between people: each waiting or playing page's event stream.
+
+``GET /p/TOKEN/events`` is a server-sent event stream. Every event carries its sequence
+number (``id:``); a page that reconnects (the browser's EventSource does by itself, with
+``Last-Event-ID``) or opens with ``?after=N`` gets every event after it, so nothing is
+missed and nothing repeats. An event tells only what happened (``kind``, ``round``); the
+page then asks the server for what it should show. While the stream is open it counts as
+the participant's heartbeat, and each of its ticks does what is due
+(app.services.pairs.keep_going: pairing, the lobby's wait, a partner who left).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import AsyncIterator
+from dataclasses import dataclass
+
+import anyio
+import anyio.to_thread
+from fastapi import APIRouter, Query, Request
+from fastapi.responses import StreamingResponse
+from sqlalchemy.orm import Session, sessionmaker
+
+from app.services import pairs, participants
+from app.services.errors import Invalid
+from app.services.live import announcer
+from app.services.resources import Resources
+
+router = APIRouter(tags=["participant"])
+
+HEARTBEAT_S = 5.0
+"""How often an open stream renews the participant's sign of life (and sends a comment)."""
+LIVE_STATES = ("lobby", "task")
+
+
+@dataclass
+class _Tick:
+    participant_id: int
+    state: str
+    events: list[pairs.Announced]
+
+
+def _tick(
+    sessions: sessionmaker[Session], token: str, after: int, res: Resources, beat: bool = True
+) -> _Tick:
+    """One pass in a worker thread: the heartbeat (``beat``), what is due, the new events."""
+    with sessions() as session:
+        run = participants.by_token(session, token)
+        if beat:
+            pairs.touch(session, run)
+        pairs.keep_going(session, run, res)
+        run = participants.by_token(session, token)
+        return _Tick(run.id, run.state, pairs.events_after(session, run, after))
+
+
+def _closed(sessions: sessionmaker[Session], participant_id: int) -> None:
+    with sessions() as session:
+        pairs.closed(session, participant_id)
+
+
+def _resume_from(request: Request, after: int | None) -> int:
+    header = request.headers.get("last-event-id", "").strip()
+    if header:
+        if not header.isdigit():
+            raise Invalid("Last-Event-ID is the number of the last event received")
+        return int(header)
+    return after or 0
+
+
+@router.get("/p/{token}/events", response_class=StreamingResponse)
+async def events(
+    token: str,
+    request: Request,
+    after: int | None = Query(default=None, ge=0, le=2**62),
+) -> StreamingResponse:
+    """Server-sent events of this participant's lobby and game (see the module docstring)."""
+    sessions = request.app.state.sessions
+    res = request.app.state.resources
+    start = _resume_from(request, after)
+    first = await anyio.to_thread.run_sync(_tick, sessions, token, start, res)  # 404: a bad link
+
+    async def stream() -> AsyncIterator[str]:
+        tick, last, beaten = first, start, time.monotonic()
+        try:
+            yield "retry: 1000\n\n"
+            while True:
+                for event in tick.events:
+                    last = event.seq
+                    data = json.dumps({"seq": event.seq, "kind": event.kind, "round": event.round})
+                    yield f"id: {event.seq}\nevent: game\ndata: {data}\n\n"
+                if tick.state not in LIVE_STATES:
+                    return  # finished: the page follows its last event and needs no more
+                yield ": beat\n\n"
+                await announcer.wait(tick.participant_id, min(announcer.wait_s, HEARTBEAT_S))
+                beat = time.monotonic() - beaten >= HEARTBEAT_S
+                beaten = time.monotonic() if beat else beaten
+                tick = await anyio.to_thread.run_sync(_tick, sessions, token, last, res, beat)
+        finally:
+            # A closed tab cancels the stream: the note of it must still be written.
+            with anyio.CancelScope(shield=True):
+                await anyio.to_thread.run_sync(_closed, sessions, first.participant_id)
+
+    headers = {"Cache-Control": "no-store", "X-Accel-Buffering": "no"}
+    return StreamingResponse(stream(), media_type="text/event-stream", headers=headers)

@@ -1,0 +1,772 @@
+"""Games between people: a ``partner: human`` group's participants wait in a lobby, are
+paired, and play each other live, the agent condition's rounds but with a person on the
+other side; a fallback team plays whoever no partner arrives for, or whose partner left.
+
+- **Lobby.** After the instructions a participant of a human group waits
+  (``state = "lobby"``). Whenever anyone of the group shows a sign of life (a page, the
+  event stream's heartbeat), :func:`keep_going` pairs the two longest-waiting *live*
+  participants (last sign at most ``LIVE_S`` old): one transaction that first takes the
+  group's write lock (an UPDATE of its row: PostgreSQL's row lock, SQLite's single
+  writer), then moves both out of the lobby only if both are still there, so two workers
+  or two hosts never pair one person twice. At ``max_wait_s`` the study's ``wait_policy``
+  applies: ``release`` (done, with a code and the waiting pay) or ``fallback`` (the
+  group's fallback team's rounds, as in an agent game).
+- **Rounds.** Pair n plays the design of slot 2n of an agent game (app.services.design:
+  targets, positions and held-out classes balanced over pairs); seat 0 has that slot's
+  roles, seat 1 the others. The listener's screen order is the design's (its target
+  position balanced), the speaker's a seeded permutation of its own: neither order says
+  anything of the other. The speaker's message is committed (an event, once per round)
+  before it is announced; the listener's pick claims both people's trials and writes both
+  ``rounds`` rows in one commit.
+- **Presence and dropouts.** A participant is *away* once their last sign is ``LIVE_S``
+  old (a closed event stream counts as ``CLOSED_LAPSE_S`` from the close); the partner is
+  told at once (an ``away`` event). Away for ``grace_s``: the ``dropout_policy`` applies,
+  ``end`` (the other finishes with a code; pay pro rata of the rounds played) or
+  ``takeover`` (the fallback team plays the missing seat for the rest of the game; its
+  rounds are redrawn as agent rounds on the same pictures). Whoever left gets a code
+  when they come back.
+
+Every step is logged in ``game_events`` (``events.csv``); its id is the sequence number
+the pages' event stream resumes from (app.routes.live).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from datetime import datetime, timedelta
+from typing import Any
+
+from sqlalchemy import Connection, Table, delete, func, insert, or_, select, update
+from sqlalchemy.exc import IntegrityError
+from sqlalchemy.orm import Session, joinedload
+
+from app.models import Condition, GameEvent, Pair, Participant, Round, Study, Trial, utcnow
+from app.services import design, game, participants
+from app.services.errors import Conflict, Invalid
+from app.services.live import announcer
+from app.services.participants import Run, TrialContent
+from app.services.resources import Resources
+
+LIVE_S = 30.0
+"""A participant is live while their last sign (page, heartbeat, open stream) is this recent."""
+CLOSED_LAPSE_S = 4.0
+"""A closed event stream counts as away this long after the close, unless the page opens a
+new one (a page that follows an event reconnects within a second)."""
+
+_P: Table = Participant.__table__  # type: ignore[assignment]
+_E: Table = GameEvent.__table__  # type: ignore[assignment]
+_PAIRS: Table = Pair.__table__  # type: ignore[assignment]
+_T: Table = Trial.__table__  # type: ignore[assignment]
+_R: Table = Round.__table__  # type: ignore[assignment]
+_C: Table = Condition.__table__  # type: ignore[assignment]
+
+
+@dataclass(frozen=True)
+class PeopleSettings:
+    """A game study's settings for games between people, read from ``Study.config``."""
+
+    max_wait_s: float
+    wait_policy: str
+    waiting_pay: float | None
+    grace_s: float
+    dropout_policy: str
+
+
+def people_settings(config: Mapping[str, Any]) -> PeopleSettings:
+    pay = config.get("waiting_pay")
+    return PeopleSettings(
+        max_wait_s=float(config.get("max_wait_s", 120)),
+        wait_policy=str(config.get("wait_policy", "release")),
+        waiting_pay=None if pay is None else float(pay),
+        grace_s=float(config.get("grace_s", 30)),
+        dropout_policy=str(config.get("dropout_policy", "end")),
+    )
+
+
+def other(role: str) -> str:
+    return "listener" if role == "speaker" else "speaker"
+
+
+# --- the event log -----------------------------------------------------------------------------
+
+
+def log_event(
+    connection: Connection,
+    study_id: int,
+    kind: str,
+    now: datetime,
+    *,
+    pair_id: int | None = None,
+    participant_id: int | None = None,
+    round_index: int | None = None,
+    once: str | None = None,
+    data: dict[str, Any] | None = None,
+) -> None:
+    """Append one event (not committed). ``once``: a key the pair may log only once
+    (IntegrityError on a second)."""
+    connection.execute(
+        insert(_E),
+        {
+            "study_id": study_id,
+            "pair_id": pair_id,
+            "participant_id": participant_id,
+            "kind": kind,
+            "round": round_index,
+            "once": once,
+            "at": now,
+            "data": data,
+        },
+    )
+
+
+@dataclass(frozen=True)
+class Announced:
+    """An event as the pages' stream sends it: no content, only what happened."""
+
+    seq: int
+    kind: str
+    round: int | None
+
+
+def events_after(session: Session, run: Run, after: int) -> list[Announced]:
+    """This participant's events (their lobby's and their pair's) after sequence ``after``."""
+    mine = _E.c.participant_id == run.id
+    scope = or_(mine, _E.c.pair_id == run.pair_id) if run.pair_id is not None else mine
+    rows = session.connection().execute(
+        select(_E.c.id, _E.c.kind, _E.c.round).where(scope, _E.c.id > after).order_by(_E.c.id)
+    )
+    return [Announced(int(r.id), str(r.kind), r.round) for r in rows]
+
+
+def last_seq(session: Session, run: Run) -> int:
+    """The sequence number of this participant's latest event (0: none yet)."""
+    events = events_after(session, run, 0)
+    return events[-1].seq if events else 0
+
+
+# --- presence ------------------------------------------------------------------------------------
+
+
+def touch(session: Session, run: Run, now: datetime | None = None) -> None:
+    """Note a sign of life of a participant who waits or plays a person (committed)."""
+    if run.state == "lobby" or (run.pair_id is not None and run.state == "task"):
+        stamp = now or utcnow()
+        session.connection().execute(update(_P).where(_P.c.id == run.id).values(live_at=stamp))
+        session.commit()
+
+
+def closed(session: Session, run_id: int) -> None:
+    """A page's event stream closed: away in ``CLOSED_LAPSE_S`` unless a new one opens."""
+    gone = utcnow() - timedelta(seconds=LIVE_S - CLOSED_LAPSE_S)
+    session.connection().execute(
+        update(_P).where(_P.c.id == run_id, _P.c.live_at > gone).values(live_at=gone)
+    )
+    session.commit()
+
+
+def _aware(moment: datetime) -> datetime:
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=utcnow().tzinfo)
+
+
+# --- keeping games going -----------------------------------------------------------------------
+
+
+def keep_going(session: Session, run: Run, res: Resources) -> None:
+    """Whatever is due for this participant now: pair them or apply the wait policy (in the
+    lobby), tell them their partner is away or back, or apply the dropout policy. Called on
+    every page and on the event stream's ticks, so nobody waits on anything that is due."""
+    if run.state == "lobby":
+        study = _study(session, run)
+        if not _pair_up(session, study, run, res):
+            _check_wait(session, study, run, res)
+    elif run.state == "task" and run.pair_id is not None:
+        _check_partner(session, run, res)
+
+
+def _study(session: Session, run: Run) -> Study:
+    study = session.get(Study, run.study.id, options=[joinedload(Study.conditions)])
+    assert study is not None
+    return study
+
+
+def _condition(study: Study, condition_id: int | None) -> Condition:
+    return next(c for c in study.conditions if c.id == condition_id)
+
+
+def _lock_group(connection: Connection, condition_id: int) -> None:
+    """The group's write lock until the commit: a no-op UPDATE of its row takes PostgreSQL's
+    row lock and SQLite's write lock before anything is read (a SQLite read first could see
+    a snapshot another worker's pairing has already changed)."""
+    connection.execute(update(_C).where(_C.c.id == condition_id).values(id=_C.c.id))
+
+
+def _pair_up(session: Session, study: Study, run: Run, res: Resources) -> bool:
+    """Pair the group's two longest-waiting live participants (this one among them or not);
+    True when this participant was paired. One transaction (see the module docstring)."""
+    cond_id = _condition_of(session, run.id)
+    connection = session.connection()
+    waiting_now = (
+        select(_P.c.id, _P.c.lobby_at)
+        .where(
+            _P.c.condition_id == cond_id,
+            _P.c.pilot.is_(run.pilot),
+            _P.c.state == "lobby",
+            _P.c.live_at >= utcnow() - timedelta(seconds=LIVE_S),
+        )
+        .order_by(_P.c.lobby_at, _P.c.id)
+        .limit(2)
+    )
+    enough = len(connection.execute(waiting_now).all()) == 2  # a read first: no lock alone
+    session.commit()  # ends the read (a SQLite snapshot could not take the write lock)
+    if not enough:
+        return False
+    connection = session.connection()
+    _lock_group(connection, cond_id)
+    now = utcnow()
+    waiting = connection.execute(waiting_now).all()
+    if len(waiting) < 2:
+        session.commit()  # ends the lock
+        return False
+    seats = [int(w.id) for w in waiting]
+    number = connection.execute(
+        select(func.coalesce(func.max(_PAIRS.c.number) + 1, 0)).where(
+            _PAIRS.c.condition_id == cond_id, _PAIRS.c.pilot.is_(run.pilot)
+        )
+    ).scalar_one()
+    pair_id = connection.execute(
+        insert(_PAIRS).returning(_PAIRS.c.id),
+        {
+            "study_id": study.id,
+            "condition_id": cond_id,
+            "pilot": run.pilot,
+            "number": number,
+            "state": "playing",
+            "created_at": now,
+        },
+    ).scalar_one()
+    for seat, (pid, lobby_at) in enumerate(zip(seats, (w.lobby_at for w in waiting))):
+        wait = (now - _aware(lobby_at)).total_seconds()
+        moved = connection.execute(
+            update(_P)
+            .where(_P.c.id == pid, _P.c.state == "lobby", _P.c.pair_id.is_(None))
+            .values(state="task", pair_id=pair_id, seat=seat, wait_s=wait, outcome="paired")
+        ).rowcount
+        if moved != 1:  # cannot happen under the lock; never pair anyone twice if it does
+            session.rollback()
+            return False
+    specs = pair_trials(study, _condition(study, cond_id), number, res)
+    for pid, seat_specs in zip(seats, specs, strict=True):
+        participants.store_trials(connection, pid, seat_specs, now)
+        log_event(connection, study.id, "paired", now, pair_id=pair_id, participant_id=pid)
+    session.commit()
+    announcer.announce(seats)
+    return run.id in seats
+
+
+def _condition_of(session: Session, participant_id: int) -> int:
+    found = session.connection().execute(select(_P.c.condition_id).where(_P.c.id == participant_id))
+    return int(found.scalar_one())
+
+
+def pair_trials(
+    study: Study, cond: Condition, number: int, res: Resources
+) -> tuple[list[design.TrialSpec], list[design.TrialSpec]]:
+    """Both seats' rounds of pair ``number`` (see the module docstring)."""
+    slot = 2 * number
+    planned = design.game_order(study, cond.position, slot, design.condition_holdout(cond, res))
+    draw = design.participant_images(study, cond, slot, res)
+    rng = design.design_rng(design.study_seed(study), cond.position, slot, design.SPEAKER_ORDER)
+    seats: tuple[list[design.TrialSpec], list[design.TrialSpec]] = ([], [])
+    for r in planned:
+        listening = [draw(c) for c in r.classes]  # the design's order: its position balanced
+        speaking = [listening[int(i)] for i in rng.permutation(len(listening))]
+        target = listening[r.target_position]
+        for seat, role in enumerate((r.role, other(r.role))):
+            shown = speaking if role == "speaker" else listening
+            spec = design.TrialSpec(
+                list(shown), target_image=target, target_class=r.target, role=role
+            )
+            seats[seat].append(spec)
+    return seats
+
+
+# --- the lobby's wait ----------------------------------------------------------------------------
+
+
+def seconds_left(study: Study | Mapping[str, Any], lobby_at: datetime | None) -> float:
+    """How long a participant who entered the lobby at ``lobby_at`` may still wait."""
+    config = study.config if isinstance(study, Study) else study
+    waited = (utcnow() - _aware(lobby_at or utcnow())).total_seconds()
+    return max(0.0, people_settings(config).max_wait_s - waited)
+
+
+def _check_wait(session: Session, study: Study, run: Run, res: Resources) -> None:
+    row = (
+        session.connection()
+        .execute(select(_P.c.lobby_at, _P.c.condition_id, _P.c.slot).where(_P.c.id == run.id))
+        .one()
+    )
+    if seconds_left(study, row.lobby_at) > 0:
+        return
+    settings = people_settings(study.config)
+    cond = _condition(study, row.condition_id)
+    if settings.wait_policy == "fallback" and cond.team_id is not None:
+        _play_fallback(session, study, cond, run, int(row.slot), res, row.lobby_at)
+    else:
+        release(session, study, [run.id])
+
+
+def release(session: Session, study: Study, ids: Iterable[int], why: str = "waited") -> int:
+    """Finish these lobby participants with a code and the waiting pay (committed); how
+    many were still waiting."""
+    connection = session.connection()
+    now = utcnow()
+    released = []
+    for pid in ids:
+        lobby_at = connection.execute(
+            select(_P.c.lobby_at).where(_P.c.id == pid, _P.c.state == "lobby")
+        ).scalar_one_or_none()
+        if lobby_at is None:
+            continue
+        wait = (now - _aware(lobby_at)).total_seconds()
+        moved = connection.execute(
+            update(_P)
+            .where(_P.c.id == pid, _P.c.state == "lobby")
+            .values(state="done", completed_at=now, wait_s=wait, outcome="released")
+        ).rowcount
+        if moved == 1:
+            log_event(connection, study.id, "released", now, participant_id=pid, data={"why": why})
+            released.append(pid)
+    session.commit()
+    announcer.announce(released)
+    return len(released)
+
+
+def release_everyone(session: Session, study: Study) -> int:
+    """The experimenter's release of everyone waiting in the study's lobby."""
+    waiting = session.connection().execute(
+        select(_P.c.id).where(_P.c.study_id == study.id, _P.c.state == "lobby")
+    )
+    return release(session, study, [int(w.id) for w in waiting], why="experimenter")
+
+
+def _fallback_condition(cond: Condition) -> Condition:
+    """The human group's fallback team as an agent condition (never stored)."""
+    return Condition(
+        name=cond.name,
+        source="team",
+        team_id=cond.team_id,
+        team_sha256=cond.team_sha256,
+        position=cond.position,
+    )
+
+
+def _play_fallback(
+    session: Session,
+    study: Study,
+    cond: Condition,
+    run: Run,
+    slot: int,
+    res: Resources,
+    lobby_at: datetime,
+) -> None:
+    specs = design.participant_trials(study, _fallback_condition(cond), slot, res)
+    connection = session.connection()
+    now = utcnow()
+    wait = (now - _aware(lobby_at)).total_seconds()
+    moved = connection.execute(
+        update(_P)
+        .where(_P.c.id == run.id, _P.c.state == "lobby")
+        .values(state="task", wait_s=wait, outcome="fallback")
+    ).rowcount
+    if moved != 1:
+        session.rollback()
+        return
+    participants.store_trials(connection, run.id, specs, now)
+    log_event(connection, study.id, "fallback", now, participant_id=run.id)
+    session.commit()
+    announcer.announce([run.id])
+
+
+# --- a round between people -------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RoundState:
+    """What a paired round's page shows beyond the trial: the message sent so far (None:
+    not yet) and whether the partner is away."""
+
+    message: str | None
+    partner_away: bool
+
+
+def plays_a_person(run: Run, trial: TrialContent) -> bool:
+    """A round against the partner (not the fallback team after a takeover)."""
+    return run.pair_id is not None and trial.team_id is None
+
+
+def round_state(session: Session, run: Run, index: int) -> RoundState:
+    connection = session.connection()
+    text = connection.execute(
+        select(_E.c.data).where(_E.c.pair_id == run.pair_id, _E.c.once == f"message:{index}")
+    ).scalar_one_or_none()
+    partner = _partner(connection, run)
+    away = partner is not None and _away_since(partner.live_at) <= utcnow()
+    return RoundState(None if text is None else str(text["text"]), away)
+
+
+def play(
+    session: Session,
+    run: Run,
+    trial_id: str,
+    res: Resources,
+    message: str | None = None,
+    choice: str | None = None,
+) -> None:
+    """The participant's move in a round against their partner: the speaker's message, the
+    listener's pick (which plays the round for both). A repeat changes nothing.
+
+    Raises: Invalid (nothing stored) for a bad message or a picture that is not a candidate;
+        Conflict for a pick before the message, or a round that is not current.
+    """
+    index = participants.answerable(run, trial_id)
+    if index is None:
+        return
+    trial = run.trials[index]
+    if trial.role == "speaker":
+        text = game.check_message(message, res.settings.max_caption_chars)
+        _send(session, run, index, text)
+    else:
+        _pick(session, run, index, trial, choice, res)
+
+
+def _send(session: Session, run: Run, index: int, text: str) -> None:
+    connection = session.connection()
+    try:
+        log_event(
+            connection,
+            run.study.id,
+            "message",
+            utcnow(),
+            pair_id=run.pair_id,
+            participant_id=run.id,
+            round_index=index,
+            once=f"message:{index}",
+            data={"text": text},
+        )
+        session.commit()
+    except IntegrityError:  # a second send of the round's message: the first stands
+        session.rollback()
+        return
+    announcer.announce(_seats(session, run))
+
+
+def _pick(
+    session: Session,
+    run: Run,
+    index: int,
+    trial: TrialContent,
+    choice: str | None,
+    res: Resources,
+) -> None:
+    connection = session.connection()
+    sent = connection.execute(
+        select(_E.c.data, _E.c.at, _E.c.participant_id).where(
+            _E.c.pair_id == run.pair_id, _E.c.once == f"message:{index}"
+        )
+    ).one_or_none()
+    if sent is None:
+        raise Conflict("your partner has not sent their message yet; wait for it")
+    if choice is None or choice not in trial.image_keys:
+        raise Invalid("choose one of the pictures shown")
+    chosen = trial.image_ids[trial.image_keys.index(choice)]
+    partner_trial = connection.execute(
+        select(_T).where(_T.c.participant_id == sent.participant_id, _T.c.index == index)
+    ).one()
+    classes = [res.image_class(i) for i in trial.image_ids]
+    log = _PairedLog(
+        run=run,
+        index=index,
+        listener_row=_paired_row(run.id, run, index, trial, classes, chosen),
+        speaker_trial=partner_trial,
+        speaker_classes=[res.image_class(i) for i in partner_trial.image_ids],
+        speaker_id=int(sent.participant_id),
+        message=str(sent.data["text"]),
+        message_at=sent.at,
+        shown=connection.execute(select(_T.c.shown_at).where(_T.c.id == trial.id)).scalar(),
+    )
+    participants.submit_round(session, run, index, chosen, log)
+    if log.written:
+        announcer.announce([run.id, log.speaker_id])
+
+
+def _paired_row(
+    participant_id: int,
+    run: Run,
+    index: int,
+    trial: Any,
+    classes: list[str],
+    chosen: str,
+) -> dict[str, Any]:
+    assert trial.target_image is not None and trial.target_class is not None
+    chosen_class = classes[list(trial.image_ids).index(chosen)]
+    return {
+        "trial_id": trial.id,
+        "participant_id": participant_id,
+        "index": index,
+        "role": trial.role,
+        "candidates": list(trial.image_ids),
+        "candidate_classes": classes,
+        "target_image": trial.target_image,
+        "target_class": trial.target_class,
+        "held_out": False,
+        "choice": chosen,
+        "choice_class": chosen_class,
+        "correct": chosen == trial.target_image,
+        "reward": game.reward(trial.target_class, chosen_class),
+        "partner_source": "human",
+        "pair_id": run.pair_id,
+    }
+
+
+@dataclass
+class _PairedLog:
+    """Writes both people's ``rounds`` rows, claims the speaker's trial and logs the pick,
+    in the commit that claims the listener's trial (a ``participants.RoundLog``)."""
+
+    run: Run
+    index: int
+    listener_row: dict[str, Any]
+    speaker_trial: Any
+    speaker_classes: list[str]
+    speaker_id: int
+    message: str
+    message_at: datetime
+    shown: datetime | None
+    written: bool = False
+
+    def __call__(self, connection: Connection, now: datetime) -> None:
+        chosen = self.listener_row["choice"]
+        speaker_row = _paired_row(
+            self.speaker_id, self.run, self.index, self.speaker_trial, self.speaker_classes, chosen
+        )
+        shared = {
+            "message": self.message,
+            "message_at": self.message_at,
+            "speaker_id": self.speaker_id,
+            "listener_id": self.run.id,
+            "submitted_at": now,
+        }
+        rows = [
+            {**self.listener_row, **shared, "shown_at": self.shown or now},
+            {**speaker_row, **shared, "shown_at": self.speaker_trial.shown_at or self.message_at},
+        ]
+        claimed = connection.execute(
+            update(_T)
+            .where(_T.c.id == self.speaker_trial.id, _T.c.submitted_at.is_(None))
+            .values(
+                submitted_at=now,
+                shown_at=func.coalesce(_T.c.shown_at, now),
+                chosen_image=chosen,
+                correct=speaker_row["correct"],
+            )
+        ).rowcount
+        if claimed != 1:
+            raise Conflict("this round was already played; reload the page")
+        connection.execute(insert(_R), rows)
+        log_event(
+            connection,
+            self.run.study.id,
+            "pick",
+            now,
+            pair_id=self.run.pair_id,
+            participant_id=self.run.id,
+            round_index=self.index,
+            once=f"pick:{self.index}",
+            data={"choice": chosen, "correct": speaker_row["correct"]},
+        )
+        if self.index + 1 == len(self.run.trials):  # the last round: both are done
+            connection.execute(
+                update(_P).where(_P.c.id == self.speaker_id).values(state="done", completed_at=now)
+            )
+            connection.execute(
+                update(_PAIRS)
+                .where(_PAIRS.c.id == self.run.pair_id)
+                .values(state="done", ended_at=now)
+            )
+        self.written = True
+
+
+# --- partners who leave ------------------------------------------------------------------------
+
+
+def _seats(session: Session, run: Run) -> list[int]:
+    found = session.connection().execute(select(_P.c.id).where(_P.c.pair_id == run.pair_id))
+    return [int(r.id) for r in found]
+
+
+def _partner(connection: Connection, run: Run) -> Any:
+    return connection.execute(
+        select(_P.c.id, _P.c.live_at, _P.c.state).where(
+            _P.c.pair_id == run.pair_id, _P.c.id != run.id
+        )
+    ).one_or_none()
+
+
+def _away_since(live_at: datetime | None) -> datetime:
+    if live_at is None:
+        return utcnow()
+    return _aware(live_at) + timedelta(seconds=LIVE_S)
+
+
+def partner_left(session: Session, run: Run) -> bool:
+    """The partner went away and has not come back (as the event log says)."""
+    latest = (
+        session.connection()
+        .execute(
+            select(_E.c.kind)
+            .where(
+                _E.c.pair_id == run.pair_id,
+                _E.c.kind.in_(("away", "back")),
+                _E.c.participant_id != run.id,
+            )
+            .order_by(_E.c.id.desc())
+            .limit(1)
+        )
+        .scalar_one_or_none()
+    )
+    return latest == "away"
+
+
+def _check_partner(session: Session, run: Run, res: Resources) -> None:
+    connection = session.connection()
+    state = connection.execute(
+        select(_PAIRS.c.state).where(_PAIRS.c.id == run.pair_id)
+    ).scalar_one()
+    partner = _partner(connection, run)
+    if state != "playing" or partner is None:
+        session.commit()
+        return
+    now = utcnow()
+    away_since = _away_since(partner.live_at)
+    noted_away = partner_left(session, run)
+    if now < away_since:
+        if noted_away:
+            log_event(
+                connection, run.study.id, "back", now, pair_id=run.pair_id,
+                participant_id=int(partner.id),
+            )  # fmt: skip
+            session.commit()
+            announcer.announce([run.id, int(partner.id)])
+        else:
+            session.commit()
+        return
+    if not noted_away:
+        log_event(
+            connection, run.study.id, "away", now, pair_id=run.pair_id,
+            participant_id=int(partner.id),
+        )  # fmt: skip
+        session.commit()
+        announcer.announce([run.id])
+    grace = people_settings(_study(session, run).config).grace_s
+    if now >= away_since + timedelta(seconds=grace):
+        _partner_gone(session, run, int(partner.id), res)
+    else:
+        session.commit()
+
+
+def _partner_gone(session: Session, run: Run, gone_id: int, res: Resources) -> None:
+    """Apply the dropout policy once (the pair's state moves from "playing" only once)."""
+    study = _study(session, run)
+    settings = people_settings(study.config)
+    cond = _condition(study, _condition_of(session, run.id))
+    takeover = settings.dropout_policy == "takeover" and cond.team_id is not None
+    connection = session.connection()
+    now = utcnow()
+    moved = connection.execute(
+        update(_PAIRS)
+        .where(_PAIRS.c.id == run.pair_id, _PAIRS.c.state == "playing")
+        .values(state="takeover" if takeover else "ended", ended_at=now)
+    ).rowcount
+    if moved != 1:
+        session.rollback()
+        return
+    connection.execute(
+        update(_P)
+        .where(_P.c.id == gone_id, _P.c.state == "task")
+        .values(state="done", completed_at=now, outcome="left")
+    )
+    log_event(connection, study.id, "gone", now, pair_id=run.pair_id, participant_id=gone_id)
+    if takeover:
+        _take_over(connection, study, cond, run, res, now)
+        log_event(connection, study.id, "takeover", now, pair_id=run.pair_id, participant_id=run.id)
+    else:
+        connection.execute(
+            update(_P)
+            .where(_P.c.id == run.id, _P.c.state == "task")
+            .values(state="done", completed_at=now, outcome="partner_left")
+        )
+        log_event(connection, study.id, "ended", now, pair_id=run.pair_id, participant_id=run.id)
+    session.commit()
+    announcer.announce([run.id, gone_id])
+    if takeover:
+        _play_sent_message(session, run, res)
+
+
+def _play_sent_message(session: Session, run: Run, res: Resources) -> None:
+    """A message the remaining speaker sent before the takeover goes to the fallback team,
+    which picks at once (the participant does not type it again)."""
+    fresh = participants.by_token(session, run.token)
+    index = next((i for i, done in enumerate(fresh.answered) if not done), None)
+    if index is None or fresh.trials[index].role != "speaker":
+        return
+    sent = (
+        session.connection()
+        .execute(
+            select(_E.c.data).where(_E.c.pair_id == run.pair_id, _E.c.once == f"message:{index}")
+        )
+        .scalar_one_or_none()
+    )
+    if sent is not None:
+        game.play(session, fresh, fresh.trials[index].public_id, res, message=str(sent["text"]))
+
+
+def _take_over(
+    connection: Connection,
+    study: Study,
+    cond: Condition,
+    run: Run,
+    res: Resources,
+    now: datetime,
+) -> None:
+    """Redraw the rest of ``run``'s rounds as rounds with the fallback team: the same
+    pictures, order and target; the team's token where the participant listens."""
+    agent = _fallback_condition(cond)
+    team = design.condition_team(agent, res)
+    view = game.speaker_view(study, agent, res)
+    language = game.language_version(team, res)
+    left = [i for i, answered in enumerate(run.answered) if not answered]
+    specs = []
+    for i in left:
+        trial = run.trials[i]
+        spec = design.TrialSpec(
+            list(trial.image_ids),
+            target_image=trial.target_image,
+            target_class=trial.target_class,
+            team_id=team.id,
+            team_sha256=team.sha256,
+            pca_version=language,
+            role=trial.role,
+        )
+        if trial.role == "listener":
+            assert trial.target_image is not None
+            spec.token = view.speak(res, trial.target_image)
+            spec.labelled_tokens = view.labeled
+            spec.words = view.words(spec.token)
+            spec.pca_version = view.pca_version
+        specs.append(spec)
+    ids = [run.trials[i].id for i in left]
+    connection.execute(delete(_T).where(_T.c.id.in_(ids)))
+    participants.store_trials(connection, run.id, specs, now, first_index=left[0] if left else 0)
+    connection.execute(update(_P).where(_P.c.id == run.id).values(outcome="takeover"))

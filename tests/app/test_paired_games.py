@@ -1,0 +1,274 @@
+"""Games between people through HTTP, as browsers without JavaScript play them (each page
+refreshes): the lobby pairs two participants of a human group while a third plays the
+agent group, the pair plays every round live on the same balanced design, each in their
+own screen order, and the rounds, the events and the partner sources are in the database.
+The lobby's wait and a partner who leaves apply the study's policies; bad moves change
+nothing and get a sentence."""
+
+from __future__ import annotations
+
+import re
+from datetime import timedelta
+
+import pytest
+from fastapi.testclient import TestClient
+from game_fixtures import (  # noqa: F401 - game_client (client) and game_models are fixtures
+    LISTENS_AND_SPEAKS,
+    game_client,
+    game_models,
+)
+from sqlalchemy import select, update
+from study_helpers import ADMIN_TOKEN, CHOICE, TRIAL_FORM, enter
+from test_game_study import create_game, describe, refusal, trial_of
+
+from app.models import GameEvent, Pair, Participant, Round, Trial, utcnow
+
+ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
+NEXT = re.compile(r'href="(/p/[^"]+)" autofocus>(Next round|Finish)<')
+PEOPLE = {"name": "people", "partner": "human", "fallback": LISTENS_AND_SPEAKS}
+REFRESH = re.compile(r'http-equiv="refresh" content="\d+;url=([^"]+)"')
+LIVE = re.compile(r'data-live="(/p/[^"]+/events\?after=\d+)"')
+
+
+def people_study(client: TestClient, **spec: object) -> dict:
+    body: dict[str, object] = {
+        "roles": "alternate",
+        "block_rounds": 2,
+        "trials_per_participant": 4,
+        "conditions": [PEOPLE],
+    }
+    body.update(spec)
+    return create_game(client, ADMIN, **body)
+
+
+def arrive(client: TestClient, slug: str, worker: str) -> str:
+    """Enter, consent and start: the participant's page (the lobby, for a human group)."""
+    page = enter(client, slug, participant=worker)
+    client.post(f"{page}/consent", data={"agree": "yes"})
+    client.post(f"{page}/start")
+    return page
+
+
+def other_browser(client: TestClient) -> TestClient:
+    """A second browser on the same server (its own cookies)."""
+    return TestClient(client.app)
+
+
+def participant(client: TestClient, page: str) -> Participant:
+    token = page.rsplit("/", 1)[1]
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        found = session.scalars(select(Participant).where(Participant.token == token)).one()
+        session.expunge(found)
+        return found
+
+
+def play_round(a: TestClient, page_a: str, b: TestClient, page_b: str) -> tuple[str, str]:
+    """Whoever speaks sends a description, the other picks the first picture; returns
+    both feedback pages."""
+    html_a, html_b = a.get(page_a).text, b.get(page_b).text
+    if "Tell your partner" in html_a:
+        (speaker, s_page, s_html), (listener, l_page, l_html) = (a, page_a, html_a), (b, page_b, html_b)
+    else:
+        (speaker, s_page, s_html), (listener, l_page, l_html) = (b, page_b, html_b), (a, page_a, html_a)
+    assert "Tell your partner" in s_html, s_html
+    assert "Your partner is writing" in l_html, l_html
+    trial = trial_of(speaker, s_html)
+    action = TRIAL_FORM.search(s_html)
+    assert action
+    sent = speaker.post(action.group(1), data={"message": describe(trial)}, follow_redirects=False)
+    assert sent.status_code == 303
+    waiting = speaker.get(s_page).text
+    assert "Your partner is reading your message" in waiting
+    assert describe(trial) in waiting
+    listening = listener.get(l_page).text
+    assert describe(trial) in listening
+    keys = CHOICE.findall(listening)
+    action = TRIAL_FORM.search(listening)
+    assert action and keys
+    picked = listener.post(action.group(1), data={"choice": keys[0]}, follow_redirects=False)
+    assert picked.status_code == 303, picked.text
+    listener_feedback = listener.get(picked.headers["location"]).text
+    refresh = REFRESH.search(waiting)  # where the waiting page refreshes to without JavaScript
+    assert refresh, waiting
+    speaker_feedback = speaker.get(refresh.group(1)).text
+    return listener_feedback, speaker_feedback
+
+
+def test_people_study_settings_are_checked_with_a_sentence(client: TestClient) -> None:
+    people = {"name": "people", "partner": "human"}
+    assert "roles 'alternate'" in refusal(client, ADMIN, conditions=[people])
+    detail = refusal(
+        client, ADMIN, roles="alternate", conditions=[people], dropout_policy="takeover"
+    )
+    assert "names none" in detail
+    detail = refusal(
+        client,
+        ADMIN,
+        roles="alternate",
+        conditions=[{**people, "fallback": "teams/proto-free-all-s0"}],
+    )
+    assert "reads no language" in detail
+    detail = refusal(
+        client, ADMIN, roles="alternate", conditions=[{**people, "team": LISTENS_AND_SPEAKS}]
+    )
+    assert "names no team" in detail
+
+
+def test_two_people_play_each_other_while_a_third_plays_the_agent(client: TestClient) -> None:
+    study = people_study(client, conditions=[PEOPLE, {"name": "agent", "team": LISTENS_AND_SPEAKS}])
+    b = other_browser(client)
+    c = other_browser(client)
+    page_a = arrive(client, study["slug"], "A")
+    lobby = client.get(page_a).text
+    assert "Waiting for a partner" in lobby and 'id="countdown"' in lobby
+    assert LIVE.search(lobby)
+    page_c = arrive(c, study["slug"], "C")  # the emptiest group: the agent's
+    assert "Tell the agent" in c.get(page_c).text or "agent" in c.get(page_c).text
+    page_b = arrive(b, study["slug"], "B")
+    a_row, b_row = participant(client, page_a), participant(b, page_b)
+    assert a_row.pair_id is not None and a_row.pair_id == b_row.pair_id
+    assert {a_row.seat, b_row.seat} == {0, 1}
+    for _ in range(4):
+        feedback_l, feedback_s = play_round(client, page_a, b, page_b)
+        assert "Your partner" in feedback_l and "Your partner picked" in feedback_s
+    assert "completion code" in client.get(page_a).text
+    assert "completion code" in b.get(page_b).text
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        rounds = list(session.scalars(select(Round).where(Round.pair_id == a_row.pair_id)))
+        assert len(rounds) == 8  # each round twice: the speaker's row and the listener's
+        assert {r.partner_source for r in rounds} == {"human"}
+        for index in range(4):
+            both = [r for r in rounds if r.index == index]
+            assert {r.role for r in both} == {"speaker", "listener"}
+            assert len({r.speaker_id for r in both}) == 1 and len({r.choice for r in both}) == 1
+            assert len({r.target_image for r in both}) == 1
+        trials = list(session.scalars(select(Trial).where(Trial.participant_id == a_row.id)))
+        roles = [t.role for t in sorted(trials, key=lambda t: t.index)]
+        assert roles in (["speaker"] * 2 + ["listener"] * 2, ["listener"] * 2 + ["speaker"] * 2)
+        kinds = [e.kind for e in session.scalars(select(GameEvent).order_by(GameEvent.id))]
+        assert kinds.count("paired") == 2 and kinds.count("message") == kinds.count("pick") == 4
+        pair = session.get(Pair, a_row.pair_id)
+        assert pair is not None and pair.state == "done"
+    assert participant(c, page_c).pair_id is None
+
+
+def test_bad_moves_change_nothing_and_get_a_sentence(client: TestClient) -> None:
+    study = people_study(client, conditions=[{"name": "people", "partner": "human"}])
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    html_a, html_b = client.get(page_a).text, b.get(page_b).text
+    speaker, listener, s_html, l_html = (
+        (client, b, html_a, html_b) if "Tell your partner" in html_a else (b, client, html_b, html_a)
+    )
+    listen_action = TRIAL_FORM.search(l_html)
+    assert listen_action is None  # nothing to pick before the message
+    s_action = TRIAL_FORM.search(s_html)
+    assert s_action
+    l_trial = s_action.group(1).replace(
+        s_action.group(1).split("/")[2], (page_b if speaker is client else page_a).split("/")[2]
+    )
+    early = listener.post(l_trial, data={"choice": "x"})
+    assert early.status_code in (404, 409), early.text  # not the listener's trial id
+    assert speaker.post(s_action.group(1), data={"message": "  "}).status_code == 422
+    speaker.post(s_action.group(1), data={"message": "a small dog"})
+    speaker.post(s_action.group(1), data={"message": "a big plane"})  # a second send
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        sent = list(session.scalars(select(GameEvent).where(GameEvent.kind == "message")))
+        assert [e.data for e in sent] == [{"text": "a small dog"}]
+    listening = listener.get(page_b if listener is b else page_a).text
+    action = TRIAL_FORM.search(listening)
+    assert action
+    wrong = listener.post(action.group(1), data={"choice": "not-a-key"})
+    assert wrong.status_code == 422 and "choose one of the pictures" in wrong.text
+    key = CHOICE.findall(listening)[1]
+    assert listener.post(action.group(1), data={"choice": key}).status_code == 200
+    assert listener.post(action.group(1), data={"choice": key}).status_code == 200  # a repeat
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        assert len(list(session.scalars(select(Round)))) == 2
+
+
+def _age(client: TestClient, page: str, **times: timedelta) -> None:
+    token = page.rsplit("/", 1)[1]
+    values = {name: utcnow() - ago for name, ago in times.items()}
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        session.execute(update(Participant).where(Participant.token == token).values(**values))
+        session.commit()
+
+
+def test_nobody_waits_beyond_max_wait(client: TestClient) -> None:
+    study = people_study(client, max_wait_s=5, waiting_pay=0.5)
+    page = arrive(client, study["slug"], "A")
+    assert "Waiting for a partner" in client.get(page).text
+    _age(client, page, lobby_at=timedelta(seconds=6))
+    done = client.get(page).text
+    assert "completion code" in done and "Nobody arrived" in done, done[done.find("<main"):]
+    row = participant(client, page)
+    assert row.state == "done" and row.outcome == "released" and row.wait_s >= 5
+
+
+def test_the_fallback_team_plays_whoever_nobody_arrived_for(client: TestClient) -> None:
+    study = people_study(client, max_wait_s=5, wait_policy="fallback")
+    page = arrive(client, study["slug"], "A")
+    _age(client, page, lobby_at=timedelta(seconds=6))
+    html = client.get(page).text
+    assert "agent" in html and TRIAL_FORM.search(html)
+    trial = trial_of(client, html)
+    action = TRIAL_FORM.search(html)
+    assert action
+    if trial.role == "speaker":
+        client.post(action.group(1), data={"message": describe(trial)})
+    else:
+        client.post(action.group(1), data={"choice": CHOICE.findall(html)[0]})
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        played = session.scalars(select(Round)).one()
+        assert played.partner_source == "fallback" and played.team_id == LISTENS_AND_SPEAKS
+
+
+@pytest.mark.parametrize("policy", ["takeover", "end"])
+def test_a_partner_who_leaves_is_noticed_then_replaced_or_the_game_ends(
+    client: TestClient, policy: str
+) -> None:
+    study = people_study(client, dropout_policy=policy, grace_s=5)
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    play_round(client, page_a, b, page_b)
+    _age(b, page_b, live_at=timedelta(seconds=31))  # B's tab closed a second ago
+    away = client.get(page_a).text
+    assert 'id="partner-away"' in away and 'id="partner-away" role="status" hidden' not in away
+    _age(b, page_b, live_at=timedelta(seconds=37))  # away for longer than grace_s
+    html = client.get(page_a).text
+    if policy == "end":
+        assert "completion code" in html and "Your partner left" in html
+        assert participant(client, page_a).outcome == "partner_left"
+    else:
+        assert "agent" in html and TRIAL_FORM.search(html)
+        trial = trial_of(client, html)
+        action = TRIAL_FORM.search(html)
+        assert action
+        if trial.role == "speaker":
+            client.post(action.group(1), data={"message": describe(trial)})
+        else:
+            client.post(action.group(1), data={"choice": CHOICE.findall(html)[0]})
+        with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+            sources = [r.partner_source for r in session.scalars(select(Round).order_by(Round.id))]
+            assert sources[-1] == "takeover" and sources[:2] == ["human", "human"]
+    back = b.get(page_b).text  # whoever left gets a code when they return
+    assert "completion code" in back and "went on without you" in back
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        kinds = [e.kind for e in session.scalars(select(GameEvent).order_by(GameEvent.id))]
+        assert "away" in kinds and "gone" in kinds
+        assert ("takeover" if policy == "takeover" else "ended") in kinds
+
+
+def test_a_partner_back_within_the_grace_period_keeps_the_game(client: TestClient) -> None:
+    study = people_study(client, dropout_policy="end", grace_s=30)
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    _age(b, page_b, live_at=timedelta(seconds=40))
+    assert 'role="status" hidden' not in client.get(page_a).text.split('id="partner-away"')[1][:30]
+    b.get(page_b)  # back
+    html = client.get(page_a).text
+    assert 'id="partner-away" role="status" hidden' in html
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        kinds = [e.kind for e in session.scalars(select(GameEvent).order_by(GameEvent.id))]
+        assert kinds[-2:] == ["away", "back"]
