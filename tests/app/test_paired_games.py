@@ -66,10 +66,10 @@ def play_round(a: TestClient, page_a: str, b: TestClient, page_b: str) -> tuple[
     """Whoever speaks sends a description, the other picks the first picture; returns
     both feedback pages."""
     html_a, html_b = a.get(page_a).text, b.get(page_b).text
-    if "Tell your partner" in html_a:
-        (speaker, s_page, s_html), (listener, l_page, l_html) = (a, page_a, html_a), (b, page_b, html_b)
-    else:
-        (speaker, s_page, s_html), (listener, l_page, l_html) = (b, page_b, html_b), (a, page_a, html_a)
+    first, second = (a, page_a, html_a), (b, page_b, html_b)
+    if "Tell your partner" not in html_a:
+        first, second = second, first
+    (speaker, s_page, s_html), (listener, l_page, l_html) = first, second
     assert "Tell your partner" in s_html, s_html
     assert "Your partner is writing" in l_html, l_html
     trial = trial_of(speaker, s_html)
@@ -157,9 +157,9 @@ def test_bad_moves_change_nothing_and_get_a_sentence(client: TestClient) -> None
     b = other_browser(client)
     page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
     html_a, html_b = client.get(page_a).text, b.get(page_b).text
-    speaker, listener, s_html, l_html = (
-        (client, b, html_a, html_b) if "Tell your partner" in html_a else (b, client, html_b, html_a)
-    )
+    a_speaks = "Tell your partner" in html_a
+    speaker, listener = (client, b) if a_speaks else (b, client)
+    s_html, l_html = (html_a, html_b) if a_speaks else (html_b, html_a)
     listen_action = TRIAL_FORM.search(l_html)
     assert listen_action is None  # nothing to pick before the message
     s_action = TRIAL_FORM.search(s_html)
@@ -201,7 +201,7 @@ def test_nobody_waits_beyond_max_wait(client: TestClient) -> None:
     assert "Waiting for a partner" in client.get(page).text
     _age(client, page, lobby_at=timedelta(seconds=6))
     done = client.get(page).text
-    assert "completion code" in done and "Nobody arrived" in done, done[done.find("<main"):]
+    assert "completion code" in done and "Nobody arrived" in done, done[done.find("<main") :]
     row = participant(client, page)
     assert row.state == "done" and row.outcome == "released" and row.wait_s >= 5
 
