@@ -43,7 +43,7 @@ from agents.envs.reference import (
 from agents.nets import Actor
 
 if TYPE_CHECKING:
-    from agents.direct import DirectConfig
+    from _typeshed import DataclassInstance
 
 log = logging.getLogger(__name__)
 
@@ -349,7 +349,7 @@ def prepare(
 
 
 def trained_team(
-    setup: Setup, cfg: TeamConfig, trainer: Trainer, direct: DirectConfig | None = None
+    setup: Setup, cfg: TeamConfig, trainer: Trainer, direct: DataclassInstance | None = None
 ) -> Team:
     """The setup's agents, trained by ``trainer``, as a usable (unsaved) Team."""
     return Team(
@@ -369,9 +369,13 @@ def trained_team(
 
 
 def team_settings(
-    cfg: TeamConfig, trainer: Trainer = "maddpg", direct: DirectConfig | None = None
+    cfg: TeamConfig, trainer: Trainer = "maddpg", direct: DataclassInstance | None = None
 ) -> dict[str, Any]:
-    """The JSON-able settings of a team: its recipe, its game, its trainer's and grounding's."""
+    """The JSON-able settings of a team: its recipe, its game, its trainer's and grounding's.
+
+    ``direct`` is the direct trainer's config (``agents.direct.DirectConfig``), taken as any
+    dataclass so that this module, which the trainer builds on, never imports it.
+    """
     if trainer == "maddpg":
         trained_by: dict[str, Any] = {"maddpg": asdict(cfg.maddpg_config)}
     else:
