@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import unicodedata
 from datetime import UTC, datetime
 from typing import Annotated, Literal
 
@@ -15,7 +16,6 @@ from pydantic import (
 )
 
 from agents import data
-from app.services.richtext import clean_source
 
 DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (
     ("cat", "truck"),
@@ -24,6 +24,17 @@ DEFAULT_PAIRS: tuple[tuple[str, str], ...] = (
     ("deer", "airplane"),
 )
 """Four animal-vehicle held-out pairs (the paper used four but does not name them)."""
+
+
+def clean_source(value: str | None) -> str | None:
+    """A page text as it is stored: line breaks as ``\\n``, no control characters but
+    newlines and tabs (NUL, escape: nothing a page can show); None when blank (the default).
+    """
+    if value is None:
+        return None
+    value = value.replace("\r\n", "\n").replace("\r", "\n")
+    kept = "".join(ch for ch in value if ch in "\n\t" or unicodedata.category(ch) != "Cc")
+    return kept if kept.strip() else None
 
 
 def _as_utc(moment: datetime) -> datetime:

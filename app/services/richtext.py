@@ -9,7 +9,6 @@ new tab (the study stays open in its own) with ``rel="noopener noreferrer"``.
 
 from __future__ import annotations
 
-import unicodedata
 from collections.abc import Mapping
 
 import nh3
@@ -43,17 +42,6 @@ _cleaner = nh3.Cleaner(
     link_rel="noopener noreferrer",
     set_tag_attribute_values={"a": {"target": "_blank"}},
 )
-
-
-def clean_source(value: str | None) -> str | None:
-    """A page text as it is stored: line breaks as ``\\n``, no control characters but
-    newlines and tabs (NUL, escape: nothing a page can show); None when blank (the default).
-    """
-    if value is None:
-        return None
-    value = value.replace("\r\n", "\n").replace("\r", "\n")
-    kept = "".join(ch for ch in value if ch in "\n\t" or unicodedata.category(ch) != "Cc")
-    return kept if kept.strip() else None
 
 
 def render_markdown(text: str | None) -> Markup | None:
