@@ -15,8 +15,8 @@ from sqlalchemy.orm import Session
 
 from app.config import Settings
 from app.services import auth
+from app.services.assets.resources import Resources
 from app.services.auth import COOKIE, DEVICE_COOKIE, DEVICE_MAX_AGE, Secrets
-from app.services.resources import Resources
 
 # The dependencies are ``async`` although they do no I/O of their own: FastAPI runs a
 # plain ``def`` dependency in the thread pool, a hop per dependency per request. A session

@@ -35,12 +35,12 @@ from app.deps import LoginRequired, login_redirect
 from app.middleware import ASGIApp, Message, Receive, Scope, Send
 from app.routes import admin, api, api_keys, listener, participant, turns
 from app.schemas import ErrorItem, ErrorResponse
-from app.services.api_keys import ApiKeys
+from app.services.agent_api.api_keys import ApiKeys
+from app.services.agent_api.disclosure import OpenStudies
+from app.services.agent_api.quota import CaptionQuota
+from app.services.assets.resources import Resources
 from app.services.auth import load_secrets
-from app.services.disclosure import OpenStudies
 from app.services.errors import ServiceError
-from app.services.quota import CaptionQuota
-from app.services.resources import Resources
 from app.services.throttle import LoginThrottle
 
 log = logging.getLogger(__name__)

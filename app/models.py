@@ -69,7 +69,7 @@ class Condition(Base):
     team_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     position: Mapped[int] = mapped_column(Integer, default=0)
     adapt: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
-    """Game studies: the agent learns each participant's words (app.services.adaptation)."""
+    """Game studies: the agent learns each participant's words (app.services.game.adaptation)."""
 
     study: Mapped[Study] = relationship(back_populates="conditions")
 
@@ -156,7 +156,7 @@ class Trial(Base):
 
 
 class Round(Base):
-    """One played round of a game study, as logged when it was played (app.services.game):
+    """One played round of a game study, as logged when it was played (app.services.game.play):
     who saw what, what was said and heard, who picked what, and the reward."""
 
     __tablename__ = "rounds"

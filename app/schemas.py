@@ -93,7 +93,7 @@ class ConditionCreate(BaseModel):
     baseline: bool = False
     adapt: bool = False
     # Game studies: the agent learns each participant's words as they play
-    # (app.services.adaptation); the speaker and alternate roles only.
+    # (app.services.game.adaptation); the speaker and alternate roles only.
 
     @model_validator(mode="after")
     def _one_source(self) -> ConditionCreate:
@@ -296,7 +296,7 @@ class ListenerResponse(BaseModel):
     probabilities: list[float]
     token: list[float] | None
     """The caption's 3-D language token; null for clients that are not experimenters while
-    an open study shows the Sentence-BERT-PCA baseline (app.services.disclosure)."""
+    an open study shows the Sentence-BERT-PCA baseline (app.services.agent_api.disclosure)."""
     team: str
 
 

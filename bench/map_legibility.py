@@ -39,7 +39,7 @@ from agents import data  # noqa: E402
 from app.config import Settings  # noqa: E402
 from app.models import Condition, Study  # noqa: E402
 from app.services import design, plot  # noqa: E402
-from app.services.resources import Resources  # noqa: E402
+from app.services.assets.resources import Resources  # noqa: E402
 
 ALL_PAIRS = [
     (a, v)

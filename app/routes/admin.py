@@ -27,7 +27,8 @@ from app.deps import (
     throttle_key,
 )
 from app.schemas import ConditionCreate, StudyCreate
-from app.services import api_keys, auth, design, loop, pilot, studies
+from app.services import auth, design, loop, pilot, studies
+from app.services.agent_api import api_keys
 from app.services.analysis_view import analyze_game_study, analyze_study, learning_curves
 from app.services.auth import COOKIE, COOKIE_MAX_AGE
 from app.services.errors import Invalid, ServiceError

@@ -10,7 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from app.config import ORIGIN
 from app.deps import AdminDep, SessionDep, SettingsDep
-from app.services import api_keys
+from app.services.agent_api import api_keys
 
 Origin = Annotated[str, Field(pattern=ORIGIN.pattern, max_length=200)]
 

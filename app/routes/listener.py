@@ -25,13 +25,14 @@ from app.schemas import (
     ListenerResponse,
     TeamInfo,
 )
-from app.services import images, listener
-from app.services.api_keys import Grant
+from app.services.agent_api import listener
+from app.services.agent_api.api_keys import Grant
+from app.services.agent_api.disclosure import EVERYTHING, Access
+from app.services.agent_api.quota import ADMIN, ApiClient, QuotaExceeded
+from app.services.assets import images
+from app.services.assets.resources import Resources
 from app.services.auth import COOKIE
-from app.services.disclosure import EVERYTHING, Access
 from app.services.errors import Invalid, NotFound, ServiceError
-from app.services.quota import ADMIN, ApiClient, QuotaExceeded
-from app.services.resources import Resources
 
 router = APIRouter(tags=["listener"])
 

@@ -1,8 +1,8 @@
 """Participant pages: entry (MTurk / Prolific / direct), consent, instructions, trials (or a
 game's rounds and their feedback), done.
 
-Routes are thin; the flow lives in app.services.participants. Pages and image URLs
-carry only opaque keys: no class names of held-out images, dataset ids or answers.
+Routes are thin; the flow lives in app.services.participation and app.services.start. Pages
+and image URLs carry only opaque keys: no class names of held-out images, dataset ids or answers.
 """
 
 from __future__ import annotations
@@ -16,9 +16,20 @@ from sqlalchemy.orm import Session
 from app.config import Settings
 from app.deps import ResourcesDep, SecretsDep, SessionDep, SettingsDep, set_framed_cookie
 from app.models import Study
-from app.services import completion, design, game, images, participants, plot, richtext, studies
+from app.services import design, plot, start, studies
+from app.services.assets import images
 from app.services.errors import Invalid, NotFound
-from app.services.participants import Run, TrialContent
+from app.services.game import play
+from app.services.participation import completion, runs
+from app.services.participation.entry import (
+    RUN_COOKIE_MAX_AGE,
+    Browser,
+    NotThisBrowser,
+    enter,
+    parse_entry,
+)
+from app.services.participation.runs import Run, TrialContent
+from app.services.text import rich
 
 router = APIRouter(tags=["participant"], include_in_schema=False)
 
@@ -47,19 +58,19 @@ def entry(
     An admitted entry leaves the run's cookie, scoped to this link, so the browser can come
     back to the run; a re-entry that proves no claim to the run sees a refusal (409)."""
     study = studies.get_study_by_slug(session, slug)
-    ids = participants.parse_entry(dict(request.query_params), settings.turk_submit_origins)
+    ids = parse_entry(dict(request.query_params), settings.turk_submit_origins)
     if ids is None or ids.preview:
         return _preview(request, study, res, secrets.signing_key)
     salt = secrets.worker_salt if settings.hash_worker_ids else None
-    browser = participants.Browser(secrets.signing_key, request.cookies)
+    browser = Browser(secrets.signing_key, request.cookies)
     try:
-        participant = participants.enter(session, study, ids, salt, browser)
-    except participants.NotThisBrowser:
-        texts = richtext.study_texts(study.config)
+        participant = enter(session, study, ids, salt, browser)
+    except NotThisBrowser:
+        texts = rich.study_texts(study.config)
         return _page(request, "elsewhere.html", {"study": study, "texts": texts}, 409)
     response = RedirectResponse(f"/p/{participant.token}", status_code=303)
     name, value = browser.cookie(participant.token)
-    max_age = participants.RUN_COOKIE_MAX_AGE
+    max_age = RUN_COOKIE_MAX_AGE
     set_framed_cookie(request, response, name, value, max_age, path=f"/s/{study.slug}")
     return response
 
@@ -70,18 +81,18 @@ def _preview(request: Request, study: Study, res: ResourcesDep, key: str) -> Res
     context: dict[str, Any] = {
         "study": study,
         "preview": True,
-        "texts": richtext.study_texts(study.config),
+        "texts": rich.study_texts(study.config),
     }
     if study.kind == "token":  # a made-up example map: it helps in no trial
         context["svg"] = plot.communication_plot(*design.preview_map(study))
-    shown = game.game_settings(study.config).candidates if study.kind == "game" else 2
+    shown = play.game_settings(study.config).candidates if study.kind == "game" else 2
     by_class = {res.image_class(i): i for i in pool}
     ids = list(by_class.values())[:shown]
     context["image_urls"] = [
         f"/s/{study.slug}/preview/{images.preview_key(key, study.slug, i)}.png" for i in ids
     ]
     if study.kind == "game":
-        context["game"] = game.game_settings(study.config)
+        context["game"] = play.game_settings(study.config)
         return _page(request, "game_preview.html", context)
     return _page(request, "preview.html", context)
 
@@ -103,7 +114,7 @@ def participant_page(
     token: str, request: Request, session: SessionDep, settings: SettingsDep
 ) -> Response:
     """Whatever this participant should see now; a reload resumes where they left."""
-    return _current_page(request, session, participants.by_token(session, token), settings)
+    return _current_page(request, session, runs.by_token(session, token), settings)
 
 
 def _current_page(request: Request, session: Session, p: Run, settings: Settings) -> Response:
@@ -114,14 +125,14 @@ def _current_page(request: Request, session: Session, p: Run, settings: Settings
         return _page(request, "closed.html", base, 409)
     if p.state in ("consent", "instructions"):
         config = studies.get_study(session, p.study.id).config
-        texts = richtext.study_texts(config)
+        texts = rich.study_texts(config)
         if p.state == "instructions" and p.study.kind == "game":
-            context = {**base, "texts": texts, "game": game.game_settings(config)}
+            context = {**base, "texts": texts, "game": play.game_settings(config)}
             return _page(request, "game_instructions.html", context)
         return _page(request, f"{p.state}.html", {**base, "texts": texts})
     if p.state == "declined":
         return _page(request, "declined.html", base)
-    trial = participants.current_trial(session, p)
+    trial = runs.current_trial(session, p)
     if trial is None:  # all answered between requests
         return _done_page(request, session, p, base)
     if p.study.kind == "game":
@@ -145,7 +156,7 @@ def _after_post(request: Request, session: Session, p: Run, settings: Settings) 
 
 def _task_context(p: Run, trial: TrialContent, max_chars: int, error: str | None) -> dict[str, Any]:
     """What every trial or round page shows: progress, the pictures by opaque key, the error."""
-    done, total = participants.progress(p)
+    done, total = runs.progress(p)
     return {
         "study": p.study,
         "p": p,
@@ -172,7 +183,7 @@ def _trial_page(
     context["values"] = values or ["", "", ""]
     if p.study.kind == "token":
         assert trial.labelled_tokens is not None and trial.token is not None
-        context["svg"] = participants.trial_map(trial)
+        context["svg"] = runs.trial_map(trial)
         return _page(request, "trial_token.html", context, status)
     return _page(request, "trial_caption.html", context, status)
 
@@ -196,14 +207,14 @@ def _round_page(
         assert trial.target_image is not None
         context["target"] = trial.image_ids.index(trial.target_image)
         return _page(request, "game_speak.html", context, status)
-    context["svg"] = participants.trial_map(trial)
+    context["svg"] = runs.trial_map(trial)
     return _page(request, "game_listen.html", context, status)
 
 
 def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) -> Response:
     """What the partner picked or meant, the reward and the score; a round not played yet
     sends the participant to their current page."""
-    shown = game.feedback(session, p, trial_id)
+    shown = play.feedback(session, p, trial_id)
     if shown is None:
         return RedirectResponse(f"/p/{p.token}", status_code=303)
     context = {
@@ -219,7 +230,7 @@ def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) ->
 @router.get("/p/{token}/feedback/{trial_id}")
 def round_feedback(token: str, trial_id: str, request: Request, session: SessionDep) -> Response:
     """The page after a game round (a reload shows it again; nothing changes)."""
-    return _feedback_page(request, session, participants.by_token(session, token), trial_id)
+    return _feedback_page(request, session, runs.by_token(session, token), trial_id)
 
 
 @router.post("/p/{token}/consent")
@@ -230,8 +241,8 @@ def give_consent(
     settings: SettingsDep,
     agree: Annotated[str, Form()] = "no",
 ) -> Response:
-    p = participants.by_token(session, token)
-    participants.consent(session, p, agree == "yes")
+    p = runs.by_token(session, token)
+    start.consent(session, p, agree == "yes")
     return _after_post(request, session, p, settings)
 
 
@@ -239,8 +250,8 @@ def give_consent(
 def start_task(
     token: str, request: Request, session: SessionDep, res: ResourcesDep, settings: SettingsDep
 ) -> Response:
-    p = participants.by_token(session, token)
-    participants.start(session, p, res)
+    p = runs.by_token(session, token)
+    start.start(session, p, res)
     return _after_post(request, session, p, settings)
 
 
@@ -260,19 +271,19 @@ def answer(
 ) -> Response:
     """Record an answer (committed), then show the next page (a game round's feedback).
     Resubmitting changes nothing."""
-    p = participants.by_token(session, token)
+    p = runs.by_token(session, token)
     if p.study.kind == "game":
         return _play(request, session, res, p, trial_id, settings, choice, message)
     if p.study.kind == "token":
         if choice is None:
             raise Invalid("choose one of the two images")
-        participants.submit_choice(session, p, trial_id, choice)
+        runs.submit_choice(session, p, trial_id, choice)
     else:
         labels = [label_1, label_2, label_3]
         try:
-            participants.submit_labels(session, p, trial_id, labels, settings.max_label_chars)
+            runs.submit_labels(session, p, trial_id, labels, settings.max_label_chars)
         except Invalid as exc:
-            trial = participants.current_trial(session, p)
+            trial = runs.current_trial(session, p)
             if trial is None or trial.public_id != trial_id:
                 raise
             return _trial_page(request, p, trial, settings.max_label_chars, str(exc), labels, 422)
@@ -291,9 +302,9 @@ def _play(
 ) -> Response:
     """Play a game round, then show its feedback (a refused message: the round again)."""
     try:
-        game.play(session, p, trial_id, res, message=message, choice=choice)
+        play.play(session, p, trial_id, res, message=message, choice=choice)
     except Invalid as exc:
-        trial = participants.current_trial(session, p)
+        trial = runs.current_trial(session, p)
         if trial is None or trial.public_id != trial_id:
             raise
         max_chars = settings.max_caption_chars
@@ -306,7 +317,7 @@ def _play(
 @router.get("/p/{token}/img/{key}.png")
 def trial_image(token: str, key: str, session: SessionDep, res: ResourcesDep) -> Response:
     """An image of one of this participant's trials, by its opaque per-trial key."""
-    p = participants.by_token(session, token)
+    p = runs.by_token(session, token)
     for trial in p.trials:
         if key in trial.image_keys:
             image_id = trial.image_ids[trial.image_keys.index(key)]

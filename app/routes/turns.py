@@ -12,7 +12,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from app.deps import ResourcesDep
 from app.routes.listener import AccessDep, ApiClientDep, charge
 from app.schemas import ImageId
-from app.services import turns
+from app.services.agent_api import turns
 
 router = APIRouter(tags=["listener"])
 

@@ -38,7 +38,7 @@ DEVICE_COOKIE = "protocomm_device"
 DEVICE_MAX_AGE = 90 * 24 * 3600
 """Seconds a device cookie is honored after the login that issued it."""
 COMPLETION_KEY = "completion_key"
-"""The secrets row behind participants' completion codes (app.services.completion)."""
+"""The secrets row behind participants' completion codes (app.services.participation.completion)."""
 
 
 @dataclass(frozen=True)
@@ -47,7 +47,7 @@ class Secrets:
     signing_key: str
     worker_salt: str
     completion_key: str
-    """The secret behind participants' completion codes (app.services.completion)."""
+    """The secret behind participants' completion codes (app.services.participation.completion)."""
 
     def check_token(self, token: str) -> bool:
         digest = hashlib.sha256(token.encode()).hexdigest()

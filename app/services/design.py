@@ -3,9 +3,9 @@ trials hold.
 
 A participant's trials are a pure function of the study's settings and seed, their group
 and their slot in it (0, 1, 2, ... in order of starting, see
-``app.services.assignment.next_slot``), so the design can be listed before anyone starts
-(``plan``) and re-derived from the seed. They are drawn when the participant starts and
-stored whole; a reload shows the same trial.
+``app.services.participation.assignment.next_slot``), so the design can be listed before
+anyone starts (``plan``) and re-derived from the seed. They are drawn when the participant
+starts (``app.services.start``) and stored whole; a reload shows the same trial.
 
 Nothing a participant sees after a trial may make a later one predictable: game feedback
 shows where the target was and its class, and a token participant who reads some maps
@@ -55,8 +55,8 @@ import numpy as np
 
 from agents import data
 from app.models import Condition, Study
+from app.services.assets.resources import Resources
 from app.services.errors import Invalid, Unavailable
-from app.services.resources import Resources
 
 CHECK_WORDS: tuple[str, ...] = ("apple", "river", "piano", "yellow", "window", "candle")
 """Words an attention-check caption trial asks the participant to type."""
@@ -259,17 +259,6 @@ def plan(study: Study, res: Resources, slots: int = 12) -> list[PlanRow]:
 # --- drawing a participant's trials -----------------------------------------------------
 
 
-def participant_trials(study: Study, cond: Condition, slot: int, res: Resources) -> list[TrialSpec]:
-    """Every trial of the participant in ``slot`` of group ``cond``, in presentation order."""
-    if study.kind == "caption":
-        return caption_trials(study, cond, slot, res)
-    if study.kind == "game":
-        from app.services import game  # game builds on this module, so it is imported late
-
-        return game.round_trials(study, cond, slot, res)
-    return token_trials(study, cond, slot, res)
-
-
 def participant_images(
     study: Study, cond: Condition, slot: int, res: Resources
 ) -> Callable[[str], str]:
@@ -279,7 +268,7 @@ def participant_images(
 
 
 def _image_drawer(res: Resources, split: str, rng: np.random.Generator) -> Callable[[str], str]:
-    """Draws study pictures (``app.services.pools``) of a class without repeats within a
+    """Draws study pictures (``app.services.assets.pools``) of a class without repeats within a
     participant (until the class runs out)."""
     labels = res.split(split).labels
     # Public pictures get a class no label has, so no class draws them.

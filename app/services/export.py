@@ -20,7 +20,7 @@ from sqlalchemy import Select, select
 from sqlalchemy.orm import Session, selectinload
 
 from app.models import Participant, Round, Study, Trial
-from app.services import completion
+from app.services.participation import completion
 
 RESPONSE_COLUMNS = (
     "study_id",

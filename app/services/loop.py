@@ -15,8 +15,8 @@ from sqlalchemy.orm import Session
 from agents import data, methods
 from app.models import Study
 from app.services import export
+from app.services.assets.resources import Resources
 from app.services.errors import Invalid
-from app.services.resources import Resources
 
 
 def caption_texts(
@@ -114,8 +114,8 @@ def evaluate_from_settings(
     ref: str, team_id: str, trials: int, seed: int, include_pilot: bool = False
 ) -> dict[str, float]:
     """``evaluate_team`` against the database and models the ``PROTOCOMM_*`` settings name."""
+    from app.services.assets.standalone import service_session
     from app.services.pilot import find_study
-    from app.services.standalone import service_session
 
     with service_session() as (session, res):
         study = find_study(session, ref)

@@ -25,10 +25,12 @@ from agents import data
 from agents.errors import DataError
 from agents.evaluation import load_captions
 from app.models import Participant, Study, Trial
-from app.services import design, game, participants
+from app.services import design, start
+from app.services.assets.resources import Resources
 from app.services.errors import Invalid, NotFound, ServiceError, Unavailable
-from app.services.participants import Run, TrialContent
-from app.services.resources import Resources
+from app.services.game import play
+from app.services.participation import entry, runs
+from app.services.participation.runs import Run, TrialContent
 
 log = logging.getLogger(__name__)
 
@@ -79,11 +81,11 @@ class Answers:
 
 def _choose(trial: Any, res: Resources, team: Any | None, rng: np.random.Generator) -> str:
     """The opaque image key a simulated participant picks: at random, or the picture a
-    listener team reading the trial's token picks (of two, or of k by ``game.pairwise_choice``)."""
+    listener team reading the trial's token picks (of two, or of k by ``play.pairwise_choice``)."""
     if team is None:
         return str(trial.image_keys[int(rng.integers(len(trial.image_keys)))])
     candidates = res.image_features(list(trial.image_ids))  # (k, 10)
-    probabilities = game.pairwise_choice(team, np.asarray(trial.token), candidates)  # (k,)
+    probabilities = play.pairwise_choice(team, np.asarray(trial.token), candidates)  # (k,)
     return str(trial.image_keys[int(np.argmax(probabilities))])
 
 
@@ -201,21 +203,21 @@ def _run_one(
     report: PilotReport,
 ) -> None:
     """One simulated participant from entry to completion."""
-    ids = participants.PlatformIds("pilot", worker)
-    p = participants.enter(session, study, ids, salt=None, pilot=True)
-    run = participants.by_token(session, p.token)
-    participants.consent(session, run, agree=True)
-    participants.start(session, run, res)
-    while (trial := participants.current_trial(session, run)) is not None:
+    ids = entry.PlatformIds("pilot", worker)
+    p = entry.enter(session, study, ids, salt=None, pilot=True)
+    run = runs.by_token(session, p.token)
+    start.consent(session, run, agree=True)
+    start.start(session, run, res)
+    while (trial := runs.current_trial(session, run)) is not None:
         if study.kind == "game":
             _play_round(session, run, trial, res, answers, rng)
         elif study.kind == "token":
             choice = _choose(trial, res, answers.team, rng)
-            participants.submit_choice(session, run, trial.public_id, choice)
+            runs.submit_choice(session, run, trial.public_id, choice)
         else:
             labels = _pilot_labels(trial, rng)
             limit = res.settings.max_label_chars
-            participants.submit_labels(session, run, trial.public_id, labels, limit)
+            runs.submit_labels(session, run, trial.public_id, labels, limit)
     session.refresh(p)  # the answers were written past the ORM
     _tally(report, p)
 
@@ -233,10 +235,10 @@ def _play_round(
     if trial.role == "speaker":
         said = answers.captions[data.CLASSES.index(str(trial.target_class))]
         caption = said[int(rng.integers(len(said)))]
-        game.play(session, run, trial.public_id, res, message=caption)
+        play.play(session, run, trial.public_id, res, message=caption)
     else:
         choice = _choose(trial, res, answers.team, rng)
-        game.play(session, run, trial.public_id, res, choice=choice)
+        play.play(session, run, trial.public_id, res, choice=choice)
 
 
 def _pilot_labels(trial: Any, rng: np.random.Generator) -> list[str]:
@@ -262,7 +264,7 @@ def pilot_from_settings(
     ref: str, n: int, team_id: str | None, seed: int, captions: Path | None = None
 ) -> PilotReport:
     """Run a pilot against the database and models the ``PROTOCOMM_*`` settings name."""
-    from app.services.standalone import service_session
+    from app.services.assets.standalone import service_session
 
     with service_session() as (session, res):
         return run_pilot(session, find_study(session, ref), res, n, team_id, seed, captions)

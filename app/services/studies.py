@@ -12,9 +12,9 @@ from sqlalchemy.orm import Session
 
 from app.models import Condition, Participant, Study, Trial
 from app.schemas import STUDY_COLUMNS, ConditionCreate, GroupCounts, StudyCounts, StudyCreate
-from app.services import game
+from app.services.assets.resources import Resources
 from app.services.errors import Conflict, Invalid, NotFound
-from app.services.resources import Resources
+from app.services.game import play
 
 
 def new_slug() -> str:
@@ -154,7 +154,7 @@ def _condition(
     if cond.baseline:
         res.baseline_tokens()  # fails now (503) rather than when the first participant starts
         if spec.kind == "game":
-            game.check_condition(None, str(spec.roles))
+            play.check_condition(None, str(spec.roles))
         return Condition(name=name, source="baseline", position=position, adapt=adapt)
     assert team_id is not None
     try:
@@ -162,7 +162,7 @@ def _condition(
     except NotFound as exc:
         raise Invalid(str(exc)) from exc
     if spec.kind == "game":
-        game.check_condition(team, str(spec.roles))
+        play.check_condition(team, str(spec.roles))
     elif team.comm_dim != 2:
         raise Invalid(
             f"team {team_id!r} speaks {team.comm_dim}-D tokens; token interpretation plots 2-D "
@@ -264,7 +264,7 @@ class TeamChoice:
     holdout: tuple[str, str] | None
     metrics: dict[str, float]
     roles: tuple[str, ...] = ()
-    """Game studies: the participant roles it can partner (game.partner_roles)."""
+    """Game studies: the participant roles it can partner (play.partner_roles)."""
 
 
 TOKEN_METRICS = ("self_in", "self_out", "train_reward")
@@ -285,8 +285,8 @@ GAME_METRICS = ("self_in", "self_out", "caption_in", "caption_out")
 def game_teams(res: Resources) -> list[TeamChoice]:
     """Teams a game study can pair people with, and in which of their roles."""
     return [
-        replace(choice, roles=game.partner_roles(res.team(choice.id)))
-        for choice in _choices(res, lambda t: bool(game.partner_roles(t)), GAME_METRICS)
+        replace(choice, roles=play.partner_roles(res.team(choice.id)))
+        for choice in _choices(res, lambda t: bool(play.partner_roles(t)), GAME_METRICS)
     ]
 
 

@@ -43,7 +43,7 @@ def registered_maps(
 def _draw(embedder: object, data_dir: Path, models_dir: Path) -> dict[str, list[tuple[bool, str]]]:
     from app.config import Settings
     from app.services import design
-    from app.services.resources import Resources
+    from app.services.assets.resources import Resources
 
     module = bench()
     settings = Settings(models_dir=models_dir, data_dir=data_dir, preload_embedder=False)

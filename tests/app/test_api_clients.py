@@ -260,7 +260,7 @@ def test_redis_quota_counts_are_shared_by_every_worker() -> None:
     one count: what one worker allowed, the other refuses."""
     import uuid
 
-    from app.services.quota import ApiClient, CaptionQuota, QuotaExceeded
+    from app.services.agent_api.quota import ApiClient, CaptionQuota, QuotaExceeded
 
     storage = "redis://127.0.0.1:6379"
     first, second = (CaptionQuota("", "5/minute", storage) for _ in range(2))

@@ -15,7 +15,7 @@ import pytest
 from fastapi import FastAPI
 from fastapi.testclient import TestClient
 
-from app.services.batching import BatchingConfig, EncodeBatcher, FollowUp
+from app.services.assets.batching import BatchingConfig, EncodeBatcher, FollowUp
 
 
 class Counting:

@@ -23,8 +23,8 @@ from agents import data, evaluation
 from app import cli
 from app.config import Settings
 from app.services.errors import Invalid
-from app.services.participants import clean_labels
-from app.services.text import invisible, plain_text, visible_text
+from app.services.participation.runs import clean_labels
+from app.services.text.plain import invisible, plain_text, visible_text
 
 CHECK = re.compile(r"type the word <strong>(\w+)</strong>")
 INVISIBLE = [

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from agents.team import Team
-from app.services.listener import default_rank
+from app.services.agent_api.listener import default_rank
 
 
 def _team(name: str, method: str, holdout: tuple[str, str] | None, trainer: str | None) -> Team:

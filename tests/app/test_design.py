@@ -19,7 +19,8 @@ from study_helpers import create_study, enter
 from agents import data
 from app.models import Condition, Participant, Study
 from app.schemas import DEFAULT_PAIRS
-from app.services import design, participants
+from app.services import design, start
+from app.services.participation import entry, runs
 
 TRIAL_COUNTS = range(1, 26)
 PARTICIPANTS = 200
@@ -413,11 +414,11 @@ def test_slots_count_up_per_group_and_pilots_apart(
         study_row = session.get(Study, study["id"])
         assert study_row is not None
         for i in range(3):
-            ids = participants.PlatformIds("pilot", f"pilot-{i}")
-            p = participants.enter(session, study_row, ids, salt=None, pilot=True)
-            run = participants.by_token(session, p.token)
-            participants.consent(session, run, agree=True)
-            participants.start(session, run, res)
+            ids = entry.PlatformIds("pilot", f"pilot-{i}")
+            p = entry.enter(session, study_row, ids, salt=None, pilot=True)
+            run = runs.by_token(session, p.token)
+            start.consent(session, run, agree=True)
+            start.start(session, run, res)
         assert _slots(session, study["id"]) == {
             ("A", False): [0, 1, 2],
             ("B", False): [0, 1],
@@ -437,16 +438,16 @@ def test_simultaneous_starts_take_distinct_slots(client: TestClient, admin: dict
     barrier = threading.Barrier(len(pages))
     errors: list[BaseException] = []
 
-    def start(page: str) -> None:
+    def start_one(page: str) -> None:
         with Session(engine) as session:
-            run = participants.by_token(session, page.rsplit("/", 1)[1])
+            run = runs.by_token(session, page.rsplit("/", 1)[1])
             barrier.wait()
             try:
-                participants.start(session, run, res)
+                start.start(session, run, res)
             except BaseException as exc:  # reported below, not lost in the thread
                 errors.append(exc)
 
-    threads = [threading.Thread(target=start, args=(page,)) for page in pages]
+    threads = [threading.Thread(target=start_one, args=(page,)) for page in pages]
     for thread in threads:
         thread.start()
     for thread in threads:

@@ -1,6 +1,7 @@
-"""The closed door between open studies and the public agent API (app.services.disclosure):
-a client that is not an experimenter (no key, or a browser key) is told nothing an open study
-hides from its participants; experimenters (the admin token, a server key) everything."""
+"""The closed door between open studies and the public agent API
+(app.services.agent_api.disclosure): a client that is not an experimenter (no key, or a
+browser key) is told nothing an open study hides from its participants; experimenters (the
+admin token, a server key) everything."""
 
 from __future__ import annotations
 
@@ -15,8 +16,9 @@ from study_helpers import create_study, enter
 from agents import data
 from app.main import create_app
 from app.models import Trial
-from app.services import disclosure, pools
-from app.services.disclosure import OpenStudies
+from app.services.agent_api import disclosure
+from app.services.agent_api.disclosure import OpenStudies
+from app.services.assets import pools
 
 LAB = "https://lab.example.org"
 

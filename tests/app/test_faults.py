@@ -26,7 +26,7 @@ from sqlalchemy.orm import Session
 from study_helpers import ADMIN_TOKEN, CHOICE, TRIAL_FORM, consent_and_start, create_study, enter
 
 from app.models import Participant, Trial
-from app.services import participants
+from app.services.participation import runs
 
 
 def _team_study(client: TestClient, admin: dict[str, str], teams: dict[str, str], n: int) -> dict:
@@ -48,10 +48,10 @@ def test_simultaneous_submissions_record_only_the_first(
     token = page.rsplit("/", 1)[1]
     sessions = client.app.state.sessions  # type: ignore[attr-defined]
     with sessions() as first, sessions() as second:
-        p1, p2 = participants.by_token(first, token), participants.by_token(second, token)
+        p1, p2 = runs.by_token(first, token), runs.by_token(second, token)
         assert len(p1.trials) == len(p2.trials) == 2  # both loaded while unanswered
-        participants.submit_choice(first, p1, trial_id, keys[0])
-        participants.submit_choice(second, p2, trial_id, keys[1])
+        runs.submit_choice(first, p1, trial_id, keys[0])
+        runs.submit_choice(second, p2, trial_id, keys[1])
     with sessions() as check:
         trial = check.scalar(select(Trial).where(Trial.public_id == trial_id))
         assert trial is not None

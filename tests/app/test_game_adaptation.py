@@ -28,8 +28,9 @@ from test_game_study import create_game, export, next_round, refusal, rounds_of,
 from test_game_study import trial_of as round_of
 
 from app.models import Participant, Round
-from app.services import adaptation, game, participants
-from app.services.lru import LruCache
+from app.services.assets.lru import LruCache
+from app.services.game import adaptation, play
+from app.services.participation import runs
 from app.services.pilot import find_study, run_pilot
 
 PRIVATE = {
@@ -155,13 +156,13 @@ def test_the_state_is_rebuilt_from_the_log_after_a_restart(
     trial = round_of(client, html)
     word = PRIVATE[str(trial.target_class)]
     with client.app.state.sessions() as session:  # type: ignore[attr-defined]
-        run = participants.by_token(session, token)
+        run = runs.by_token(session, token)
         memory = adaptation.memory_before(session, run.id, token, 5, res)
         assert memory is not None and memory.through == 5
         team = res.teams[LISTENS_AND_SPEAKS]
         classes = [res.image_class(i) for i in trial.image_ids]
-        heard = game.listen(res, team, word, run.trials[5], classes, np.zeros(3))
-        expected = game.adapted(heard, memory, run.trials[5], res)
+        heard = play.listen(res, team, word, run.trials[5], classes, np.zeros(3))
+        expected = play.adapted(heard, memory, run.trials[5], res)
     assert expected.probabilities != heard.probabilities  # the state changes the answer
     # A restarted service on the same database plays round 5 exactly so.
     client.app.state.engine.dispose()  # type: ignore[attr-defined]

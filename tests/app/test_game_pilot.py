@@ -24,8 +24,8 @@ from test_game_study import create_game
 from agents import data
 from agents.evaluation import load_captions
 from app import cli
-from app.services import game
 from app.services.errors import Invalid
+from app.services.game import play
 from app.services.pilot import DEFAULT_CAPTIONS, find_study, run_pilot
 
 CAPTIONS = Path(__file__).resolve().parents[1] / "data" / "captions.csv"
@@ -75,7 +75,7 @@ def test_protocomm_pilot_plays_both_roles(
         else:  # the pilot team's listener picked what the agent's token means to it
             shown = json.loads(r["candidates"])
             heard = np.asarray(json.loads(r["agent_token"]))
-            picks = game.pairwise_choice(team, heard, res.image_features(shown))
+            picks = play.pairwise_choice(team, heard, res.image_features(shown))
             assert r["choice"] == shown[int(np.argmax(picks))] and r["message"] == ""
     counts = client.get(f"/api/v1/studies/{study['id']}/counts", headers=admin).json()
     assert counts["participants"] == 0  # nor are they counted

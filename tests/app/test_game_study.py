@@ -26,7 +26,8 @@ from study_helpers import ADMIN_TOKEN, CHOICE, TRIAL_FORM, enter
 
 from agents import data, language
 from app.models import Round, Study, Trial
-from app.services import design, game
+from app.services import design
+from app.services.game import play
 
 FEEDBACK = re.compile(r'href="(/p/[^"]+)" autofocus>(Next round|Finish)<')
 SVG = re.compile(r"<svg\b.*?</svg>", re.DOTALL)
@@ -256,13 +257,13 @@ def test_the_participant_speaks_and_the_agent_listens(
         token = np.asarray(res.embedder().embed([played.message]))[0]
         assert np.allclose(played.message_token, token, atol=1e-5)
         assert np.allclose(played.heard, team.language_messages(token[None])[0], atol=1e-5)
-        expected = game.pairwise_choice(
+        expected = play.pairwise_choice(
             team, np.asarray(played.heard), res.image_features(trial.image_ids)
         )
         assert np.allclose(played.probabilities, expected, atol=1e-5)
         assert played.choice == trial.image_ids[int(np.argmax(expected))]
         assert played.held_out == (trial.target_class in ("cat", "truck"))
-        assert played.reward == game.reward(played.target_class, played.choice_class)
+        assert played.reward == play.reward(played.target_class, played.choice_class)
         points += played.reward
         assert ("Right!" in feedback) == played.correct
         assert f"Your score: <strong>{points:g}</strong>" in feedback
@@ -309,7 +310,7 @@ def test_the_agent_speaks_and_the_participant_listens(
             spoken = team.speak(res.image_features([trial.target_image]))[0]
             assert np.allclose(trial.token, spoken, atol=1e-5)
             if team.comm_dim == 3:  # a projection of the language tokens, with its words
-                assert trial.words and set(trial.words) <= set(game.WORDS)
+                assert trial.words and set(trial.words) <= set(play.WORDS)
                 words = re.search(r'<p id="words">(.*?)</p>', html, re.S)
                 assert words and all(w in words.group(1) for w in trial.words)
                 assert {"cat", "truck"}.isdisjoint(trial.labelled_tokens or {})
@@ -513,18 +514,18 @@ def test_k_way_choice_hears_every_pair_both_ways(game_models: Path) -> None:  # 
     rng = np.random.default_rng(0)
     message = rng.uniform(0, 1, size=3).astype(np.float32)
     pictures = rng.normal(size=(4, 10)).astype(np.float32) * 3
-    two = game.pairwise_choice(team, message, pictures[:2])
+    two = play.pairwise_choice(team, message, pictures[:2])
     heard = np.stack([message, message])
     forward = team.listen(heard[:1], pictures[None, [0, 1]])[0, 0]
     backward = team.listen(heard[:1], pictures[None, [1, 0]])[0, 1]
     assert np.isclose(two[0], (forward + backward) / 2, atol=1e-6)  # k = 2: the paper's
-    four = game.pairwise_choice(team, message, pictures)
+    four = play.pairwise_choice(team, message, pictures)
     assert np.isclose(four.sum(), 1) and (four > 0).all()
     order = [2, 0, 3, 1]
-    assert np.allclose(game.pairwise_choice(team, message, pictures[order]), four[order])
+    assert np.allclose(play.pairwise_choice(team, message, pictures[order]), four[order])
 
 
 def test_the_papers_reward() -> None:
-    assert game.reward("cat", "cat") == 1.0
-    assert game.reward("cat", "dog") == 0.75 and game.reward("ship", "truck") == 0.75
-    assert game.reward("cat", "truck") == 0.0
+    assert play.reward("cat", "cat") == 1.0
+    assert play.reward("cat", "dog") == 0.75 and play.reward("ship", "truck") == 0.75
+    assert play.reward("cat", "truck") == 0.0

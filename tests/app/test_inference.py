@@ -47,9 +47,10 @@ from study_helpers import CHOICE, TRIAL_FORM, create_study, enter
 from agents import data, language
 from app.main import create_app
 from app.models import Condition, Study, Trial
-from app.services import design, disclosure
+from app.services import design, start
+from app.services.agent_api import disclosure
+from app.services.assets.resources import Resources
 from app.services.design import TrialSpec
-from app.services.resources import Resources
 
 PARTICIPANTS_PER_GROUP = 8  # two rotations of the four default pairs
 TRIALS = 8
@@ -480,7 +481,7 @@ def test_the_solver_beats_chance_on_a_leaky_design(
 ) -> None:
     """The old design: trials alternate between two pairs and each map labels every class
     but its own trial's pair, so a class held out in one trial is labeled in another."""
-    honest = design.participant_trials
+    honest = start.participant_trials
 
     def leaky(study: Study, cond: Condition, slot: int, res: Resources) -> list[TrialSpec]:
         source = design.token_source(study, cond, res)
@@ -497,7 +498,7 @@ def test_the_solver_beats_chance_on_a_leaky_design(
                 )
         return mixed
 
-    monkeypatch.setattr(design, "participant_trials", leaky)
+    monkeypatch.setattr(start, "participant_trials", leaky)
     score = run_study(
         lab,
         admin,
@@ -516,7 +517,7 @@ def test_keyed_pictures_look_the_same_but_have_their_own_bytes() -> None:
 
     from PIL import Image
 
-    from app.services import images
+    from app.services.assets import images
 
     rng = np.random.default_rng(0)
     picture = rng.integers(0, 256, size=(32, 32, 3), dtype=np.uint8)

@@ -28,7 +28,7 @@ from app import cli
 from app.config import Settings
 from app.main import create_app
 from app.models import Participant, Study, Trial
-from app.services import completion
+from app.services.participation import completion
 
 SANDBOX = "https://workersandbox.mturk.com"
 MTURK_FRAMERS = "frame-ancestors 'self' https://worker.mturk.com https://workersandbox.mturk.com"
@@ -337,7 +337,7 @@ def test_mturk_reentry_with_a_known_worker_id_shows_nothing_and_changes_nothing(
         {"hitId": "H1", "turkSubmitTo": LIVE},
         {},
     ]
-    with caplog.at_level("WARNING", logger="app.services.participants"):
+    with caplog.at_level("WARNING", logger="app.services.participation.entry"):
         for params in attempts:
             refused(attacker, slug, (code, token), workerId="VICTIM", **params)
     assert caplog.text.count("refused a re-entry") == len(attempts)
@@ -369,7 +369,7 @@ def test_mturk_worker_returns_in_their_browser_or_with_their_assignment(
     assert recorded(client, study) == [("mturk:W", "done", "A1", "H1", LIVE)]
     # MTurk's return-and-accept in the run's browser: a new assignment, which the run is now
     # submitted to (and exported with).
-    with caplog.at_level("INFO", logger="app.services.participants"):
+    with caplog.at_level("INFO", logger="app.services.participation.entry"):
         again = enter(client, slug, workerId="W", assignmentId="A2", hitId="H2", turkSubmitTo=LIVE)
     assert again == page
     assert "now submits to assignment A2 (was A1)" in caplog.text

@@ -13,8 +13,8 @@ from fastapi.testclient import TestClient
 
 from app.middleware import Message, Receive, Scope, Send
 from app.routes.listener import PREDICT_PATH, PredictFastPath
-from app.services import listener
-from app.services.disclosure import EVERYTHING
+from app.services.agent_api import listener
+from app.services.agent_api.disclosure import EVERYTHING
 
 PAIR = ["test-00001", "test-00008"]
 

@@ -10,7 +10,7 @@ from fastapi.testclient import TestClient
 from study_helpers import create_study, enter
 
 from app.models import Study
-from app.services.richtext import ALLOWED_TAGS, render_inline, render_markdown, study_texts
+from app.services.text.rich import ALLOWED_TAGS, render_inline, render_markdown, study_texts
 
 HOSTILE = [
     "<script>alert(1)</script>",

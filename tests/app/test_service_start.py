@@ -96,7 +96,7 @@ def test_the_encoder_setting_picks_minilms_backend(
     from pydantic import ValidationError
 
     from agents import language
-    from app.services.resources import Resources
+    from app.services.assets.resources import Resources
 
     assert Settings().encoder == "onnx"
     monkeypatch.setenv("PROTOCOMM_ENCODER", "torch")

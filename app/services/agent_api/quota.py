@@ -27,7 +27,7 @@ ADMIN = "admin"
 class ApiClient:
     """Who sends an API request: its key's id (None without one), its address, and
     whether it is an experimenter (the admin token or login, or a key without origins),
-    whom the API tells what open studies hide (``app.services.disclosure``)."""
+    whom the API tells what open studies hide (``app.services.agent_api.disclosure``)."""
 
     key: str | None
     address: str

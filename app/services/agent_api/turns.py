@@ -2,7 +2,7 @@
 the service (the jsPsych plugin, ``clients/jspsych``): its listener picks the picture a
 person's caption describes, or its speaker's token is drawn on a map for a person to read.
 
-The listener is the live game's (``game.pairwise_choice``: the two-picture listener heard
+The listener is the live game's (``play.pairwise_choice``: the two-picture listener heard
 on every pair, in both orders); the map is the token studies' (``plot.communication_plot``)
 with the team's class tokens labeled, except the candidates' own classes and the team's
 held-out ones, so the map never names a picture on the screen.
@@ -17,11 +17,13 @@ import numpy as np
 from fastapi.concurrency import run_in_threadpool
 
 from agents import data, language
-from app.services import game, listener, plot
+from app.services import plot
+from app.services.agent_api import listener
+from app.services.agent_api.disclosure import Access
+from app.services.assets.resources import Resources
 from app.services.design import SPEAK_SAMPLE
-from app.services.disclosure import Access
 from app.services.errors import Invalid
-from app.services.resources import Resources
+from app.services.game import play
 
 MAX_CANDIDATES = 10
 """Most pictures in one turn (the listener hears k (k - 1) ordered pairs)."""
@@ -102,7 +104,7 @@ def _hand_tokens(res: Resources, embedder: str, text: str) -> np.ndarray:
 
 def _listen(res: Resources, team: Any, token: np.ndarray, image_ids: list[str]) -> np.ndarray:
     message = np.asarray(team.language_messages(token[None]))[0]  # (comm_dim,)
-    return game.pairwise_choice(team, message, res.image_features(image_ids))  # (k,)
+    return play.pairwise_choice(team, message, res.image_features(image_ids))  # (k,)
 
 
 def speaker_map(

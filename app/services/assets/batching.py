@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from app.services.lru import LruCache
+from app.services.assets.lru import LruCache
 
 log = logging.getLogger(__name__)
 

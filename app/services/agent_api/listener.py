@@ -19,11 +19,12 @@ import numpy as np
 from fastapi.concurrency import run_in_threadpool
 
 from agents import data, methods
-from app.services.batching import FollowUp
-from app.services.disclosure import Access
+from app.services.agent_api.disclosure import Access
+from app.services.assets.batching import FollowUp
+from app.services.assets.resources import TEAMS_FIX, Resources
 from app.services.errors import Invalid, NotFound, Unavailable
-from app.services.resources import TEAMS_FIX, Resources
-from app.services.text import plain_text
+from app.services.game.play import reads_language
+from app.services.text.plain import plain_text
 
 log = logging.getLogger(__name__)
 
@@ -41,10 +42,6 @@ class Prediction:
     token: list[float] | None
     """The caption's language token; None where the client may not see language tokens."""
     team: str
-
-
-def reads_language(team: Any) -> bool:
-    return team.lexicon is not None and team.embedder is not None
 
 
 def default_rank(team: Any) -> tuple[bool, bool, bool]:

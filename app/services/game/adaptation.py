@@ -39,8 +39,8 @@ from sqlalchemy import Table, bindparam, select
 from sqlalchemy.orm import Session
 
 from app.models import Condition, Participant, Round
-from app.services.lru import LruCache
-from app.services.resources import Resources
+from app.services.assets.lru import LruCache
+from app.services.assets.resources import Resources
 
 BANDWIDTH = 0.02
 """How near (in the channel's units) what the listener hears must be to an exemplar's

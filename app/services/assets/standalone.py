@@ -9,7 +9,7 @@ from sqlalchemy.orm import Session
 
 from app import db
 from app.config import Settings, read_settings
-from app.services.resources import Resources
+from app.services.assets.resources import Resources
 
 
 @contextmanager

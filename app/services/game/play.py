@@ -20,7 +20,7 @@ participant listens, the agent's token. They are played one at a time:
   only. Nothing on the page (keys, image bytes, order) tells the target before the pick.
 
 In a condition with ``adapt`` the listener also learns the participant's words from the
-rounds they played (``app.services.adaptation``).
+rounds they played (``app.services.game.adaptation``).
 
 A played round is one commit: the trial's claim, so a reload or a second submit plays
 nothing twice, and its row in ``rounds``, the log ``rounds.csv`` exports. The reward is
@@ -42,12 +42,13 @@ from sqlalchemy.orm import Session
 from agents import data, language, methods
 from agents.envs.reference import reward_matrix
 from app.models import Condition, Round, Study, Trial
-from app.services import adaptation, design, participants
+from app.services import design
+from app.services.assets.resources import Resources
 from app.services.errors import Invalid, NotFound
-from app.services.listener import reads_language
-from app.services.participants import Run, TrialContent
-from app.services.resources import Resources
-from app.services.text import visible_text
+from app.services.game import adaptation
+from app.services.participation import runs
+from app.services.participation.runs import Run, TrialContent
+from app.services.text.plain import visible_text
 
 WORDS: tuple[str, ...] = (
     *sorted({name for names in language.NAMES.values() for name in names}),
@@ -90,6 +91,11 @@ def game_settings(config: Mapping[str, Any]) -> GameSettings:
 
 
 # --- who can play which role ----------------------------------------------------------------
+
+
+def reads_language(team: Any) -> bool:
+    """Whether a team hears language: it has a lexicon and a language embedder."""
+    return team.lexicon is not None and team.embedder is not None
 
 
 def partner_roles(team: Any) -> tuple[str, ...]:
@@ -334,7 +340,7 @@ def play(
         or a choice that is not one of the round's pictures; Conflict when the study is
         closed or the round is not the current one.
     """
-    index = participants.answerable(run, trial_id)
+    index = runs.answerable(run, trial_id)
     if index is None:
         return
     trial = run.trials[index]
@@ -361,7 +367,7 @@ def play(
     row["adaptation_sha256"] = memory.sha256 if memory is not None else None
     shown = session.scalar(select(Trial.shown_at).where(Trial.id == trial.id))
     log = _RoundLog(row, shown)
-    participants.submit_round(session, run, index, chosen, log)
+    runs.submit_round(session, run, index, chosen, log)
     if memory is not None and log.written:
         played = (str(trial.role), row["heard"], str(trial.target_image))
         adaptation.remember(run.token, memory, played, res)
@@ -369,7 +375,7 @@ def play(
 
 def adapted(heard: Heard, memory: adaptation.Memory, trial: TrialContent, res: Resources) -> Heard:
     """An adaptive listener's reading of the message: its team's, and the votes of the
-    participant's earlier rounds (app.services.adaptation)."""
+    participant's earlier rounds (app.services.game.adaptation)."""
     pictures = res.image_features(list(trial.image_ids)).astype(np.float64)  # (k, 10)
     votes = memory.choose(heard.heard, pictures, np.asarray(heard.probabilities))
     return replace(heard, probabilities=_rounded(votes))
@@ -426,7 +432,7 @@ def _round_row(
 @dataclass
 class _RoundLog:
     """Writes a round's log row in the commit that claims the round (a
-    ``participants.RoundLog``); ``written`` once this request's claim won."""
+    ``runs.RoundLog``); ``written`` once this request's claim won."""
 
     row: dict[str, Any]
     shown: datetime | None

@@ -15,7 +15,7 @@ import numpy as np
 from PIL import Image
 
 from agents import data
-from app.services.resources import Resources
+from app.services.assets.resources import Resources
 
 PREVIEW_PER_CLASS = 5
 MARKED_VALUES = 8

@@ -16,7 +16,7 @@ a key, or with a browser key, which a jsPsych page carries in its own source —
   study's baseline map, a game's baseline listener), since the baseline's points are the
   label words' own tokens: ``/api/v1/embed`` and the baseline's map are refused, and
   listener answers carry no ``token``;
-- images of the public pool only (``app.services.pools``): studies draw their pictures
+- images of the public pool only (``app.services.assets.pools``): studies draw their pictures
   from the other pool, so no participant's picture is a public image with an id.
 
 Experimenter credentials (the admin token or login, or a server key: one without origins)

@@ -17,8 +17,8 @@ import numpy as np
 
 from agents import data, registry
 from app.config import Settings
-from app.services import pools
-from app.services.batching import EncodeBatcher
+from app.services.assets import pools
+from app.services.assets.batching import EncodeBatcher
 from app.services.errors import NotFound, Unavailable
 
 log = logging.getLogger(__name__)
@@ -131,7 +131,7 @@ class Resources:
         return self.splits[name]
 
     def public_pictures(self, split: str) -> np.ndarray:
-        """(n,) bool: which images of ``split`` are public (``app.services.pools``)."""
+        """(n,) bool: which images of ``split`` are public (``app.services.assets.pools``)."""
         if split not in self._public:
             self._public[split] = pools.public_mask(self.split(split).labels)
         return self._public[split]

@@ -1,0 +1,2 @@
+"""The live reference game: drawing and playing rounds (play), adaptive partners
+(adaptation)."""

@@ -1,0 +1,115 @@
+"""Starting a participant's run: their consent, then a group, a slot in it and that
+slot's trials, drawn by the study's kind (captions, tokens or game rounds).
+
+This sits above both the design and the game: the design draws caption and token trials,
+the game (which builds on the design and on the runs) draws game rounds.
+"""
+
+from __future__ import annotations
+
+import secrets
+from datetime import datetime
+
+from sqlalchemy import Table, bindparam, insert, update
+from sqlalchemy.orm import Session, joinedload
+
+from app.models import Condition, Participant, Study, Trial, utcnow
+from app.services import design
+from app.services.assets.resources import Resources
+from app.services.errors import Conflict
+from app.services.game import play
+from app.services.participation import runs
+from app.services.participation.assignment import assign_group, lock_group, next_slot
+from app.services.participation.runs import STUDY_CLOSED, Run
+
+_P: Table = Participant.__table__  # type: ignore[assignment]
+_T: Table = Trial.__table__  # type: ignore[assignment]
+_NOW = bindparam("now", type_=_T.c.submitted_at.type)
+_CONSENT = (
+    update(_P)
+    .where(_P.c.id == bindparam("participant"), _P.c.state == "consent")
+    .values(state=bindparam("new_state"), consented_at=bindparam("when", type_=_NOW.type))
+)
+_START = (
+    update(_P)
+    .where(_P.c.id == bindparam("participant"), _P.c.state == "instructions")
+    .values(
+        state="task",
+        condition_id=bindparam("condition"),
+        slot=next_slot(bindparam("condition"), bindparam("is_pilot", type_=_P.c.pilot.type)),
+        started_at=_NOW,
+    )
+    .returning(_P.c.slot)
+)
+
+
+def participant_trials(
+    study: Study, cond: Condition, slot: int, res: Resources
+) -> list[design.TrialSpec]:
+    """Every trial of the participant in ``slot`` of group ``cond``, in presentation order."""
+    if study.kind == "caption":
+        return design.caption_trials(study, cond, slot, res)
+    if study.kind == "game":
+        return play.round_trials(study, cond, slot, res)
+    return design.token_trials(study, cond, slot, res)
+
+
+def consent(session: Session, run: Run, agree: bool) -> None:
+    """Record the participant's consent or refusal. Raises: Conflict when the study is closed."""
+    if run.study.status == "closed":
+        raise Conflict(STUDY_CLOSED)
+    if run.state != "consent":
+        return  # a repeated form post: nothing changes
+    state = "instructions" if agree else "declined"
+    params = {"participant": run.id, "new_state": state, "when": utcnow() if agree else None}
+    if session.connection().execute(_CONSENT, params).rowcount != 1:
+        runs.reload(session, run)
+        return
+    session.commit()
+    run.state = state
+
+
+def start(session: Session, run: Run, res: Resources) -> None:
+    """Assign a group and the next slot of its design, and draw that slot's trials
+    (idempotent once started)."""
+    if run.state != "instructions":
+        return
+    if run.study.status == "closed":
+        raise Conflict(STUDY_CLOSED)
+    study = session.get(Study, run.study.id, options=[joinedload(Study.conditions)])
+    assert study is not None
+    claimed = _claim_slot(session, run, study, res)
+    if claimed is None:
+        runs.reload(session, run)  # a simultaneous start of the same run won the race
+        return
+    now, specs = claimed
+    connection = session.connection()
+    rows = [
+        {
+            **vars(spec),
+            "participant_id": run.id,
+            "index": index,
+            "public_id": secrets.token_urlsafe(12),
+            "shown_at": now if index == 0 else None,  # the response shows the first at once
+        }
+        for index, spec in enumerate(specs)
+    ]
+    if rows:
+        connection.execute(insert(_T), rows)
+    session.commit()
+    runs.reload(session, run)
+
+
+def _claim_slot(
+    session: Session, run: Run, study: Study, res: Resources
+) -> tuple[datetime, list[design.TrialSpec]] | None:
+    """Put ``run`` in the next free slot of the emptiest group and draw that slot's trials
+    (not committed). None when a simultaneous start of the same run won the race."""
+    condition = assign_group(session, study, run.pilot)
+    lock_group(session, condition)  # until the commit: the group's starters take turns
+    now = utcnow()
+    params = {"participant": run.id, "condition": condition.id, "is_pilot": run.pilot, "now": now}
+    slot = session.connection().execute(_START, params).scalar_one_or_none()
+    if slot is None:
+        return None
+    return now, participant_trials(study, condition, slot, res)
