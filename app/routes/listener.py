@@ -25,14 +25,15 @@ from app.schemas import (
     ListenerResponse,
     TeamInfo,
 )
-from app.services import images, listener
-from app.services.api_keys import Grant
+from app.services.agent_api import listener
+from app.services.agent_api.api_keys import Grant
+from app.services.agent_api.disclosure import EVERYTHING, Access
+from app.services.agent_api.quota import ADMIN, ApiClient, QuotaExceeded
+from app.services.assets import images
+from app.services.assets.resources import Resources
 from app.services.auth import COOKIE
-from app.services.disclosure import EVERYTHING, Access
 from app.services.errors import Invalid, NotFound, ServiceError
-from app.services.live import announcer
-from app.services.quota import ADMIN, ApiClient, QuotaExceeded
-from app.services.resources import Resources
+from app.services.game.live import announcer
 
 router = APIRouter(tags=["listener"])
 

@@ -6,7 +6,7 @@ number (``id:``); a page that reconnects (the browser's EventSource does by itse
 missed and nothing repeats. An event tells only what happened (``kind``, ``round``); the
 page then asks the server for what it should show. While the stream is open it counts as
 the participant's heartbeat, and each of its ticks does what is due
-(app.services.pairs.keep_going: pairing, the lobby's wait, a partner who left).
+(app.services.game.pairs.keep_going: pairing, the lobby's wait, a partner who left).
 """
 
 from __future__ import annotations
@@ -22,10 +22,11 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import StreamingResponse
 from sqlalchemy.orm import Session, sessionmaker
 
-from app.services import pairs, participants
+from app.services.assets.resources import Resources
 from app.services.errors import Invalid
-from app.services.live import announcer
-from app.services.resources import Resources
+from app.services.game import pairs
+from app.services.game.live import announcer
+from app.services.participation import runs
 
 router = APIRouter(tags=["participant"])
 
@@ -46,11 +47,11 @@ def _tick(
 ) -> _Tick:
     """One pass in a worker thread: the heartbeat (``beat``), what is due, the new events."""
     with sessions() as session:
-        run = participants.by_token(session, token)
+        run = runs.by_token(session, token)
         if beat:
             pairs.touch(session, run)
         pairs.keep_going(session, run, res)
-        run = participants.by_token(session, token)
+        run = runs.by_token(session, token)
         return _Tick(run.id, run.state, pairs.events_after(session, run, after))
 
 

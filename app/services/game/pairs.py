@@ -42,11 +42,13 @@ from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, joinedload
 
 from app.models import Condition, GameEvent, Pair, Participant, Round, Study, Trial, utcnow
-from app.services import design, game, participants
+from app.services import design
+from app.services.assets.resources import Resources
 from app.services.errors import Conflict, Invalid
-from app.services.live import announcer
-from app.services.participants import Run, TrialContent
-from app.services.resources import Resources
+from app.services.game import play as game
+from app.services.game.live import announcer
+from app.services.participation import runs as participants
+from app.services.participation.runs import Run, TrialContent
 
 LIVE_S = 30.0
 """A participant is live while their last sign (page, heartbeat, open stream) is this recent."""
@@ -371,7 +373,7 @@ def _play_fallback(
     res: Resources,
     lobby_at: datetime,
 ) -> None:
-    specs = design.participant_trials(study, _fallback_condition(cond), slot, res)
+    specs = game.round_trials(study, _fallback_condition(cond), slot, res)
     connection = session.connection()
     now = utcnow()
     wait = (now - _aware(lobby_at)).total_seconds()
