@@ -14,7 +14,7 @@ from app.models import Condition, Participant, Study, Trial
 from app.schemas import STUDY_COLUMNS, ConditionCreate, GroupCounts, StudyCounts, StudyCreate
 from app.services.assets.resources import Resources
 from app.services.errors import Conflict, Invalid, NotFound
-from app.services.game import play
+from app.services.game import pairs, play
 
 
 def new_slug() -> str:
@@ -223,6 +223,8 @@ def set_status(session: Session, study: Study, status: str) -> Study:
         raise Invalid(f"status must be open, paused or closed, got {status!r}")
     study.status = status
     session.commit()
+    if status == "closed":  # nobody may start playing now: whoever waits leaves with a code
+        pairs.release_everyone(session, study, why="closed")
     return study
 
 

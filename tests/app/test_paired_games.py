@@ -272,3 +272,16 @@ def test_a_partner_back_within_the_grace_period_keeps_the_game(client: TestClien
     with client.app.state.sessions() as session:  # type: ignore[attr-defined]
         kinds = [e.kind for e in session.scalars(select(GameEvent).order_by(GameEvent.id))]
         assert kinds[-2:] == ["away", "back"]
+
+
+def test_closing_the_study_releases_whoever_waits_with_a_code(client: TestClient) -> None:
+    study = people_study(client)
+    page = arrive(client, study["slug"], "A")
+    changed = client.post(
+        f"/api/v1/studies/{study['id']}/status", json={"status": "closed"}, headers=ADMIN
+    )
+    assert changed.status_code == 200, changed.text
+    row = participant(client, page)
+    assert row.state == "done" and row.outcome == "released"
+    done = client.get(page).text
+    assert "completion code" in done and "Nobody arrived" in done

@@ -345,12 +345,12 @@ def release(session: Session, study: Study, ids: Iterable[int], why: str = "wait
     return len(released)
 
 
-def release_everyone(session: Session, study: Study) -> int:
-    """The experimenter's release of everyone waiting in the study's lobby."""
+def release_everyone(session: Session, study: Study, why: str = "experimenter") -> int:
+    """Release everyone waiting in the study's lobby (the experimenter's button; closing)."""
     waiting = session.connection().execute(
         select(_P.c.id).where(_P.c.study_id == study.id, _P.c.state == "lobby")
     )
-    return release(session, study, [int(w.id) for w in waiting], why="experimenter")
+    return release(session, study, [int(w.id) for w in waiting], why=why)
 
 
 def _fallback_condition(cond: Condition) -> Condition:
