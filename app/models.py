@@ -69,7 +69,10 @@ class Condition(Base):
     team_sha256: Mapped[str | None] = mapped_column(String(64), nullable=True)
     position: Mapped[int] = mapped_column(Integer, default=0)
     adapt: Mapped[bool] = mapped_column(Boolean, default=False, server_default=false())
-    """Game studies: the agent learns each participant's words (app.services.game.adaptation)."""
+    """Game studies: the agent learns each participant's words (app.services.game.adaptation).
+    """
+    fallback: Mapped[str | None] = mapped_column(String(16), nullable=True)
+    """A human group's fallback partner: "team" (``team_id``), "baseline", or None."""
 
     study: Mapped[Study] = relationship(back_populates="conditions")
 

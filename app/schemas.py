@@ -83,6 +83,10 @@ class ErrorResponse(BaseModel):
     """For invalid requests, each problem found; empty for the other errors."""
 
 
+BASELINE = "baseline"
+"""A human group's ``fallback`` that names the Sentence-BERT-PCA baseline."""
+
+
 class ConditionCreate(BaseModel):
     """A group: a registered team (``team``) or the Sentence-BERT-PCA baseline (``baseline``)."""
 
@@ -98,8 +102,9 @@ class ConditionCreate(BaseModel):
     # Game studies: "human" pairs the group's participants to play each other
     # (app.services.game.pairs); "agent" plays the group's team or the baseline.
     fallback: str | None = Field(default=None, max_length=200)
-    # A "human" group's fallback team: plays a participant nobody arrived for in time
-    # (wait_policy "fallback") or whose partner left (dropout_policy "takeover").
+    # A "human" group's fallback partner, a team or "baseline": plays a participant nobody
+    # arrived for in time (wait_policy "fallback") or whose partner left (dropout_policy
+    # "takeover"). The baseline speaks by saying the class (its label token).
 
     @model_validator(mode="after")
     def _one_source(self) -> ConditionCreate:

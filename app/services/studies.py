@@ -11,7 +11,14 @@ from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from app.models import Condition, Participant, Study, Trial
-from app.schemas import STUDY_COLUMNS, ConditionCreate, GroupCounts, StudyCounts, StudyCreate
+from app.schemas import (
+    BASELINE,
+    STUDY_COLUMNS,
+    ConditionCreate,
+    GroupCounts,
+    StudyCounts,
+    StudyCreate,
+)
 from app.services.assets.resources import Resources
 from app.services.errors import Conflict, Invalid, NotFound
 from app.services.game import pairs, play
@@ -82,7 +89,8 @@ def _stored_condition(c: Condition) -> dict[str, Any]:
     if c.source == "baseline":
         return {"name": c.name, "baseline": True, "adapt": c.adapt}
     if c.source == "human":
-        return {"name": c.name, "partner": "human", "fallback": c.team_id}
+        fallback = BASELINE if c.fallback == "baseline" else c.team_id
+        return {"name": c.name, "partner": "human", "fallback": fallback}
     return {"name": c.name, "team": c.team_id, "adapt": c.adapt}
 
 
@@ -145,8 +153,10 @@ def update_study(
 
 def _condition_keys(
     conditions: list[Condition],
-) -> list[tuple[str, str, str | None, str | None, bool]]:
-    return [(c.name, c.source, c.team_id, c.team_sha256, bool(c.adapt)) for c in conditions]
+) -> list[tuple[str, str, str | None, str | None, bool, str | None]]:
+    return [
+        (c.name, c.source, c.team_id, c.team_sha256, bool(c.adapt), c.fallback) for c in conditions
+    ]
 
 
 def _condition(
@@ -186,13 +196,16 @@ def _people(cond: ConditionCreate, position: int, res: Resources) -> Condition:
     """A group whose participants play each other; its team is the fallback, which plays
     either role in their place (so it must both speak and listen)."""
     made = Condition(name=cond.name, source="human", position=position)
-    if cond.fallback is not None:
+    if cond.fallback == BASELINE:
+        res.baseline_tokens()  # fails now (503) rather than when the first one waits too long
+        made.fallback = "baseline"
+    elif cond.fallback is not None:
         try:
             team = res.team(cond.fallback)
         except NotFound as exc:
             raise Invalid(f"fallback of {cond.name!r}: {exc}") from exc
         play.check_condition(team, "alternate")
-        made.team_id, made.team_sha256 = team.id, team.sha256
+        made.team_id, made.team_sha256, made.fallback = team.id, team.sha256, "team"
     return made
 
 

@@ -206,8 +206,10 @@ def test_nobody_waits_beyond_max_wait(client: TestClient) -> None:
     assert row.state == "done" and row.outcome == "released" and row.wait_s >= 5
 
 
-def test_the_fallback_team_plays_whoever_nobody_arrived_for(client: TestClient) -> None:
-    study = people_study(client, max_wait_s=5, wait_policy="fallback")
+@pytest.mark.parametrize("fallback", [LISTENS_AND_SPEAKS, "baseline"])
+def test_the_fallback_plays_whoever_nobody_arrived_for(client: TestClient, fallback: str) -> None:
+    group = {**PEOPLE, "fallback": fallback}
+    study = people_study(client, max_wait_s=5, wait_policy="fallback", conditions=[group])
     page = arrive(client, study["slug"], "A")
     _age(client, page, lobby_at=timedelta(seconds=6))
     html = client.get(page).text
@@ -221,14 +223,19 @@ def test_the_fallback_team_plays_whoever_nobody_arrived_for(client: TestClient) 
         client.post(action.group(1), data={"choice": CHOICE.findall(html)[0]})
     with client.app.state.sessions() as session:  # type: ignore[attr-defined]
         played = session.scalars(select(Round)).one()
-        assert played.partner_source == "fallback" and played.team_id == LISTENS_AND_SPEAKS
+        assert played.partner_source == "fallback"
+        assert played.team_id == (None if fallback == "baseline" else fallback)
 
 
-@pytest.mark.parametrize("policy", ["takeover", "end"])
+@pytest.mark.parametrize(
+    ("policy", "fallback"),
+    [("takeover", LISTENS_AND_SPEAKS), ("takeover", "baseline"), ("end", LISTENS_AND_SPEAKS)],
+)
 def test_a_partner_who_leaves_is_noticed_then_replaced_or_the_game_ends(
-    client: TestClient, policy: str
+    client: TestClient, policy: str, fallback: str
 ) -> None:
-    study = people_study(client, dropout_policy=policy, grace_s=5)
+    group = {**PEOPLE, "fallback": fallback}
+    study = people_study(client, dropout_policy=policy, grace_s=5, conditions=[group])
     b = other_browser(client)
     page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
     play_round(client, page_a, b, page_b)
@@ -250,8 +257,10 @@ def test_a_partner_who_leaves_is_noticed_then_replaced_or_the_game_ends(
         else:
             client.post(action.group(1), data={"choice": CHOICE.findall(html)[0]})
         with client.app.state.sessions() as session:  # type: ignore[attr-defined]
-            sources = [r.partner_source for r in session.scalars(select(Round).order_by(Round.id))]
-            assert sources[-1] == "takeover" and sources[:2] == ["human", "human"]
+            played = list(session.scalars(select(Round).order_by(Round.id)))
+            assert [r.partner_source for r in played] == ["human", "human", "takeover"]
+            expected = None if fallback == "baseline" else fallback
+            assert played[-1].team_id == expected
     back = b.get(page_b).text  # whoever left gets a code when they return
     assert "completion code" in back and "went on without you" in back
     with client.app.state.sessions() as session:  # type: ignore[attr-defined]

@@ -60,6 +60,8 @@ def upgrade() -> None:
         sa.Column("data", sa.JSON(), nullable=True),
         sa.UniqueConstraint("pair_id", "once"),
     )
+    with op.batch_alter_table("conditions") as batch:
+        batch.add_column(sa.Column("fallback", sa.String(length=16), nullable=True))
     with op.batch_alter_table("participants") as batch:
         batch.add_column(sa.Column("pair_id", sa.Integer(), nullable=True))
         batch.create_foreign_key(
@@ -90,5 +92,7 @@ def downgrade() -> None:
         batch.drop_constraint("fk_participants_pair_id", type_="foreignkey")
         for name in ("outcome", "wait_s", *_PARTICIPANT_TIMES, "seat", "pair_id"):
             batch.drop_column(name)
+    with op.batch_alter_table("conditions") as batch:
+        batch.drop_column("fallback")
     op.drop_table("game_events")
     op.drop_table("pairs")

@@ -313,7 +313,7 @@ def _check_wait(session: Session, study: Study, run: Run, res: Resources) -> Non
         return
     settings = people_settings(study.config)
     cond = _condition(study, row.condition_id)
-    if settings.wait_policy == "fallback" and cond.team_id is not None:
+    if settings.wait_policy == "fallback" and cond.fallback is not None:
         _play_fallback(session, study, cond, run, int(row.slot), res, row.lobby_at)
     else:
         release(session, study, [run.id])
@@ -354,10 +354,11 @@ def release_everyone(session: Session, study: Study, why: str = "experimenter") 
 
 
 def _fallback_condition(cond: Condition) -> Condition:
-    """The human group's fallback team as an agent condition (never stored)."""
+    """The human group's fallback team (or the baseline) as an agent condition (never
+    stored)."""
     return Condition(
         name=cond.name,
-        source="team",
+        source="baseline" if cond.fallback == "baseline" else "team",
         team_id=cond.team_id,
         team_sha256=cond.team_sha256,
         position=cond.position,
@@ -404,8 +405,8 @@ class RoundState:
 
 
 def plays_a_person(run: Run, trial: TrialContent) -> bool:
-    """A round against the partner (not the fallback team after a takeover)."""
-    return run.pair_id is not None and trial.team_id is None
+    """A round against the partner (not the fallback after a takeover)."""
+    return run.pair_id is not None and run.outcome != "takeover"
 
 
 def round_state(session: Session, run: Run, index: int) -> RoundState:
@@ -683,7 +684,7 @@ def _partner_gone(session: Session, run: Run, gone_id: int, res: Resources) -> N
     study = _study(session, run)
     settings = people_settings(study.config)
     cond = _condition(study, _condition_of(session, run.id))
-    takeover = settings.dropout_policy == "takeover" and cond.team_id is not None
+    takeover = settings.dropout_policy == "takeover" and cond.fallback is not None
     connection = session.connection()
     now = utcnow()
     moved = connection.execute(
@@ -745,7 +746,7 @@ def _take_over(
     """Redraw the rest of ``run``'s rounds as rounds with the fallback team: the same
     pictures, order and target; the team's token where the participant listens."""
     agent = _fallback_condition(cond)
-    team = design.condition_team(agent, res)
+    team = design.condition_team(agent, res) if agent.source == "team" else None
     view = game.speaker_view(study, agent, res)
     language = game.language_version(team, res)
     left = [i for i, answered in enumerate(run.answered) if not answered]
@@ -756,8 +757,8 @@ def _take_over(
             list(trial.image_ids),
             target_image=trial.target_image,
             target_class=trial.target_class,
-            team_id=team.id,
-            team_sha256=team.sha256,
+            team_id=team.id if team is not None else None,
+            team_sha256=team.sha256 if team is not None else None,
             pca_version=language,
             role=trial.role,
         )

@@ -153,9 +153,14 @@ class SpeakerView:
     vocabulary: tuple[str, ...] = ()
     word_messages: np.ndarray | None = None
     """(v, c): each vocabulary word through the team's embedder and lexicon; None for 2-D."""
+    label_tokens: np.ndarray | None = None
+    """(10, 3): the baseline's tokens (team None), which it says of a picture's class."""
 
     def speak(self, res: Resources, image_id: str) -> list[float]:
         """The team's token about one picture, (c,)."""
+        if self.team is None:
+            assert self.label_tokens is not None
+            return _rounded(self.label_tokens[data.CLASSES.index(res.image_class(image_id))])
         spoken = np.asarray(self.team.speak(res.image_features([image_id])))  # (1, c)
         return _rounded(spoken[0])
 
@@ -169,6 +174,8 @@ class SpeakerView:
 
 def speaker_view(study: Study, cond: Condition, res: Resources) -> SpeakerView:
     """How the condition's team speaks to a participant (the team must be able to)."""
+    if cond.source == "baseline":
+        return baseline_speaker(res)
     team = design.condition_team(cond, res)
     hidden = tuple(team.holdout or ())
     if team.comm_dim == 2:
@@ -180,6 +187,17 @@ def speaker_view(study: Study, cond: Condition, res: Resources) -> SpeakerView:
     words = np.asarray(team.language_messages(language_tokens(res, team.embedder, vocabulary)))
     version = str(res.language_embedder(team.embedder).version)
     return SpeakerView(team, labeled, version, vocabulary, words)  # words: (v, c)
+
+
+def baseline_speaker(res: Resources) -> SpeakerView:
+    """The baseline as a speaker, which it is only as a human group's fallback: it says the
+    picture's class, the label token of its class name (Sentence-BERT + the fixed PCA), the
+    token its own listener reads best; the map labels all ten label tokens."""
+    labels = language_tokens(res, "bert", language.LABELS)  # (10, 3)
+    labeled = {c: _rounded(labels[i, :2]) for i, c in enumerate(data.CLASSES)}
+    words = language_tokens(res, "bert", WORDS)  # (v, 3)
+    version = str(res.language_embedder("bert").version)
+    return SpeakerView(None, labeled, version, WORDS, words, label_tokens=labels)
 
 
 def round_trials(
