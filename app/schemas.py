@@ -300,6 +300,8 @@ class ConditionPublic(BaseModel):
     adapt: bool = False
     partner: str = "agent"
     """"human" for a group whose participants play each other (its team: the fallback)."""
+    fallback: str | None = None
+    """A human group's fallback: "team" (``team_id``), "baseline", or none."""
 
 
 class StudyPublic(BaseModel):

@@ -45,6 +45,8 @@ def study_public(study: Study, request: Request) -> StudyPublic:
                 team_id=c.team_id,
                 team_sha256=c.team_sha256,
                 adapt=c.adapt,
+                partner="human" if c.source == "human" else "agent",
+                fallback=c.fallback,
             )
             for c in study.conditions
         ],

@@ -150,6 +150,8 @@ def test_two_people_play_each_other_while_a_third_plays_the_agent(client: TestCl
         pair = session.get(Pair, a_row.pair_id)
         assert pair is not None and pair.state == "done"
     assert participant(c, page_c).pair_id is None
+    listed = client.get(f"/api/v1/studies/{study['id']}", headers=ADMIN).json()["conditions"]
+    assert [(g["partner"], g["fallback"]) for g in listed] == [("human", "team"), ("agent", None)]
 
 
 def test_bad_moves_change_nothing_and_get_a_sentence(client: TestClient) -> None:
