@@ -251,8 +251,12 @@ def _person_round_page(
 ) -> Response:
     """A round against the partner: the speaker writes, then waits for the pick; the listener
     waits for the message, then picks. Waiting pages follow the event stream (or refresh)."""
-    state = pairs.round_state(session, p, context["number"] - 1)
+    index = context["number"] - 1
+    state = pairs.round_state(session, p, index)
+    if trial.role == "listener" and state.message is not None and not state.read:
+        pairs.mark_read(session, p, index)
     context.update(_live(session, p), sent=state.message, partner_away=state.partner_away)
+    context["read"] = state.read
     if trial.role == "speaker":
         assert trial.target_image is not None
         context["target"] = trial.image_ids.index(trial.target_image)

@@ -78,10 +78,10 @@ def play_round(a: TestClient, page_a: str, b: TestClient, page_b: str) -> tuple[
     sent = speaker.post(action.group(1), data={"message": describe(trial)}, follow_redirects=False)
     assert sent.status_code == 303
     waiting = speaker.get(s_page).text
-    assert "Your partner is reading your message" in waiting
-    assert describe(trial) in waiting
+    assert "Message sent" in waiting and describe(trial) in waiting
     listening = listener.get(l_page).text
     assert describe(trial) in listening
+    assert "Your partner is reading your message" in speaker.get(s_page).text
     keys = CHOICE.findall(listening)
     action = TRIAL_FORM.search(listening)
     assert action and keys

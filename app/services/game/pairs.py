@@ -402,6 +402,8 @@ class RoundState:
 
     message: str | None
     partner_away: bool
+    read: bool = False
+    """The listener has seen the message (their page showed it)."""
 
 
 def plays_a_person(run: Run, trial: TrialContent) -> bool:
@@ -411,12 +413,39 @@ def plays_a_person(run: Run, trial: TrialContent) -> bool:
 
 def round_state(session: Session, run: Run, index: int) -> RoundState:
     connection = session.connection()
-    text = connection.execute(
-        select(_E.c.data).where(_E.c.pair_id == run.pair_id, _E.c.once == f"message:{index}")
-    ).scalar_one_or_none()
+    logged = dict(
+        connection.execute(
+            select(_E.c.once, _E.c.data).where(
+                _E.c.pair_id == run.pair_id, _E.c.once.in_((f"message:{index}", f"read:{index}"))
+            )
+        ).all()
+    )
+    text = logged.get(f"message:{index}")
     partner = _partner(connection, run)
     away = partner is not None and _away_since(partner.live_at) <= utcnow()
-    return RoundState(None if text is None else str(text["text"]), away)
+    message = None if text is None else str(text["text"])
+    return RoundState(message, away, read=f"read:{index}" in logged)
+
+
+def mark_read(session: Session, run: Run, index: int) -> None:
+    """The listener's page shows the partner's message: the speaker may see that they are
+    reading (logged once per round)."""
+    try:
+        log_event(
+            session.connection(),
+            run.study.id,
+            "read",
+            utcnow(),
+            pair_id=run.pair_id,
+            participant_id=run.id,
+            round_index=index,
+            once=f"read:{index}",
+        )
+        session.commit()
+    except IntegrityError:  # shown before: nothing to tell
+        session.rollback()
+        return
+    announcer.announce(_seats(session, run))
 
 
 def play(
