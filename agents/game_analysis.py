@@ -18,6 +18,13 @@ Added here:
   rounds treated as independent. Data that determine no finite slope (one round number,
   all right or all wrong, correctness separated by round number) get a sentence instead.
 
+Games between people: a group whose participants play each other ("partner: human") is
+compared with the agent groups as one more condition (human-human vs human-agent); its
+rounds played with the group's fallback team, after the lobby's wait or after a partner
+left, are conditions of their own, "GROUP · fallback" and "GROUP · takeover" (rounds.csv's
+``partner_source``). A round two people played has two rows, the speaker's and the
+listener's: each role counts it once, and the learning fit over both roles counts it once.
+
 Game studies have no attention checks; pilots and unfinished runs are left out by the
 export unless it included them.
 """
@@ -66,6 +73,10 @@ REQUIRED_COLUMNS = (
 )
 BOTH = "both"
 """A learning fit over a condition's rounds of both roles."""
+PARTNERS = ("agent", "human", "fallback", "takeover")
+"""Who the participant played with (rounds.csv's ``partner_source``; empty: an agent)."""
+OWN_CONDITION = ("fallback", "takeover")
+"""Partners whose rounds are a condition of their own within their group."""
 
 
 def is_rounds_export(columns: Sequence[str]) -> bool:
@@ -107,6 +118,16 @@ class PlayedRound:
     correct: bool
     duration_ms: float
     candidates: int
+    partner: str = "agent"
+    """One of PARTNERS."""
+    pair: str = ""
+    """The pair's id where two people played the round (its two rows share it)."""
+
+
+def condition_of(group: str, partner: str) -> str:
+    """The condition a round is analyzed in: its group, or "GROUP · fallback" and
+    "GROUP · takeover" for a people group's rounds with its fallback team."""
+    return f"{group} · {partner}" if partner in OWN_CONDITION else group
 
 
 @dataclass(frozen=True)
@@ -175,6 +196,8 @@ class RoundsAnalysis:
     """Rounds kept (after the time filter)."""
     workers: int
     dropped_by_time: int
+    partners: dict[str, str] = dataclasses.field(default_factory=dict)
+    """Each condition's partner (one of PARTNERS): human-human, human-agent, fallback..."""
 
     def cell(
         self, condition: str, role: str, targets: str = "all", block: int | None = None
@@ -222,6 +245,7 @@ class RoundsAnalysis:
             "chance": self.chance,
             "block_rounds": self.block_rounds,
             "dropped_by_time": self.dropped_by_time,
+            "partners": self.partners,
             "accuracy": [
                 {
                     "condition": c.condition,
@@ -288,8 +312,13 @@ def _played_round(row: Mapping[str, str], line: int) -> PlayedRound:
         ) from exc
     if index < 0 or candidates < 2:
         raise AnalysisError(f"line {line}: round must be >= 0 and a round shows 2 pictures or more")
+    partner = (row.get("partner_source") or "").strip() or "agent"
+    if partner not in PARTNERS:
+        raise AnalysisError(
+            f"line {line}: partner_source must be one of {', '.join(PARTNERS)}, got {partner!r}"
+        )
     return PlayedRound(
-        group=(row["group"] or "").lstrip("'"),
+        group=condition_of((row["group"] or "").lstrip("'"), partner),
         worker=row["worker_id"] or "",
         role=role,
         number=index + 1,
@@ -297,6 +326,8 @@ def _played_round(row: Mapping[str, str], line: int) -> PlayedRound:
         correct=flag_value((row["correct"] or "").strip(), "correct", line),
         duration_ms=duration,
         candidates=candidates,
+        partner=partner,
+        pair=(row.get("pair_id") or "").strip() if partner == "human" else "",
     )
 
 
@@ -339,6 +370,7 @@ def analyze_rounds(played: Sequence[PlayedRound], cfg: RoundsConfig) -> RoundsAn
         rounds=len(kept),
         workers=len({r.worker for r in kept}),
         dropped_by_time=len(kept_groups) - len(kept),
+        partners={r.group: r.partner for r in kept},
     )
 
 
@@ -388,9 +420,20 @@ def _fits(played: Sequence[PlayedRound], group: str) -> list[LearningFit]:
     """The condition's learning fits: over both roles and each, or its one role."""
     mine = [r for r in played if r.group == group]
     roles = [role for role in ROLES if _in_role(mine, role)]
-    subsets = [(BOTH, mine)] if len(roles) > 1 else []
+    subsets = [(BOTH, _once_per_round(mine))] if len(roles) > 1 else []
     subsets += [(role, _in_role(mine, role)) for role in roles]
     return [learning_fit(group, role, rounds) for role, rounds in subsets]
+
+
+def _once_per_round(played: Sequence[PlayedRound]) -> list[PlayedRound]:
+    """Each round once: of a round two people played, the first of its two rows."""
+    seen: set[tuple[str, int]] = set()
+    once = []
+    for r in played:
+        if not r.pair or (r.pair, r.number) not in seen:
+            seen.add((r.pair, r.number))
+            once.append(r)
+    return once
 
 
 def learning_fit(condition: str, role: str, played: Sequence[PlayedRound]) -> LearningFit:
@@ -448,6 +491,7 @@ def format_report(result: RoundsAnalysis, cfg: RoundsConfig) -> str:
         f"{result.rounds} rounds of {result.workers} participant(s); "
         f"{result.pictures} pictures per round, chance {result.chance:.0%}",
         f"time filter {filt}: dropped {result.dropped_by_time}",
+        *_partner_lines(result),
         "",
         f"accuracy [95% CI] (rounds) by condition, role and block of {result.block_rounds} rounds",
         f"{'condition':12s} {'role':8s} {'rounds':>7s}  "
@@ -463,6 +507,14 @@ def format_report(result: RoundsAnalysis, cfg: RoundsConfig) -> str:
     ]
     lines += [_fit_line(fit) for fit in result.learning]
     return "\n".join(lines)
+
+
+def _partner_lines(result: RoundsAnalysis) -> list[str]:
+    """Who each condition's participants played with, where anyone played a person."""
+    if "human" not in result.partners.values():
+        return []
+    pairs = ", ".join(f"{c}: {p}" for c, p in sorted(result.partners.items()))
+    return [f"partners (human: another participant): {pairs}"]
 
 
 def _accuracy_rows(result: RoundsAnalysis) -> list[str]:

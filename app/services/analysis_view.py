@@ -15,9 +15,16 @@ from app.services import export, plot
 from app.services.errors import Invalid
 
 ROLE_TITLES = {
-    "speaker": "Participant speaks, agent listens",
-    "listener": "Agent speaks, participant listens",
+    "speaker": "Participant speaks, partner listens",
+    "listener": "Partner speaks, participant listens",
 }
+PARTNER_NAMES = {
+    "agent": "agent (human–agent)",
+    "human": "another participant (human–human)",
+    "fallback": "fallback team after the lobby's wait",
+    "takeover": "fallback team after the partner left",
+}
+"""How the analysis page names each condition's partner (rounds.csv's partner_source)."""
 
 
 def analyze_study(

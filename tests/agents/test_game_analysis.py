@@ -339,3 +339,44 @@ def test_cli_refuses_bad_rounds_files_and_flags_of_the_other_export(
     assert "--block-rounds does not apply to a responses.csv export" in capsys.readouterr().err
     assert cli.main(["analyze", str(responses), "--json"]) == 0  # still a responses analysis
     assert json.loads(capsys.readouterr().out)["groups"]["A"]["samples"] == 1
+
+
+def test_paired_rounds_are_compared_with_agent_rounds_by_partner(tmp_path: Path) -> None:
+    """A people group's rounds are one condition (human-human), its fallback and takeover
+    rounds conditions of their own; a round two people played (two rows, one per role)
+    counts once in each role and once in the fit over both roles."""
+    path = tmp_path / "rounds.csv"
+    with path.open("w", newline="") as handle:
+        writer = csv.writer(handle)
+        writer.writerow((*COLUMNS, "partner_source", "pair_id"))
+        pictures = json.dumps(["a", "b"])
+        for r in range(1, 9):  # pair 7: seat 0 speaks in rounds 1-4, listens in 5-8
+            right = int(r % 3 != 0)
+            speaker, listener = (0, 1) if r <= 4 else (1, 0)
+            for seat, role in ((speaker, "speaker"), (listener, "listener")):
+                row = (1, seat, f"p{seat}", "people", r - 1, role, 0, pictures, right, 4000)
+                writer.writerow((*row, "human", 7))
+        for i in range(6):  # agent rounds: an old export's empty partner_source, and fallbacks
+            writer.writerow(
+                (1, 10 + i, f"a{i}", "agent", 0, "speaker", 0, pictures, i % 2, 9000, "", "")
+            )
+            writer.writerow(
+                (1, 20 + i, f"f{i}", "people", 0, "speaker", 0, pictures, 1, 9000, "fallback", "")
+            )
+    result = run(path, sd_filter=None)
+    assert result.conditions() == ["agent", "people", "people · fallback"]
+    assert result.partners == {"agent": "agent", "people": "human", "people · fallback": "fallback"}
+    speaking = result.cell("people", "speaker")
+    assert speaking is not None and speaking.samples == 8 and speaking.unique_workers == 2
+    assert result.tests["speaker"].conditions is not None
+    assert result.tests["speaker"].conditions.dof == 2  # agent vs people vs people · fallback
+    both = next(f for f in result.learning if (f.condition, f.role) == ("people", ga.BOTH))
+    assert both.samples == 8  # each of the pair's 8 rounds once, not its 16 rows
+    report = ga.format_report(result, build(ga.RoundsConfig, sd_filter=None))
+    assert "people: human" in report and "people · fallback: fallback" in report
+    with path.open("a", newline="") as handle:
+        csv.writer(handle).writerow(
+            (1, 99, "x", "agent", 0, "speaker", 0, pictures, 1, 9000, "robot", "")
+        )
+    with pytest.raises(AnalysisError, match="partner_source must be one of"):
+        run(path)
