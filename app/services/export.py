@@ -19,7 +19,7 @@ from datetime import datetime
 from sqlalchemy import Select, select
 from sqlalchemy.orm import Session, selectinload
 
-from app.models import Participant, Round, Study, Trial
+from app.models import GameEvent, Participant, Round, Study, Trial
 from app.services.participation import completion
 
 RESPONSE_COLUMNS = (
@@ -101,6 +101,12 @@ ROUND_COLUMNS = (
     "team_sha256",
     "pca_version",
     "adaptation_sha256",
+    "partner_source",
+    "pair_id",
+    "speaker_id",
+    "listener_id",
+    "message_at",
+    "wait_s",
     "pilot",
     "platform",
     "assignment_id",
@@ -108,16 +114,24 @@ ROUND_COLUMNS = (
     "completed",
     "completion_code",
 )
-"""rounds.csv: one row per played game round (``role`` is the participant's)."""
+"""rounds.csv: one row per played game round (``role`` is the participant's). A round two
+people played has two rows, the speaker's and the listener's (each in their screen order);
+``speaker_id`` and ``listener_id`` are participant ids as in ``participant_id``, ``wait_s``
+the participant's wait in the lobby."""
 BONUS_COLUMNS = (
     "study_id",
     "participant_id",
     "worker_id",
     "group",
     "rounds",
+    "rounds_total",
     "points",
     "bonus_per_point",
     "bonus",
+    "outcome",
+    "wait_s",
+    "waiting_pay",
+    "played_share",
     "pilot",
     "platform",
     "assignment_id",
@@ -125,7 +139,25 @@ BONUS_COLUMNS = (
     "completed",
     "completion_code",
 )
-"""bonuses.csv: one row per game participant, their points and the bonus they earned."""
+"""bonuses.csv: one row per game participant, their points and the bonus they earned; for
+games between people how the game ended (``outcome``), the lobby's wait, the waiting pay of
+those released from it, and for a game that ended early the share of its rounds played
+(``rounds`` / ``rounds_total``), for pay pro rata."""
+EVENT_COLUMNS = (
+    "study_id",
+    "seq",
+    "at",
+    "pair_id",
+    "participant_id",
+    "group",
+    "kind",
+    "round",
+    "data",
+)
+"""events.csv: the append-only log of games between people, one row per event in order
+(``seq``: its sequence number), enough to replay a game (app.services.game.replay)."""
+ENDED_EARLY = ("partner_left", "left")
+"""Outcomes of a game between people that ended before its last round."""
 JSON_ROUND_COLUMNS = (
     "candidates",
     "candidate_classes",
@@ -294,6 +326,8 @@ def round_rows(
                 **{c: getattr(r, c) for c in ROUND_COLUMNS if hasattr(Round, c)},
                 **{c: _json(getattr(r, c)) for c in JSON_ROUND_COLUMNS},
                 "duration_ms": duration_ms(r),
+                "partner_source": r.partner_source or "agent",  # rows from before: agents
+                "wait_s": p.wait_s,
                 "pilot": p.pilot,
                 **ids,
             }
@@ -306,8 +340,10 @@ def _json(value: object) -> str | None:
 def bonus_rows(
     session: Session, study: Study, include_pilot: bool = False, include_partial: bool = False
 ) -> Iterator[dict]:
-    """Per participant: rounds played, points (the sum of rewards) and the bonus earned."""
+    """Per participant: rounds played, points (the sum of rewards), the bonus earned, and
+    what waiting and pro-rata pay need (see BONUS_COLUMNS)."""
     per_point = study.config.get("bonus_per_point")
+    total = study.trials_per_participant
     for ids, p, played in _played_rounds(session, study, include_pilot, include_partial):
         points = sum(r.reward for r in played)
         yield {
@@ -316,12 +352,41 @@ def bonus_rows(
             "worker_id": worker_id(p),
             "group": p.condition.name if p.condition else "",
             "rounds": len(played),
+            "rounds_total": total,
             "points": points,
             "bonus_per_point": per_point,
             "bonus": None if per_point is None else round(points * float(per_point), 2),
+            "outcome": p.outcome,
+            "wait_s": p.wait_s,
+            "waiting_pay": study.config.get("waiting_pay") if p.outcome == "released" else None,
+            "played_share": round(len(played) / total, 4) if p.outcome in ENDED_EARLY else None,
             "pilot": p.pilot,
             **ids,
         }
+
+
+def event_rows(
+    session: Session, study: Study, include_pilot: bool = False, include_partial: bool = False
+) -> Iterator[dict]:
+    """The game events of the exported participants and of their pairs, in sequence."""
+    query = _participants(study, include_pilot, include_partial)
+    people = {p.id: p for p in session.scalars(query)}
+    pairs = {p.pair_id for p in people.values() if p.pair_id is not None}
+    events = select(GameEvent).where(GameEvent.study_id == study.id).order_by(GameEvent.id)
+    for event in session.scalars(events):
+        if event.participant_id in people or event.pair_id in pairs:
+            who = people.get(event.participant_id or 0)
+            yield {
+                "study_id": study.id,
+                "seq": event.id,
+                "at": event.at,
+                "pair_id": event.pair_id,
+                "participant_id": event.participant_id,
+                "group": who.condition.name if who and who.condition else "",
+                "kind": event.kind,
+                "round": event.round,
+                "data": _json(event.data),
+            }
 
 
 def to_csv(rows: Iterator[dict], columns: tuple[str, ...]) -> str:
@@ -334,6 +399,16 @@ def to_csv(rows: Iterator[dict], columns: tuple[str, ...]) -> str:
     return out.getvalue()
 
 
+EXPORTS = {
+    "responses": (response_rows, RESPONSE_COLUMNS),
+    "captions": (caption_rows, CAPTION_COLUMNS),
+    "rounds": (round_rows, ROUND_COLUMNS),
+    "bonuses": (bonus_rows, BONUS_COLUMNS),
+    "events": (event_rows, EVENT_COLUMNS),
+}
+"""Each export's rows and columns, by name."""
+
+
 def export_csv(
     session: Session,
     study: Study,
@@ -341,15 +416,9 @@ def export_csv(
     include_pilot: bool = False,
     include_partial: bool = False,
 ) -> str:
-    """``what`` is "responses" (token studies), "captions" (caption studies), "rounds" or
-    "bonuses" (game studies)."""
-    if what == "rounds":
-        return to_csv(round_rows(session, study, include_pilot, include_partial), ROUND_COLUMNS)
-    if what == "bonuses":
-        return to_csv(bonus_rows(session, study, include_pilot, include_partial), BONUS_COLUMNS)
-    if what == "responses":
-        rows = response_rows(session, study, include_pilot, include_partial)
-        return to_csv(rows, RESPONSE_COLUMNS)
-    if what == "captions":
-        return to_csv(caption_rows(session, study, include_pilot, include_partial), CAPTION_COLUMNS)
-    raise ValueError(f"export must be 'responses', 'captions', 'rounds' or 'bonuses', got {what!r}")
+    """``what`` is "responses" (token studies), "captions" (caption studies), "rounds",
+    "bonuses" or "events" (game studies)."""
+    if what not in EXPORTS:
+        raise ValueError(f"export must be one of {', '.join(EXPORTS)}, got {what!r}")
+    rows, columns = EXPORTS[what]
+    return to_csv(rows(session, study, include_pilot, include_partial), columns)
