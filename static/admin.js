@@ -2,6 +2,7 @@
 // - "Add" buttons of the team picker append a group line to the groups text area.
 // - The study form shows the team picker only for token studies.
 // - The study page's counts table refreshes itself from the counts JSON every few seconds.
+// - Its lobby-and-pairs section (games between people) refreshes itself from its fragment.
 "use strict";
 
 const COUNTS_EVERY_MS = 5000;
@@ -59,6 +60,24 @@ const countsTable = document.querySelector("table[data-counts-url]");
 if (countsTable) {
   const timer = setInterval(() => {
     refreshCounts(countsTable).catch((error) => {
+      console.warn(error); // logged out or the server is gone: stop asking
+      clearInterval(timer);
+    });
+  }, COUNTS_EVERY_MS);
+}
+
+async function refreshLiveGames(section) {
+  const response = await fetch(section.dataset.liveGamesUrl, { credentials: "same-origin" });
+  if (!response.ok) throw new Error(`live games: HTTP ${response.status}`);
+  section.innerHTML = await response.text();
+  const stamp = document.getElementById("live-updated");
+  if (stamp) stamp.textContent = `Updated ${new Date().toLocaleTimeString()}.`;
+}
+
+const liveGames = document.querySelector("[data-live-games-url]");
+if (liveGames) {
+  const timer = setInterval(() => {
+    refreshLiveGames(liveGames).catch((error) => {
       console.warn(error); // logged out or the server is gone: stop asking
       clearInterval(timer);
     });

@@ -29,9 +29,15 @@ from app.deps import (
 from app.schemas import ConditionCreate, StudyCreate
 from app.services import auth, design, loop, pilot, studies
 from app.services.agent_api import api_keys
-from app.services.analysis_view import analyze_game_study, analyze_study, learning_curves
+from app.services.analysis_view import (
+    PARTNER_NAMES,
+    analyze_game_study,
+    analyze_study,
+    learning_curves,
+)
 from app.services.auth import COOKIE, COOKIE_MAX_AGE
 from app.services.errors import Invalid, ServiceError
+from app.services.game import pairs, watch
 
 router = APIRouter(prefix="", tags=["admin"], include_in_schema=False)
 
@@ -77,7 +83,9 @@ LABELS = {
     "completion_code": "Completion code (fixed scheme)",
     "redirect_url": "Redirect URL (Prolific)",
     "conditions": "Groups: one a line, NAME = baseline or NAME = TEAM_ID (game studies: end a "
-    "line with “, adapt” for an agent that learns each participant's words)",
+    "line with “, adapt” for an agent that learns each participant's words; NAME = people "
+    "pairs the group's participants to play each other, “NAME = people, fallback TEAM_ID” "
+    "with the team that plays whoever has no partner)",
     "split": "Image split",
     "classes": "Classes (caption studies)",
     "pairs": "Held-out pairs (token studies)",
@@ -152,31 +160,52 @@ FORM_FIELDS = _form_fields()
 
 ADAPT = "adapt"
 """What follows a group line's comma to make its agent adapt (game studies)."""
+PEOPLE = "people"
+"""A group line's source for a group whose participants play each other (game studies)."""
+FALLBACK = "fallback"
+"""What follows a ``people`` line's comma, before the fallback team's id."""
+LINE_FORMS = "NAME = baseline, NAME = TEAM_ID, NAME = people or NAME = people, fallback TEAM_ID"
 
 
 def _parse_conditions(text: str) -> list[ConditionCreate]:
-    """Lines ``NAME = baseline`` or ``NAME = TEAM_ID``, either followed by ``, adapt``."""
+    """Lines ``NAME = baseline`` or ``NAME = TEAM_ID``, either followed by ``, adapt``, or
+    ``NAME = people`` followed by ``, fallback TEAM_ID`` or nothing."""
     conditions = []
     for line in text.splitlines():
-        if not line.strip():
-            continue
-        name, sep, source = line.partition("=")
-        if not sep:
-            raise Invalid(
-                f"group line {line.strip()!r} must look like NAME = baseline or NAME = TEAM_ID"
-            )
-        source, comma, flag = (part.strip() for part in source.partition(","))
-        if comma and flag != ADAPT:
-            raise Invalid(f"group line {line.strip()!r}: after the comma only {ADAPT!r} may follow")
-        adapt = bool(comma)
-        try:
-            if source == "baseline":
-                conditions.append(ConditionCreate(name=name.strip(), baseline=True, adapt=adapt))
-            else:
-                conditions.append(ConditionCreate(name=name.strip(), team=source, adapt=adapt))
-        except ValidationError as exc:
-            raise Invalid(f"group line {line.strip()!r}: {studies.describe(exc)}") from exc
+        if line.strip():
+            try:
+                conditions.append(_parse_condition(line.strip()))
+            except ValidationError as exc:
+                raise Invalid(f"group line {line.strip()!r}: {studies.describe(exc)}") from exc
     return conditions
+
+
+def _parse_condition(line: str) -> ConditionCreate:
+    name, sep, rest = line.partition("=")
+    if not sep:
+        raise Invalid(f"group line {line!r} must look like {LINE_FORMS}")
+    source, comma, flag = (part.strip() for part in rest.partition(","))
+    name = name.strip()
+    if source == PEOPLE:
+        word, _, team = flag.partition(" ")
+        if comma and (word != FALLBACK or not team.strip()):
+            raise Invalid(
+                f"group line {line!r}: after “people,” only “fallback TEAM_ID” may follow"
+            )
+        return ConditionCreate(name=name, partner="human", fallback=team.strip() or None)
+    if comma and flag != ADAPT:
+        raise Invalid(f"group line {line!r}: after the comma only {ADAPT!r} may follow")
+    adapt = bool(comma)
+    if source == "baseline":
+        return ConditionCreate(name=name, baseline=True, adapt=adapt)
+    return ConditionCreate(name=name, team=source, adapt=adapt)
+
+
+def condition_line(c: ConditionCreate) -> str:
+    """A group as the form's line (the inverse of ``_parse_condition``)."""
+    if c.partner == "human":
+        return f"{c.name} = {PEOPLE}" + (f", {FALLBACK} {c.fallback}" if c.fallback else "")
+    return f"{c.name} = {'baseline' if c.baseline else c.team}{', adapt' if c.adapt else ''}"
 
 
 def _parse_pairs(text: str) -> list[tuple[str, str]]:
@@ -230,10 +259,7 @@ def form_values(spec: StudyCreate) -> dict[str, str]:
     for f in FORM_FIELDS:
         value = getattr(spec, f.name, None)
         if f.widget == "conditions":
-            values[f.name] = "\n".join(
-                f"{c.name} = {'baseline' if c.baseline else c.team}{', adapt' if c.adapt else ''}"
-                for c in value or []
-            )
+            values[f.name] = "\n".join(condition_line(c) for c in value or [])
         elif f.widget == "pairs":
             values[f.name] = ", ".join(f"{a}-{v}" for a, v in value or [])
         elif f.widget == "list":
@@ -409,6 +435,8 @@ def _study_context(
         "caption_teams": studies.caption_teams(res),
         "pilot_max": PILOT_MAX,
     }
+    if watch.has_people(study):
+        context["live_games"] = watch.live_games(session, study, include_pilot)
     try:
         context["plan"] = design.plan(study, res, DESIGN_SLOTS)
     except ServiceError as exc:
@@ -436,6 +464,7 @@ def study_page(
     block_rounds: int | None = None,
     piloted: int | None = None,
     edited: bool = False,
+    released: int | None = None,
 ) -> Response:
     study = studies.get_study(session, study_id)
     pilots = _flag(include_pilot)
@@ -448,6 +477,7 @@ def study_page(
         include_partial=include_partial,
         piloted=piloted,
         edited=edited,
+        released=released,
     )
     # The analysis runs once its form was sent; an empty baseline means "no comparison".
     if study.kind == "token" and baseline is not None:
@@ -478,10 +508,39 @@ def study_page(
                 include_pilot=pilots,
                 include_partial=include_partial,
             )
-            context.update(rounds=rounds, rounds_cfg=rounds_cfg, curves=learning_curves(rounds))
+            context.update(
+                rounds=rounds,
+                rounds_cfg=rounds_cfg,
+                curves=learning_curves(rounds),
+                partner_names=PARTNER_NAMES,
+            )
         except ServiceError as exc:
             context["analysis_error"] = str(exc)
     return _page(request, "admin_study.html", context)
+
+
+@router.get("/admin/studies/{study_id}/live")
+def live_games_fragment(
+    study_id: int,
+    request: Request,
+    session: SessionDep,
+    _admin: AdminPageDep,
+    include_pilot: str | None = None,
+) -> Response:
+    """The study page's lobby-and-pairs section alone (static/admin.js refreshes it)."""
+    study = studies.get_study(session, study_id)
+    games = watch.live_games(session, study, _flag(include_pilot))
+    context = {"study": study, "live_games": games, "include_pilot": _flag(include_pilot)}
+    return _page(request, "_live_games.html", context)
+
+
+@router.post("/admin/studies/{study_id}/release")
+def release_everyone(
+    study_id: int, request: Request, session: SessionDep, _admin: AdminPageDep
+) -> Response:
+    """Release everyone waiting in the lobby (the page's button)."""
+    released = pairs.release_everyone(session, studies.get_study(session, study_id))
+    return RedirectResponse(f"/admin/studies/{study_id}?released={released}#live", status_code=303)
 
 
 @router.post("/admin/studies/{study_id}/settings")

@@ -21,6 +21,7 @@ from app.schemas import (
 from app.services import export, loop, studies
 from app.services.analysis_view import analyze_game_study, analyze_study
 from app.services.errors import Invalid, NotFound
+from app.services.game import pairs, watch
 
 router = APIRouter(prefix="/api/v1/studies", tags=["studies"])
 
@@ -45,6 +46,7 @@ def study_public(study: Study, request: Request) -> StudyPublic:
                 team_id=c.team_id,
                 team_sha256=c.team_sha256,
                 adapt=c.adapt,
+                partner="human" if c.source == "human" else "agent",
             )
             for c in study.conditions
         ],
@@ -111,6 +113,22 @@ def live_counts(
     return studies.counts(session, studies.get_study(session, study_id), include_pilot)
 
 
+@router.get("/{study_id}/live")
+def live_games(
+    study_id: int, session: SessionDep, _: AdminDep, include_pilot: bool = False
+) -> watch.LiveGames:
+    """Games between people now: who waits in the lobby and for how long, the pairs playing
+    and their round, the latest dropouts, takeovers and releases."""
+    return watch.live_games(session, studies.get_study(session, study_id), include_pilot)
+
+
+@router.post("/{study_id}/release")
+def release_everyone(study_id: int, session: SessionDep, _: AdminDep) -> dict[str, int]:
+    """Release everyone waiting in the study's lobby (each finishes with a code and the
+    study's waiting pay); how many were released."""
+    return {"released": pairs.release_everyone(session, studies.get_study(session, study_id))}
+
+
 @router.get(
     "/{study_id}/export/{what}.csv",
     response_class=Response,
@@ -129,19 +147,21 @@ def export_csv(
     ``caption-texts`` (``class,text``, one row per label, as typed: the training file
     ``protocomm train --captions`` reads; workers who failed an attention check are left
     out unless ``include_failed_checks``), or for game studies ``rounds`` (one row per
-    played round) and ``bonuses`` (one row per worker: points and bonus, for payment).
-    All hold completed participants only (with their completion codes) unless
+    played round) and ``bonuses`` (one row per worker: points and bonus, waiting and
+    pro-rata pay, for payment) and ``events`` (the log of games between people, to replay
+    them). All hold completed participants only (with their completion codes) unless
     ``include_partial``."""
     study = studies.get_study(session, study_id)
     if what == "caption-texts":
         body = loop.caption_texts_csv(
             session, study, include_pilot, include_failed_checks, include_partial
         )
-    elif what in ("responses", "captions", "rounds", "bonuses"):
+    elif what in export.EXPORTS:
         body = export.export_csv(session, study, what, include_pilot, include_partial)
     else:
         raise NotFound(
-            "exports are responses.csv, captions.csv, caption-texts.csv, rounds.csv and bonuses.csv"
+            "exports are responses.csv, captions.csv, caption-texts.csv, rounds.csv, "
+            "bonuses.csv and events.csv"
         )
     filename = f"study-{study.id}-{what}.csv"
     return Response(
