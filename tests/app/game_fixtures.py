@@ -9,12 +9,15 @@ from __future__ import annotations
 
 import shutil
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 import torch
 from fastapi.testclient import TestClient
+from live_server import serve_in_thread
 from service_fixtures import make_settings
 
 from agents import data, features, registry
@@ -74,3 +77,25 @@ def game_client(
     with app_on(installed, game_models, database_url, embedder) as test_client:
         yield test_client
     test_client.app.state.engine.dispose()  # type: ignore[attr-defined]
+
+
+@dataclass
+class GameServer:
+    url: str
+    app: Any
+
+
+@pytest.fixture
+def game_server(
+    installed: tuple[Path, Path],
+    game_models: Path,
+    embedder: object,
+    tmp_path: Path,
+) -> Iterator[GameServer]:
+    """The real app under uvicorn (the browser tests), on the game models and a fresh
+    SQLite database."""
+    settings = make_settings(installed, f"sqlite:///{tmp_path / 'game.db'}", models_dir=game_models)
+    app = create_app(settings)
+    app.state.resources._embedder = embedder
+    with serve_in_thread(app) as url:
+        yield GameServer(url, app)

@@ -6,16 +6,20 @@ Screenshots of every page go to test-artifacts/browser/.
 
 from __future__ import annotations
 
+import contextlib
 import shutil
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+from selenium.common.exceptions import WebDriverException
+from selenium.webdriver.remote.webdriver import WebDriver
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "app"))
 
+from game_fixtures import game_models, game_server  # noqa: E402,F401 - fixtures, by name
 from live_server import serve_in_thread  # noqa: E402
 from service_fixtures import (  # noqa: E402,F401 - fixtures are found by name
     admin,
@@ -71,9 +75,12 @@ def _chromium_paths() -> tuple[str, str]:
     return browser, driver
 
 
-@pytest.fixture
-def browser(tmp_path: Path) -> Iterator[object]:
-    """Headless Chromium through Selenium, with a fresh profile and a download folder."""
+def chromium(
+    profile: Path, size: tuple[int, int] = (1280, 1000), javascript: bool = True
+) -> WebDriver:
+    """A headless Chromium through Selenium on its own ``profile`` folder (its own cookies),
+    downloading into ``profile``/downloads; ``javascript=False`` switches scripts off as a
+    participant's browser may. The caller quits it."""
     from selenium import webdriver
     from selenium.webdriver.chrome.service import Service
 
@@ -82,19 +89,43 @@ def browser(tmp_path: Path) -> Iterator[object]:
     options.binary_location = binary
     for flag in CHROMIUM_FLAGS:
         options.add_argument(flag)
-    options.add_argument(f"--user-data-dir={tmp_path / 'profile'}")
-    options.add_argument("--window-size=1280,1000")
+    options.add_argument(f"--user-data-dir={profile}")
+    options.add_argument(f"--window-size={size[0]},{size[1]}")
     # Every server here is on the loopback; the https ones use a self-signed certificate.
     options.accept_insecure_certs = True
-    downloads = tmp_path / "downloads"
-    downloads.mkdir()
-    options.add_experimental_option(
-        "prefs",
-        {"download.default_directory": str(downloads), "download.prompt_for_download": False},
-    )
+    downloads = profile / "downloads"
+    downloads.mkdir(parents=True)
+    prefs: dict[str, object] = {
+        "download.default_directory": str(downloads),
+        "download.prompt_for_download": False,
+    }
+    if not javascript:
+        prefs["profile.managed_default_content_settings.javascript"] = 2
+    options.add_experimental_option("prefs", prefs)
     driver = webdriver.Chrome(options=options, service=Service(driver_path))
     driver.downloads = downloads  # type: ignore[attr-defined]
     driver.set_page_load_timeout(30)
+    if size[0] < HEADLESS_MIN_WIDTH:
+        emulate_screen(driver, size)
+    return driver
+
+
+HEADLESS_MIN_WIDTH = 500
+"""Headless Chromium's windows are at least this wide: a phone's width is emulated."""
+
+
+def emulate_screen(driver: WebDriver, size: tuple[int, int]) -> None:
+    """Lay pages out on a (mobile) screen of ``size`` CSS pixels, narrower than any window
+    headless Chromium opens (``set_window_size(390, ...)`` gives a 500 px wide page)."""
+    metrics = {"width": size[0], "height": size[1], "deviceScaleFactor": 1, "mobile": True}
+    driver.execute_cdp_cmd("Emulation.setDeviceMetricsOverride", metrics)
+    driver.screen = size  # type: ignore[attr-defined]
+
+
+@pytest.fixture
+def browser(tmp_path: Path) -> Iterator[WebDriver]:
+    """Headless Chromium through Selenium, with a fresh profile and a download folder."""
+    driver = chromium(tmp_path / "profile")
     try:
         yield driver
     finally:
@@ -102,20 +133,57 @@ def browser(tmp_path: Path) -> Iterator[object]:
 
 
 @pytest.fixture
-def shot(browser: object, request: pytest.FixtureRequest):  # type: ignore[no-untyped-def]
-    """``shot(name)`` saves a PNG of the current page as test-artifacts/browser/TEST-NN-name.png."""
+def more_browsers(tmp_path: Path) -> Iterator[Callable[..., WebDriver]]:
+    """``more_browsers(size=..., javascript=...)`` starts one more Chromium, each with its
+    own profile (a participant of their own); all are quit at the end of the test."""
+    started: list[WebDriver] = []
+
+    def start(size: tuple[int, int] = (1280, 1000), javascript: bool = True) -> WebDriver:
+        started.append(chromium(tmp_path / f"profile-{len(started) + 1}", size, javascript))
+        return started[-1]
+
+    try:
+        yield start
+    finally:
+        for driver in started:
+            # A test may have quit one already (a participant who closes their tab).
+            with contextlib.suppress(WebDriverException):
+                driver.quit()
+
+
+def save_screenshot(driver: WebDriver, path: Path) -> Path:
+    """A PNG of the whole page (the window or emulated screen grown to its height, at most
+    4,000 px)."""
+    height = int(driver.execute_script("return document.documentElement.scrollHeight"))
+    screen = getattr(driver, "screen", None)
+    if screen is not None:
+        emulate_screen(driver, (screen[0], max(screen[1], min(height, 4000))))
+        driver.save_screenshot(str(path))
+        emulate_screen(driver, screen)
+        return path
+    size = driver.get_window_size()
+    driver.set_window_size(size["width"], max(size["height"], min(height + 120, 4000)))
+    driver.save_screenshot(str(path))
+    driver.set_window_size(size["width"], size["height"])
+    return path
+
+
+@pytest.fixture
+def shot_of(request: pytest.FixtureRequest) -> Callable[[WebDriver, str], Path]:
+    """``shot_of(driver, name)`` saves a PNG of the driver's page as
+    test-artifacts/browser/TEST-NN-name.png."""
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     counter = {"n": 0}
     test = request.node.name.replace("[", "-").replace("]", "")
 
-    def take(name: str) -> Path:
+    def take(driver: WebDriver, name: str) -> Path:
         counter["n"] += 1
-        path = ARTIFACTS / f"{test}-{counter['n']:02d}-{name}.png"
-        size = browser.get_window_size()  # type: ignore[attr-defined]
-        height = browser.execute_script("return document.documentElement.scrollHeight")  # type: ignore[attr-defined]
-        browser.set_window_size(size["width"], max(size["height"], min(int(height) + 120, 4000)))  # type: ignore[attr-defined]
-        browser.save_screenshot(str(path))  # type: ignore[attr-defined]
-        browser.set_window_size(size["width"], size["height"])  # type: ignore[attr-defined]
-        return path
+        return save_screenshot(driver, ARTIFACTS / f"{test}-{counter['n']:02d}-{name}.png")
 
     return take
+
+
+@pytest.fixture
+def shot(browser: WebDriver, shot_of: Callable[[WebDriver, str], Path]) -> Callable[[str], Path]:
+    """``shot(name)`` saves a PNG of the current page as test-artifacts/browser/TEST-NN-name.png."""
+    return lambda name: shot_of(browser, name)

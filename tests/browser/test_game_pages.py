@@ -8,17 +8,12 @@ from __future__ import annotations
 
 import csv
 import io
-from collections.abc import Iterator
-from dataclasses import dataclass
-from pathlib import Path
 from typing import Any
 
 import pytest
-from game_fixtures import LISTENS_AND_SPEAKS, SPEAKS_2D, game_models  # noqa: F401
-from live_server import serve_in_thread
+from game_fixtures import LISTENS_AND_SPEAKS, SPEAKS_2D, GameServer
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
-from service_fixtures import make_settings
 from sqlalchemy import select
 from test_participant_runs import DATASET_ID, api, click, fits_phone
 
@@ -28,29 +23,6 @@ from app.models import Trial
 pytestmark = pytest.mark.browser
 
 PHONE = (390, 844)
-
-
-@dataclass
-class GameServer:
-    url: str
-    app: Any
-
-
-@pytest.fixture
-def game_server(
-    installed: tuple[Path, Path],
-    game_models: Path,  # noqa: F811 - the imported fixture, by name
-    embedder: object,
-    tmp_path: Path,
-) -> Iterator[GameServer]:
-    """The real app under uvicorn, on the game models and a fresh SQLite database."""
-    from app.main import create_app
-
-    settings = make_settings(installed, f"sqlite:///{tmp_path / 'game.db'}", models_dir=game_models)
-    app = create_app(settings)
-    app.state.resources._embedder = embedder
-    with serve_in_thread(app) as url:
-        yield GameServer(url, app)
 
 
 def new_game(server: GameServer, admin: dict[str, str], **spec: object) -> dict:
@@ -73,11 +45,14 @@ def marked_label(browser: WebDriver, server: GameServer) -> str:
         return language.LABELS[data.CLASSES.index(str(trial.target_class))]
 
 
-def play(browser: WebDriver, server: GameServer, shot: Any, rounds: int, tag: str) -> list[str]:
-    """Play every round as its page asks: write the marked picture's label word, or pick
-    the first picture; look at each feedback page. Returns the participant's roles."""
+def play(
+    browser: WebDriver, server: GameServer, shot: Any, rounds: int, tag: str, first: int = 1
+) -> list[str]:
+    """Play every round (from round ``first``) as its page asks: write the marked picture's
+    label word, or pick the first picture; look at each feedback page. Returns the
+    participant's roles."""
     roles = []
-    for number in range(1, rounds + 1):
+    for number in range(first, rounds + 1):
         assert f"Round {number} of {rounds}" in browser.find_element(By.ID, "progress").text
         assert fits_phone(browser) or tag == "desktop"
         if browser.find_elements(By.ID, "message-form"):
