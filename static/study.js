@@ -22,14 +22,17 @@ function announce(text) {
 }
 
 // The refused answer's message, else what the page asks to focus (the done page's "Submit
-// HIT"), else its heading.
+// HIT"), else its heading; the page's title (and its status notice) is announced.
 function focusPage(main) {
   const error = main.querySelector("#error");
   const target = error || main.querySelector("[autofocus]") || main.querySelector("h1");
   if (!target) return;
   if (!target.hasAttribute("tabindex")) target.setAttribute("tabindex", "-1");
   target.focus();
-  announce(error ? error.textContent.trim() : document.title);
+  // A notice of the game between people (the partner away, or replaced) is said with the page.
+  const notice = main.querySelector(".notice[role=status]:not([hidden])");
+  const page = notice ? `${document.title}. ${notice.textContent.trim()}` : document.title;
+  announce(error ? error.textContent.trim() : page);
 }
 
 function storage() {
@@ -106,19 +109,28 @@ async function showCurrent() {
 // Games between people: a waiting page (data-live) follows its event stream. The partner
 // away or back shows or hides the notice; any other event (paired, a message, a pick, the
 // game's end) shows what the server says is current, a pick on the speaker's page its
-// round's feedback (data-go). The browser's EventSource reconnects by itself and resumes
-// after the last event it received (Last-Event-ID).
+// round's feedback (data-go). A feedback page (data-stay) follows the stream only for the
+// notice (and as the participant's sign of life): its Next button moves on. The browser's
+// EventSource reconnects by itself and resumes after the last event it received
+// (Last-Event-ID). The participant's own move stops the stream first (stopFollowing), so
+// that the move's own event does not move the page past the answer's feedback.
 let stream = null;
 
-function followLive(main) {
+function stopFollowing() {
   if (stream) stream.close();
   stream = null;
+}
+
+function followLive(main) {
+  stopFollowing();
   const live = main.querySelector("[data-live]");
   if (!live || !window.EventSource) return;
   const countdown = main.querySelector("#countdown");
   if (countdown) tick(countdown);
-  stream = new EventSource(live.dataset.live);
-  stream.addEventListener("game", async (message) => {
+  const source = new EventSource(live.dataset.live);
+  stream = source;
+  source.addEventListener("game", async (message) => {
+    if (source !== stream) return; // an event that arrived as the page moved on
     const event = JSON.parse(message.data);
     const away = main.querySelector("#partner-away");
     if (event.kind === "away" || event.kind === "back") {
@@ -126,11 +138,12 @@ function followLive(main) {
       if (away && event.kind === "away") announce(away.textContent.trim());
       return;
     }
-    stream.close();
+    if ("stay" in live.dataset) return;
+    stopFollowing();
     const next = event.kind === "pick" && live.dataset.go ? live.dataset.go : location.href;
     try {
       const { page } = await fetchPage(next);
-      show(page, { newEntry: false });
+      if (main.isConnected) show(page, { newEntry: false });
     } catch (error) {
       console.warn(error);
       location.assign(next);
@@ -155,6 +168,7 @@ document.addEventListener("submit", async (event) => {
   event.preventDefault();
   if (form.dataset.sending) return; // a double click sends the answer once
   form.dataset.sending = "yes";
+  stopFollowing(); // the page that answers follows the game from after this move
   try {
     const { page, ok } = await fetchPage(form.action, {
       method: "POST",

@@ -163,7 +163,13 @@ def _lobby_page(request: Request, session: Session, p: Run) -> Response:
     study = studies.get_study(session, p.study.id)
     lobby_at = session.get(Participant, p.id).lobby_at  # type: ignore[union-attr]
     left = pairs.seconds_left(study, lobby_at)
-    context = {"study": p.study, "p": p, "seconds_left": round(left), **_live(session, p)}
+    context = {
+        "study": p.study,
+        "p": p,
+        "seconds_left": round(left),
+        "people": pairs.people_settings(study.config),
+        **_live(session, p),
+    }
     return _page(request, "game_lobby.html", context)
 
 
@@ -230,6 +236,13 @@ def _round_page(
     context = _task_context(p, trial, max_chars, error)
     done = context["number"] - 1
     context["new_role"] = done > 0 and p.trials[done - 1].role != trial.role
+    # The first round the fallback team plays for a partner who left: say why.
+    context["taken_over"] = (
+        p.outcome == "takeover"
+        and done > 0
+        and trial.team_id is not None
+        and p.trials[done - 1].team_id is None
+    )
     context["message"] = message
     if pairs.plays_a_person(p, trial):
         return _person_round_page(request, session, p, trial, context, status)
@@ -275,6 +288,11 @@ def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) ->
         "target_url": f"/p/{p.token}/img/{shown.target_key}.png",
         "partner": "person" if shown.played.partner_source == "human" else "agent",
     }
+    if shown.played.partner_source == "human" and p.state == "task":
+        # The partner plays on: the page keeps the participant's presence and tells them
+        # if the partner is away (it moves on by its Next button only).
+        state = pairs.round_state(session, p, shown.number - 1)
+        context.update(_live(session, p), partner_away=state.partner_away)
     return _page(request, "game_feedback.html", context)
 
 
