@@ -270,6 +270,8 @@ def _person_round_page(
         pairs.mark_read(session, p, index)
     context.update(_live(session, p), sent=state.message, partner_away=state.partner_away)
     context["read"] = state.read
+    if (trial.role == "speaker") == (state.message is None):  # a form: the answer is theirs
+        pairs.expect_answer(session, p)
     if trial.role == "speaker":
         assert trial.target_image is not None
         context["target"] = trial.image_ids.index(trial.target_image)
@@ -297,6 +299,7 @@ def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) ->
         # if the partner is away (it moves on by its Next button only).
         state = pairs.round_state(session, p, shown.number - 1)
         context.update(_live(session, p), partner_away=state.partner_away)
+        pairs.expect_answer(session, p)
     return _page(request, "game_feedback.html", context)
 
 

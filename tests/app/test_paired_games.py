@@ -22,6 +22,7 @@ from study_helpers import ADMIN_TOKEN, CHOICE, TRIAL_FORM, enter
 from test_game_study import create_game, describe, refusal, trial_of
 
 from app.models import GameEvent, Pair, Participant, Round, Trial, utcnow
+from app.services.game import pairs
 
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 NEXT = re.compile(r'href="(/p/[^"]+)" autofocus>(Next round|Finish)<')
@@ -296,3 +297,21 @@ def test_closing_the_study_releases_whoever_waits_with_a_code(client: TestClient
     assert row.state == "done" and row.outcome == "released"
     done = client.get(page).text
     assert "completion code" in done and "Nobody arrived" in done
+
+
+def test_a_page_that_waits_for_an_answer_keeps_its_player_live(client: TestClient) -> None:
+    """Without JavaScript a form page has no stream and cannot refresh (typing would be
+    lost): showing it counts as a sign of life for pairs.ANSWER_S, so a partner who thinks
+    is not taken for gone; a page that only waits is live for LIVE_S as ever."""
+    study = people_study(client)
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    for browser, page in ((client, page_a), (b, page_b)):
+        html = browser.get(page).text
+        live_at = participant(browser, page).live_at
+        assert live_at is not None
+        ahead = (live_at.replace(tzinfo=utcnow().tzinfo) - utcnow()).total_seconds()
+        if "Tell your partner" in html:  # the speaker's form
+            assert ahead > pairs.ANSWER_S - 10
+        else:  # the listener waits for the message: its page refreshes itself
+            assert ahead <= 1

@@ -52,6 +52,11 @@ from app.services.participation.runs import Run, TrialContent
 
 LIVE_S = 30.0
 """A participant is live while their last sign (page, heartbeat, open stream) is this recent."""
+ANSWER_S = 60.0
+"""A page that waits for the participant's answer (a message, a pick, Next) counts as a sign
+of life this much longer: without JavaScript it has no stream and cannot refresh itself
+(typing would be lost), and a person may think for a while. A closed stream still counts
+as away at once (``closed``)."""
 CLOSED_LAPSE_S = 4.0
 """A closed event stream counts as away this long after the close, unless the page opens a
 new one (a page that follows an event reconnects within a second)."""
@@ -156,6 +161,11 @@ def touch(session: Session, run: Run, now: datetime | None = None) -> None:
         stamp = now or utcnow()
         session.connection().execute(update(_P).where(_P.c.id == run.id).values(live_at=stamp))
         session.commit()
+
+
+def expect_answer(session: Session, run: Run) -> None:
+    """The page shown asks for an answer: live until ``ANSWER_S`` from now (committed)."""
+    touch(session, run, utcnow() + timedelta(seconds=ANSWER_S))
 
 
 def closed(session: Session, run_id: int) -> None:
