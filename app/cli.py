@@ -49,7 +49,9 @@ def _cmd_pilot(args: argparse.Namespace) -> None:
     from app.services.pilot import pilot_from_settings
 
     captions = Path(args.captions) if args.captions else None
-    report = pilot_from_settings(args.study, args.participants, args.team, args.seed, captions)
+    report = pilot_from_settings(
+        args.study, args.participants, args.team, args.seed, captions, args.leave_rate
+    )
     print(json.dumps(report.to_json(), indent=2))
 
 
@@ -85,6 +87,13 @@ def add_service_commands(commands: science.Commands) -> None:
         "--captions",
         help="game studies: a class,text CSV of what simulated participants write where they "
         "speak (default: bench/data/captions-test.csv)",
+    )
+    pilot.add_argument(
+        "--leave-rate",
+        type=float,
+        default=0.0,
+        help="games between people: the chance that a pair has a player who leaves mid-game "
+        "(the study's dropout_policy applies)",
     )
     pilot.set_defaults(run=_cmd_pilot)
     loop = commands.add_parser(

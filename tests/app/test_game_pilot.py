@@ -18,12 +18,14 @@ from game_fixtures import (  # noqa: F401 - game_client (client) and game_models
     game_client,
     game_models,
 )
+from sqlalchemy import select
 from study_helpers import ADMIN_TOKEN
 from test_game_study import create_game
 
 from agents import data
 from agents.evaluation import load_captions
 from app import cli
+from app.models import GameEvent, Participant, Round
 from app.services.errors import Invalid
 from app.services.game import play
 from app.services.pilot import DEFAULT_CAPTIONS, find_study, run_pilot
@@ -142,3 +144,86 @@ def test_the_admin_page_pilots_a_game_study(client: TestClient, admin: dict[str,
             assert r["message"] in default[r["target_class"]]
         else:  # a random guesser: some pick, always one of the pictures
             assert r["choice"] in json.loads(r["candidates"])
+
+
+PEOPLE = {"name": "people", "partner": "human", "fallback": LISTENS_AND_SPEAKS}
+
+
+def test_pilot_pairs_bots_through_the_lobby_and_they_play_each_other(
+    client: TestClient, admin: dict[str, str]
+) -> None:
+    study = create_game(
+        client,
+        admin,
+        roles="alternate",
+        block_rounds=2,
+        trials_per_participant=4,
+        conditions=[PEOPLE, {"name": "agent", "team": LISTENS_AND_SPEAKS}],
+        max_wait_s=60,
+        wait_policy="release",
+        waiting_pay=0.25,
+    )
+    app = client.app
+    res = app.state.resources  # type: ignore[attr-defined]
+    with app.state.sessions() as session:  # type: ignore[attr-defined]
+        report = run_pilot(
+            session, find_study(session, study["slug"]), res, 5, LISTENS_AND_SPEAKS, 3, CAPTIONS
+        ).to_json()
+    # 5 arrivals, balanced: 3 wait for a person (one pair, one odd one out), 2 play the agent
+    assert report["outcomes"] == {"agent": 2, "paired": 2, "released": 1}
+    assert report["partner_sources"]["human"]["rounds"] == 8  # 4 rounds, a row per person
+    assert report["partner_sources"]["agent"]["rounds"] == 8
+    captions = written_by(CAPTIONS)
+    with app.state.sessions() as session:  # type: ignore[attr-defined]
+        people = list(session.scalars(select(Round).where(Round.partner_source == "human")))
+        assert len(people) == 8 and len({r.pair_id for r in people}) == 1
+        for r in people:
+            assert r.message in captions[r.target_class]  # the speaker bot's caption
+            assert r.speaker_id != r.listener_id
+        released = session.scalars(
+            select(Participant).where(Participant.outcome == "released")
+        ).one()
+        assert released.state == "done" and released.wait_s is not None
+        assert released.wait_s >= 60  # it waited out max_wait_s (on the pilot's clock)
+
+
+def test_pilot_bots_that_leave_get_the_dropout_policy(
+    client: TestClient,
+    admin: dict[str, str],
+    installed: tuple[Path, Path],
+    game_models: Path,  # noqa: F811
+    database_url: str,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    study = create_game(
+        client,
+        admin,
+        roles="alternate",
+        block_rounds=2,
+        trials_per_participant=4,
+        conditions=[PEOPLE],
+        wait_policy="fallback",
+        dropout_policy="takeover",
+        grace_s=10,
+    )
+    monkeypatch.setenv("PROTOCOMM_DATABASE_URL", database_url)
+    monkeypatch.setenv("PROTOCOMM_DATA_DIR", str(installed[0]))
+    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(game_models))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    argv = ["pilot", study["slug"], "--participants", "5", "--leave-rate", "1", "--seed", "1"]
+    assert cli.main([*argv, "--captions", str(CAPTIONS)]) == 0
+    report = json.loads(capsys.readouterr().out)
+    # two pairs, each with a bot that leaves (the other plays the takeover team), one
+    # odd one out who waited out max_wait_s and plays the fallback team
+    assert report["outcomes"] == {"left": 2, "takeover": 2, "fallback": 1}
+    sources = report["partner_sources"]
+    assert sources["fallback"]["rounds"] == 4
+    assert sources["takeover"]["rounds"] >= 2  # the rest of each game, after the leave
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        kinds = [e.kind for e in session.scalars(select(GameEvent))]
+        assert kinds.count("away") == kinds.count("gone") == kinds.count("takeover") == 2
+        for p in session.scalars(select(Participant)):
+            assert p.state == "done" and p.completed_at is not None  # everyone has a code
+    assert cli.main([*argv, "--leave-rate", "2"]) == 2
+    assert "between 0 and 1" in capsys.readouterr().err
