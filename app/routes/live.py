@@ -33,6 +33,7 @@ router = APIRouter(tags=["participant"])
 HEARTBEAT_S = 5.0
 """How often an open stream renews the participant's sign of life (and sends a comment)."""
 LIVE_STATES = ("lobby", "task")
+DUE_MARGIN_S = 0.05
 
 
 @dataclass
@@ -40,6 +41,8 @@ class _Tick:
     participant_id: int
     state: str
     events: list[pairs.Announced]
+    due_s: float | None
+    """When to look again at the latest, because something falls due (pairs.next_due_s)."""
 
 
 def _tick(
@@ -52,7 +55,8 @@ def _tick(
             pairs.touch(session, run)
         pairs.keep_going(session, run, res)
         run = runs.by_token(session, token)
-        return _Tick(run.id, run.state, pairs.events_after(session, run, after))
+        events = pairs.events_after(session, run, after)
+        return _Tick(run.id, run.state, events, pairs.next_due_s(session, run))
 
 
 def _closed(sessions: sessionmaker[Session], participant_id: int) -> None:
@@ -93,7 +97,10 @@ async def events(
                 if tick.state not in LIVE_STATES:
                     return  # finished: the page follows its last event and needs no more
                 yield ": beat\n\n"
-                await announcer.wait(tick.participant_id, min(announcer.wait_s, HEARTBEAT_S))
+                wait_s = min(announcer.wait_s, HEARTBEAT_S)
+                if tick.due_s is not None:  # a little after it, so that it is due
+                    wait_s = min(wait_s, tick.due_s + DUE_MARGIN_S)
+                await announcer.wait(tick.participant_id, wait_s)
                 beat = time.monotonic() - beaten >= HEARTBEAT_S
                 beaten = time.monotonic() if beat else beaten
                 tick = await anyio.to_thread.run_sync(_tick, sessions, token, last, res, beat)

@@ -624,21 +624,34 @@ def _away_since(live_at: datetime | None) -> datetime:
 
 def partner_left(session: Session, run: Run) -> bool:
     """The partner went away and has not come back (as the event log says)."""
-    latest = (
-        session.connection()
-        .execute(
-            select(_E.c.kind)
-            .where(
-                _E.c.pair_id == run.pair_id,
-                _E.c.kind.in_(("away", "back")),
-                _E.c.participant_id != run.id,
-            )
-            .order_by(_E.c.id.desc())
-            .limit(1)
+    partner = _partner(session.connection(), run)
+    return partner is not None and _noted_away(session.connection(), run, int(partner.id))
+
+
+def _noted_away(connection: Connection, run: Run, pid: int) -> bool:
+    """The pair's log says ``pid`` is away (their latest away/back event is an away)."""
+    latest = connection.execute(
+        select(_E.c.kind)
+        .where(
+            _E.c.pair_id == run.pair_id, _E.c.kind.in_(("away", "back")), _E.c.participant_id == pid
         )
-        .scalar_one_or_none()
-    )
+        .order_by(_E.c.id.desc())
+        .limit(1)
+    ).scalar_one_or_none()
     return latest == "away"
+
+
+def _log_presence(session: Session, run: Run, pid: int, kind: str, now: datetime) -> None:
+    """Log ``pid`` away or back, once: both seats' pages look, maybe on two workers at once,
+    so under the pair's row lock and only if the log does not already say so."""
+    connection = session.connection()
+    connection.execute(update(_PAIRS).where(_PAIRS.c.id == run.pair_id).values(id=_PAIRS.c.id))
+    if _noted_away(connection, run, pid) == (kind == "away"):
+        session.commit()
+        return
+    log_event(connection, run.study.id, kind, now, pair_id=run.pair_id, participant_id=pid)
+    session.commit()
+    announcer.announce(_seats(session, run))
 
 
 def _check_partner(session: Session, run: Run, res: Resources) -> None:
@@ -651,31 +664,46 @@ def _check_partner(session: Session, run: Run, res: Resources) -> None:
         session.commit()
         return
     now = utcnow()
+    # This participant's own return first: whoever comes back says so at once, rather than
+    # when the partner's page next looks.
+    live_at = connection.execute(select(_P.c.live_at).where(_P.c.id == run.id)).scalar_one()
+    if now < _away_since(live_at) and _noted_away(connection, run, run.id):
+        _log_presence(session, run, run.id, "back", now)
     away_since = _away_since(partner.live_at)
-    noted_away = partner_left(session, run)
+    noted_away = _noted_away(session.connection(), run, int(partner.id))
     if now < away_since:
         if noted_away:
-            log_event(
-                connection, run.study.id, "back", now, pair_id=run.pair_id,
-                participant_id=int(partner.id),
-            )  # fmt: skip
-            session.commit()
-            announcer.announce([run.id, int(partner.id)])
+            _log_presence(session, run, int(partner.id), "back", now)
         else:
             session.commit()
         return
     if not noted_away:
-        log_event(
-            connection, run.study.id, "away", now, pair_id=run.pair_id,
-            participant_id=int(partner.id),
-        )  # fmt: skip
-        session.commit()
-        announcer.announce([run.id])
+        _log_presence(session, run, int(partner.id), "away", now)
     grace = people_settings(_study(session, run).config).grace_s
     if now >= away_since + timedelta(seconds=grace):
         _partner_gone(session, run, int(partner.id), res)
     else:
         session.commit()
+
+
+def next_due_s(session: Session, run: Run) -> float | None:
+    """Seconds until something falls due for this participant that no announcement will
+    tell: the lobby's wait ends, the partner's sign of life lapses (away), the grace period
+    ends. The event stream looks again then rather than at its next timer tick."""
+    connection = session.connection()
+    now = utcnow()
+    if run.state == "lobby":
+        lobby_at = connection.execute(select(_P.c.lobby_at).where(_P.c.id == run.id)).scalar()
+        return seconds_left(_study(session, run), lobby_at)
+    if run.state != "task" or run.pair_id is None:
+        return None
+    partner = _partner(connection, run)
+    if partner is None or partner.state != "task":
+        return None
+    due = _away_since(partner.live_at)
+    if _noted_away(connection, run, int(partner.id)):
+        due += timedelta(seconds=people_settings(_study(session, run).config).grace_s)
+    return max(0.0, (due - now).total_seconds())
 
 
 def _partner_gone(session: Session, run: Run, gone_id: int, res: Resources) -> None:
