@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import anyio
 import anyio.to_thread
 from fastapi import APIRouter, Query, Request
-from fastapi.responses import StreamingResponse
+from fastapi.responses import Response, StreamingResponse
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.services.assets.resources import Resources
@@ -33,6 +33,8 @@ router = APIRouter(tags=["participant"])
 HEARTBEAT_S = 5.0
 """How often an open stream renews the participant's sign of life (and sends a comment)."""
 LIVE_STATES = ("lobby", "task")
+CLOSED = "study closed"
+"""A tick's state when the study has closed: the stream says so and ends."""
 DUE_MARGIN_S = 0.05
 
 
@@ -51,6 +53,8 @@ def _tick(
     """One pass in a worker thread: the heartbeat (``beat``), what is due, the new events."""
     with sessions() as session:
         run = runs.by_token(session, token)
+        if run.study.status == "closed":  # nothing falls due in a closed study
+            return _Tick(run.id, CLOSED, [], None)
         if beat:
             pairs.touch(session, run)
         pairs.keep_going(session, run, res)
@@ -78,12 +82,16 @@ async def events(
     token: str,
     request: Request,
     after: int | None = Query(default=None, ge=0, le=2**62),
-) -> StreamingResponse:
+) -> Response:
     """Server-sent events of this participant's lobby and game (see the module docstring)."""
     sessions = request.app.state.sessions
     res = request.app.state.resources
     start = _resume_from(request, after)
     first = await anyio.to_thread.run_sync(_tick, sessions, token, start, res)  # 404: a bad link
+    if first.state not in LIVE_STATES and not first.events:
+        # Nothing more will come (a finished run, a closed study): 204 tells EventSource to
+        # stop reconnecting, where an ended stream would be opened again every second.
+        return Response(status_code=204)
 
     async def stream() -> AsyncIterator[str]:
         tick, last, beaten = first, start, time.monotonic()
@@ -94,6 +102,9 @@ async def events(
                     last = event.seq
                     data = json.dumps({"seq": event.seq, "kind": event.kind, "round": event.round})
                     yield f"id: {event.seq}\nevent: game\ndata: {data}\n\n"
+                if tick.state == CLOSED:  # no id: not an event of the game's log
+                    data = json.dumps({"seq": None, "kind": "closed", "round": None})
+                    yield f"event: game\ndata: {data}\n\n"
                 if tick.state not in LIVE_STATES:
                     return  # finished: the page follows its last event and needs no more
                 yield ": beat\n\n"

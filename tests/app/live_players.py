@@ -75,7 +75,7 @@ def pick_first(listener: Player) -> httpx.Response:
 
 @dataclass
 class Event:
-    seq: int
+    seq: int | None  # None: a note outside the game's log (the study closed)
     kind: str
     round: int | None
     at: float  # time.monotonic() of its arrival
@@ -112,7 +112,9 @@ class Stream:
                         block[name] = value.strip()
                     elif "data" in block:
                         data = json.loads(block["data"])
-                        assert int(block["id"]) == data["seq"]
+                        assert block.get("id") == (
+                            None if data["seq"] is None else str(data["seq"])
+                        )
                         event = Event(data["seq"], data["kind"], data["round"], time.monotonic())
                         self._events.put(event)
                         block = {}
@@ -130,11 +132,11 @@ class Stream:
         except queue.Empty:
             raise AssertionError(f"no event on {self.url} within {timeout} s") from None
 
-    def until(self, kind: str, timeout: float = 15.0) -> list[Event]:
-        """Every event up to and including the next ``kind``."""
+    def until(self, kind: str, timeout: float = 15.0, round: int | None = None) -> list[Event]:
+        """Every event up to and including the next ``kind`` (of ``round``, if given)."""
         deadline = time.monotonic() + timeout
-        seen = []
-        while not seen or seen[-1].kind != kind:
+        seen: list[Event] = []
+        while not seen or seen[-1].kind != kind or round not in (None, seen[-1].round):
             seen.append(self.next(max(0.01, deadline - time.monotonic())))
         return seen
 

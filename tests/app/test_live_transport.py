@@ -25,7 +25,15 @@ from pathlib import Path
 import httpx
 import pytest
 from game_fixtures import game_models  # noqa: F401 - a fixture
-from live_players import Player, Stream, pick_first, send_message, speaker_first
+from live_players import (
+    MESSAGE,
+    TRIAL_FORM,
+    Player,
+    Stream,
+    pick_first,
+    send_message,
+    speaker_first,
+)
 from live_server import LiveServer, free_port, server_env
 from service_fixtures import _postgres_database
 from sqlalchemy import Engine, create_engine, select
@@ -190,3 +198,195 @@ def test_the_stream_orders_resumes_and_tells_away_and_back(
     print(f"partner's stream across hosts: {[round(x * 1000) for x in latencies]} ms")
     assert max(latencies) < 0.15, latencies
     assert statistics.median(latencies) < 0.1
+
+
+def test_simultaneous_arrivals_over_three_workers_are_each_paired_once(
+    hosts: list[LiveServer], database: Engine
+) -> None:
+    """24 people arrive at once, alternately on each host (the first one's two workers share
+    theirs by SO_REUSEPORT); each is paired exactly once, every pair has two seats."""
+    study = people_study(hosts[0].url)
+    count = 24
+    ready = threading.Barrier(count)
+    failures: list[BaseException] = []
+
+    def arrive(i: int) -> None:
+        try:
+            player = Player(hosts[i % 2].url, study["slug"], f"W{i}")
+            ready.wait(timeout=60)
+            player.start()
+            deadline = time.monotonic() + 60
+            while "Waiting for a partner" in player.html():  # the lobby's page pairs
+                assert time.monotonic() < deadline, f"W{i} was never paired"
+                time.sleep(0.2)
+            player.close()
+        except BaseException as exc:  # noqa: BLE001 - reported below
+            failures.append(exc)
+
+    threads = [threading.Thread(target=arrive, args=(i,)) for i in range(count)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert not failures, failures
+    with database.connect() as conn:
+        people = conn.execute(
+            select(Participant.id, Participant.pair_id, Participant.seat, Participant.state).where(
+                Participant.study_id == study["id"]
+            )
+        ).all()
+        paired = Counter(
+            conn.execute(
+                select(GameEvent.participant_id).where(
+                    GameEvent.study_id == study["id"], GameEvent.kind == "paired"
+                )
+            ).scalars()
+        )
+        numbers = conn.execute(select(Pair.number).where(Pair.study_id == study["id"])).scalars()
+        numbers = sorted(numbers)
+    assert len(people) == count and {p.state for p in people} == {"task"}
+    seats: dict[int, list[int]] = {}
+    for p in people:
+        seats.setdefault(p.pair_id, []).append(p.seat)
+    assert len(seats) == count // 2 and all(sorted(s) == [0, 1] for s in seats.values())
+    assert set(paired) == {p.id for p in people} and set(paired.values()) == {1}
+    assert numbers == list(range(count // 2))  # one design row per pair, none twice
+
+
+def play_out(a: Player, b: Player, rounds: int) -> None:
+    for _ in range(rounds):
+        speaker, listener = speaker_first(a, b)
+        assert send_message(speaker).status_code == 303
+        assert pick_first(listener).status_code == 303
+
+
+def assert_played_once(database: Engine, pair_id: int, rounds: int) -> None:
+    """The rounds table and the event log agree: each round played once, by both seats."""
+    with database.connect() as conn:
+        played = Counter(
+            conn.execute(select(Round.index).where(Round.pair_id == pair_id)).scalars()
+        )
+    log = kinds_of(database, pair_id)
+    assert played == dict.fromkeys(range(rounds), 2), played
+    assert [r for k, r in log if k == "message"] == list(range(rounds)), log
+    assert [r for k, r in log if k == "pick"] == list(range(rounds)), log
+
+
+def test_a_host_killed_mid_game_its_players_go_on_elsewhere(
+    installed: tuple[Path, Path],
+    game_models: Path,  # noqa: F811 - the fixture imported above
+    pg_url: str,
+    hosts: list[LiveServer],
+    database: Engine,
+    tmp_path: Path,
+) -> None:
+    env = server_env(installed[0], game_models, pg_url, ADMIN_TOKEN)
+    env["PROTOCOMM_REDIS_URL"] = REDIS_URL
+    victim = LiveServer(env, workers=1, log_path=tmp_path / "victim.log").start()
+    try:
+        study = people_study(victim.url)
+        a, b = pair_of(victim.url, victim.url, study["slug"])
+        pair_id = row(database, a.token).pair_id
+        stream = Stream(a.events_url(after=0))
+        play_out(a, b, 1)
+        speaker, listener = speaker_first(a, b)
+        assert send_message(speaker).status_code == 303  # round 1's message, then kill -9
+        last = stream.until("message", round=1)[-1].seq
+        victim.kill9()
+        assert stream.ended.wait(10)  # the page's stream broke with its host
+    finally:
+        victim.stop()
+    for player in (a, b):
+        player.base = hosts[0].url  # the browsers reconnect to another host
+    resumed = Stream(a.events_url(), headers={"Last-Event-ID": str(last)})
+    assert "Tell your partner" not in listener.html()  # the message survived the host
+    assert pick_first(listener).status_code == 303
+    assert resumed.until("pick")[-1].round == 1
+    play_out(a, b, 2)
+    assert_played_once(database, pair_id, 4)
+    assert row(database, a.token).state == row(database, b.token).state == "done"
+    ended = resumed.until("pick", round=3)  # the last pick; then the stream of a finished run ends
+    assert ended[-1].round == 3 and resumed.ended.wait(10)
+    finished = Stream(a.events_url(after=ended[-1].seq))
+    assert finished.status == 204  # nothing more will come: EventSource stops asking
+    resumed.close()
+
+
+def test_without_redis_health_says_so_and_streams_poll(
+    installed: tuple[Path, Path],
+    game_models: Path,  # noqa: F811 - the fixture imported above
+    pg_url: str,
+    hosts: list[LiveServer],
+    database: Engine,
+    tmp_path: Path,
+) -> None:
+    """A host whose Redis is unreachable (a closed port): /health says "redis unavailable",
+    and its streams still hear of a move made on another host, by reading the database."""
+    env = server_env(installed[0], game_models, pg_url, ADMIN_TOKEN)
+    env["PROTOCOMM_REDIS_URL"] = f"redis://127.0.0.1:{free_port()}/0"
+    lonely = LiveServer(env, workers=1, log_path=tmp_path / "lonely.log").start()
+    try:
+        assert httpx.get(f"{lonely.url}/health", timeout=10).json()["live"] == "redis unavailable"
+        study = people_study(lonely.url)
+        a, b = pair_of(lonely.url, hosts[1].url, study["slug"])
+        stream = Stream(a.events_url(after=0))
+        assert stream.next().kind == "paired"
+        delays = []
+        for _ in range(2):
+            speaker, listener = speaker_first(a, b)
+            moving = b if speaker is b else None
+            sent_at = time.monotonic()
+            assert send_message(speaker).status_code == 303
+            if moving:
+                delays.append(stream.until("message")[-1].at - sent_at)
+            picked_at = time.monotonic()
+            assert pick_first(listener).status_code == 303
+            if listener is b:
+                delays.append(stream.until("pick")[-1].at - picked_at)
+        stream.close()
+        print(f"polled across hosts: {[round(x * 1000) for x in delays]} ms")
+        assert delays and max(delays) < 2.5, delays  # POLL_S is 1 s
+        assert_played_once(database, int(row(database, a.token).pair_id), 2)
+    finally:
+        lonely.stop()
+
+
+def test_bad_resume_points_get_a_sentence(hosts: list[LiveServer]) -> None:
+    study = people_study(hosts[0].url)
+    a = Player(hosts[0].url, study["slug"], "A")
+    a.start()
+    for headers, url in (
+        ({"Last-Event-ID": "seven"}, a.events_url()),
+        ({}, a.events_url(after=-1)),
+        ({}, f"{a.events_url()}?after=x"),
+    ):
+        refused = httpx.get(url, headers=headers, timeout=10)
+        assert refused.status_code == 422, refused.text
+    said = httpx.get(a.events_url(), headers={"Last-Event-ID": "seven"}, timeout=10).text
+    assert "Last-Event-ID is the number of the last event received" in said
+    assert httpx.get(f"{hosts[0].url}/p/no-such-token/events", timeout=10).status_code == 404
+
+
+def test_a_study_closed_mid_game_ends_the_streams_and_records_nothing(
+    hosts: list[LiveServer], database: Engine
+) -> None:
+    study = people_study(hosts[0].url)
+    a, b = pair_of(hosts[0].url, hosts[1].url, study["slug"])
+    stream = Stream(a.events_url(after=0))
+    stream.until("paired")
+    speaker, _ = speaker_first(a, b)
+    action = TRIAL_FORM.search(speaker.html())
+    assert action
+    closing = httpx.post(
+        f"{hosts[0].url}/api/v1/studies/{study['id']}/status",
+        json={"status": "closed"},
+        headers=ADMIN,
+        timeout=10,
+    )
+    assert closing.status_code == 200, closing.text
+    note = stream.until("closed", timeout=10)[-1]  # at the stream's next tick (5 s at most)
+    assert note.kind == "closed" and note.seq is None and stream.ended.wait(5)
+    refused = speaker.post(action.group(1), data={"message": MESSAGE})
+    assert refused.status_code == 409 and "closed" in refused.text
+    assert kinds_of(database, int(row(database, a.token).pair_id)) == [("paired", None)] * 2
+    assert Stream(a.events_url()).status == 204
