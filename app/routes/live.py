@@ -6,7 +6,10 @@ number (``id:``); a page that reconnects (the browser's EventSource does by itse
 missed and nothing repeats. An event tells only what happened (``kind``, ``round``); the
 page then asks the server for what it should show. While the stream is open it counts as
 the participant's heartbeat, and each of its ticks does what is due
-(app.services.game.pairs.keep_going: pairing, the lobby's wait, a partner who left).
+(app.services.game.pairs.keep_going: pairing, the lobby's wait, a partner who left), and
+it looks again when something falls due (pairs.next_due_s: a partner's lapse). A closed
+study ends the stream with a ``closed`` note (no id: not in the game's log); a stream with
+nothing more to send answers 204, which tells EventSource to stop reconnecting.
 """
 
 from __future__ import annotations
