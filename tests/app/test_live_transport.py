@@ -409,14 +409,12 @@ def test_a_worker_killed_mid_game_its_stream_resumes_on_another(
     play_out(a, b, 1)
     speaker, listener = speaker_first(a, b)
     assert send_message(speaker).status_code == 303
-    for player in (a, b):  # no kept-alive connections: the stream's is the only one
-        player.http.close()
-        player.http = httpx.Client(timeout=60)
+    before = connections_per_process(host.port, host.worker_pids())  # earlier tests' too
     stream = Stream(a.events_url(after=0))
     last = stream.until("message", round=1)[-1].seq
-    holders = connections_per_process(host.port, host.worker_pids())
-    assert len(holders) == 1, holders
-    (victim,) = holders
+    grew = connections_per_process(host.port, host.worker_pids()) - before
+    assert len(grew) == 1, grew  # the worker that holds the stream
+    (victim,) = grew
     os.kill(victim, signal.SIGKILL)
     assert stream.ended.wait(10)
     resumed = Stream(a.events_url(), headers={"Last-Event-ID": str(last)})
