@@ -6,7 +6,10 @@ number (``id:``); a page that reconnects (the browser's EventSource does by itse
 missed and nothing repeats. An event tells only what happened (``kind``, ``round``); the
 page then asks the server for what it should show. While the stream is open it counts as
 the participant's heartbeat, and each of its ticks does what is due
-(app.services.game.pairs.keep_going: pairing, the lobby's wait, a partner who left).
+(app.services.game.pairs.keep_going: pairing, the lobby's wait, a partner who left), and
+it looks again when something falls due (pairs.next_due_s: a partner's lapse). A closed
+study ends the stream with a ``closed`` note (no id: not in the game's log); a stream with
+nothing more to send answers 204, which tells EventSource to stop reconnecting.
 """
 
 from __future__ import annotations
@@ -19,7 +22,7 @@ from dataclasses import dataclass
 import anyio
 import anyio.to_thread
 from fastapi import APIRouter, Query, Request
-from fastapi.responses import StreamingResponse
+from fastapi.responses import Response, StreamingResponse
 from sqlalchemy.orm import Session, sessionmaker
 
 from app.services.assets.resources import Resources
@@ -33,6 +36,9 @@ router = APIRouter(tags=["participant"])
 HEARTBEAT_S = 5.0
 """How often an open stream renews the participant's sign of life (and sends a comment)."""
 LIVE_STATES = ("lobby", "task")
+CLOSED = "study closed"
+"""A tick's state when the study has closed: the stream says so and ends."""
+DUE_MARGIN_S = 0.05
 
 
 @dataclass
@@ -40,6 +46,8 @@ class _Tick:
     participant_id: int
     state: str
     events: list[pairs.Announced]
+    due_s: float | None
+    """When to look again at the latest, because something falls due (pairs.next_due_s)."""
 
 
 def _tick(
@@ -48,11 +56,14 @@ def _tick(
     """One pass in a worker thread: the heartbeat (``beat``), what is due, the new events."""
     with sessions() as session:
         run = runs.by_token(session, token)
+        if run.study.status == "closed":  # nothing falls due in a closed study
+            return _Tick(run.id, CLOSED, [], None)
         if beat:
             pairs.touch(session, run)
         pairs.keep_going(session, run, res)
         run = runs.by_token(session, token)
-        return _Tick(run.id, run.state, pairs.events_after(session, run, after))
+        events = pairs.events_after(session, run, after)
+        return _Tick(run.id, run.state, events, pairs.next_due_s(session, run))
 
 
 def _closed(sessions: sessionmaker[Session], participant_id: int) -> None:
@@ -74,12 +85,16 @@ async def events(
     token: str,
     request: Request,
     after: int | None = Query(default=None, ge=0, le=2**62),
-) -> StreamingResponse:
+) -> Response:
     """Server-sent events of this participant's lobby and game (see the module docstring)."""
     sessions = request.app.state.sessions
     res = request.app.state.resources
     start = _resume_from(request, after)
     first = await anyio.to_thread.run_sync(_tick, sessions, token, start, res)  # 404: a bad link
+    if first.state not in LIVE_STATES and not first.events:
+        # Nothing more will come (a finished run, a closed study): 204 tells EventSource to
+        # stop reconnecting, where an ended stream would be opened again every second.
+        return Response(status_code=204)
 
     async def stream() -> AsyncIterator[str]:
         tick, last, beaten = first, start, time.monotonic()
@@ -90,10 +105,16 @@ async def events(
                     last = event.seq
                     data = json.dumps({"seq": event.seq, "kind": event.kind, "round": event.round})
                     yield f"id: {event.seq}\nevent: game\ndata: {data}\n\n"
+                if tick.state == CLOSED:  # no id: not an event of the game's log
+                    data = json.dumps({"seq": None, "kind": "closed", "round": None})
+                    yield f"event: game\ndata: {data}\n\n"
                 if tick.state not in LIVE_STATES:
                     return  # finished: the page follows its last event and needs no more
                 yield ": beat\n\n"
-                await announcer.wait(tick.participant_id, min(announcer.wait_s, HEARTBEAT_S))
+                wait_s = min(announcer.wait_s, HEARTBEAT_S)
+                if tick.due_s is not None:  # a little after it, so that it is due
+                    wait_s = min(wait_s, tick.due_s + DUE_MARGIN_S)
+                await announcer.wait(tick.participant_id, wait_s)
                 beat = time.monotonic() - beaten >= HEARTBEAT_S
                 beaten = time.monotonic() if beat else beaten
                 tick = await anyio.to_thread.run_sync(_tick, sessions, token, last, res, beat)
