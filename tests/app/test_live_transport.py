@@ -182,7 +182,9 @@ def test_the_stream_orders_resumes_and_tells_away_and_back(
     # Reconnect from the middle: everything after it, nothing before it.
     stream.close()
     again = Stream(a.events_url(), headers={"Last-Event-ID": str(seen[2].seq)})
-    assert [again.next().seq for _ in seen[3:]] == [e.seq for e in seen[3:]]
+    resumed = again.until("pick", round=1)  # with the listener's "read" notes between
+    assert all(e.seq > seen[2].seq for e in resumed)
+    assert [e.seq for e in resumed if e.kind != "read"] == [e.seq for e in seen[3:]]
     assert again.pending() == []
     # The partner's stream is open on the other host; A's tab closes.
     partner = Stream(b.events_url(after=seen[-1].seq))
