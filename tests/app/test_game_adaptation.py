@@ -92,6 +92,61 @@ def test_an_adaptive_listener_learns_a_private_vocabulary(
     assert not any(r["adaptation_sha256"] for r in played if r["group"] == "static")
 
 
+NONSENSE = {
+    "airplane": "tove",
+    "automobile": "gimble",
+    "bird": "zup",
+    "cat": "plonk",
+    "deer": "vorn",
+    "dog": "snib",
+    "frog": "quell",
+    "horse": "mox",
+    "ship": "tarp",
+    "truck": "bev",
+}
+"""Made-up syllables, one per class (the benchmark's are other ones)."""
+
+
+def pilot_accuracy(
+    client: TestClient, admin: dict[str, str], captions: Path, people: int
+) -> tuple[list[dict], list[dict[str, float]]]:
+    """A pilot of ``people`` per group, static and adaptive, speaking ``captions``; the
+    rounds and the accuracy of each block."""
+    study = two_groups(client, admin, trials_per_participant=ROUNDS, candidates=2)
+    app = client.app
+    with app.state.sessions() as session:  # type: ignore[attr-defined]
+        made = find_study(session, study["slug"])
+        res = app.state.resources  # type: ignore[attr-defined]
+        run_pilot(session, made, res, 2 * people, captions=captions)
+    played = export_rounds(client, admin, study)
+    return played, [block_accuracy(played, b) for b in range(ROUNDS // BLOCK)]
+
+
+@sqlite_only
+def test_an_adaptive_listener_learns_nonsense_syllables(
+    client: TestClient, admin: dict[str, str], tmp_path: Path
+) -> None:
+    path = tmp_path / "nonsense.csv"
+    path.write_text("class,text\n" + "".join(f"{c},{w}\n" for c, w in NONSENSE.items()))
+    played, blocks = pilot_accuracy(client, admin, path, people=6)
+    assert {r["message"] for r in played} == set(NONSENSE.values())
+    first, last = blocks[0], blocks[-1]
+    # The team cannot read made-up words (chance is 1/2); the memory of the text can.
+    assert abs(last["static"] - 0.5) <= 0.2, blocks
+    assert last["adaptive"] >= first["adaptive"] + 0.15, blocks
+    assert last["adaptive"] >= last["static"] + 0.25, blocks
+
+
+@sqlite_only
+def test_ordinary_captions_are_not_hurt(client: TestClient, admin: dict[str, str]) -> None:
+    captions = Path(__file__).resolve().parents[2] / "bench/data/captions-test.csv"
+    _, blocks = pilot_accuracy(client, admin, captions, people=6)
+    static, adaptive = (float(np.mean([b[group] for b in blocks])) for group in blocks[0])
+    # Both groups read captions well; the groups are different people (other pictures and
+    # captions), so 0.05 of slack, about the spread of 180 rounds at 0.95.
+    assert static >= 0.85 and adaptive >= static - 0.05, blocks
+
+
 def export_rounds(client: TestClient, admin: dict[str, str], study: dict) -> list[dict]:
     url = f"/api/v1/studies/{study['id']}/export/rounds.csv?include_pilot=true"
     response = client.get(url, headers=admin)

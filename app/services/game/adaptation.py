@@ -31,6 +31,7 @@ round of an adaptive condition logs the hash of the memory it was played with
 from __future__ import annotations
 
 import hashlib
+from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 
@@ -47,6 +48,12 @@ BANDWIDTH = 0.02
 message to count as the same word. Sentence-BERT's 3-D PCA puts the ten label words at
 least 0.16 apart but everyday words unrelated to the classes close together (ten such
 words: median 0.14 apart, the closest 0.02), so the bandwidth is narrow."""
+TEXT_WIDTH = 0.1
+"""How fast an exemplar's weight falls as less of the message now is found in its message:
+``exp(-(1 - contained) / TEXT_WIDTH)``. The message's letter trigrams all found again (the
+same word in any case, a shortening of the description) weigh 1; four in five (a letter
+dropped or doubled) 0.14; two in three ("a brown dog" after "a brown horse") 0.04, too
+little against the team's vote for a word it understands."""
 PRIOR = 0.3
 """The team listener's vote, against 1 for an exemplar heard exactly again."""
 PICTURE_SCALE = 8.0
@@ -54,8 +61,9 @@ PICTURE_SCALE = 8.0
 CACHED_PARTICIPANTS = 1024
 """Memories each worker keeps: at most 200 rounds of 13 numbers each, about 20 kB apiece."""
 
-Played = tuple[str, Sequence[float] | None, str]
-"""A played round as the memory learns it: role, what the listener heard, target image."""
+Played = tuple[str, Sequence[float] | None, str, str | None]
+"""A played round as the memory learns it: role, what the listener heard, target image,
+the participant's message."""
 
 _R: Table = Round.__table__  # type: ignore[assignment]
 _P: Table = Participant.__table__  # type: ignore[assignment]
@@ -66,7 +74,7 @@ _ADAPTIVE = (
     .where(_P.c.id == bindparam("participant"))
 )
 _PLAYED = (
-    select(_R.c.role, _R.c.heard, _R.c.target_image)
+    select(_R.c.role, _R.c.heard, _R.c.target_image, _R.c.message)
     .where(
         _R.c.participant_id == bindparam("participant"),
         _R.c.index >= bindparam("start"),
@@ -86,38 +94,87 @@ class Memory:
     """(n, c) what the listener heard in each exemplar round."""
     pictures: np.ndarray
     """(n, 10) the features of each exemplar round's target picture."""
+    messages: tuple[str, ...] = ()
+    """(n,) what the participant wrote in each exemplar round."""
+    grams: tuple[Counter[str], ...] = ()
+    """(n,) the letter trigrams of each message (``trigrams``), kept so as not to redo them."""
 
     @property
     def sha256(self) -> str:
         """The hash of the state: the exemplars and the design's parameters."""
-        digest = hashlib.sha256(repr((BANDWIDTH, PRIOR, PICTURE_SCALE)).encode())
+        digest = hashlib.sha256(repr((BANDWIDTH, TEXT_WIDTH, PRIOR, PICTURE_SCALE)).encode())
         for array in (self.heard, self.pictures):
             digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
+        digest.update(repr(self.messages).encode())
         return digest.hexdigest()
 
-    def choose(self, heard: Sequence[float], pictures: np.ndarray, team: np.ndarray) -> np.ndarray:
-        """(k,) choice probabilities over the round's (k, 10) ``pictures``, given what the
-        listener heard now and the (k,) probabilities of the team's own listener."""
+    def choose(
+        self, message: str, heard: Sequence[float], pictures: np.ndarray, team: np.ndarray
+    ) -> np.ndarray:
+        """(k,) choice probabilities over the round's (k, 10) ``pictures``, given the
+        participant's message, what the listener heard now and the (k,) probabilities of
+        the team's own listener."""
         if not len(self.heard):
             return np.asarray(team, dtype=np.float64)
+        return vote(self.weights(message, heard), self.pictures, pictures, team)
+
+    def weights(self, message: str, heard: Sequence[float]) -> np.ndarray:
+        """(n,) each exemplar's weight: the nearer of what the listener heard (the channel
+        keeps the label words apart) and of what the participant wrote (the text keeps any
+        two words apart, and matches a word misspelled, recased or cut from a phrase)."""
         distance = ((self.heard - np.asarray(heard, dtype=np.float64)) ** 2).sum(axis=1)  # (n,)
-        weights = np.exp(-distance / (2 * BANDWIDTH**2))
-        unlike = ((self.pictures[:, None, :] - pictures[None]) ** 2).sum(axis=2)  # (n, k)
-        votes = np.exp(-(unlike - unlike.min(axis=1, keepdims=True)) / (2 * PICTURE_SCALE**2))
-        votes /= votes.sum(axis=1, keepdims=True)
-        return (PRIOR * np.asarray(team) + weights @ votes) / (PRIOR + weights.sum())
+        now = trigrams(message)
+        found = np.array([contained(now, past) for past in self.grams])  # (n,)
+        return np.maximum(np.exp(-distance / (2 * BANDWIDTH**2)), np.exp(-(1 - found) / TEXT_WIDTH))
 
     def learned(self, rounds: Iterable[Played], res: Resources, through: int) -> Memory:
         """This memory with the played ``rounds`` learned, up to round ``through``."""
-        spoken = [(heard, target) for role, heard, target in rounds if role == "speaker"]
+        spoken = [(h, t, m or "") for role, h, t, m in rounds if role == "speaker"]
         if not spoken:
-            return Memory(through, self.heard, self.pictures)
-        heard = np.asarray([h for h, _ in spoken], dtype=np.float64)
-        pictures = res.image_features([t for _, t in spoken]).astype(np.float64)
+            return Memory(through, self.heard, self.pictures, self.messages, self.grams)
+        heard = np.asarray([h for h, _, _ in spoken], dtype=np.float64)
+        pictures = res.image_features([t for _, t, _ in spoken]).astype(np.float64)
         if len(self.heard):
             heard = np.concatenate([self.heard, heard])
             pictures = np.concatenate([self.pictures, pictures])
-        return Memory(through, heard, pictures)
+        messages = tuple(m for _, _, m in spoken)
+        grams = self.grams + tuple(trigrams(m) for m in messages)
+        return Memory(through, heard, pictures, self.messages + messages, grams)
+
+
+def trigrams(text: str) -> Counter[str]:
+    """The letter trigrams of each word of ``text``, case folded, the word padded by a space
+    at each end (so "dax" has " da", "dax", "ax ").
+
+    Example:
+        >>> sorted(trigrams("Dax"))
+        [' da', 'ax ', 'dax']
+    """
+    return Counter(
+        padded[i : i + 3]
+        for padded in (f" {word} " for word in text.casefold().split())
+        for i in range(len(padded) - 2)
+    )
+
+
+def contained(now: Counter[str], past: Counter[str]) -> float:
+    """The share of the trigrams of ``now`` that ``past`` has too, in [0, 1]. One-sided, so
+    that a shortening of an earlier description ("fluffy" after "the fluffy white one")
+    counts as found: people shorten their descriptions as they play."""
+    total = sum(now.values())
+    return sum((now & past).values()) / total if total else 0.0
+
+
+def vote(
+    weights: np.ndarray, exemplars: np.ndarray, pictures: np.ndarray, team: np.ndarray
+) -> np.ndarray:
+    """(k,) choice probabilities: the team listener's (k,) ``team`` with weight ``PRIOR``
+    and each of the (n, 10) ``exemplars``' target pictures with its (n,) ``weights``, voting
+    for the (k, 10) ``pictures`` that look like it."""
+    unlike = ((exemplars[:, None, :] - pictures[None]) ** 2).sum(axis=2)  # (n, k)
+    votes = np.exp(-(unlike - unlike.min(axis=1, keepdims=True)) / (2 * PICTURE_SCALE**2))
+    votes /= votes.sum(axis=1, keepdims=True)
+    return (PRIOR * np.asarray(team) + weights @ votes) / (PRIOR + weights.sum())
 
 
 EMPTY = Memory(0, np.empty((0, 0)), np.empty((0, 10)))

@@ -388,7 +388,7 @@ def play(
     log = _RoundLog(row, shown)
     runs.submit_round(session, run, index, chosen, log)
     if memory is not None and log.written:
-        played = (str(trial.role), row["heard"], str(trial.target_image))
+        played = (str(trial.role), row["heard"], str(trial.target_image), row["message"])
         adaptation.remember(run.token, memory, played, res)
 
 
@@ -404,7 +404,7 @@ def adapted(heard: Heard, memory: adaptation.Memory, trial: TrialContent, res: R
     """An adaptive listener's reading of the message: its team's, and the votes of the
     participant's earlier rounds (app.services.game.adaptation)."""
     pictures = res.image_features(list(trial.image_ids)).astype(np.float64)  # (k, 10)
-    votes = memory.choose(heard.heard, pictures, np.asarray(heard.probabilities))
+    votes = memory.choose(heard.message, heard.heard, pictures, np.asarray(heard.probabilities))
     return replace(heard, probabilities=_rounded(votes))
 
 
