@@ -17,7 +17,7 @@ from __future__ import annotations
 import json
 import time
 from collections.abc import AsyncIterator
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import anyio
 import anyio.to_thread
@@ -41,9 +41,16 @@ CLOSED = "study closed"
 DUE_MARGIN_S = 0.05
 
 
+NEWS_ONLY = ("message", "read", "pick", "away", "back")
+"""Events after which an announcement's wake-up only reads what is new: they change nothing
+the stream must look at again (its participant's state, pair or deadlines). A pick of the
+last round ends the game, but the page follows it and closes the stream itself."""
+
+
 @dataclass
 class _Tick:
     participant_id: int
+    pair_id: int | None
     state: str
     events: list[pairs.Announced]
     due_s: float | None
@@ -57,13 +64,25 @@ def _tick(
     with sessions() as session:
         run = runs.by_token(session, token)
         if run.study.status == "closed":  # nothing falls due in a closed study
-            return _Tick(run.id, CLOSED, [], None)
+            return _Tick(run.id, run.pair_id, CLOSED, [], None)
         if beat:
             pairs.touch(session, run)
         pairs.keep_going(session, run, res)
         run = runs.by_token(session, token)
-        events = pairs.events_after(session, run, after)
-        return _Tick(run.id, run.state, events, pairs.next_due_s(session, run))
+        events = pairs.events_after(session, run.id, run.pair_id, after)
+        return _Tick(run.id, run.pair_id, run.state, events, pairs.next_due_s(session, run))
+
+
+def _news(sessions: sessionmaker[Session], tick: _Tick, after: int) -> list[pairs.Announced]:
+    """An announcement's wake-up: only the new events (one query, where a whole tick also
+    checks presence, the partner and the deadlines)."""
+    with sessions() as session:
+        return pairs.events_after(session, tick.participant_id, tick.pair_id, after)
+
+
+def _sooner(due_s: float | None, waited_s: float) -> float | None:
+    """A deadline ``waited_s`` nearer."""
+    return None if due_s is None else max(0.0, due_s - waited_s)
 
 
 def _closed(sessions: sessionmaker[Session], participant_id: int) -> None:
@@ -114,8 +133,15 @@ async def events(
                 wait_s = min(announcer.wait_s, HEARTBEAT_S)
                 if tick.due_s is not None:  # a little after it, so that it is due
                     wait_s = min(wait_s, tick.due_s + DUE_MARGIN_S)
-                await announcer.wait(tick.participant_id, wait_s)
+                waited_from = time.monotonic()
+                woken = await announcer.wait(tick.participant_id, wait_s)
                 beat = time.monotonic() - beaten >= HEARTBEAT_S
+                if woken and not beat:
+                    news = await anyio.to_thread.run_sync(_news, sessions, tick, last)
+                    if all(event.kind in NEWS_ONLY for event in news):
+                        waited = time.monotonic() - waited_from
+                        tick = replace(tick, events=news, due_s=_sooner(tick.due_s, waited))
+                        continue
                 beaten = time.monotonic() if beat else beaten
                 tick = await anyio.to_thread.run_sync(_tick, sessions, token, last, res, beat)
         finally:

@@ -105,13 +105,14 @@ class Announcer:
             for event in self._waiting.get(pid, ()):
                 event.set()
 
-    async def wait(self, participant_id: int, timeout: float) -> None:
-        """Until an announcement for this participant, or ``timeout`` seconds."""
+    async def wait(self, participant_id: int, timeout: float) -> bool:
+        """Until an announcement for this participant (True), or ``timeout`` seconds."""
         event = asyncio.Event()
         self._waiting[participant_id].add(event)
         try:
             with contextlib.suppress(TimeoutError):
                 await asyncio.wait_for(event.wait(), timeout)
+            return event.is_set()
         finally:
             waiting = self._waiting[participant_id]
             waiting.discard(event)

@@ -136,20 +136,30 @@ class Announced:
     round: int | None
 
 
-def events_after(session: Session, run: Run, after: int) -> list[Announced]:
-    """This participant's events (their lobby's and their pair's) after sequence ``after``."""
-    mine = _E.c.participant_id == run.id
-    scope = or_(mine, _E.c.pair_id == run.pair_id) if run.pair_id is not None else mine
+def _scope(participant_id: int, pair_id: int | None) -> Any:
+    """A participant's events: their lobby's and their pair's."""
+    mine = _E.c.participant_id == participant_id
+    return or_(mine, _E.c.pair_id == pair_id) if pair_id is not None else mine
+
+
+def events_after(
+    session: Session, participant_id: int, pair_id: int | None, after: int
+) -> list[Announced]:
+    """This participant's events after sequence ``after``, in order."""
     rows = session.connection().execute(
-        select(_E.c.id, _E.c.kind, _E.c.round).where(scope, _E.c.id > after).order_by(_E.c.id)
+        select(_E.c.id, _E.c.kind, _E.c.round)
+        .where(_scope(participant_id, pair_id), _E.c.id > after)
+        .order_by(_E.c.id)
     )
     return [Announced(int(r.id), str(r.kind), r.round) for r in rows]
 
 
 def last_seq(session: Session, run: Run) -> int:
     """The sequence number of this participant's latest event (0: none yet)."""
-    events = events_after(session, run, 0)
-    return events[-1].seq if events else 0
+    latest = session.connection().execute(
+        select(func.max(_E.c.id)).where(_scope(run.id, run.pair_id))
+    )
+    return int(latest.scalar() or 0)
 
 
 # --- presence ------------------------------------------------------------------------------------
