@@ -34,6 +34,7 @@ import hashlib
 from collections import Counter
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
+from difflib import SequenceMatcher
 
 import numpy as np
 from sqlalchemy import Table, bindparam, select
@@ -54,6 +55,42 @@ TEXT_WIDTH = 0.1
 same word in any case, a shortening of the description) weigh 1; four in five (a letter
 dropped or doubled) 0.14; two in three ("a brown dog" after "a brown horse") 0.04, too
 little against the team's vote for a word it understands."""
+WORD_MATCH = 0.8
+"""How alike the words of the message now must be, on average, to the words of an exemplar's
+message for it to weigh 1: ``exp(-max(0, WORD_MATCH - spelled) / WORD_WIDTH)``, where
+``spelled`` averages, over the message's uncommon words, the best ``difflib`` ratio with a
+word of the exemplar's. One letter dropped, doubled or swapped in a word of five or six
+letters keeps 0.8 to 0.92 of it ("lemn" and "lemmon": 0.8); two misspellings of different
+words of the benchmark's rarely reach 0.73 ("bucket" and "ticket": 0.67, weight 0.01)."""
+WORD_WIDTH = 0.03
+"""How fast that weight falls below ``WORD_MATCH``: sharp, so that a caption sharing one
+word of two with another class's ("a brown dog" after "a brown horse": 0.62) weighs
+nothing."""
+WORD_LENGTH = 5
+"""Words shorter than this match only themselves: one letter apart, four-letter words are
+often different words ("lorp" and "zorp")."""
+COMMON = frozenset(
+    [
+        "a",
+        "an",
+        "the",
+        "of",
+        "on",
+        "in",
+        "at",
+        "with",
+        "and",
+        "to",
+        "is",
+        "it",
+        "its",
+        "one",
+        "this",
+        "that",
+        "some",
+    ]
+)
+"""Words the spelling match ignores, so that captions do not match on them."""
 PRIOR = 0.3
 """The team listener's vote, against 1 for an exemplar heard exactly again."""
 PICTURE_SCALE = 8.0
@@ -98,11 +135,14 @@ class Memory:
     """(n,) what the participant wrote in each exemplar round."""
     grams: tuple[Counter[str], ...] = ()
     """(n,) the letter trigrams of each message (``trigrams``), kept so as not to redo them."""
+    words: tuple[tuple[str, ...], ...] = ()
+    """(n,) the uncommon words of each message (``uncommon``), kept so as not to redo them."""
 
     @property
     def sha256(self) -> str:
         """The hash of the state: the exemplars and the design's parameters."""
-        digest = hashlib.sha256(repr((BANDWIDTH, TEXT_WIDTH, PRIOR, PICTURE_SCALE)).encode())
+        parameters = (BANDWIDTH, TEXT_WIDTH, WORD_MATCH, WORD_WIDTH, WORD_LENGTH, PRIOR)
+        digest = hashlib.sha256(repr((*parameters, PICTURE_SCALE, sorted(COMMON))).encode())
         for array in (self.heard, self.pictures):
             digest.update(np.ascontiguousarray(array, dtype=np.float64).tobytes())
         digest.update(repr(self.messages).encode())
@@ -119,19 +159,24 @@ class Memory:
         return vote(self.weights(message, heard), self.pictures, pictures, team)
 
     def weights(self, message: str, heard: Sequence[float]) -> np.ndarray:
-        """(n,) each exemplar's weight: the nearer of what the listener heard (the channel
-        keeps the label words apart) and of what the participant wrote (the text keeps any
-        two words apart, and matches a word misspelled, recased or cut from a phrase)."""
+        """(n,) each exemplar's weight: the nearest of what the listener heard (the channel
+        keeps the label words apart), of what the participant wrote (the text keeps any two
+        words apart, and matches a word recased or cut from a phrase) and of how they
+        spelled its words (a word misspelled another way)."""
         distance = ((self.heard - np.asarray(heard, dtype=np.float64)) ** 2).sum(axis=1)  # (n,)
         now = trigrams(message)
         found = np.array([contained(now, past) for past in self.grams])  # (n,)
-        return np.maximum(np.exp(-distance / (2 * BANDWIDTH**2)), np.exp(-(1 - found) / TEXT_WIDTH))
+        words = uncommon(message)
+        alike = np.array([spelled(words, past) for past in self.words])  # (n,)
+        by_words = np.where(alike > 0, np.exp(-np.maximum(0, WORD_MATCH - alike) / WORD_WIDTH), 0)
+        by_text = np.maximum(np.exp(-(1 - found) / TEXT_WIDTH), by_words)
+        return np.maximum(np.exp(-distance / (2 * BANDWIDTH**2)), by_text)
 
     def learned(self, rounds: Iterable[Played], res: Resources, through: int) -> Memory:
         """This memory with the played ``rounds`` learned, up to round ``through``."""
         spoken = [(h, t, m or "") for role, h, t, m in rounds if role == "speaker"]
         if not spoken:
-            return Memory(through, self.heard, self.pictures, self.messages, self.grams)
+            return Memory(through, self.heard, self.pictures, self.messages, self.grams, self.words)
         heard = np.asarray([h for h, _, _ in spoken], dtype=np.float64)
         pictures = res.image_features([t for _, t, _ in spoken]).astype(np.float64)
         if len(self.heard):
@@ -139,7 +184,8 @@ class Memory:
             pictures = np.concatenate([self.pictures, pictures])
         messages = tuple(m for _, _, m in spoken)
         grams = self.grams + tuple(trigrams(m) for m in messages)
-        return Memory(through, heard, pictures, self.messages + messages, grams)
+        words = self.words + tuple(uncommon(m) for m in messages)
+        return Memory(through, heard, pictures, self.messages + messages, grams, words)
 
 
 def trigrams(text: str) -> Counter[str]:
@@ -163,6 +209,39 @@ def contained(now: Counter[str], past: Counter[str]) -> float:
     counts as found: people shorten their descriptions as they play."""
     total = sum(now.values())
     return sum((now & past).values()) / total if total else 0.0
+
+
+def uncommon(text: str) -> tuple[str, ...]:
+    """The words of ``text``, case folded, but the ``COMMON`` ones.
+
+    Example:
+        >>> uncommon("The Lemmon on a plate")
+        ('lemmon', 'plate')
+    """
+    return tuple(word for word in text.casefold().split() if word not in COMMON)
+
+
+def spelled(now: tuple[str, ...], past: tuple[str, ...]) -> float:
+    """How alike the words ``now`` are to the words ``past``, in [0, 1]: for each word now,
+    the best ``difflib`` ratio with a word past (1 for the same word; 0 between different
+    words one of which is shorter than ``WORD_LENGTH``), averaged over the words now.
+    One-sided, as ``contained`` is.
+
+    Example:
+        >>> round(spelled(("lemn",), ("lemmon",)), 2), spelled(("lorp",), ("zorp",))
+        (0.8, 0.0)
+    """
+    if not now or not past:
+        return 0.0
+    return sum(max(_alike(word, other) for other in past) for word in now) / len(now)
+
+
+def _alike(word: str, other: str) -> float:
+    if word == other:
+        return 1.0
+    if max(len(word), len(other)) < WORD_LENGTH:
+        return 0.0
+    return SequenceMatcher(None, word, other).ratio()
 
 
 def vote(
