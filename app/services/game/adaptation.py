@@ -233,15 +233,20 @@ def spelled(now: tuple[str, ...], past: tuple[str, ...]) -> float:
     """
     if not now or not past:
         return 0.0
-    return sum(max(_alike(word, other) for other in past) for word in now) / len(now)
+    return sum(_best(word, past) for word in now) / len(now)
 
 
-def _alike(word: str, other: str) -> float:
-    if word == other:
+def _best(word: str, past: tuple[str, ...]) -> float:
+    if word in past:
         return 1.0
-    if max(len(word), len(other)) < WORD_LENGTH:
-        return 0.0
-    return SequenceMatcher(None, word, other).ratio()
+    best = 0.0
+    for other in past:
+        if max(len(word), len(other)) < WORD_LENGTH:
+            continue
+        match = SequenceMatcher(None, word, other)  # the bounds first: cheaper than ratio
+        if match.real_quick_ratio() > best and match.quick_ratio() > best:
+            best = max(best, match.ratio())
+    return best
 
 
 def vote(
