@@ -67,6 +67,16 @@ def heading(driver: WebDriver) -> str:
     return str(driver.find_element(By.TAG_NAME, "h1").text)
 
 
+SENT, READING = "Message sent", "Your partner is reading your message"
+"""The speaker's waiting page, before and after the listener's page shows the message."""
+
+
+def reads(speaker: WebDriver, timeout: float = 20) -> None:
+    """Wait until the speaker's page says the partner is reading (it moved on by itself)."""
+    wait = WebDriverWait(speaker, timeout, ignored_exceptions=(WebDriverException,))
+    wait.until(lambda d: heading(d) == READING)
+
+
 def enter(driver: WebDriver, server: GameServer, study: dict, worker: str) -> None:
     """Open the study's link, consent and start (a person's game begins in the lobby)."""
     driver.get(f"{server.url}/s/{study['slug']}?participant={worker}")
@@ -99,11 +109,12 @@ def live_round(
     label = marked_label(speaker, server)
     speaker.find_element(By.ID, "message").send_keys(label)
     click(speaker, "#send")
-    assert heading(speaker) == "Your partner is reading your message"
+    assert heading(speaker) in (SENT, READING)  # READING once the listener's page shows it
     assert label in speaker.find_element(By.ID, "sent").text
-    shot_of(speaker, f"speaker-waits-{number}-{tag[id(speaker)]}")
     message = shows(listener, "#partner-message")
     assert label in message.text
+    reads(speaker)  # told live that the partner has the message on screen
+    shot_of(speaker, f"speaker-waits-{number}-{tag[id(speaker)]}")
     assert heading(listener) == "Which picture does your partner mean?"
     assert listener.execute_script("return window.sameDocument === true")  # no reload
     assert listener.switch_to.active_element.tag_name == "h1"  # focus follows the page
@@ -236,9 +247,17 @@ def announced(driver: WebDriver) -> str:
 
 
 def moves_on(driver: WebDriver, css: str) -> None:
-    """Click ``css`` and wait for the next document (pages without JavaScript)."""
-    old = driver.find_element(By.TAG_NAME, "main")
-    driver.find_element(By.CSS_SELECTOR, css).click()
+    """Click ``css`` and wait for the next document (pages without JavaScript). A page
+    that refreshes itself may be replaced between finding the control and the click:
+    then the click is tried again on the new document."""
+    for attempt in range(3):
+        old = driver.find_element(By.TAG_NAME, "main")
+        try:
+            shows(driver, css).click()
+            break
+        except WebDriverException:
+            if attempt == 2:
+                raise
     WebDriverWait(driver, 20).until(seen.staleness_of(old))
 
 
@@ -266,7 +285,7 @@ def test_without_javascript_a_pair_completes_by_refreshing(
         label = marked_label(speaker, game_server)
         speaker.find_element(By.ID, "message").send_keys(label)
         moves_on(speaker, "#send")
-        assert heading(speaker) == "Your partner is reading your message"
+        assert heading(speaker) in (SENT, READING)  # READING once the listener's page shows it
         assert label in shows(listener, "#partner-message", timeout=15).text
         shot_of(listener, f"listener-reads-nojs-{number}")
         moves_on(listener, "#pick-1")
