@@ -4,10 +4,13 @@
 //   with (the next one) replaces this one: one request per answer instead of a post and a
 //   redirect.
 // - The Back button stays in the study: every page shown this way gets a history entry of
-//   the same address, and going back to any of them shows what the server says is current
-//   (the question to answer now, never an answered one).
-// - After each answer the new page's heading takes the focus and a live region announces
-//   the page, so screen readers follow.
+//   its own address (the page's data-url, a game round's feedback page; else the same
+//   address), and going back to any of them shows what the server says is current (the
+//   question to answer now, never an answered one; a feedback page shows the same feedback,
+//   as a reload does).
+// - After each answer the new page's main control (or its heading) takes the focus and a
+//   live region announces the page, so screen readers follow; the control stays in the Tab
+//   order.
 // - Labels typed but not sent are kept in sessionStorage (per trial) and survive a reload.
 "use strict";
 
@@ -27,7 +30,9 @@ function focusPage(main) {
   const error = main.querySelector("#error");
   const target = error || main.querySelector("[autofocus]") || main.querySelector("h1");
   if (!target) return;
-  if (!target.hasAttribute("tabindex")) target.setAttribute("tabindex", "-1");
+  // Only an element that cannot take the focus (a heading, the message) gets tabindex=-1: on
+  // a button or a link it would take the control out of the Tab order.
+  if (target.tabIndex < 0 && !target.hasAttribute("tabindex")) target.setAttribute("tabindex", "-1");
   target.focus();
   // A notice of the game between people (the partner away, or replaced) is said with the page.
   const notice = main.querySelector(".notice[role=status]:not([hidden])");
@@ -80,7 +85,9 @@ function show(page, { newEntry }) {
   document.querySelector("main").replaceWith(main);
   const refresh = page.querySelector('head > meta[http-equiv="refresh"]'); // not a <noscript> one
   if (refresh) document.head.append(refresh); // the done page's return to the platform
-  if (newEntry) history.pushState({ study: "page" }, "", location.href);
+  const url = main.dataset.url || location.href; // a feedback page: its own address
+  if (newEntry) history.pushState({ study: "page" }, "", url);
+  else if (main.dataset.url) history.replaceState(history.state || { study: "page" }, "", url);
   window.scrollTo(0, 0);
   keepLabels(main);
   followLive(main);
@@ -197,8 +204,10 @@ window.addEventListener("pageshow", (event) => {
 // A participant page opened afresh (not a reload, which keeps its history state) gets one
 // more entry of its own, so that Back from the first page (the consent page) stays too.
 // (Chrome's Back button skips an entry added before the participant touched the page; a
-// click, tap or key press on it makes the entry count again.)
-if (document.querySelector("main form[data-inline]") && history.state === null) {
+// click, tap or key press on it makes the entry count again.) A page reached by a link of
+// the study (a feedback page's Next) has the study's page behind it already: Back shows it.
+const fromStudy = document.referrer.startsWith(`${location.origin}/p/`);
+if (document.querySelector("main form[data-inline]") && history.state === null && !fromStudy) {
   history.replaceState({ study: "first" }, "");
   history.pushState({ study: "page" }, "");
 }

@@ -293,6 +293,7 @@ def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) ->
         "chosen_url": f"/p/{p.token}/img/{shown.chosen_key}.png",
         "target_url": f"/p/{p.token}/img/{shown.target_key}.png",
         "partner": "person" if shown.played.partner_source == "human" else "agent",
+        "feedback_url": f"/p/{p.token}/feedback/{trial_id}",  # study.js shows it at its address
     }
     if shown.played.partner_source == "human" and p.state == "task":
         # The partner plays on: the page keeps the participant's presence and tells them
