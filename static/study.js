@@ -11,6 +11,8 @@
 // - After each answer the new page's main control (or its heading) takes the focus and a
 //   live region announces the page, so screen readers follow; the control stays in the Tab
 //   order.
+// - A text box near its limit (maxlength: a message's, a label's) counts its characters,
+//   so that nothing is cut off unnoticed (without the script the page says the limit).
 // - Labels typed but not sent are kept in sessionStorage (per trial) and survive a reload.
 "use strict";
 
@@ -38,6 +40,28 @@ function focusPage(main) {
   const notice = main.querySelector(".notice[role=status]:not([hidden])");
   const page = notice ? `${document.title}. ${notice.textContent.trim()}` : document.title;
   announce(error ? error.textContent.trim() : page);
+}
+
+// From 80% of the limit the box's counter (data-counter) says "450 of 500 characters".
+function countCharacters(main) {
+  for (const box of main.querySelectorAll("input[maxlength][data-counter]")) {
+    const counter = document.getElementById(box.dataset.counter);
+    if (!counter) continue;
+    const plain = counter.textContent; // the limit, as the page says it without the script
+    const hidden = counter.hidden;
+    const update = () => {
+      const used = box.value.length;
+      const max = box.maxLength;
+      const near = used >= 0.8 * max;
+      counter.hidden = hidden && !near;
+      counter.classList.toggle("full", used >= max);
+      if (!near) counter.textContent = plain;
+      else if (used < max) counter.textContent = `${used} of ${max} characters`;
+      else counter.textContent = `${used} of ${max} characters: the limit, nothing more fits`;
+    };
+    box.addEventListener("input", update);
+    update();
+  }
 }
 
 function storage() {
@@ -90,6 +114,7 @@ function show(page, { newEntry }) {
   else if (main.dataset.url) history.replaceState(history.state || { study: "page" }, "", url);
   window.scrollTo(0, 0);
   keepLabels(main);
+  countCharacters(main);
   followLive(main);
   focusPage(main);
 }
@@ -213,4 +238,5 @@ if (document.querySelector("main form[data-inline]") && history.state === null &
 }
 
 keepLabels(document.querySelector("main"));
+countCharacters(document.querySelector("main"));
 followLive(document.querySelector("main"));

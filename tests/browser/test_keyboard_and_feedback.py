@@ -201,3 +201,49 @@ def test_reload_and_back_show_the_same_feedback(game_server, browser, shot, admi
     assert browser.find_element(By.ID, "result").text == result
     assert "Round 1 of 2" in browser.find_element(By.ID, "progress").text
     shot("feedback-after-back")
+
+
+def counter(browser: WebDriver, element_id: str) -> str:
+    shown = browser.find_element(By.ID, element_id)
+    return str(shown.text) if shown.is_displayed() else ""
+
+
+def test_text_boxes_say_their_limit_and_count_near_it(game_server, browser, shot, admin) -> None:  # type: ignore[no-untyped-def]
+    with api(game_server, admin) as client:
+        caption = client.post(
+            "/api/v1/studies",
+            json={"name": "Count", "kind": "caption", "trials_per_participant": 1},
+        ).json()
+    browser.get(f"{game_server.url}/s/{caption['slug']}?participant=P-count")
+    click(browser, "#agree")
+    click(browser, "#start")
+    assert "Each label may have up to 60 characters." in browser.page_source
+    box = browser.find_element(By.ID, "label_2")
+    box.send_keys("a" * 47)
+    assert counter(browser, "label_2-count") == ""  # far from the limit: no counter
+    box.send_keys("b")
+    assert counter(browser, "label_2-count") == "48 of 60 characters"
+    box.send_keys("c" * 20)  # the box takes 60, and says so
+    assert len(box.get_attribute("value") or "") == 60
+    assert counter(browser, "label_2-count") == "60 of 60 characters: the limit, nothing more fits"
+    assert "full" in (browser.find_element(By.ID, "label_2-count").get_attribute("class") or "")
+    shot("label-at-limit")
+
+    game = new_game(
+        game_server,
+        admin,
+        roles="speaker",
+        trials_per_participant=1,
+        conditions=[{"name": "direct", "team": LISTENS_AND_SPEAKS}],
+    )
+    browser.get(f"{game_server.url}/s/{game['slug']}?participant=P-count")
+    click(browser, "#agree")
+    click(browser, "#start")
+    assert counter(browser, "message-count") == "Up to 500 characters."
+    message = browser.find_element(By.ID, "message")
+    assert "message-count" in (message.get_attribute("aria-describedby") or "")
+    message.send_keys("a cat " * 70)  # 420 characters
+    assert counter(browser, "message-count") == "420 of 500 characters"
+    message.send_keys("x" * 100)
+    assert counter(browser, "message-count").startswith("500 of 500 characters: the limit")
+    shot("message-at-limit")
