@@ -346,13 +346,15 @@ def path_methods(routes: list[BaseRoute], scope: Scope) -> set[str]:
 
 
 def _install_error_handlers(app: FastAPI) -> None:
-    def answer(request: Request, status: int, detail: str, errors: list[ErrorItem]) -> Response:
+    def answer(
+        request: Request, status: int, detail: str, errors: list[ErrorItem], title: str = ""
+    ) -> Response:
         if _wants_json(request):
             return _error_response(status, detail, errors)
         return app.state.templates.TemplateResponse(
             request=request,
             name="error.html",
-            context={"message": _printable(detail)},
+            context={"message": _printable(detail), "title": title},
             status_code=status,
         )
 
@@ -362,7 +364,7 @@ def _install_error_handlers(app: FastAPI) -> None:
 
     @app.exception_handler(ServiceError)
     async def service_error(request: Request, exc: ServiceError) -> Response:
-        return answer(request, exc.status, str(exc), [])
+        return answer(request, exc.status, str(exc), [], exc.title)
 
     @app.exception_handler(405)
     async def method_not_allowed(request: Request, exc: HTTPException) -> Response:

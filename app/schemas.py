@@ -167,6 +167,8 @@ class StudyCreate(BaseModel):
     """Game studies: channel noise (standard deviation) on the message the agent hears."""
     bonus_per_point: float | None = Field(default=None, ge=0.0, le=100.0)
     """Game studies: bonus per point of reward, exported per worker (bonuses.csv); empty: none."""
+    currency: str = Field(default="USD", min_length=1, max_length=12, pattern=r"^[^\s<>]+$")
+    """The currency of bonuses and pay, as participants see it beside amounts (USD, GBP, €)."""
     max_wait_s: int = Field(default=120, ge=5, le=3600)
     """Games between people: the longest anyone waits in the lobby for a partner (seconds)."""
     wait_policy: Literal["release", "fallback"] = "release"

@@ -177,7 +177,8 @@ def _done_page(request: Request, session: Session, p: Run, base: dict[str, Any])
     """The completion code and the way back: MTurk's submit form or Prolific's redirect."""
     key = completion.derive_key(request.app.state.secrets.completion_key)
     finish = completion.completion(session, p.id, key)
-    return _page(request, "done.html", {**base, "finish": finish})
+    score = play.final_score(session, p) if p.study.kind == "game" else None
+    return _page(request, "done.html", {**base, "finish": finish, "score": score})
 
 
 def _after_post(request: Request, session: Session, p: Run, settings: Settings) -> Response:

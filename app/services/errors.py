@@ -4,13 +4,21 @@ from __future__ import annotations
 
 
 class ServiceError(Exception):
-    """Base class; ``status`` is the HTTP status a route should answer with."""
+    """Base class; ``status`` is the HTTP status a route should answer with, ``title`` the
+    error page's title (a browser's tab shows it)."""
 
     status = 400
+    title = "Something went wrong"
+
+    def __init__(self, message: str = "", *, title: str | None = None) -> None:
+        super().__init__(message)
+        if title is not None:
+            self.title = title
 
 
 class NotFound(ServiceError):
     status = 404
+    title = "Link not found"
 
 
 class Forbidden(ServiceError):

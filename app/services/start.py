@@ -19,7 +19,7 @@ from app.services.errors import Conflict
 from app.services.game import play
 from app.services.participation import runs
 from app.services.participation.assignment import assign_group, lock_group, next_slot
-from app.services.participation.runs import STUDY_CLOSED, Run
+from app.services.participation.runs import STUDY_CLOSED, STUDY_CLOSED_TITLE, Run
 
 _P: Table = Participant.__table__  # type: ignore[assignment]
 _T: Table = Trial.__table__  # type: ignore[assignment]
@@ -56,7 +56,7 @@ def participant_trials(
 def consent(session: Session, run: Run, agree: bool) -> None:
     """Record the participant's consent or refusal. Raises: Conflict when the study is closed."""
     if run.study.status == "closed":
-        raise Conflict(STUDY_CLOSED)
+        raise Conflict(STUDY_CLOSED, title=STUDY_CLOSED_TITLE)
     if run.state != "consent":
         return  # a repeated form post: nothing changes
     state = "instructions" if agree else "declined"
@@ -74,7 +74,7 @@ def start(session: Session, run: Run, res: Resources) -> None:
     if run.state != "instructions":
         return
     if run.study.status == "closed":
-        raise Conflict(STUDY_CLOSED)
+        raise Conflict(STUDY_CLOSED, title=STUDY_CLOSED_TITLE)
     study = session.get(Study, run.study.id, options=[joinedload(Study.conditions)])
     assert study is not None
     claimed = _claim_slot(session, run, study, res)

@@ -259,7 +259,8 @@ def test_prolific_completes_by_redirect(client: TestClient, admin: dict[str, str
     ids = {"PROLIFIC_PID": "5f0c0ffee", "STUDY_ID": "S1", "SESSION_ID": "SESS1"}
     done = finish(client, enter(client, study["slug"], **ids), 1)
     escaped = html.escape(PROLIFIC_DONE)
-    assert f'<meta http-equiv="refresh" content="4;url={escaped}">' in done
+    # A code to copy first: a button back, no leaving by itself after 4 s.
+    assert code_on(done) and "http-equiv" not in done
     assert f'id="continue" href="{escaped}"' in done
     assert "mturk-submit" not in done
     (row,) = export(client, admin, study, "responses")

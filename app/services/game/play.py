@@ -76,6 +76,8 @@ class GameSettings:
     sigma: float
     bonus_per_point: float | None
     seed: int
+    currency: str = "USD"
+    """Shown beside bonus amounts (older studies lack the setting: USD)."""
 
 
 def game_settings(config: Mapping[str, Any]) -> GameSettings:
@@ -87,6 +89,7 @@ def game_settings(config: Mapping[str, Any]) -> GameSettings:
         sigma=float(config["sigma"]),
         bonus_per_point=None if per_point is None else float(per_point),
         seed=int(config.get("seed", 0)),
+        currency=str(config.get("currency") or "USD"),
     )
 
 
@@ -495,6 +498,8 @@ class Feedback:
     chosen_key: str
     target_key: str
     last: bool
+    currency: str = "USD"
+    """The study's currency, shown beside ``bonus``."""
 
     @property
     def group(self) -> str:
@@ -518,7 +523,8 @@ def feedback(session: Session, run: Run, trial_id: str) -> Feedback | None:
         return None
     trial = run.trials[index]
     points = sum(r.reward for r in played)
-    per_point = _config(session, run).bonus_per_point
+    settings = _config(session, run)
+    per_point = settings.bonus_per_point
     return Feedback(
         played=this,
         number=index + 1,
@@ -528,7 +534,29 @@ def feedback(session: Session, run: Run, trial_id: str) -> Feedback | None:
         chosen_key=trial.image_keys[trial.image_ids.index(this.choice)],
         target_key=trial.image_keys[trial.image_ids.index(this.target_image)],
         last=index + 1 == len(run.trials),
+        currency=settings.currency,
     )
+
+
+@dataclass(frozen=True)
+class FinalScore:
+    """What the done page of a game repeats: the points of every played round and the bonus
+    (as bonuses.csv has them)."""
+
+    rounds: int
+    points: float
+    bonus: float | None
+    """``points`` times the study's bonus per point; None without a bonus."""
+    currency: str
+
+
+def final_score(session: Session, run: Run) -> FinalScore:
+    rewards = list(session.scalars(select(Round.reward).where(Round.participant_id == run.id)))
+    settings = _config(session, run)
+    points = sum(rewards)
+    per_point = settings.bonus_per_point
+    bonus = None if per_point is None else round(points * per_point, 2)
+    return FinalScore(len(rewards), points, bonus, settings.currency)
 
 
 def _rounded(vector: np.ndarray | list[float]) -> list[float]:

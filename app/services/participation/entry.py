@@ -25,7 +25,7 @@ from app.config import MTURK_SUBMIT_ORIGINS
 from app.models import Participant, Study
 from app.services.errors import Conflict, Invalid
 from app.services.participation.completion import turk_submit_origin
-from app.services.participation.runs import STUDY_CLOSED
+from app.services.participation.runs import STUDY_CLOSED, STUDY_CLOSED_TITLE
 
 log = logging.getLogger(__name__)
 
@@ -155,9 +155,13 @@ def enter(
     if existing is not None:
         return _resume(session, existing, ids, task_id(ids.assignment), browser)
     if study.status == "closed":
-        raise Conflict(STUDY_CLOSED)
+        raise Conflict(STUDY_CLOSED, title=STUDY_CLOSED_TITLE)
     if study.status == "paused":
-        raise Conflict("this study is paused and not taking new participants right now")
+        raise Conflict(
+            "this study is paused and not taking new participants right now; try the link "
+            "again later",
+            title="Study paused",
+        )
     participant = Participant(
         study_id=study.id,
         token=secrets.token_urlsafe(24),

@@ -23,6 +23,14 @@ from app.services.errors import Conflict, Invalid, NotFound
 from app.services.text.plain import visible_text
 
 STUDY_CLOSED = "this study is closed and no longer accepts responses; nothing was recorded"
+"""Said to someone who enters (or consents, or starts) after the study closed."""
+CLOSED_MID_RUN = (
+    "this study is closed: it closed while you were taking part, so this answer was not "
+    "recorded; your earlier answers are kept. You may close this page; if your platform asks "
+    "for a completion code, write to the researcher and say that the study closed"
+)
+"""Said to a participant whose answer arrives after the study closed."""
+STUDY_CLOSED_TITLE = "Study closed"
 
 
 @dataclass(frozen=True)
@@ -218,7 +226,7 @@ def answerable(run: Run, trial_id: str) -> int | None:
 
     Raises: Conflict when the study is closed (the answer is not recorded)."""
     if run.study.status == "closed":
-        raise Conflict(STUDY_CLOSED)
+        raise Conflict(CLOSED_MID_RUN, title=STUDY_CLOSED_TITLE)
     if run.state != "task":
         return None
     index = next((i for i, t in enumerate(run.trials) if t.public_id == trial_id), None)
