@@ -370,8 +370,7 @@ def communication_plot(labeled: dict[str, list[float]], token: list[float]) -> s
     labels = place_labels([(p, label_lines(group)) for p, group in nodes], marker)
     parts = [
         f'<svg xmlns="http://www.w3.org/2000/svg" viewBox="0 0 {WIDTH} {HEIGHT}" '
-        'class="space" role="img" aria-label="communication space with labeled points '
-        'and one new point marked with a question mark">',
+        f'class="space" role="img" aria-label="{escape(map_description(nodes, marker))}">',
         f'<rect x="1" y="1" width="{WIDTH - 2}" height="{HEIGHT - 2}" class="frame"/>',
     ]
     for label in labels:
@@ -387,6 +386,27 @@ def communication_plot(labeled: dict[str, list[float]], token: list[float]) -> s
     )
     parts.append("</svg>")
     return "".join(parts)
+
+
+NEAREST_DESCRIBED = 3
+"""How many labelled points a map's text alternative names, nearest the "?" first."""
+
+
+def map_description(nodes: Sequence[tuple[Point, Sequence[str]]], marker: Point) -> str:
+    """A map's text alternative: what a sighted person reads off it, the labelled points
+    nearest the "?" in order of distance in the drawing (no distances, nothing more).
+
+    Example:
+        >>> text = map_description([((0, 0), ["cat"]), ((10, 0), ["dog", "horse"])], (9, 0))
+        >>> text.split("Nearest the ?: ")[1]
+        'dog and horse (one point), then cat.'
+    """
+    near = sorted(nodes, key=lambda node: math.dist(node[0], marker))[:NEAREST_DESCRIBED]
+    names = [" and ".join(group) + (" (one point)" if len(group) > 1 else "") for _, group in near]
+    return (
+        f"A map of messages: {len(nodes)} labelled points and a new one, marked ?. "
+        f"Nearest the ?: {', then '.join(names)}."
+    )
 
 
 def _label_svg(label: Label) -> str:

@@ -213,3 +213,15 @@ def test_maps_of_a_team_without_class_tokens_are_legible(
     assert len(spoken) == 24 * (2 * 3 + 8)  # 3 images per target class
     for _, svg in spoken:
         assert_legible(svg)
+
+
+def test_the_map_text_names_the_labelled_points_nearest_the_question_mark_in_order() -> None:
+    labeled = {"cat": [0.0, 0.0], "dog": [0.85, 0.8], "horse": [0.45, 0.5], "truck": [0.3, 0.3]}
+    svg = plot.communication_plot(labeled, [0.5, 0.5])
+    said = ET.fromstring(svg).get("aria-label") or ""
+    # What a sighted person sees: four labelled points, horse nearest, then truck, then dog
+    # (cat, the farthest, is left out); no distances, no more.
+    assert said == (
+        "A map of messages: 4 labelled points and a new one, marked ?. "
+        "Nearest the ?: horse, then truck, then dog."
+    )
