@@ -83,10 +83,13 @@ def _preview(request: Request, study: Study, res: ResourcesDep, key: str) -> Res
         "preview": True,
         "texts": rich.study_texts(study.config),
     }
-    if study.kind == "token":  # a made-up example map: it helps in no trial
-        context["svg"] = plot.communication_plot(*design.preview_map(study))
     shown = play.game_settings(study.config).candidates if study.kind == "game" else 2
     by_class = {res.image_class(i): i for i in pool}
+    if study.kind == "token":  # a made-up example map: it helps in no trial
+        labeled, token = design.preview_map(study)
+        context["svg"] = plot.communication_plot(labeled, token)
+        # As the instructions say of the trials: pictures of kinds the map does not name.
+        by_class = {c: i for c, i in by_class.items() if c not in labeled}
     ids = list(by_class.values())[:shown]
     context["image_urls"] = [
         f"/s/{study.slug}/preview/{images.preview_key(key, study.slug, i)}.png" for i in ids

@@ -198,3 +198,26 @@ def test_showing_a_trial_writes_nothing_and_times_run_from_the_previous_answer(
         assert all(t.shown_at is not None and t.submitted_at is not None for t in trials)
         for earlier, later in zip(trials, trials[1:], strict=False):
             assert later.shown_at == earlier.submitted_at
+
+
+def test_the_token_preview_shows_pictures_of_kinds_its_map_does_not_name(
+    client: TestClient, admin: dict[str, str]
+) -> None:
+    """As the instructions say of the trials: the pictures are of kinds not named on the map."""
+    from app.models import Study
+    from app.services import design
+    from app.services.assets import images
+
+    study = create_study(client, admin)
+    response = client.get(
+        f"/s/{study['slug']}", params={"assignmentId": "ASSIGNMENT_ID_NOT_AVAILABLE", "hitId": "H"}
+    )
+    keys = re.findall(r'src="/s/[^"]+/preview/([^"/]+)\.png"', response.text)
+    assert len(keys) == 2
+    app = client.app
+    res, key = app.state.resources, app.state.secrets.signing_key  # type: ignore[attr-defined]
+    with app.state.sessions() as session:  # type: ignore[attr-defined]
+        labeled, _ = design.preview_map(session.get(Study, study["id"]))
+    pool = images.preview_pool(res, "test")
+    shown = {res.image_class(i) for i in pool if images.preview_key(key, study["slug"], i) in keys}
+    assert len(shown) == 2 and not shown & set(labeled)
