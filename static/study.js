@@ -4,10 +4,15 @@
 //   with (the next one) replaces this one: one request per answer instead of a post and a
 //   redirect.
 // - The Back button stays in the study: every page shown this way gets a history entry of
-//   the same address, and going back to any of them shows what the server says is current
-//   (the question to answer now, never an answered one).
-// - After each answer the new page's heading takes the focus and a live region announces
-//   the page, so screen readers follow.
+//   its own address (the page's data-url, a game round's feedback page; else the same
+//   address), and going back to any of them shows what the server says is current (the
+//   question to answer now, never an answered one; a feedback page shows the same feedback,
+//   as a reload does).
+// - After each answer the new page's main control (or its heading) takes the focus and a
+//   live region announces the page, so screen readers follow; the control stays in the Tab
+//   order.
+// - A text box near its limit (maxlength: a message's, a label's) counts its characters,
+//   so that nothing is cut off unnoticed (without the script the page says the limit).
 // - Labels typed but not sent are kept in sessionStorage (per trial) and survive a reload.
 "use strict";
 
@@ -27,12 +32,36 @@ function focusPage(main) {
   const error = main.querySelector("#error");
   const target = error || main.querySelector("[autofocus]") || main.querySelector("h1");
   if (!target) return;
-  if (!target.hasAttribute("tabindex")) target.setAttribute("tabindex", "-1");
+  // Only an element that cannot take the focus (a heading, the message) gets tabindex=-1: on
+  // a button or a link it would take the control out of the Tab order.
+  if (target.tabIndex < 0 && !target.hasAttribute("tabindex")) target.setAttribute("tabindex", "-1");
   target.focus();
   // A notice of the game between people (the partner away, or replaced) is said with the page.
   const notice = main.querySelector(".notice[role=status]:not([hidden])");
   const page = notice ? `${document.title}. ${notice.textContent.trim()}` : document.title;
   announce(error ? error.textContent.trim() : page);
+}
+
+// From 80% of the limit the box's counter (data-counter) says "450 of 500 characters".
+function countCharacters(main) {
+  for (const box of main.querySelectorAll("input[maxlength][data-counter]")) {
+    const counter = document.getElementById(box.dataset.counter);
+    if (!counter) continue;
+    const plain = counter.textContent; // the limit, as the page says it without the script
+    const hidden = counter.hidden;
+    const update = () => {
+      const used = box.value.length;
+      const max = box.maxLength;
+      const near = used >= 0.8 * max;
+      counter.hidden = hidden && !near;
+      counter.classList.toggle("full", used >= max);
+      if (!near) counter.textContent = plain;
+      else if (used < max) counter.textContent = `${used} of ${max} characters`;
+      else counter.textContent = `${used} of ${max} characters: the limit, nothing more fits`;
+    };
+    box.addEventListener("input", update);
+    update();
+  }
 }
 
 function storage() {
@@ -80,9 +109,12 @@ function show(page, { newEntry }) {
   document.querySelector("main").replaceWith(main);
   const refresh = page.querySelector('head > meta[http-equiv="refresh"]'); // not a <noscript> one
   if (refresh) document.head.append(refresh); // the done page's return to the platform
-  if (newEntry) history.pushState({ study: "page" }, "", location.href);
+  const url = main.dataset.url || location.href; // a feedback page: its own address
+  if (newEntry) history.pushState({ study: "page" }, "", url);
+  else if (main.dataset.url) history.replaceState(history.state || { study: "page" }, "", url);
   window.scrollTo(0, 0);
   keepLabels(main);
+  countCharacters(main);
   followLive(main);
   focusPage(main);
 }
@@ -197,11 +229,14 @@ window.addEventListener("pageshow", (event) => {
 // A participant page opened afresh (not a reload, which keeps its history state) gets one
 // more entry of its own, so that Back from the first page (the consent page) stays too.
 // (Chrome's Back button skips an entry added before the participant touched the page; a
-// click, tap or key press on it makes the entry count again.)
-if (document.querySelector("main form[data-inline]") && history.state === null) {
+// click, tap or key press on it makes the entry count again.) A page reached by a link of
+// the study (a feedback page's Next) has the study's page behind it already: Back shows it.
+const fromStudy = document.referrer.startsWith(`${location.origin}/p/`);
+if (document.querySelector("main form[data-inline]") && history.state === null && !fromStudy) {
   history.replaceState({ study: "first" }, "");
   history.pushState({ study: "page" }, "");
 }
 
 keepLabels(document.querySelector("main"));
+countCharacters(document.querySelector("main"));
 followLive(document.querySelector("main"));

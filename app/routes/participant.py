@@ -83,10 +83,13 @@ def _preview(request: Request, study: Study, res: ResourcesDep, key: str) -> Res
         "preview": True,
         "texts": rich.study_texts(study.config),
     }
-    if study.kind == "token":  # a made-up example map: it helps in no trial
-        context["svg"] = plot.communication_plot(*design.preview_map(study))
     shown = play.game_settings(study.config).candidates if study.kind == "game" else 2
     by_class = {res.image_class(i): i for i in pool}
+    if study.kind == "token":  # a made-up example map: it helps in no trial
+        labeled, token = design.preview_map(study)
+        context["svg"] = plot.communication_plot(labeled, token)
+        # As the instructions say of the trials: pictures of kinds the map does not name.
+        by_class = {c: i for c, i in by_class.items() if c not in labeled}
     ids = list(by_class.values())[:shown]
     context["image_urls"] = [
         f"/s/{study.slug}/preview/{images.preview_key(key, study.slug, i)}.png" for i in ids
@@ -177,7 +180,8 @@ def _done_page(request: Request, session: Session, p: Run, base: dict[str, Any])
     """The completion code and the way back: MTurk's submit form or Prolific's redirect."""
     key = completion.derive_key(request.app.state.secrets.completion_key)
     finish = completion.completion(session, p.id, key)
-    return _page(request, "done.html", {**base, "finish": finish})
+    score = play.final_score(session, p) if p.study.kind == "game" else None
+    return _page(request, "done.html", {**base, "finish": finish, "score": score})
 
 
 def _after_post(request: Request, session: Session, p: Run, settings: Settings) -> Response:
@@ -293,6 +297,7 @@ def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) ->
         "chosen_url": f"/p/{p.token}/img/{shown.chosen_key}.png",
         "target_url": f"/p/{p.token}/img/{shown.target_key}.png",
         "partner": "person" if shown.played.partner_source == "human" else "agent",
+        "feedback_url": f"/p/{p.token}/feedback/{trial_id}",  # study.js shows it at its address
     }
     if shown.played.partner_source == "human" and p.state == "task":
         # The partner plays on: the page keeps the participant's presence and tells them
