@@ -54,6 +54,11 @@ class Study(Base):
         back_populates="study", order_by="Condition.position", cascade="all, delete-orphan"
     )
 
+    @property
+    def has_people(self) -> bool:
+        """Whether any of the study's groups pairs people (game studies)."""
+        return any(c.source == "human" for c in self.conditions)
+
 
 class Condition(Base):
     """One between-subjects group: a registered team, or the Sentence-BERT-PCA baseline."""

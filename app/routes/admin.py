@@ -435,7 +435,7 @@ def _study_context(
         "caption_teams": studies.caption_teams(res),
         "pilot_max": PILOT_MAX,
     }
-    if watch.has_people(study):
+    if study.has_people:
         context["live_games"] = watch.live_games(session, study, include_pilot)
     try:
         context["plan"] = design.plan(study, res, DESIGN_SLOTS)

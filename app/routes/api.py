@@ -20,7 +20,7 @@ from app.schemas import (
 )
 from app.services import export, loop, studies
 from app.services.analysis_view import analyze_game_study, analyze_study
-from app.services.errors import Invalid, NotFound
+from app.services.errors import Invalid
 from app.services.game import pairs, watch
 
 router = APIRouter(prefix="/api/v1/studies", tags=["studies"])
@@ -143,30 +143,28 @@ def export_csv(
     include_pilot: bool = False,
     include_failed_checks: bool = False,
     include_partial: bool = False,
+    excel: bool = False,
 ) -> Response:
-    """CSV of ``responses`` (one row per answered trial), ``captions`` (one row per image),
-    ``caption-texts`` (``class,text``, one row per label, as typed: the training file
-    ``protocomm train --captions`` reads; workers who failed an attention check are left
-    out unless ``include_failed_checks``), or for game studies ``rounds`` (one row per
-    played round) and ``bonuses`` (one row per worker: points and bonus, waiting and
-    pro-rata pay, for payment) and ``events`` (the log of games between people, to replay
-    them). All hold completed participants only (with their completion codes) unless
-    ``include_partial``."""
+    """CSV of ``responses`` (token studies: one row per answered trial), ``captions``
+    (caption studies: one row per image), ``caption-texts`` (``class,text``, one row per
+    label, as typed: the training file ``protocomm train --captions`` reads; workers who
+    failed an attention check are left out unless ``include_failed_checks``), or for game
+    studies ``rounds`` (one row per played round) and ``bonuses`` (one row per worker:
+    points and bonus, waiting and pro-rata pay, for payment) and, where a group pairs
+    people, ``events`` (the log of games between people, to replay them). Another name
+    answers 404 naming the study's exports. All hold completed participants only (with
+    their completion codes) unless ``include_partial``. ``excel`` starts the file with a
+    byte-order mark, so that Excel reads its UTF-8 (non-Latin captions) correctly."""
     study = studies.get_study(session, study_id)
-    if what == "caption-texts":
+    if what == "caption-texts" and study.kind == "caption":
         body = loop.caption_texts_csv(
             session, study, include_pilot, include_failed_checks, include_partial
         )
-    elif what in export.EXPORTS:
-        body = export.export_csv(session, study, what, include_pilot, include_partial)
     else:
-        raise NotFound(
-            "exports are responses.csv, captions.csv, caption-texts.csv, rounds.csv, "
-            "bonuses.csv and events.csv"
-        )
-    filename = f"study-{study.id}-{what}.csv"
+        body = export.export_csv(session, study, what, include_pilot, include_partial)
+    filename = f"study-{study.id}-{what}{'-excel' if excel else ''}.csv"
     return Response(
-        body,
+        (export.EXCEL_BOM if excel else "") + body,
         media_type="text/csv; charset=utf-8",
         headers={"Content-Disposition": f'attachment; filename="{filename}"'},
     )
@@ -206,6 +204,8 @@ def analysis_json(
         return rounds.to_json()
     if block_rounds is not None:
         raise Invalid("block_rounds applies to game studies only")
+    if study.kind == "caption":
+        raise Invalid("caption studies have no analysis; export captions.csv for their labels")
     result, _cfg, _chart = analyze_study(
         session,
         study,

@@ -20,6 +20,7 @@ from sqlalchemy import Select, select
 from sqlalchemy.orm import Session, selectinload
 
 from app.models import GameEvent, Participant, Round, Study, Trial
+from app.services.errors import NotFound
 from app.services.participation import completion
 
 RESPONSE_COLUMNS = (
@@ -409,6 +410,17 @@ EXPORTS = {
 """Each export's rows and columns, by name."""
 
 
+EXCEL_BOM = "\ufeff"
+"""Starts the Excel-friendly download: Excel reads a CSV as UTF-8 only after this mark."""
+
+
+def exports_of(study: Study) -> tuple[str, ...]:
+    """The exports a study has, by name (``caption-texts`` is ``loop.caption_texts_csv``)."""
+    if study.kind == "game":
+        return ("rounds", "bonuses", "events") if study.has_people else ("rounds", "bonuses")
+    return ("captions", "caption-texts") if study.kind == "caption" else ("responses",)
+
+
 def export_csv(
     session: Session,
     study: Study,
@@ -418,7 +430,8 @@ def export_csv(
 ) -> str:
     """``what`` is "responses" (token studies), "captions" (caption studies), "rounds",
     "bonuses" or "events" (game studies)."""
-    if what not in EXPORTS:
-        raise ValueError(f"export must be one of {', '.join(EXPORTS)}, got {what!r}")
+    if what not in EXPORTS or what not in exports_of(study):
+        names = ", ".join(f"{name}.csv" for name in exports_of(study))
+        raise NotFound(f"{what}.csv is not an export of this {study.kind} study; it has {names}")
     rows, columns = EXPORTS[what]
     return to_csv(rows(session, study, include_pilot, include_partial), columns)

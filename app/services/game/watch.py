@@ -67,11 +67,6 @@ class LiveGames:
     incidents: list[Incident]
 
 
-def has_people(study: Study) -> bool:
-    """Whether any of the study's groups pairs people."""
-    return any(c.source == "human" for c in study.conditions)
-
-
 def live_games(session: Session, study: Study, include_pilot: bool = False) -> LiveGames:
     """The lobby, the live pairs and the latest incidents of ``study``."""
     return LiveGames(
