@@ -3,15 +3,16 @@
 from __future__ import annotations
 
 import ipaddress
+import json
 import os
 import re
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import limits.storage
 import limits.util
 from pydantic import Field, ValidationError, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from agents import data, registry
 
@@ -23,6 +24,17 @@ MTURK_SUBMIT_ORIGINS = ("https://www.mturk.com", "https://workersandbox.mturk.co
 CSP_SOURCE = re.compile(r"^('self'|'none'|https?://[A-Za-z0-9.\-*]+(:\d{1,5})?)$")
 """A host source or keyword of CSP frame-ancestors (no paths, separators or quotes)."""
 ORIGIN = re.compile(r"^https?://[A-Za-z0-9.\-]+(:\d{1,5})?$", re.IGNORECASE)
+
+
+ListSetting = Annotated[list[str], NoDecode]
+"""A list setting: a JSON list or comma-separated items (``Settings._list``)."""
+LIST_SETTINGS = (
+    "api_keys",
+    "frame_ancestors",
+    "extra_turk_submit_origins",
+    "cors_origins",
+    "trusted_proxies",
+)
 
 
 class Settings(BaseSettings):
@@ -63,7 +75,7 @@ class Settings(BaseSettings):
     """Who may use the listener, embed and image API (``/api/v1/listener/*``,
     ``/api/v1/embed``, ``/api/v1/images``, ``/images/*.png``): ``open``, anyone (local use);
     ``keys``, only requests with an API key or the admin token (``Authorization: Bearer``)."""
-    api_keys: list[str] = Field(default_factory=list)
+    api_keys: ListSetting = Field(default_factory=list)
     """API keys accepted besides those created at ``/api/v1/api-keys``, as JSON:
     ``'["a-key-of-16-or-more-characters"]'``."""
     caption_quota_per_key: str = ""
@@ -116,19 +128,21 @@ class Settings(BaseSettings):
     are cut off there (a worker would otherwise keep all of them in memory)."""
     max_headers: int = Field(default=100, ge=1)
     """Headers one request may carry (as gunicorn and Apache allow); one more: 431, close."""
-    frame_ancestors: list[str] = Field(default_factory=lambda: list(MTURK_FRAME_ANCESTORS))
+    frame_ancestors: ListSetting = Field(default_factory=lambda: list(MTURK_FRAME_ANCESTORS))
     """Who may show the participant pages in a frame (CSP ``frame-ancestors`` sources):
     MTurk's worker and sandbox sites, which frame an ExternalQuestion HIT. Admin pages are
-    never framed. Set as JSON: ``PROTOCOMM_FRAME_ANCESTORS='["'self'", "https://..."]'``."""
-    extra_turk_submit_origins: list[str] = Field(default_factory=list)
+    never framed. Set as JSON, ``PROTOCOMM_FRAME_ANCESTORS='["'self'", "https://..."]'``,
+    or comma-separated, ``'self', https://...``."""
+    extra_turk_submit_origins: ListSetting = Field(default_factory=list)
     """Origins accepted as MTurk's ``turkSubmitTo`` besides MTurk's own (live and sandbox),
-    e.g. a local stand-in for tests, as JSON: ``'["http://localhost:8100"]'``."""
-    cors_origins: list[str] = Field(default_factory=list)
+    e.g. a local stand-in for tests: ``http://localhost:8100`` (a list: comma-separated or
+    JSON, ``'["http://localhost:8100"]'``)."""
+    cors_origins: ListSetting = Field(default_factory=list)
     """Origins of the experiment pages (jsPsych on JATOS, Pavlovia, a lab's own site) whose
     scripts may call the listener, embed, image, speaker and teams endpoints (CORS), as
     JSON: ``'["https://lab.example.org"]'``, or ``'["*"]'`` for any page. Empty: no
     cross-origin access. Admin and participant routes never answer other origins."""
-    trusted_proxies: list[str] = Field(default_factory=list)
+    trusted_proxies: ListSetting = Field(default_factory=list)
     """Addresses (or networks, or ``*``) of the reverse proxies whose ``X-Forwarded-For``,
     ``X-Forwarded-Proto`` and ``X-Forwarded-Host`` are believed, as JSON:
     ``'["127.0.0.1"]'``. Empty: no forwarded header is believed, the client is the
@@ -137,6 +151,22 @@ class Settings(BaseSettings):
     """The Jinja2 pages (the checkout's templates/; the Docker image sets its own)."""
     static_dir: Path = REPO_ROOT / "static"
     """The stylesheet folder served at /static."""
+
+    @field_validator(*LIST_SETTINGS, mode="before")
+    @classmethod
+    def _list(cls, value: Any) -> Any:
+        """A list from the environment: ``'["a", "b"]'`` (JSON) or ``a, b``."""
+        if not isinstance(value, str):
+            return value
+        if not value.lstrip().startswith("["):
+            return [item.strip() for item in value.split(",") if item.strip()]
+        try:
+            return json.loads(value)
+        except json.JSONDecodeError as exc:
+            raise ValueError(
+                f"starts with “[” but is not a JSON list ({exc}); write it as a JSON list, "
+                """'["a", "b"]', or as comma-separated items, a, b"""
+            ) from exc
 
     @field_validator("api_keys")
     @classmethod
@@ -279,14 +309,6 @@ def read_settings(**overrides: Any) -> Settings:
         return Settings(**overrides)
     except ValidationError as exc:
         raise InvalidSettings("; ".join(_problem(error) for error in exc.errors())) from exc
-    except ValueError as exc:  # pydantic-settings: a list or dict variable that is not JSON
-        found = re.search(r'field "(\w+)"', str(exc))
-        if found is None:
-            raise InvalidSettings(str(exc)) from exc
-        raise InvalidSettings(
-            f"PROTOCOMM_{found[1].upper()} is not JSON ({exc.__cause__}); write it as a JSON "
-            """list: '["..."]'"""
-        ) from exc
 
 
 def _problem(error: Any) -> str:

@@ -145,7 +145,7 @@ def _form_fields() -> tuple[FormField, ...]:
                 label=LABELS.get(name, name.replace("_", " ").capitalize()),
                 widget=widget,
                 hint=" ".join(
-                    [*(field.description or "").replace("``", "").split(), FORMATS.get(widget, "")]
+                    [*(field.description or "").replace("`", "").split(), FORMATS.get(widget, "")]
                 ).strip(),
                 options=options,
                 minimum=_bound(field, "ge"),
@@ -156,6 +156,8 @@ def _form_fields() -> tuple[FormField, ...]:
 
 
 FORM_FIELDS = _form_fields()
+ERROR_LABELS = {f.name: f.label.partition(":")[0] for f in FORM_FIELDS}
+"""How an error names a field: the form's label (its first clause)."""
 
 
 ADAPT = "adapt"
@@ -379,7 +381,7 @@ def create_from_form(
     try:
         study = studies.create_study(session, StudyCreate(**spec_args(form)), res)
     except ValidationError as exc:
-        return _dashboard(request, session, res, form, studies.describe(exc), 422)
+        return _dashboard(request, session, res, form, studies.describe(exc, ERROR_LABELS), 422)
     except ServiceError as exc:
         return _dashboard(request, session, res, form, str(exc), exc.status)
     request.app.state.open_studies.forget()
@@ -555,7 +557,7 @@ def edit_settings(
     """Change the settings of a study nobody has started (the page's settings form)."""
     study = studies.get_study(session, study_id)
     try:
-        studies.update_study(session, study, spec_args(form), res)
+        studies.update_study(session, study, spec_args(form), res, ERROR_LABELS)
     except ServiceError as exc:
         session.rollback()
         context = _study_context(request, session, res, study)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import secrets
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -94,14 +95,34 @@ def _stored_condition(c: Condition) -> dict[str, Any]:
     return {"name": c.name, "team": c.team_id, "adapt": c.adapt}
 
 
-def describe(exc: ValidationError) -> str:
-    """Pydantic's errors as one sentence, e.g. "trials_per_participant: Input should be ..."."""
+def describe(exc: ValidationError, labels: Mapping[str, str] | None = None) -> str:
+    """Pydantic's errors as one sentence, e.g. "trials_per_participant must be at least 1";
+    ``labels`` names fields as a form does ("Trials per participant must be at least 1")."""
     parts = []
     for err in exc.errors():
-        where = ".".join(str(p) for p in err.get("loc", ()))
+        loc = [str(p) for p in err.get("loc", ())]
+        if loc and labels and loc[0] in labels:
+            loc[0] = labels[loc[0]]
+        where = ".".join(loc)
+        bound = _bound(err)
         message = str(err["msg"]).removeprefix("Value error, ")
-        parts.append(f"{where}: {message}" if where else message)
+        if not where:
+            parts.append(message)
+        else:
+            parts.append(f"{where} {bound}" if bound else f"{where}: {message}")
     return "; ".join(parts)
+
+
+def _bound(err: Any) -> str | None:
+    """A broken bound in words ("must be at least 1"), or None for another error."""
+    ctx = err.get("ctx") or {}
+    words = {
+        "greater_than_equal": ("ge", "must be at least {}"),
+        "less_than_equal": ("le", "must be at most {}"),
+        "string_too_short": ("min_length", "must have at least {} character(s)"),
+        "string_too_long": ("max_length", "must have at most {} characters"),
+    }.get(err["type"])
+    return words[1].format(ctx[words[0]]) if words and words[0] in ctx else None
 
 
 def started_participants(session: Session, study: Study) -> int:
@@ -116,7 +137,11 @@ def started_participants(session: Session, study: Study) -> int:
 
 
 def update_study(
-    session: Session, study: Study, changes: dict[str, Any], resources: Resources
+    session: Session,
+    study: Study,
+    changes: dict[str, Any],
+    resources: Resources,
+    labels: Mapping[str, str] | None = None,
 ) -> Study:
     """Change settings of a study nobody has started yet, validated as a new study would be.
 
@@ -124,7 +149,7 @@ def update_study(
     do not block an edit, but are deleted by it: they were drawn from the old design.
 
     Raises: Conflict once a real participant started; Invalid (nothing stored) for
-        settings a new study could not have.
+        settings a new study could not have, naming the fields by ``labels`` if given.
     """
     if started_participants(session, study):
         raise Conflict(
@@ -135,7 +160,7 @@ def update_study(
     try:
         spec = StudyCreate.model_validate(merged)
     except ValidationError as exc:
-        raise Invalid(describe(exc)) from exc
+        raise Invalid(describe(exc, labels)) from exc
     conditions = _conditions(spec, resources)  # raises Invalid before anything changes
     pilots = select(Participant.id).where(
         Participant.study_id == study.id, Participant.pilot.is_(True)

@@ -148,3 +148,36 @@ def test_analysis_page_can_drop_workers_who_failed_a_check(
     api = client.get(f"/api/v1/studies/{study['id']}/analysis", params=params, headers=admin)
     assert api.json()["dropped_by_checks"] == scored_of_failed
     assert f"kept {api.json()['kept']} trials" in dropped
+
+
+def test_the_pages_words(client: TestClient, admin: dict[str, str]) -> None:
+    """Counts agree with their nouns, hints show no raw backticks, and a refused form names
+    its labels ("Trials per participant must be at least 1"), not pydantic's field names."""
+    assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
+    one = create_study(client, admin, trials_per_participant=4, attention_checks=1)
+    none = create_study(client, admin, trials_per_participant=1)
+    page = client.get(f"/admin/studies/{one['id']}").text
+    assert "4 trials + 1 attention check<" in page and "`" not in page
+    assert "1 trial<" in client.get(f"/admin/studies/{none['id']}").text
+    assert "`" not in client.get("/admin").text
+    created = client.post(
+        "/admin/studies",
+        data={
+            "name": "x",
+            "kind": "token",
+            "trials_per_participant": "0",
+            "conditions": "B = baseline",
+        },
+    )
+    assert created.status_code == 422
+    assert "Trials per participant must be at least 1" in created.text
+    edited = client.post(
+        f"/admin/studies/{one['id']}/settings", data={"trials_per_participant": "0"}
+    )
+    assert edited.status_code == 422
+    assert "Trials per participant must be at least 1" in edited.text
+    assert "trials_per_participant" not in edited.text.split('id="edit-error"')[1][:200]
+    api = client.patch(
+        f"/api/v1/studies/{one['id']}", json={"trials_per_participant": 0}, headers=admin
+    )
+    assert api.json()["detail"] == "trials_per_participant must be at least 1"

@@ -63,6 +63,18 @@ def test_production_refuses_weak_settings() -> None:
         Settings(environment="production")
 
 
+def test_list_settings_are_comma_separated_or_json(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("PROTOCOMM_EXTRA_TURK_SUBMIT_ORIGINS", "http://localhost:8100")
+    monkeypatch.setenv("PROTOCOMM_TRUSTED_PROXIES", "127.0.0.1, 10.0.0.0/8")
+    monkeypatch.setenv("PROTOCOMM_CORS_ORIGINS", '["https://lab.example.org"]')
+    monkeypatch.setenv("PROTOCOMM_FRAME_ANCESTORS", "'self', https://worker.mturk.com")
+    settings = Settings()
+    assert settings.extra_turk_submit_origins == ["http://localhost:8100"]
+    assert settings.trusted_proxies == ["127.0.0.1", "10.0.0.0/8"]
+    assert settings.cors_origins == ["https://lab.example.org"]
+    assert settings.frame_ancestors == ["'self'", "https://worker.mturk.com"]
+
+
 def test_what_start_up_loaded_is_left_out_of_garbage_collection(tmp_path: Path) -> None:
     """Full collections walking the loaded models stalled requests; start-up freezes them."""
     gc.unfreeze()
@@ -347,9 +359,9 @@ def test_serve_process_exits_2_with_the_cause(
             id="bad-settings",
         ),
         pytest.param(
-            {"PROTOCOMM_TRUSTED_PROXIES": "127.0.0.1"},
+            {"PROTOCOMM_TRUSTED_PROXIES": '["127.0.0.1"'},
             [],
-            "PROTOCOMM_TRUSTED_PROXIES is not JSON",
+            "PROTOCOMM_TRUSTED_PROXIES: starts with “[” but is not a JSON list",
             "PROTOCOMM_TRUSTED_PROXIES",
             id="setting-not-json",
         ),
