@@ -8,6 +8,7 @@ The API documentation (/docs, /redoc) is served with its own assets, so it works
 
 from __future__ import annotations
 
+import functools
 import gc
 import logging
 import math
@@ -53,10 +54,13 @@ DOCS_POLICY = (
     "default-src 'self'; script-src 'self' 'unsafe-inline'; style-src 'self' 'unsafe-inline'; "
     "img-src 'self' data:; font-src 'self' data:; worker-src 'self' blob:"
 )
-"""Content-Security-Policy of /docs and /redoc: nothing loads from another origin (ReDoc's
-sidebar otherwise fetches its maker's logo from cdn.redoc.ly). The viewers need inline
-scripts and styles. Set in a <meta> tag, so the service's own header policy (framing)
-stays as it is on every page."""
+"""Content-Security-Policy of /docs and /redoc: nothing loads from another origin. The
+viewers need inline scripts and styles. Set in a <meta> tag, so the service's own header
+policy (framing) stays as it is on every page."""
+REDOC_LOGO = "https://cdn.redoc.ly/redoc/logo-mini.svg"
+"""The logo ReDoc's sidebar loads from its maker's CDN (which the policy would refuse, a
+console error): the bundle is served with ``NO_LOGO`` in its place."""
+NO_LOGO = "data:image/svg+xml,%3Csvg xmlns='http://www.w3.org/2000/svg' width='0' height='0'/%3E"
 ERROR_RESPONSES: dict[int | str, dict[str, object]] = {
     "4XX": {"model": ErrorResponse, "description": "The request was refused; `detail` says why"},
     "5XX": {"model": ErrorResponse, "description": "The service cannot answer now (503)"},
@@ -136,6 +140,12 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 def _install_docs(app: FastAPI) -> None:
     """/docs (Swagger UI) and /redoc from the assets installed with the app, not a CDN."""
+
+    @app.get(f"{DOCS_ASSETS_URL}/redoc.standalone.js", include_in_schema=False)
+    def redoc_bundle() -> Response:
+        """ReDoc's bundle without its CDN logo (routes come before the mount below)."""
+        return Response(_redoc_bundle(), media_type="text/javascript; charset=utf-8")
+
     app.mount(DOCS_ASSETS_URL, StaticFiles(directory=DOCS_ASSETS), name="docs-assets")
 
     @app.get("/docs", include_in_schema=False)
@@ -162,6 +172,16 @@ def _install_docs(app: FastAPI) -> None:
             with_google_fonts=False,
         )
         return _local_only(page)
+
+
+@functools.cache
+def _redoc_bundle() -> str:
+    """ReDoc's script as installed, its sidebar logo an empty picture instead of the CDN's."""
+    return (
+        (DOCS_ASSETS / "redoc.standalone.js")
+        .read_text(encoding="utf-8")
+        .replace(REDOC_LOGO, NO_LOGO)
+    )
 
 
 def _local_only(page: HTMLResponse) -> HTMLResponse:

@@ -32,8 +32,8 @@ def test_api_docs_load_only_local_assets(client: TestClient, page: str) -> None:
     assert response.status_code == 200
     html = response.text
     assert not EXTERNAL.search(html), EXTERNAL.search(html)
-    # The viewers' own scripts may name other sites (ReDoc's sidebar loads its maker's logo
-    # from a CDN): the page's policy keeps the browser from loading anything from them.
+    # The viewers' own scripts may name other sites: the page's policy keeps the browser
+    # from loading anything from them (and ReDoc's bundle is served without its CDN logo).
     policy = re.search(r'<meta http-equiv="Content-Security-Policy" content="([^"]+)">', html)
     assert policy and policy.group(1).startswith("default-src 'self';"), html[:400]
     assets = {a or b for a, b in ASSET.findall(html)}
@@ -46,6 +46,7 @@ def test_api_docs_load_only_local_assets(client: TestClient, page: str) -> None:
         assert len(asset.content) > 1000, url
         expected = CONTENT_TYPES[Path(url).suffix]
         assert asset.headers["content-type"].startswith(expected), (url, asset.headers)
+        assert "cdn.redoc.ly" not in asset.text, url
 
 
 def test_swagger_ui_sends_nothing_to_swagger_io(client: TestClient) -> None:

@@ -70,6 +70,7 @@ def test_redoc_renders_offline(live_server, browser, shot) -> None:  # type: ign
     )
     loaded = _only_local_requests(browser, live_server.url)
     assert any(url.endswith("/docs/assets/redoc.standalone.js") for url in loaded)
+    assert browser.execute_script("return window.blockedUrls") == []  # no CDN logo refused
     shot("redoc")
 
 
