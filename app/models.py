@@ -49,6 +49,8 @@ class Study(Base):
     redirect_url: Mapped[str | None] = mapped_column(String(500), nullable=True)
     config: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+    archived_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)
+    """When the study was archived: off the studies list, its data kept (None: listed)."""
 
     conditions: Mapped[list[Condition]] = relationship(
         back_populates="study", order_by="Condition.position", cascade="all, delete-orphan"

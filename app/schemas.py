@@ -124,13 +124,17 @@ class ConditionCreate(BaseModel):
         return self
 
 
+STUDY_NAME_MAX = 200
+"""Most characters in a study's name."""
+
+
 class StudyCreate(BaseModel):
     """What an experimenter fills in to create a study."""
 
     # The docstrings under the fields become their descriptions (the admin forms' hints).
     model_config = ConfigDict(extra="forbid", use_attribute_docstrings=True)
 
-    name: str = Field(min_length=1, max_length=200)
+    name: str = Field(min_length=1, max_length=STUDY_NAME_MAX)
     kind: Literal["caption", "token", "game"]
     """``caption`` collection, ``token`` interpretation, or a live reference ``game``."""
     trials_per_participant: int = Field(default=10, ge=1, le=200)
@@ -318,6 +322,8 @@ class StudyPublic(BaseModel):
     redirect_url: str | None
     config: dict[str, object]
     created_at: UtcDatetime
+    archived_at: UtcDatetime | None = None
+    """When the study was archived (off the list, data kept); None while it is listed."""
     conditions: list[ConditionPublic]
     entry_url: str
 

@@ -1,5 +1,6 @@
 // The admin pages' small conveniences; every page works without them.
 // - "Add" buttons of the team picker append a group line to the groups text area.
+// - "Copy" buttons put an entry link on the clipboard.
 // - The study form shows the team picker only for token studies.
 // - The study page's counts table refreshes itself from the counts JSON every few seconds.
 // - Its lobby-and-pairs section (games between people) refreshes itself from its fragment.
@@ -16,6 +17,18 @@ document.addEventListener("click", (event) => {
   if (!lines.includes(line)) lines.push(line);
   area.value = lines.join("\n");
   area.focus();
+});
+
+document.addEventListener("click", async (event) => {
+  const button = event.target.closest("[data-copy]");
+  if (!button) return;
+  const text = document.getElementById(button.dataset.copy).textContent;
+  try {
+    await navigator.clipboard.writeText(text);
+    button.textContent = "Copied";
+  } catch {
+    button.textContent = "Select the link to copy it";
+  }
 });
 
 function showPickers(form) {

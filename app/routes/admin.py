@@ -10,6 +10,7 @@ import types
 import typing
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
+from urllib.parse import urlencode
 
 from fastapi import APIRouter, Depends, Form, Query, Request
 from fastapi.responses import RedirectResponse, Response
@@ -351,9 +352,12 @@ def _dashboard(
     key_message: str | None = None,
     new_key: str | None = None,
 ) -> Response:
-    rows = [(s, studies.counts(session, s)) for s in studies.list_studies(session)]
+    archived = _flag(request.query_params.get("archived"))
+    rows = [(s, studies.counts(session, s)) for s in studies.list_studies(session, archived)]
     context = {
         "rows": rows,
+        "archived": archived,
+        "deleted": request.query_params.get("deleted"),
         "fields": FORM_FIELDS,
         "form": form,
         "token_teams": studies.token_teams(res),
@@ -467,6 +471,8 @@ def study_page(
     piloted: int | None = None,
     edited: bool = False,
     released: int | None = None,
+    copied: int | None = None,
+    cleared: int | None = None,
 ) -> Response:
     study = studies.get_study(session, study_id)
     pilots = _flag(include_pilot)
@@ -480,6 +486,8 @@ def study_page(
         piloted=piloted,
         edited=edited,
         released=released,
+        copied=copied,
+        cleared=cleared,
     )
     # The analysis runs once its form was sent; an empty baseline means "no comparison".
     if study.kind == "token" and baseline is not None:
@@ -610,6 +618,61 @@ def study_status(
     studies.set_status(session, studies.get_study(session, study_id), status)
     request.app.state.open_studies.forget()
     return RedirectResponse(f"/admin/studies/{study_id}", status_code=303)
+
+
+@router.post("/admin/studies/{study_id}/duplicate")
+def duplicate_study(
+    study_id: int, request: Request, session: SessionDep, _admin: AdminPageDep, res: ResourcesDep
+) -> Response:
+    """A copy of the study (a new slug, no participants), opened at its settings form."""
+    study = studies.get_study(session, study_id)
+    try:
+        copy = studies.duplicate_study(session, study, res)
+    except ServiceError as exc:
+        context = _study_context(request, session, res, study)
+        context["life_error"] = str(exc)
+        return _page(request, "admin_study.html", context, exc.status)
+    request.app.state.open_studies.forget()
+    return RedirectResponse(f"/admin/studies/{copy.id}?copied={study.id}#edit", status_code=303)
+
+
+@router.post("/admin/studies/{study_id}/archive")
+def archive_study(
+    study_id: int, session: SessionDep, _admin: AdminPageDep, form: FormDep
+) -> Response:
+    """Archive the study (off the list, data kept) or, with ``archived=false``, restore it."""
+    archived = _flag(form.get("archived", "true"))
+    studies.archive_study(session, studies.get_study(session, study_id), archived)
+    return RedirectResponse(f"/admin/studies/{study_id}", status_code=303)
+
+
+@router.post("/admin/studies/{study_id}/delete")
+def delete_study(
+    study_id: int,
+    request: Request,
+    session: SessionDep,
+    _admin: AdminPageDep,
+    res: ResourcesDep,
+    form: FormDep,
+) -> Response:
+    """Delete the study and all its data, once its name was typed to confirm."""
+    study = studies.get_study(session, study_id)
+    name = study.name
+    try:
+        studies.delete_study(session, study, form.get("confirm", ""))
+    except ServiceError as exc:
+        context = _study_context(request, session, res, study)
+        context["life_error"] = str(exc)
+        return _page(request, "admin_study.html", context, exc.status)
+    request.app.state.open_studies.forget()
+    return RedirectResponse(f"/admin?{urlencode({'deleted': name})}", status_code=303)
+
+
+@router.post("/admin/studies/{study_id}/clear-pilots")
+def clear_pilots(study_id: int, session: SessionDep, _admin: AdminPageDep) -> Response:
+    """Delete the study's pilot runs, its settings unchanged."""
+    cleared = studies.clear_pilots(session, studies.get_study(session, study_id))
+    return RedirectResponse(f"/admin/studies/{study_id}?cleared={cleared}#pilot", status_code=303)
 
 
 @router.post("/admin/studies/{study_id}/evaluate")

@@ -39,6 +39,7 @@ def study_public(study: Study, request: Request) -> StudyPublic:
         redirect_url=study.redirect_url,
         config=dict(study.config),
         created_at=study.created_at,
+        archived_at=study.archived_at,
         conditions=[
             ConditionPublic(
                 name=c.name,
@@ -66,8 +67,11 @@ def create(
 
 
 @router.get("")
-def list_all(request: Request, session: SessionDep, _: AdminDep) -> list[StudyPublic]:
-    return [study_public(s, request) for s in studies.list_studies(session)]
+def list_all(
+    request: Request, session: SessionDep, _: AdminDep, archived: bool = False
+) -> list[StudyPublic]:
+    """The studies, newest first; ``archived``: the archived ones instead."""
+    return [study_public(s, request) for s in studies.list_studies(session, archived)]
 
 
 @router.get("/{study_id}")
@@ -95,6 +99,47 @@ def edit(
     study = studies.update_study(session, studies.get_study(session, study_id), changes, res)
     request.app.state.open_studies.forget()
     return study_public(study, request)
+
+
+@router.post("/{study_id}/duplicate", status_code=201)
+def duplicate(
+    study_id: int, request: Request, session: SessionDep, res: ResourcesDep, _: AdminDep
+) -> StudyPublic:
+    """A copy of the study's settings and groups as a new study ("NAME (copy)", a new
+    slug, no participants), editable with PATCH until its first participant starts."""
+    copy = studies.duplicate_study(session, studies.get_study(session, study_id), res)
+    request.app.state.open_studies.forget()
+    return study_public(copy, request)
+
+
+@router.post("/{study_id}/archive")
+def archive(
+    study_id: int,
+    request: Request,
+    session: SessionDep,
+    _: AdminDep,
+    archived: Annotated[bool, Body(embed=True)] = True,
+) -> StudyPublic:
+    """Take the study off the list (``{"archived": false}``: put it back); its data stay,
+    its links work as its status says."""
+    study = studies.archive_study(session, studies.get_study(session, study_id), archived)
+    return study_public(study, request)
+
+
+@router.delete("/{study_id}", status_code=204)
+def delete(
+    study_id: int, request: Request, session: SessionDep, _: AdminDep, confirm: str = ""
+) -> Response:
+    """Delete the study with all its participants and data; ``confirm`` must be its name."""
+    studies.delete_study(session, studies.get_study(session, study_id), confirm)
+    request.app.state.open_studies.forget()
+    return Response(status_code=204)
+
+
+@router.delete("/{study_id}/pilots")
+def clear_pilots(study_id: int, session: SessionDep, _: AdminDep) -> dict[str, int]:
+    """Delete the study's pilot runs, its settings unchanged; how many were deleted."""
+    return {"deleted": studies.clear_pilots(session, studies.get_study(session, study_id))}
 
 
 @router.post("/{study_id}/status")

@@ -11,10 +11,11 @@ from pydantic import ValidationError
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
-from app.models import Condition, Participant, Study, Trial
+from app.models import Condition, Pair, Participant, Study, Trial, utcnow
 from app.schemas import (
     BASELINE,
     STUDY_COLUMNS,
+    STUDY_NAME_MAX,
     ConditionCreate,
     GroupCounts,
     StudyCounts,
@@ -162,11 +163,7 @@ def update_study(
     except ValidationError as exc:
         raise Invalid(describe(exc, labels)) from exc
     conditions = _conditions(spec, resources)  # raises Invalid before anything changes
-    pilots = select(Participant.id).where(
-        Participant.study_id == study.id, Participant.pilot.is_(True)
-    )
-    session.execute(delete(Trial).where(Trial.participant_id.in_(pilots)))
-    session.execute(delete(Participant).where(Participant.id.in_(pilots.scalar_subquery())))
+    _delete_pilots(session, study)
     _apply(study, spec)
     if _condition_keys(study.conditions) != _condition_keys(conditions):
         study.conditions.clear()
@@ -174,6 +171,58 @@ def update_study(
         study.conditions.extend(conditions)
     session.commit()
     return study
+
+
+def _delete_pilots(session: Session, study: Study) -> int:
+    """Delete the study's pilot runs (their trials, rounds, pairs and events); how many."""
+    pilots = select(Participant.id).where(
+        Participant.study_id == study.id, Participant.pilot.is_(True)
+    )
+    count = session.scalar(select(func.count()).select_from(pilots.subquery())) or 0
+    session.execute(delete(Trial).where(Trial.participant_id.in_(pilots)))
+    session.execute(delete(Participant).where(Participant.id.in_(pilots.scalar_subquery())))
+    session.execute(delete(Pair).where(Pair.study_id == study.id, Pair.pilot.is_(True)))
+    return count
+
+
+def clear_pilots(session: Session, study: Study) -> int:
+    """Delete the study's pilot runs, its settings unchanged; how many were deleted."""
+    count = _delete_pilots(session, study)
+    session.commit()
+    return count
+
+
+def duplicate_study(session: Session, study: Study, resources: Resources) -> Study:
+    """A new study with ``study``'s settings and groups, a new slug and no participants,
+    named "NAME (copy)"; its settings stay editable until its first participant starts.
+
+    Raises: Invalid where the settings are refused today (or their teams are gone).
+    """
+    settings = {**_stored_settings(study), "name": f"{study.name[: STUDY_NAME_MAX - 7]} (copy)"}
+    try:
+        spec = StudyCreate.model_validate(settings)
+    except ValidationError as exc:
+        raise Invalid(f"this study cannot be copied as it is: {describe(exc)}") from exc
+    return create_study(session, spec, resources)
+
+
+def archive_study(session: Session, study: Study, archived: bool = True) -> Study:
+    """Take the study off the studies list (or put it back); its data stay."""
+    study.archived_at = (study.archived_at or utcnow()) if archived else None
+    session.commit()
+    return study
+
+
+def delete_study(session: Session, study: Study, confirm: str) -> None:
+    """Delete the study with every participant and answer, once ``confirm`` is its name.
+
+    Raises: Invalid when ``confirm`` is not the study's name.
+    """
+    if confirm.strip() != study.name:
+        raise Invalid(f"type the study's name, {study.name!r}, to delete it and all its data")
+    session.execute(delete(Study).where(Study.id == study.id))
+    session.commit()
+    session.expunge_all()
 
 
 def _condition_keys(
@@ -251,8 +300,10 @@ def get_study_by_slug(session: Session, slug: str) -> Study:
     return study
 
 
-def list_studies(session: Session) -> list[Study]:
-    return list(session.scalars(select(Study).order_by(Study.id.desc())))
+def list_studies(session: Session, archived: bool = False) -> list[Study]:
+    """The studies, newest first: those not archived, or (``archived``) the archived ones."""
+    shown = Study.archived_at.is_not(None) if archived else Study.archived_at.is_(None)
+    return list(session.scalars(select(Study).where(shown).order_by(Study.id.desc())))
 
 
 def set_status(session: Session, study: Study, status: str) -> Study:
