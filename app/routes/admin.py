@@ -439,6 +439,7 @@ def _study_context(
         "token_teams": studies.token_teams(res),
         "game_teams": studies.game_teams(res),
         "caption_teams": studies.caption_teams(res),
+        "pilot_teams": _pilot_teams(study, res),
         "pilot_max": PILOT_MAX,
     }
     if study.has_people:
@@ -448,6 +449,14 @@ def _study_context(
     except ServiceError as exc:
         context["plan_error"] = str(exc)
     return context
+
+
+def _pilot_teams(study: Any, res: Any) -> list[studies.TeamChoice]:
+    """The teams the pilot menu offers: those a pilot of this study runs with."""
+    if study.kind not in ("token", "game"):
+        return []
+    choices = studies.token_teams(res) if study.kind == "token" else studies.game_teams(res)
+    return [t for t in choices if pilot.can_listen(study, res, t.id)]
 
 
 def _flag(value: str | None) -> bool:

@@ -124,6 +124,16 @@ def _answers(study: Study, res: Resources, team_id: str | None, captions: Path |
     return Answers(team, _captions(captions) if speaks else {})
 
 
+def can_listen(study: Study, res: Resources, team_id: str) -> bool:
+    """Whether a pilot of ``study`` runs with ``team_id`` answering (what the admin page's
+    pilot menu offers)."""
+    try:
+        _check_listener(study, res, res.team(team_id))
+    except ServiceError:
+        return False
+    return True
+
+
 def _check_listener(study: Study, res: Resources, team: Any) -> None:
     """Refuse a listener team that cannot read the tokens the study shows (Invalid)."""
     if study.kind == "token":

@@ -128,6 +128,7 @@ def test_the_admin_page_pilots_a_game_study(client: TestClient, admin: dict[str,
     assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
     page = client.get(f"/admin/studies/{study['id']}").text
     assert 'id="pilot-form"' in page and f'<option value="{LISTENS_AND_SPEAKS}">' in page
+    assert f'<option value="{SPEAKS_2D}">' not in page  # it would be refused: 2-D tokens
     response = client.post(
         f"/admin/studies/{study['id']}/pilot",
         data={"participants": "3", "seed": "0", "team": ""},
