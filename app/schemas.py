@@ -410,6 +410,8 @@ class EvaluateRequest(BaseModel):
     trials: int = Field(default=500, ge=10, le=5000)
     seed: int = Field(default=0, ge=0)
     include_pilot: bool = False
+    include_failed_checks: bool = False
+    """Use the labels of workers who failed an attention check too."""
 
 
 class CaptionEvaluation(BaseModel):

@@ -691,14 +691,19 @@ def evaluate_team(
     session: SessionDep,
     _admin: AdminPageDep,
     res: ResourcesDep,
-    team: Annotated[str, Form()] = "",  # optional so a missing login redirects, not 422
+    form: FormDep,
 ) -> Response:
-    """Evaluate a listener team with this caption study's labels; shows the scores."""
+    """Evaluate a listener team with this caption study's labels; shows the scores and
+    which captions were used."""
     study = studies.get_study(session, study_id)
     context = _study_context(request, session, res, study)
-    context["eval_team"] = team
+    team = form.get("team", "")
+    pilots, failed = _flag(form.get("include_pilot")), _flag(form.get("include_failed_checks"))
+    context.update(eval_team=team, eval_pilots=pilots, eval_failed=failed)
     try:
-        context["scores"] = loop.evaluate_team(session, study, res, team)
+        context["scores"] = loop.evaluate_team(session, study, res, team, 500, 0, pilots, failed)
+        texts = loop.caption_texts(session, study, pilots, failed)
+        context["eval_used"] = loop.captions_used(texts, pilots, failed)
     except ServiceError as exc:
         context["eval_error"] = str(exc)
     return _page(request, "admin_study.html", context)

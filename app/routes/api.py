@@ -271,6 +271,13 @@ def evaluate(
     """Evaluate a listener team with this caption study's labels (Caption In / Out)."""
     study = studies.get_study(session, study_id)
     scores = loop.evaluate_team(
-        session, study, res, body.team, body.trials, body.seed, body.include_pilot
+        session,
+        study,
+        res,
+        body.team,
+        body.trials,
+        body.seed,
+        body.include_pilot,
+        body.include_failed_checks,
     )
     return CaptionEvaluation(team=body.team, study_id=study.id, scores=scores)

@@ -84,11 +84,13 @@ def evaluate_team(
     trials: int = 500,
     seed: int = 0,
     include_pilot: bool = False,
+    include_failed_checks: bool = False,
 ) -> dict[str, float]:
     """Run ``agents.evaluation.evaluate`` with this study's captions; returns each score.
 
     Raises: Invalid when the team reads no Sentence-BERT tokens or a needed class has no
-        caption; Unavailable when features or the embedder are missing.
+        caption (saying which captions were used); Unavailable when features or the
+        embedder are missing.
     """
     from agents import evaluation
 
@@ -98,16 +100,31 @@ def evaluate_team(
             f"team {team.id!r} ({team.method}) does not read Sentence-BERT captions; use a "
             f"{' or '.join(methods.reading('bert'))} team"
         )
-    captions = caption_texts(session, study, include_pilot)
+    captions = caption_texts(session, study, include_pilot, include_failed_checks)
+    used = captions_used(captions, include_pilot, include_failed_checks)
     if not captions:
-        raise Invalid("this study has no captions yet")
+        raise Invalid(f"this study has no captions to evaluate with yet ({used})")
     features, labels = res.image_features_table("test")
     try:
         return evaluation.evaluate(
             team, features, labels, captions, res.embedder().embed, trials, seed
         )
     except ValueError as exc:
-        raise Invalid(str(exc)) from exc
+        raise Invalid(f"{exc} (the captions used: {used})") from exc
+
+
+def captions_used(
+    captions: dict[int, list[str]], include_pilot: bool, include_failed_checks: bool
+) -> str:
+    """Which captions an evaluation used, in words: how many, of which classes, whose."""
+    labels = sum(len(texts) for texts in captions.values())
+    classes = ", ".join(data.CLASSES[c] for c in sorted(captions)) or "none"
+    pilots = "included" if include_pilot else "left out"
+    failed = "included" if include_failed_checks else "left out"
+    return (
+        f"{labels} label(s) of the classes {classes}, from the participants who finished "
+        f"(pilot runs {pilots}, workers who failed an attention check {failed})"
+    )
 
 
 def evaluate_from_settings(

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from fastapi.testclient import TestClient
 from study_helpers import (
+    ADMIN_TOKEN,
     answer_caption_trial,
     answer_token_trial,
     consent_and_start,
@@ -226,3 +227,18 @@ def test_caption_evaluation_needs_captions(
     url = f"/api/v1/studies/{study['id']}/evaluate"
     empty = client.post(url, json={"team": teams["zero-shot"], "trials": 50}, headers=admin)
     assert empty.status_code == 422 and "no captions" in empty.json()["detail"]
+    page = enter(client, study["slug"], participant="one")
+    consent_and_start(client, page)
+    answer_caption_trial(client, page, ["thing", "pixel", "photo"])
+    few = client.post(url, json={"team": teams["zero-shot"], "trials": 50}, headers=admin)
+    assert few.status_code == 422
+    assert "(the captions used: 3 label(s) of the classes " in few.json()["detail"]
+    assert (
+        "(pilot runs left out, workers who failed an attention check left out))"
+        in (few.json()["detail"])
+    )
+    assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
+    form = {"team": teams["zero-shot"], "include_pilot": "true"}
+    shown = client.post(f"/admin/studies/{study['id']}/evaluate", data=form).text
+    assert 'id="eval-error"' in shown and "3 label(s) of the classes" in shown
+    assert "(pilot runs included," in shown and 'id="eval-include-pilot" checked' in shown
