@@ -498,7 +498,13 @@ def study_page(
         copied=copied,
         cleared=cleared,
     )
-    # The analysis runs once its form was sent; an empty baseline means "no comparison".
+    # Like a game study's, a token study's analysis shows by itself once there are answers
+    # (the first group the baseline where there are several); an empty baseline means "no
+    # comparison".
+    answered = any(g.responses for g in context["counts"].groups.values())
+    if study.kind == "token" and baseline is None and answered:
+        baseline = study.conditions[0].name if len(study.conditions) > 1 else ""
+        context["baseline"] = baseline
     if study.kind == "token" and baseline is not None:
         try:
             result, cfg, chart = analyze_study(

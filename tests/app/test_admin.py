@@ -181,3 +181,23 @@ def test_the_pages_words(client: TestClient, admin: dict[str, str]) -> None:
         f"/api/v1/studies/{one['id']}", json={"trials_per_participant": 0}, headers=admin
     )
     assert api.json()["detail"] == "trials_per_participant must be at least 1"
+
+
+def test_token_analysis_shows_by_itself_like_a_games(
+    client: TestClient, admin: dict[str, str]
+) -> None:
+    assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
+    study = create_study(
+        client,
+        admin,
+        trials_per_participant=1,
+        conditions=[{"name": "A", "baseline": True}, {"name": "B", "baseline": True}],
+    )
+    before = client.get(f"/admin/studies/{study['id']}").text
+    assert 'id="analysis-waits"' in before and 'id="analysis-table"' not in before
+    page = enter(client, study["slug"], participant="w")
+    consent_and_start(client, page)
+    answer_token_trial(client, page)
+    after = client.get(f"/admin/studies/{study['id']}").text
+    assert 'id="analysis-table"' in after and 'id="analysis-waits"' not in after
+    assert "<option selected>A</option>" in after  # the first group is the baseline
