@@ -1,7 +1,7 @@
 // The admin pages' small conveniences; every page works without them.
 // - "Add" buttons of the team picker append a group line to the groups text area.
 // - "Copy" buttons put an entry link on the clipboard.
-// - The study form shows the team picker only for token studies.
+// - The study form shows the team pickers and the settings of the chosen kind only.
 // - The study page's counts table refreshes itself from the counts JSON every few seconds.
 // - Its lobby-and-pairs section (games between people) refreshes itself from its fragment.
 "use strict";
@@ -35,7 +35,7 @@ function showPickers(form) {
   const kind = form.querySelector('select[name="kind"]');
   if (!kind) return;
   for (const picker of form.querySelectorAll("[data-for-kind]")) {
-    picker.hidden = picker.dataset.forKind !== kind.value;
+    picker.hidden = !picker.dataset.forKind.split(" ").includes(kind.value);
   }
 }
 

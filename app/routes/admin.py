@@ -73,6 +73,8 @@ class FormField:
     options: tuple[str, ...] = ()
     minimum: int | None = None
     maximum: int | None = None
+    kinds: tuple[str, ...] = ()
+    """The study kinds the setting applies to (the form hides it for the others); () all."""
 
     @property
     def input_id(self) -> str:
@@ -97,6 +99,25 @@ LABELS = {
     "bonus_per_point": "Bonus per point (game studies)",
 }
 """Labels where the field name alone says too little; other fields get their name."""
+GAME_ONLY = (
+    "roles",
+    "block_rounds",
+    "candidates",
+    "sigma",
+    "bonus_per_point",
+    "max_wait_s",
+    "wait_policy",
+    "waiting_pay",
+    "grace_s",
+    "dropout_policy",
+)
+KINDS = {
+    "attention_checks": ("token", "caption"),
+    "classes": ("caption",),
+    "pairs": ("token",),
+    **dict.fromkeys(GAME_ONLY, ("game",)),
+}
+"""The settings that apply to some study kinds only; the others apply to every kind."""
 INPUT_IDS = {"trials_per_participant": "trials"}
 """Element ids kept from earlier versions of the form (scripts and tests use them)."""
 FORMATS = {
@@ -151,6 +172,7 @@ def _form_fields() -> tuple[FormField, ...]:
                 options=options,
                 minimum=_bound(field, "ge"),
                 maximum=_bound(field, "le"),
+                kinds=KINDS.get(name, ()),
             )
         )
     return tuple(fields)

@@ -201,3 +201,22 @@ def test_token_analysis_shows_by_itself_like_a_games(
     after = client.get(f"/admin/studies/{study['id']}").text
     assert 'id="analysis-table"' in after and 'id="analysis-waits"' not in after
     assert "<option selected>A</option>" in after  # the first group is the baseline
+
+
+def test_the_form_marks_each_setting_with_its_kinds(client: TestClient) -> None:
+    """static/admin.js hides a setting whose kinds leave out the chosen one."""
+    import re
+
+    assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
+    page = client.get("/admin").text
+    kinds = {
+        label.strip(): kind
+        for kind, label in re.findall(
+            r'<div class="field" data-for-kind="([a-z ]+)">\s*<label>([^<]+)', page
+        )
+    }
+    assert kinds["Held-out pairs (token studies)"] == "token"
+    assert kinds["Classes (caption studies)"] == "caption"
+    assert kinds["Channel noise σ (game studies)"] == "game"
+    assert kinds["Attention checks"] == "token caption"
+    assert not any(label.startswith("Trials per participant") for label in kinds)

@@ -124,6 +124,10 @@ def test_newcomer_creates_edits_pilots_and_watches_counts(  # type: ignore[no-un
     browser.get(f"{live_server.url}/admin")
     Select(browser.find_element(By.ID, "kind")).select_by_value("caption")
     assert not browser.find_element(By.ID, "conditions-teams").is_displayed()
+    # Only the caption study's settings show: no held-out pairs, no game settings.
+    assert browser.find_element(By.ID, "classes").is_displayed()
+    for other in ("pairs", "sigma", "roles"):
+        assert not browser.find_element(By.ID, other).is_displayed(), other
     type_into(browser, "name", "Newcomer caption study")
     type_into(browser, "trials", "3")
     type_into(browser, "classes", "cat, dog, ship")
