@@ -1,6 +1,8 @@
 // The admin pages' small conveniences; every page works without them.
 // - "Add" buttons of the team picker append a group line to the groups text area.
 // - "Copy" buttons put an entry link on the clipboard.
+// - The game team picker's search box hides the teams it does not match; a metric's
+//   heading sorts the teams by it (highest first, again: lowest first).
 // - The study form shows the team pickers and the settings of the chosen kind only.
 // - The study page's counts table refreshes itself from the counts JSON every few seconds.
 // - Its lobby-and-pairs section (games between people) refreshes itself from its fragment.
@@ -29,6 +31,31 @@ document.addEventListener("click", async (event) => {
   } catch {
     button.textContent = "Select the link to copy it";
   }
+});
+
+document.addEventListener("input", (event) => {
+  const box = event.target.closest("[data-filter]");
+  if (!box) return;
+  const words = box.value.toLowerCase().split(/\s+/).filter(Boolean);
+  for (const row of document.getElementById(box.dataset.filter).tBodies[0].rows) {
+    const text = row.textContent.toLowerCase();
+    row.hidden = !words.every((word) => text.includes(word));
+  }
+});
+
+document.addEventListener("click", (event) => {
+  const button = event.target.closest("[data-sort]");
+  if (!button) return;
+  const body = button.closest("table").tBodies[0];
+  const column = Number(button.dataset.sort);
+  const value = (row) => Number(row.cells[column].dataset.value ?? Number.NEGATIVE_INFINITY);
+  const high = button.dataset.order !== "high";
+  button.dataset.order = high ? "high" : "low";
+  const rows = [...body.rows].sort((a, b) => {
+    const [x, y] = high ? [value(b), value(a)] : [value(a), value(b)];
+    return (x > y) - (x < y);
+  });
+  for (const row of rows) body.append(row);
 });
 
 function showPickers(form) {

@@ -220,3 +220,13 @@ def test_the_form_marks_each_setting_with_its_kinds(client: TestClient) -> None:
     assert kinds["Channel noise σ (game studies)"] == "game"
     assert kinds["Attention checks"] == "token caption"
     assert not any(label.startswith("Trials per participant") for label in kinds)
+
+
+def test_the_game_team_picker_is_searchable_and_sortable(client: TestClient) -> None:
+    """One column per metric (sortable by its heading), a search box (static/admin.js)."""
+    assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
+    page = client.get("/admin").text
+    picker = page.split('id="conditions-game-teams"')[1].split("</table>")[0]
+    assert 'data-filter="conditions-game-teams"' in page
+    for column, metric in enumerate(("self_in", "self_out", "caption_in", "caption_out"), 3):
+        assert f'data-sort="{column}">{metric}</button>' in picker

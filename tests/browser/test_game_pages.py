@@ -143,6 +143,18 @@ def test_a_newcomer_creates_a_game_study_with_two_groups(game_server, browser, s
     assert not browser.find_element(By.ID, "conditions-teams").is_displayed()
     picker = browser.find_element(By.ID, "conditions-game-teams").text
     assert LISTENS_AND_SPEAKS in picker and SPEAKS_2D in picker
+    assert not browser.find_element(By.ID, "pairs").is_displayed()  # a token study's setting
+    rows = "#conditions-game-teams tbody tr"
+    search = browser.find_element(By.ID, "conditions-game-search")
+    search.send_keys(SPEAKS_2D.rsplit("/", 1)[-1])
+    shown = [r.text for r in browser.find_elements(By.CSS_SELECTOR, rows) if r.is_displayed()]
+    assert len(shown) == 1 and SPEAKS_2D in shown[0]
+    search.clear()
+    search.send_keys(" ")  # an empty search shows every team again
+    browser.find_element(By.CSS_SELECTOR, '#conditions-game-teams [data-sort="3"]').click()
+    first = browser.find_elements(By.CSS_SELECTOR, rows)[0]
+    assert first.find_elements(By.CSS_SELECTOR, "td")[3].get_attribute("data-value")  # highest
+    shot("game-team-picker")
     type_into(browser, "name", "Newcomer game")
     type_into(browser, "trials", "6")
     Select(browser.find_element(By.ID, "roles")).select_by_value("listener")
