@@ -10,6 +10,7 @@ import types
 import typing
 from dataclasses import dataclass
 from typing import Annotated, Any, Literal
+from urllib.parse import urlencode
 
 from fastapi import APIRouter, Depends, Form, Query, Request
 from fastapi.responses import RedirectResponse, Response
@@ -72,6 +73,8 @@ class FormField:
     options: tuple[str, ...] = ()
     minimum: int | None = None
     maximum: int | None = None
+    kinds: tuple[str, ...] = ()
+    """The study kinds the setting applies to (the form hides it for the others); () all."""
 
     @property
     def input_id(self) -> str:
@@ -96,6 +99,25 @@ LABELS = {
     "bonus_per_point": "Bonus per point (game studies)",
 }
 """Labels where the field name alone says too little; other fields get their name."""
+GAME_ONLY = (
+    "roles",
+    "block_rounds",
+    "candidates",
+    "sigma",
+    "bonus_per_point",
+    "max_wait_s",
+    "wait_policy",
+    "waiting_pay",
+    "grace_s",
+    "dropout_policy",
+)
+KINDS = {
+    "attention_checks": ("token", "caption"),
+    "classes": ("caption",),
+    "pairs": ("token",),
+    **dict.fromkeys(GAME_ONLY, ("game",)),
+}
+"""The settings that apply to some study kinds only; the others apply to every kind."""
 INPUT_IDS = {"trials_per_participant": "trials"}
 """Element ids kept from earlier versions of the form (scripts and tests use them)."""
 FORMATS = {
@@ -145,17 +167,20 @@ def _form_fields() -> tuple[FormField, ...]:
                 label=LABELS.get(name, name.replace("_", " ").capitalize()),
                 widget=widget,
                 hint=" ".join(
-                    [*(field.description or "").replace("``", "").split(), FORMATS.get(widget, "")]
+                    [*(field.description or "").replace("`", "").split(), FORMATS.get(widget, "")]
                 ).strip(),
                 options=options,
                 minimum=_bound(field, "ge"),
                 maximum=_bound(field, "le"),
+                kinds=KINDS.get(name, ()),
             )
         )
     return tuple(fields)
 
 
 FORM_FIELDS = _form_fields()
+ERROR_LABELS = {f.name: f.label.partition(":")[0] for f in FORM_FIELDS}
+"""How an error names a field: the form's label (its first clause)."""
 
 
 ADAPT = "adapt"
@@ -349,13 +374,17 @@ def _dashboard(
     key_message: str | None = None,
     new_key: str | None = None,
 ) -> Response:
-    rows = [(s, studies.counts(session, s)) for s in studies.list_studies(session)]
+    archived = _flag(request.query_params.get("archived"))
+    rows = [(s, studies.counts(session, s)) for s in studies.list_studies(session, archived)]
     context = {
         "rows": rows,
+        "archived": archived,
+        "deleted": request.query_params.get("deleted"),
         "fields": FORM_FIELDS,
         "form": form,
         "token_teams": studies.token_teams(res),
         "game_teams": studies.game_teams(res),
+        "game_metrics": studies.GAME_METRICS,
         "error": error,
         "api_access": request.app.state.settings.api_access,
         "api_keys": api_keys.list_keys(session),
@@ -379,7 +408,7 @@ def create_from_form(
     try:
         study = studies.create_study(session, StudyCreate(**spec_args(form)), res)
     except ValidationError as exc:
-        return _dashboard(request, session, res, form, studies.describe(exc), 422)
+        return _dashboard(request, session, res, form, studies.describe(exc, ERROR_LABELS), 422)
     except ServiceError as exc:
         return _dashboard(request, session, res, form, str(exc), exc.status)
     request.app.state.open_studies.forget()
@@ -432,16 +461,26 @@ def _study_context(
         "entry": str(request.url_for("entry", slug=study.slug)),
         "token_teams": studies.token_teams(res),
         "game_teams": studies.game_teams(res),
+        "game_metrics": studies.GAME_METRICS,
         "caption_teams": studies.caption_teams(res),
+        "pilot_teams": _pilot_teams(study, res),
         "pilot_max": PILOT_MAX,
     }
-    if watch.has_people(study):
+    if study.has_people:
         context["live_games"] = watch.live_games(session, study, include_pilot)
     try:
         context["plan"] = design.plan(study, res, DESIGN_SLOTS)
     except ServiceError as exc:
         context["plan_error"] = str(exc)
     return context
+
+
+def _pilot_teams(study: Any, res: Any) -> list[studies.TeamChoice]:
+    """The teams the pilot menu offers: those a pilot of this study runs with."""
+    if study.kind not in ("token", "game"):
+        return []
+    choices = studies.token_teams(res) if study.kind == "token" else studies.game_teams(res)
+    return [t for t in choices if pilot.can_listen(study, res, t.id)]
 
 
 def _flag(value: str | None) -> bool:
@@ -465,6 +504,8 @@ def study_page(
     piloted: int | None = None,
     edited: bool = False,
     released: int | None = None,
+    copied: int | None = None,
+    cleared: int | None = None,
 ) -> Response:
     study = studies.get_study(session, study_id)
     pilots = _flag(include_pilot)
@@ -478,8 +519,16 @@ def study_page(
         piloted=piloted,
         edited=edited,
         released=released,
+        copied=copied,
+        cleared=cleared,
     )
-    # The analysis runs once its form was sent; an empty baseline means "no comparison".
+    # Like a game study's, a token study's analysis shows by itself once there are answers
+    # (the first group the baseline where there are several); an empty baseline means "no
+    # comparison".
+    answered = any(g.responses for g in context["counts"].groups.values())
+    if study.kind == "token" and baseline is None and answered:
+        baseline = study.conditions[0].name if len(study.conditions) > 1 else ""
+        context["baseline"] = baseline
     if study.kind == "token" and baseline is not None:
         try:
             result, cfg, chart = analyze_study(
@@ -555,7 +604,7 @@ def edit_settings(
     """Change the settings of a study nobody has started (the page's settings form)."""
     study = studies.get_study(session, study_id)
     try:
-        studies.update_study(session, study, spec_args(form), res)
+        studies.update_study(session, study, spec_args(form), res, ERROR_LABELS)
     except ServiceError as exc:
         session.rollback()
         context = _study_context(request, session, res, study)
@@ -610,6 +659,61 @@ def study_status(
     return RedirectResponse(f"/admin/studies/{study_id}", status_code=303)
 
 
+@router.post("/admin/studies/{study_id}/duplicate")
+def duplicate_study(
+    study_id: int, request: Request, session: SessionDep, _admin: AdminPageDep, res: ResourcesDep
+) -> Response:
+    """A copy of the study (a new slug, no participants), opened at its settings form."""
+    study = studies.get_study(session, study_id)
+    try:
+        copy = studies.duplicate_study(session, study, res)
+    except ServiceError as exc:
+        context = _study_context(request, session, res, study)
+        context["life_error"] = str(exc)
+        return _page(request, "admin_study.html", context, exc.status)
+    request.app.state.open_studies.forget()
+    return RedirectResponse(f"/admin/studies/{copy.id}?copied={study.id}#edit", status_code=303)
+
+
+@router.post("/admin/studies/{study_id}/archive")
+def archive_study(
+    study_id: int, session: SessionDep, _admin: AdminPageDep, form: FormDep
+) -> Response:
+    """Archive the study (off the list, data kept) or, with ``archived=false``, restore it."""
+    archived = _flag(form.get("archived", "true"))
+    studies.archive_study(session, studies.get_study(session, study_id), archived)
+    return RedirectResponse(f"/admin/studies/{study_id}", status_code=303)
+
+
+@router.post("/admin/studies/{study_id}/delete")
+def delete_study(
+    study_id: int,
+    request: Request,
+    session: SessionDep,
+    _admin: AdminPageDep,
+    res: ResourcesDep,
+    form: FormDep,
+) -> Response:
+    """Delete the study and all its data, once its name was typed to confirm."""
+    study = studies.get_study(session, study_id)
+    name = study.name
+    try:
+        studies.delete_study(session, study, form.get("confirm", ""))
+    except ServiceError as exc:
+        context = _study_context(request, session, res, study)
+        context["life_error"] = str(exc)
+        return _page(request, "admin_study.html", context, exc.status)
+    request.app.state.open_studies.forget()
+    return RedirectResponse(f"/admin?{urlencode({'deleted': name})}", status_code=303)
+
+
+@router.post("/admin/studies/{study_id}/clear-pilots")
+def clear_pilots(study_id: int, session: SessionDep, _admin: AdminPageDep) -> Response:
+    """Delete the study's pilot runs, its settings unchanged."""
+    cleared = studies.clear_pilots(session, studies.get_study(session, study_id))
+    return RedirectResponse(f"/admin/studies/{study_id}?cleared={cleared}#pilot", status_code=303)
+
+
 @router.post("/admin/studies/{study_id}/evaluate")
 def evaluate_team(
     study_id: int,
@@ -617,14 +721,19 @@ def evaluate_team(
     session: SessionDep,
     _admin: AdminPageDep,
     res: ResourcesDep,
-    team: Annotated[str, Form()] = "",  # optional so a missing login redirects, not 422
+    form: FormDep,
 ) -> Response:
-    """Evaluate a listener team with this caption study's labels; shows the scores."""
+    """Evaluate a listener team with this caption study's labels; shows the scores and
+    which captions were used."""
     study = studies.get_study(session, study_id)
     context = _study_context(request, session, res, study)
-    context["eval_team"] = team
+    team = form.get("team", "")
+    pilots, failed = _flag(form.get("include_pilot")), _flag(form.get("include_failed_checks"))
+    context.update(eval_team=team, eval_pilots=pilots, eval_failed=failed)
     try:
-        context["scores"] = loop.evaluate_team(session, study, res, team)
+        context["scores"] = loop.evaluate_team(session, study, res, team, 500, 0, pilots, failed)
+        texts = loop.caption_texts(session, study, pilots, failed)
+        context["eval_used"] = loop.captions_used(texts, pilots, failed)
     except ServiceError as exc:
         context["eval_error"] = str(exc)
     return _page(request, "admin_study.html", context)

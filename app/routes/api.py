@@ -20,7 +20,7 @@ from app.schemas import (
 )
 from app.services import export, loop, studies
 from app.services.analysis_view import analyze_game_study, analyze_study
-from app.services.errors import Invalid, NotFound
+from app.services.errors import Invalid
 from app.services.game import pairs, watch
 
 router = APIRouter(prefix="/api/v1/studies", tags=["studies"])
@@ -39,6 +39,7 @@ def study_public(study: Study, request: Request) -> StudyPublic:
         redirect_url=study.redirect_url,
         config=dict(study.config),
         created_at=study.created_at,
+        archived_at=study.archived_at,
         conditions=[
             ConditionPublic(
                 name=c.name,
@@ -66,8 +67,11 @@ def create(
 
 
 @router.get("")
-def list_all(request: Request, session: SessionDep, _: AdminDep) -> list[StudyPublic]:
-    return [study_public(s, request) for s in studies.list_studies(session)]
+def list_all(
+    request: Request, session: SessionDep, _: AdminDep, archived: bool = False
+) -> list[StudyPublic]:
+    """The studies, newest first; ``archived``: the archived ones instead."""
+    return [study_public(s, request) for s in studies.list_studies(session, archived)]
 
 
 @router.get("/{study_id}")
@@ -95,6 +99,47 @@ def edit(
     study = studies.update_study(session, studies.get_study(session, study_id), changes, res)
     request.app.state.open_studies.forget()
     return study_public(study, request)
+
+
+@router.post("/{study_id}/duplicate", status_code=201)
+def duplicate(
+    study_id: int, request: Request, session: SessionDep, res: ResourcesDep, _: AdminDep
+) -> StudyPublic:
+    """A copy of the study's settings and groups as a new study ("NAME (copy)", a new
+    slug, no participants), editable with PATCH until its first participant starts."""
+    copy = studies.duplicate_study(session, studies.get_study(session, study_id), res)
+    request.app.state.open_studies.forget()
+    return study_public(copy, request)
+
+
+@router.post("/{study_id}/archive")
+def archive(
+    study_id: int,
+    request: Request,
+    session: SessionDep,
+    _: AdminDep,
+    archived: Annotated[bool, Body(embed=True)] = True,
+) -> StudyPublic:
+    """Take the study off the list (``{"archived": false}``: put it back); its data stay,
+    its links work as its status says."""
+    study = studies.archive_study(session, studies.get_study(session, study_id), archived)
+    return study_public(study, request)
+
+
+@router.delete("/{study_id}", status_code=204)
+def delete(
+    study_id: int, request: Request, session: SessionDep, _: AdminDep, confirm: str = ""
+) -> Response:
+    """Delete the study with all its participants and data; ``confirm`` must be its name."""
+    studies.delete_study(session, studies.get_study(session, study_id), confirm)
+    request.app.state.open_studies.forget()
+    return Response(status_code=204)
+
+
+@router.delete("/{study_id}/pilots")
+def clear_pilots(study_id: int, session: SessionDep, _: AdminDep) -> dict[str, int]:
+    """Delete the study's pilot runs, its settings unchanged; how many were deleted."""
+    return {"deleted": studies.clear_pilots(session, studies.get_study(session, study_id))}
 
 
 @router.post("/{study_id}/status")
@@ -143,30 +188,28 @@ def export_csv(
     include_pilot: bool = False,
     include_failed_checks: bool = False,
     include_partial: bool = False,
+    excel: bool = False,
 ) -> Response:
-    """CSV of ``responses`` (one row per answered trial), ``captions`` (one row per image),
-    ``caption-texts`` (``class,text``, one row per label, as typed: the training file
-    ``protocomm train --captions`` reads; workers who failed an attention check are left
-    out unless ``include_failed_checks``), or for game studies ``rounds`` (one row per
-    played round) and ``bonuses`` (one row per worker: points and bonus, waiting and
-    pro-rata pay, for payment) and ``events`` (the log of games between people, to replay
-    them). All hold completed participants only (with their completion codes) unless
-    ``include_partial``."""
+    """CSV of ``responses`` (token studies: one row per answered trial), ``captions``
+    (caption studies: one row per image), ``caption-texts`` (``class,text``, one row per
+    label, as typed: the training file ``protocomm train --captions`` reads; workers who
+    failed an attention check are left out unless ``include_failed_checks``), or for game
+    studies ``rounds`` (one row per played round) and ``bonuses`` (one row per worker:
+    points and bonus, waiting and pro-rata pay, for payment) and, where a group pairs
+    people, ``events`` (the log of games between people, to replay them). Another name
+    answers 404 naming the study's exports. All hold completed participants only (with
+    their completion codes) unless ``include_partial``. ``excel`` starts the file with a
+    byte-order mark, so that Excel reads its UTF-8 (non-Latin captions) correctly."""
     study = studies.get_study(session, study_id)
-    if what == "caption-texts":
+    if what == "caption-texts" and study.kind == "caption":
         body = loop.caption_texts_csv(
             session, study, include_pilot, include_failed_checks, include_partial
         )
-    elif what in export.EXPORTS:
-        body = export.export_csv(session, study, what, include_pilot, include_partial)
     else:
-        raise NotFound(
-            "exports are responses.csv, captions.csv, caption-texts.csv, rounds.csv, "
-            "bonuses.csv and events.csv"
-        )
-    filename = f"study-{study.id}-{what}.csv"
+        body = export.export_csv(session, study, what, include_pilot, include_partial)
+    filename = f"study-{study.id}-{what}{'-excel' if excel else ''}.csv"
     return Response(
-        body,
+        (export.EXCEL_BOM if excel else "") + body,
         media_type="text/csv; charset=utf-8",
         headers={"Content-Disposition": f'attachment; filename="{filename}"'},
     )
@@ -206,6 +249,8 @@ def analysis_json(
         return rounds.to_json()
     if block_rounds is not None:
         raise Invalid("block_rounds applies to game studies only")
+    if study.kind == "caption":
+        raise Invalid("caption studies have no analysis; export captions.csv for their labels")
     result, _cfg, _chart = analyze_study(
         session,
         study,
@@ -226,6 +271,13 @@ def evaluate(
     """Evaluate a listener team with this caption study's labels (Caption In / Out)."""
     study = studies.get_study(session, study_id)
     scores = loop.evaluate_team(
-        session, study, res, body.team, body.trials, body.seed, body.include_pilot
+        session,
+        study,
+        res,
+        body.team,
+        body.trials,
+        body.seed,
+        body.include_pilot,
+        body.include_failed_checks,
     )
     return CaptionEvaluation(team=body.team, study_id=study.id, scores=scores)

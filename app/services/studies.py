@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import secrets
+from collections.abc import Mapping
 from dataclasses import dataclass, replace
 from typing import Any
 
@@ -10,10 +11,11 @@ from pydantic import ValidationError
 from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
-from app.models import Condition, Participant, Study, Trial
+from app.models import Condition, Pair, Participant, Study, Trial, utcnow
 from app.schemas import (
     BASELINE,
     STUDY_COLUMNS,
+    STUDY_NAME_MAX,
     ConditionCreate,
     GroupCounts,
     StudyCounts,
@@ -94,14 +96,34 @@ def _stored_condition(c: Condition) -> dict[str, Any]:
     return {"name": c.name, "team": c.team_id, "adapt": c.adapt}
 
 
-def describe(exc: ValidationError) -> str:
-    """Pydantic's errors as one sentence, e.g. "trials_per_participant: Input should be ..."."""
+def describe(exc: ValidationError, labels: Mapping[str, str] | None = None) -> str:
+    """Pydantic's errors as one sentence, e.g. "trials_per_participant must be at least 1";
+    ``labels`` names fields as a form does ("Trials per participant must be at least 1")."""
     parts = []
     for err in exc.errors():
-        where = ".".join(str(p) for p in err.get("loc", ()))
+        loc = [str(p) for p in err.get("loc", ())]
+        if loc and labels and loc[0] in labels:
+            loc[0] = labels[loc[0]]
+        where = ".".join(loc)
+        bound = _bound(err)
         message = str(err["msg"]).removeprefix("Value error, ")
-        parts.append(f"{where}: {message}" if where else message)
+        if not where:
+            parts.append(message)
+        else:
+            parts.append(f"{where} {bound}" if bound else f"{where}: {message}")
     return "; ".join(parts)
+
+
+def _bound(err: Any) -> str | None:
+    """A broken bound in words ("must be at least 1"), or None for another error."""
+    ctx = err.get("ctx") or {}
+    words = {
+        "greater_than_equal": ("ge", "must be at least {}"),
+        "less_than_equal": ("le", "must be at most {}"),
+        "string_too_short": ("min_length", "must have at least {} character(s)"),
+        "string_too_long": ("max_length", "must have at most {} characters"),
+    }.get(err["type"])
+    return words[1].format(ctx[words[0]]) if words and words[0] in ctx else None
 
 
 def started_participants(session: Session, study: Study) -> int:
@@ -116,7 +138,11 @@ def started_participants(session: Session, study: Study) -> int:
 
 
 def update_study(
-    session: Session, study: Study, changes: dict[str, Any], resources: Resources
+    session: Session,
+    study: Study,
+    changes: dict[str, Any],
+    resources: Resources,
+    labels: Mapping[str, str] | None = None,
 ) -> Study:
     """Change settings of a study nobody has started yet, validated as a new study would be.
 
@@ -124,7 +150,7 @@ def update_study(
     do not block an edit, but are deleted by it: they were drawn from the old design.
 
     Raises: Conflict once a real participant started; Invalid (nothing stored) for
-        settings a new study could not have.
+        settings a new study could not have, naming the fields by ``labels`` if given.
     """
     if started_participants(session, study):
         raise Conflict(
@@ -135,13 +161,9 @@ def update_study(
     try:
         spec = StudyCreate.model_validate(merged)
     except ValidationError as exc:
-        raise Invalid(describe(exc)) from exc
+        raise Invalid(describe(exc, labels)) from exc
     conditions = _conditions(spec, resources)  # raises Invalid before anything changes
-    pilots = select(Participant.id).where(
-        Participant.study_id == study.id, Participant.pilot.is_(True)
-    )
-    session.execute(delete(Trial).where(Trial.participant_id.in_(pilots)))
-    session.execute(delete(Participant).where(Participant.id.in_(pilots.scalar_subquery())))
+    _delete_pilots(session, study)
     _apply(study, spec)
     if _condition_keys(study.conditions) != _condition_keys(conditions):
         study.conditions.clear()
@@ -149,6 +171,58 @@ def update_study(
         study.conditions.extend(conditions)
     session.commit()
     return study
+
+
+def _delete_pilots(session: Session, study: Study) -> int:
+    """Delete the study's pilot runs (their trials, rounds, pairs and events); how many."""
+    pilots = select(Participant.id).where(
+        Participant.study_id == study.id, Participant.pilot.is_(True)
+    )
+    count = session.scalar(select(func.count()).select_from(pilots.subquery())) or 0
+    session.execute(delete(Trial).where(Trial.participant_id.in_(pilots)))
+    session.execute(delete(Participant).where(Participant.id.in_(pilots.scalar_subquery())))
+    session.execute(delete(Pair).where(Pair.study_id == study.id, Pair.pilot.is_(True)))
+    return count
+
+
+def clear_pilots(session: Session, study: Study) -> int:
+    """Delete the study's pilot runs, its settings unchanged; how many were deleted."""
+    count = _delete_pilots(session, study)
+    session.commit()
+    return count
+
+
+def duplicate_study(session: Session, study: Study, resources: Resources) -> Study:
+    """A new study with ``study``'s settings and groups, a new slug and no participants,
+    named "NAME (copy)"; its settings stay editable until its first participant starts.
+
+    Raises: Invalid where the settings are refused today (or their teams are gone).
+    """
+    settings = {**_stored_settings(study), "name": f"{study.name[: STUDY_NAME_MAX - 7]} (copy)"}
+    try:
+        spec = StudyCreate.model_validate(settings)
+    except ValidationError as exc:
+        raise Invalid(f"this study cannot be copied as it is: {describe(exc)}") from exc
+    return create_study(session, spec, resources)
+
+
+def archive_study(session: Session, study: Study, archived: bool = True) -> Study:
+    """Take the study off the studies list (or put it back); its data stay."""
+    study.archived_at = (study.archived_at or utcnow()) if archived else None
+    session.commit()
+    return study
+
+
+def delete_study(session: Session, study: Study, confirm: str) -> None:
+    """Delete the study with every participant and answer, once ``confirm`` is its name.
+
+    Raises: Invalid when ``confirm`` is not the study's name.
+    """
+    if confirm.strip() != study.name:
+        raise Invalid(f"type the study's name, {study.name!r}, to delete it and all its data")
+    session.execute(delete(Study).where(Study.id == study.id))
+    session.commit()
+    session.expunge_all()
 
 
 def _condition_keys(
@@ -226,8 +300,10 @@ def get_study_by_slug(session: Session, slug: str) -> Study:
     return study
 
 
-def list_studies(session: Session) -> list[Study]:
-    return list(session.scalars(select(Study).order_by(Study.id.desc())))
+def list_studies(session: Session, archived: bool = False) -> list[Study]:
+    """The studies, newest first: those not archived, or (``archived``) the archived ones."""
+    shown = Study.archived_at.is_not(None) if archived else Study.archived_at.is_(None)
+    return list(session.scalars(select(Study).where(shown).order_by(Study.id.desc())))
 
 
 def set_status(session: Session, study: Study, status: str) -> Study:

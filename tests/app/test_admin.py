@@ -148,3 +148,85 @@ def test_analysis_page_can_drop_workers_who_failed_a_check(
     api = client.get(f"/api/v1/studies/{study['id']}/analysis", params=params, headers=admin)
     assert api.json()["dropped_by_checks"] == scored_of_failed
     assert f"kept {api.json()['kept']} trials" in dropped
+
+
+def test_the_pages_words(client: TestClient, admin: dict[str, str]) -> None:
+    """Counts agree with their nouns, hints show no raw backticks, and a refused form names
+    its labels ("Trials per participant must be at least 1"), not pydantic's field names."""
+    assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
+    one = create_study(client, admin, trials_per_participant=4, attention_checks=1)
+    none = create_study(client, admin, trials_per_participant=1)
+    page = client.get(f"/admin/studies/{one['id']}").text
+    assert "4 trials + 1 attention check<" in page and "`" not in page
+    assert "1 trial<" in client.get(f"/admin/studies/{none['id']}").text
+    assert "`" not in client.get("/admin").text
+    created = client.post(
+        "/admin/studies",
+        data={
+            "name": "x",
+            "kind": "token",
+            "trials_per_participant": "0",
+            "conditions": "B = baseline",
+        },
+    )
+    assert created.status_code == 422
+    assert "Trials per participant must be at least 1" in created.text
+    edited = client.post(
+        f"/admin/studies/{one['id']}/settings", data={"trials_per_participant": "0"}
+    )
+    assert edited.status_code == 422
+    assert "Trials per participant must be at least 1" in edited.text
+    assert "trials_per_participant" not in edited.text.split('id="edit-error"')[1][:200]
+    api = client.patch(
+        f"/api/v1/studies/{one['id']}", json={"trials_per_participant": 0}, headers=admin
+    )
+    assert api.json()["detail"] == "trials_per_participant must be at least 1"
+
+
+def test_token_analysis_shows_by_itself_like_a_games(
+    client: TestClient, admin: dict[str, str]
+) -> None:
+    assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
+    study = create_study(
+        client,
+        admin,
+        trials_per_participant=1,
+        conditions=[{"name": "A", "baseline": True}, {"name": "B", "baseline": True}],
+    )
+    before = client.get(f"/admin/studies/{study['id']}").text
+    assert 'id="analysis-waits"' in before and 'id="analysis-table"' not in before
+    page = enter(client, study["slug"], participant="w")
+    consent_and_start(client, page)
+    answer_token_trial(client, page)
+    after = client.get(f"/admin/studies/{study['id']}").text
+    assert 'id="analysis-table"' in after and 'id="analysis-waits"' not in after
+    assert "<option selected>A</option>" in after  # the first group is the baseline
+
+
+def test_the_form_marks_each_setting_with_its_kinds(client: TestClient) -> None:
+    """static/admin.js hides a setting whose kinds leave out the chosen one."""
+    import re
+
+    assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
+    page = client.get("/admin").text
+    kinds = {
+        label.strip(): kind
+        for kind, label in re.findall(
+            r'<div class="field" data-for-kind="([a-z ]+)">\s*<label>([^<]+)', page
+        )
+    }
+    assert kinds["Held-out pairs (token studies)"] == "token"
+    assert kinds["Classes (caption studies)"] == "caption"
+    assert kinds["Channel noise σ (game studies)"] == "game"
+    assert kinds["Attention checks"] == "token caption"
+    assert not any(label.startswith("Trials per participant") for label in kinds)
+
+
+def test_the_game_team_picker_is_searchable_and_sortable(client: TestClient) -> None:
+    """One column per metric (sortable by its heading), a search box (static/admin.js)."""
+    assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
+    page = client.get("/admin").text
+    picker = page.split('id="conditions-game-teams"')[1].split("</table>")[0]
+    assert 'data-filter="conditions-game-teams"' in page
+    for column, metric in enumerate(("self_in", "self_out", "caption_in", "caption_out"), 3):
+        assert f'data-sort="{column}">{metric}</button>' in picker
