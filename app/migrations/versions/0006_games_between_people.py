@@ -23,9 +23,18 @@ def upgrade() -> None:
         "pairs",
         sa.Column("id", sa.Integer(), primary_key=True),
         sa.Column(
-            "study_id", sa.Integer(), sa.ForeignKey("studies.id", ondelete="CASCADE"), index=True
+            "study_id",
+            sa.Integer(),
+            sa.ForeignKey("studies.id", ondelete="CASCADE"),
+            nullable=False,
+            index=True,
         ),
-        sa.Column("condition_id", sa.Integer(), sa.ForeignKey("conditions.id", ondelete="CASCADE")),
+        sa.Column(
+            "condition_id",
+            sa.Integer(),
+            sa.ForeignKey("conditions.id", ondelete="CASCADE"),
+            nullable=False,
+        ),
         sa.Column("pilot", sa.Boolean(), nullable=False),
         sa.Column("number", sa.Integer(), nullable=False),
         sa.Column("state", sa.String(length=16), nullable=False),
@@ -37,7 +46,11 @@ def upgrade() -> None:
         "game_events",
         sa.Column("id", sa.Integer(), primary_key=True),
         sa.Column(
-            "study_id", sa.Integer(), sa.ForeignKey("studies.id", ondelete="CASCADE"), index=True
+            "study_id",
+            sa.Integer(),
+            sa.ForeignKey("studies.id", ondelete="CASCADE"),
+            nullable=False,
+            index=True,
         ),
         sa.Column(
             "pair_id",
