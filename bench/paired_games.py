@@ -282,7 +282,11 @@ class People:
     """Simulated people on the servers, alternating; one cookie jar each."""
 
     def __init__(self, urls: list[str]) -> None:
-        limits = httpx.Limits(max_connections=None, max_keepalive_connections=None)
+        # Idle connections are dropped before the server's keep-alive timeout (5 s), else a
+        # request can go out on a connection the server is closing (httpx.ReadError).
+        limits = httpx.Limits(
+            max_connections=None, max_keepalive_connections=None, keepalive_expiry=2.0
+        )
         self.transports = [httpx.AsyncHTTPTransport(limits=limits) for _ in urls]
         self.urls = urls
         self.count = 0
