@@ -449,20 +449,29 @@ def round_state(session: Session, run: Run, index: int) -> RoundState:
 
 def mark_read(session: Session, run: Run, index: int) -> None:
     """The listener's page shows the partner's message: the speaker may see that they are
-    reading (logged once per round)."""
+    reading (logged once per round; shown before: nothing to tell)."""
+    _log_once(session, run, "read", index)
+
+
+def _log_once(
+    session: Session, run: Run, kind: str, index: int, data: dict[str, Any] | None = None
+) -> None:
+    """Log the pair's ``kind`` of round ``index`` unless it is logged already (a repeat
+    changes nothing), commit and tell both seats."""
     try:
         log_event(
             session.connection(),
             run.study.id,
-            "read",
+            kind,
             utcnow(),
             pair_id=run.pair_id,
             participant_id=run.id,
             round_index=index,
-            once=f"read:{index}",
+            once=f"{kind}:{index}",
+            data=data,
         )
         session.commit()
-    except IntegrityError:  # shown before: nothing to tell
+    except IntegrityError:
         session.rollback()
         return
     announcer.announce(_seats(session, run))
@@ -494,24 +503,8 @@ def play(
 
 
 def _send(session: Session, run: Run, index: int, text: str) -> None:
-    connection = session.connection()
-    try:
-        log_event(
-            connection,
-            run.study.id,
-            "message",
-            utcnow(),
-            pair_id=run.pair_id,
-            participant_id=run.id,
-            round_index=index,
-            once=f"message:{index}",
-            data={"text": text},
-        )
-        session.commit()
-    except IntegrityError:  # a second send of the round's message: the first stands
-        session.rollback()
-        return
-    announcer.announce(_seats(session, run))
+    """The round's message (a second send changes nothing: the first stands)."""
+    _log_once(session, run, "message", index, {"text": text})
 
 
 def _pick(
