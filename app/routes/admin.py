@@ -659,6 +659,15 @@ def study_status(
     return RedirectResponse(f"/admin/studies/{study_id}", status_code=303)
 
 
+def _life_refused(
+    request: Request, session: Any, res: Any, study: Any, exc: ServiceError
+) -> Response:
+    """The study page again, saying why a duplicate or a delete was refused."""
+    context = _study_context(request, session, res, study)
+    context["life_error"] = str(exc)
+    return _page(request, "admin_study.html", context, exc.status)
+
+
 @router.post("/admin/studies/{study_id}/duplicate")
 def duplicate_study(
     study_id: int, request: Request, session: SessionDep, _admin: AdminPageDep, res: ResourcesDep
@@ -668,9 +677,7 @@ def duplicate_study(
     try:
         copy = studies.duplicate_study(session, study, res)
     except ServiceError as exc:
-        context = _study_context(request, session, res, study)
-        context["life_error"] = str(exc)
-        return _page(request, "admin_study.html", context, exc.status)
+        return _life_refused(request, session, res, study, exc)
     request.app.state.open_studies.forget()
     return RedirectResponse(f"/admin/studies/{copy.id}?copied={study.id}#edit", status_code=303)
 
@@ -700,9 +707,7 @@ def delete_study(
     try:
         studies.delete_study(session, study, form.get("confirm", ""))
     except ServiceError as exc:
-        context = _study_context(request, session, res, study)
-        context["life_error"] = str(exc)
-        return _page(request, "admin_study.html", context, exc.status)
+        return _life_refused(request, session, res, study, exc)
     request.app.state.open_studies.forget()
     return RedirectResponse(f"/admin?{urlencode({'deleted': name})}", status_code=303)
 
