@@ -129,7 +129,7 @@ def test_a_study_from_creation_to_its_responses_and_analysis(
     assert sum(g["samples"] for g in result["groups"].values()) == 4
     assert set(result["groups"]) <= {"BERT", "T"}
     captions = admin.create_study(name="Captions", kind="caption", trials_per_participant=2)
-    with pytest.raises(pc.InvalidRequest, match="this study has no captions yet"):
+    with pytest.raises(pc.InvalidRequest, match="this study has no captions to evaluate with yet"):
         admin.evaluate(captions.id, teams["zero-shot"], trials=10)
     assert admin.export_rows(captions.id, "caption-texts") == []
     assert admin.set_status(study.id, "closed").status == "closed"

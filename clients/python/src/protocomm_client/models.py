@@ -64,13 +64,21 @@ class SpeakerMap:
 
 @dataclass(frozen=True)
 class Condition:
-    """A study's group: the baseline, or a team at a checkpoint."""
+    """A study's group: the baseline, a team at a checkpoint, or people who play each other
+    (``partner`` "human"; ``fallback`` "team" or "baseline" says who plays in their place)."""
 
     name: str
     source: str
     team_id: str | None
     team_sha256: str | None
     adapt: bool = False
+    partner: str = "agent"
+    fallback: str | None = None
+
+    @classmethod
+    def from_json(cls, body: dict[str, Any]) -> Condition:
+        # Fields a newer service adds are left out, so this client keeps reading its studies.
+        return cls(**{k: body[k] for k in cls.__dataclass_fields__ if k in body})
 
 
 @dataclass(frozen=True)
@@ -95,7 +103,7 @@ class Study:
     def from_json(cls, body: dict[str, Any]) -> Study:
         values = {k: body[k] for k in cls.__dataclass_fields__ if k in body}
         values["created_at"] = datetime.fromisoformat(body["created_at"])
-        values["conditions"] = [Condition(**c) for c in body["conditions"]]
+        values["conditions"] = [Condition.from_json(c) for c in body["conditions"]]
         return cls(**values)
 
 
