@@ -31,7 +31,7 @@ from app.services.game import pairs
 from app.services.game.live import announcer
 from app.services.participation import runs
 
-router = APIRouter(tags=["participant"])
+router = APIRouter(tags=["participant"], include_in_schema=False)  # a page's, as theirs are
 
 HEARTBEAT_S = 5.0
 """How often an open stream renews the participant's sign of life (and sends a comment)."""
