@@ -38,6 +38,9 @@ HEARTBEAT_S = 5.0
 LIVE_STATES = ("lobby", "task")
 CLOSED = "study closed"
 """A tick's state when the study has closed: the stream says so and ends."""
+FOLLOWS_NOTHING = "nothing to follow"
+"""A tick's state when the participant neither waits nor plays a person (an agent game, a
+token study, a finished run): the stream sends what it has and ends."""
 DUE_MARGIN_S = 0.05
 
 
@@ -70,7 +73,8 @@ def _tick(
         pairs.keep_going(session, run, res)
         run = runs.by_token(session, token)
         events = pairs.events_after(session, run.id, run.pair_id, after)
-        return _Tick(run.id, run.pair_id, run.state, events, pairs.next_due_s(session, run))
+        state = run.state if pairs.follows_live(run) else FOLLOWS_NOTHING
+        return _Tick(run.id, run.pair_id, state, events, pairs.next_due_s(session, run))
 
 
 def _news(sessions: sessionmaker[Session], tick: _Tick, after: int) -> list[pairs.Announced]:

@@ -315,3 +315,13 @@ def test_a_page_that_waits_for_an_answer_keeps_its_player_live(client: TestClien
             assert ahead > pairs.ANSWER_S - 10
         else:  # the listener waits for the message: its page refreshes itself
             assert ahead <= 1
+
+
+def test_a_page_with_nothing_to_follow_gets_no_stream(client: TestClient) -> None:
+    """The event stream is for waiting and playing a person: a participant of an agent
+    group (or one who finished) gets 204, which tells EventSource not to come back."""
+    study = create_game(client, ADMIN, conditions=[{"name": "agent", "team": LISTENS_AND_SPEAKS}])
+    page = arrive(client, study["slug"], "A")
+    assert participant(client, page).state == "task"
+    assert client.get(f"{page}/events").status_code == 204
+    assert client.head(f"{page}/events").status_code == 204

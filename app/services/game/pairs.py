@@ -426,6 +426,13 @@ class RoundState:
     """The listener has seen the message (their page showed it)."""
 
 
+def follows_live(run: Run) -> bool:
+    """The participant waits in the lobby or plays their partner: their pages follow the
+    event stream (an agent game, or the fallback after a takeover, has nothing to follow)."""
+    playing = run.state == "task" and run.pair_id is not None and run.outcome != "takeover"
+    return run.state == "lobby" or playing
+
+
 def plays_a_person(run: Run, trial: TrialContent) -> bool:
     """A round against the partner (not the fallback after a takeover)."""
     return run.pair_id is not None and run.outcome != "takeover"
