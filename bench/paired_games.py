@@ -306,6 +306,40 @@ def load() -> str:
     return f"load {os.getloadavg()[0]:.1f}"
 
 
+def cpu_seconds(servers: list[LiveServer]) -> dict[str, float]:
+    """CPU seconds used so far: the servers' process trees, PostgreSQL's and Redis's
+    processes (every database's, as /proc shows them), and this client."""
+    tick = os.sysconf("SC_CLK_TCK")
+    parent, used, name = {}, {}, {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        with contextlib.suppress(OSError, ValueError, IndexError):
+            text = stat.read_text()
+            pid, rest = int(text.split(" ", 1)[0]), text[text.rindex(")") + 2 :].split()
+            name[pid] = text[text.index("(") + 1 : text.rindex(")")]
+            parent[pid], used[pid] = int(rest[1]), (int(rest[11]) + int(rest[12])) / tick
+    roots = {s.process.pid for s in servers if s.process is not None}
+
+    def in_servers(pid: int) -> bool:
+        while pid > 1:
+            if pid in roots:
+                return True
+            pid = parent.get(pid, 0)
+        return False
+
+    return {
+        "servers": sum(t for pid, t in used.items() if in_servers(pid)),
+        "postgres": sum(t for pid, t in used.items() if name[pid].startswith("postgres")),
+        "redis": sum(t for pid, t in used.items() if name[pid].startswith("redis")),
+        "client": time.process_time(),
+    }
+
+
+def cpu_per_round(before: dict[str, float], after: dict[str, float], rounds: int) -> str:
+    """CPU milliseconds per played round, by part, between two ``cpu_seconds``."""
+    parts = [f"{k} {(after[k] - before[k]) / max(rounds, 1) * 1000:.1f}" for k in before]
+    return "CPU ms per round: " + ", ".join(parts)
+
+
 # --- the phases ------------------------------------------------------------------------------
 
 
@@ -501,8 +535,10 @@ async def run(args: argparse.Namespace, url: str, folder: Path, dirs: tuple[Path
         drop = create_study(a.url, "bench dropouts", args.rounds, args.max_wait, args.grace)
 
         print(f"\n== lone pair: {args.rounds} rounds; {load()} ==")
+        cpu = cpu_seconds([a, b])
         alone = await lone_pair(people, lone, args.rounds)
         report_play("lone", alone)
+        print("  " + cpu_per_round(cpu, cpu_seconds([a, b]), args.rounds))
 
         n = args.participants + args.odd
         print(f"\n== arrival burst: {n} people within {args.arrive_s:g} s; {load()} ==")
@@ -531,6 +567,7 @@ async def run(args: argparse.Namespace, url: str, folder: Path, dirs: tuple[Path
         print(f"\n== play: {len(games)} pairs x {args.rounds} rounds at once; {load()} ==")
         st = PlayStats()
         t0 = time.perf_counter()
+        cpu = cpu_seconds([a, b])
         await asyncio.gather(
             *(
                 play_pair(x, y, args.rounds, np.random.default_rng(i), st)
@@ -539,6 +576,7 @@ async def run(args: argparse.Namespace, url: str, folder: Path, dirs: tuple[Path
         )
         print(f"  played in {time.perf_counter() - t0:.1f} s; {load()}")
         report_play("crowd", st)
+        print("  " + cpu_per_round(cpu, cpu_seconds([a, b]), args.rounds * len(games)))
         lobby = lobby_figures(url, "burst-", args.max_wait)
         print("  lobby: " + ", ".join(f"{k} {v:.3g}" for k, v in lobby.items()))
         ratio = (np.mean(alone.pauses) / 2 + np.mean(st.overheads) / 2) / (

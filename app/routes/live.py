@@ -68,13 +68,13 @@ def _tick(
         run = runs.by_token(session, token)
         if run.study.status == "closed":  # nothing falls due in a closed study
             return _Tick(run.id, run.pair_id, CLOSED, [], None)
-        if beat:
-            pairs.touch(session, run)
-        pairs.keep_going(session, run, res)
-        run = runs.by_token(session, token)
+        kept = pairs.keep_going(session, run, res, note_life=beat)
+        if kept.changed:
+            run = runs.by_token(session, token)
         events = pairs.events_after(session, run.id, run.pair_id, after)
         state = run.state if pairs.follows_live(run) else FOLLOWS_NOTHING
-        return _Tick(run.id, run.pair_id, state, events, pairs.next_due_s(session, run))
+        due_s = pairs.next_due_s(session, run, kept.seats)
+        return _Tick(run.id, run.pair_id, state, events, due_s)
 
 
 def _news(sessions: sessionmaker[Session], tick: _Tick, after: int) -> list[pairs.Announced]:

@@ -135,8 +135,12 @@ def _current_page(request: Request, session: Session, p: Run, settings: Settings
         return _page(request, f"{p.state}.html", {**base, "texts": texts})
     if p.state == "declined":
         return _page(request, "declined.html", base)
+    seats = None
     if p.state == "lobby" or p.pair_id is not None:  # a person waits, or plays a person
-        p = base["p"] = _kept_going(request, session, p)
+        kept = pairs.keep_going(session, p, request.app.state.resources, note_life=False)
+        if kept.changed:
+            p = base["p"] = runs.by_token(session, p.token)
+        seats = kept.seats
         if p.state == "done":
             return _done_page(request, session, p, base)
         if p.state == "lobby":
@@ -145,16 +149,8 @@ def _current_page(request: Request, session: Session, p: Run, settings: Settings
     if trial is None:  # all answered between requests
         return _done_page(request, session, p, base)
     if p.study.kind == "game":
-        return _round_page(request, session, p, trial, settings.max_caption_chars)
+        return _round_page(request, session, p, trial, settings.max_caption_chars, seats=seats)
     return _trial_page(request, p, trial, settings.max_label_chars)
-
-
-def _kept_going(request: Request, session: Session, p: Run) -> Run:
-    """A page is a sign of life: note it, do what is due (pairing, a partner who left), and
-    read the run again."""
-    pairs.touch(session, p)
-    pairs.keep_going(session, p, request.app.state.resources)
-    return runs.by_token(session, p.token)
 
 
 def _live(session: Session, p: Run) -> dict[str, Any]:
@@ -234,9 +230,11 @@ def _round_page(
     error: str | None = None,
     message: str = "",
     status: int = 200,
+    seats: pairs.Seats | None = None,
 ) -> Response:
     """A game round: the participant describes the marked picture, or picks the one the
-    agent's message (a map, and for 3-D tokens its nearest words) refers to."""
+    agent's message (a map, and for 3-D tokens its nearest words) refers to (``seats``: the
+    pair as this request read it, in a round against a person)."""
     context = _task_context(p, trial, max_chars, error)
     done = context["number"] - 1
     context["new_role"] = done > 0 and p.trials[done - 1].role != trial.role
@@ -249,7 +247,7 @@ def _round_page(
     )
     context["message"] = message
     if pairs.plays_a_person(p, trial):
-        return _person_round_page(request, session, p, trial, context, status)
+        return _person_round_page(request, session, p, trial, context, status, seats)
     if trial.role == "speaker":
         assert trial.target_image is not None
         context["target"] = trial.image_ids.index(trial.target_image)
@@ -265,17 +263,18 @@ def _person_round_page(
     trial: TrialContent,
     context: dict[str, Any],
     status: int,
+    seats: pairs.Seats | None,
 ) -> Response:
     """A round against the partner: the speaker writes, then waits for the pick; the listener
     waits for the message, then picks. Waiting pages follow the event stream (or refresh)."""
     index = context["number"] - 1
-    state = pairs.round_state(session, p, index)
+    state = pairs.round_state(session, p, index, seats)
     if trial.role == "listener" and state.message is not None and not state.read:
         pairs.mark_read(session, p, index)
     context.update(_live(session, p), sent=state.message, partner_away=state.partner_away)
     context["read"] = state.read
-    if (trial.role == "speaker") == (state.message is None):  # a form: the answer is theirs
-        pairs.expect_answer(session, p)
+    # The page is the participant's sign of life; a form (the answer is theirs) for longer.
+    pairs.touch(session, p, answer=(trial.role == "speaker") == (state.message is None))
     if trial.role == "speaker":
         assert trial.target_image is not None
         context["target"] = trial.image_ids.index(trial.target_image)
@@ -304,7 +303,7 @@ def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) ->
         # if the partner is away (it moves on by its Next button only).
         state = pairs.round_state(session, p, shown.number - 1)
         context.update(_live(session, p), partner_away=state.partner_away)
-        pairs.expect_answer(session, p)
+        pairs.touch(session, p, answer=True)
     return _page(request, "game_feedback.html", context)
 
 

@@ -307,13 +307,11 @@ def _play_people(
     then play the pairs round by round."""
     settings = pairs.people_settings(study.config)
     for run in waiting:  # each one's page: a sign of life, and the lobby pairs whom it can
-        pairs.touch(session, run)
         pairs.keep_going(session, run, res)
     fresh = [runs.by_token(session, run.token) for run in waiting]
     for run in fresh:
         if run.state == "lobby":  # nobody left to pair with: the wait runs out
             _date_back(session, run, lobby_at=settings.max_wait_s)
-            pairs.touch(session, run)
             pairs.keep_going(session, run, res)
             run = runs.by_token(session, run.token)
             if run.state == "task":  # the fallback team
@@ -353,7 +351,6 @@ class _Game:
         seats = [runs.by_token(session, run.token) for run in self.seats]
         for run in seats:  # heartbeats, and whatever is due
             if self.leaver is None or run.id != self.seats[self.leaver].id:
-                pairs.touch(session, run)
                 pairs.keep_going(session, run, res)
         seats = [runs.by_token(session, run.token) for run in seats]
         if any(run.state != "task" for run in seats):
@@ -391,7 +388,6 @@ class _Game:
         gone = seats[self.leaver]
         _date_back(session, gone, live_at=pairs.LIVE_S + settings.grace_s + 1)
         stays = seats[1 - self.leaver]
-        pairs.touch(session, stays)
         pairs.keep_going(session, runs.by_token(session, stays.token), res)
 
     def _after(

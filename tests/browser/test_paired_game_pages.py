@@ -17,7 +17,11 @@ from pathlib import Path
 
 import pytest
 from game_fixtures import LISTENS_AND_SPEAKS, GameServer
-from selenium.common.exceptions import TimeoutException, WebDriverException
+from selenium.common.exceptions import (
+    StaleElementReferenceException,
+    TimeoutException,
+    WebDriverException,
+)
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
 from selenium.webdriver.remote.webelement import WebElement
@@ -64,7 +68,14 @@ def screen_name(driver: WebDriver) -> str:
 
 
 def heading(driver: WebDriver) -> str:
-    return str(driver.find_element(By.TAG_NAME, "h1").text)
+    """The page's heading; read again if the page was replaced meanwhile (both seats'
+    ``paired`` events may arrive apart, and the page follows each)."""
+    for _ in range(5):
+        try:
+            return str(driver.find_element(By.TAG_NAME, "h1").text)
+        except StaleElementReferenceException:
+            continue
+    raise AssertionError("the page kept changing under its heading")
 
 
 SENT, READING = "Message sent", "Your partner is reading your message"

@@ -33,7 +33,7 @@ the pages' event stream resumes from (app.routes.live).
 from __future__ import annotations
 
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
 from typing import Any
 
@@ -165,17 +165,13 @@ def last_seq(session: Session, run: Run) -> int:
 # --- presence ------------------------------------------------------------------------------------
 
 
-def touch(session: Session, run: Run, now: datetime | None = None) -> None:
-    """Note a sign of life of a participant who waits or plays a person (committed)."""
+def touch(session: Session, run: Run, answer: bool = False) -> None:
+    """Note a sign of life of a participant who waits or plays a person (committed).
+    ``answer``: the page shown asks for an answer, so it counts ``ANSWER_S`` longer."""
     if run.state == "lobby" or (run.pair_id is not None and run.state == "task"):
-        stamp = now or utcnow()
+        stamp = utcnow() + timedelta(seconds=ANSWER_S if answer else 0)
         session.connection().execute(update(_P).where(_P.c.id == run.id).values(live_at=stamp))
         session.commit()
-
-
-def expect_answer(session: Session, run: Run) -> None:
-    """The page shown asks for an answer: live until ``ANSWER_S`` from now (committed)."""
-    touch(session, run, utcnow() + timedelta(seconds=ANSWER_S))
 
 
 def closed(session: Session, run_id: int) -> None:
@@ -194,16 +190,86 @@ def _aware(moment: datetime) -> datetime:
 # --- keeping games going -----------------------------------------------------------------------
 
 
-def keep_going(session: Session, run: Run, res: Resources) -> None:
+@dataclass(frozen=True)
+class Seat:
+    """One seat of a pair as :func:`seats_of` reads it."""
+
+    id: int
+    live_at: datetime | None
+    state: str
+    noted_away: bool
+    """The pair's log says this person is away (their latest away/back event is an away)."""
+
+    @property
+    def away_since(self) -> datetime:
+        return _away_since(self.live_at)
+
+
+@dataclass(frozen=True)
+class Seats:
+    """A pair's state and both seats' presence, read in one query."""
+
+    pair_state: str
+    me: Seat
+    partner: Seat | None
+
+
+_PRESENCE = (
+    select(_E.c.kind)
+    .where(
+        _E.c.pair_id == _P.c.pair_id,
+        _E.c.participant_id == _P.c.id,
+        _E.c.kind.in_(("away", "back")),
+    )
+    .order_by(_E.c.id.desc())
+    .limit(1)
+    .correlate(_P)
+    .scalar_subquery()
+)
+
+
+def seats_of(connection: Connection, run: Run) -> Seats:
+    """``run``'s pair: its state, and each seat's last sign of life and noted presence."""
+    rows = connection.execute(
+        select(_P.c.id, _P.c.live_at, _P.c.state, _PAIRS.c.state.label("pair_state"), _PRESENCE)
+        .join_from(_P, _PAIRS, _PAIRS.c.id == _P.c.pair_id)
+        .where(_P.c.pair_id == run.pair_id)
+    ).all()
+    seats = {int(r.id): Seat(int(r.id), r.live_at, str(r.state), r[4] == "away") for r in rows}
+    partner = next((seat for pid, seat in seats.items() if pid != run.id), None)
+    return Seats(str(rows[0].pair_state), seats[run.id], partner)
+
+
+@dataclass(frozen=True)
+class Kept:
+    """What :func:`keep_going` did: ``changed``, the run may have changed (read it again);
+    else ``seats``, the pair as it is now (None: not in a pair)."""
+
+    changed: bool
+    seats: Seats | None = None
+
+
+def keep_going(session: Session, run: Run, res: Resources, note_life: bool = True) -> Kept:
     """Whatever is due for this participant now: pair them or apply the wait policy (in the
     lobby), tell them their partner is away or back, or apply the dropout policy. Called on
-    every page and on the event stream's ticks, so nobody waits on anything that is due."""
+    every page and on the event stream's ticks, so nobody waits on anything that is due.
+
+    The call is the participant's sign of life: noted here (``note_life``; in the lobby
+    always, before pairing), or by the caller's :func:`touch` once its page knows whether it
+    asks for an answer. A playing participant's is noted after the checks, in a transaction
+    of its own: a pair's row lock is never taken while holding a participant's."""
     if run.state == "lobby":
+        touch(session, run)
         study = _study(session, run)
         if not _pair_up(session, study, run, res):
             _check_wait(session, study, run, res)
-    elif run.state == "task" and run.pair_id is not None:
-        _check_partner(session, run, res)
+        return Kept(changed=True)
+    if run.state != "task" or run.pair_id is None:
+        return Kept(changed=False)
+    kept = _check_partner(session, run, res)
+    if note_life:
+        touch(session, run)
+    return kept
 
 
 def _study(session: Session, run: Run) -> Study:
@@ -438,7 +504,9 @@ def plays_a_person(run: Run, trial: TrialContent) -> bool:
     return run.pair_id is not None and run.outcome != "takeover"
 
 
-def round_state(session: Session, run: Run, index: int) -> RoundState:
+def round_state(session: Session, run: Run, index: int, seats: Seats | None = None) -> RoundState:
+    """Round ``index`` between the pair as its pages show it (``seats``: the pair as just
+    read, else read here)."""
     connection = session.connection()
     logged = dict(
         connection.execute(
@@ -448,8 +516,8 @@ def round_state(session: Session, run: Run, index: int) -> RoundState:
         ).all()
     )
     text = logged.get(f"message:{index}")
-    partner = _partner(connection, run)
-    away = partner is not None and _away_since(partner.live_at) <= utcnow()
+    partner = (seats or seats_of(connection, run)).partner
+    away = partner is not None and partner.away_since <= utcnow()
     message = None if text is None else str(text["text"])
     return RoundState(message, away, read=f"read:{index}" in logged)
 
@@ -658,14 +726,6 @@ def _seats(session: Session, run: Run) -> list[int]:
     return [int(r.id) for r in found]
 
 
-def _partner(connection: Connection, run: Run) -> Any:
-    return connection.execute(
-        select(_P.c.id, _P.c.live_at, _P.c.state).where(
-            _P.c.pair_id == run.pair_id, _P.c.id != run.id
-        )
-    ).one_or_none()
-
-
 def _away_since(live_at: datetime | None) -> datetime:
     if live_at is None:
         return utcnow()
@@ -674,8 +734,8 @@ def _away_since(live_at: datetime | None) -> datetime:
 
 def partner_left(session: Session, run: Run) -> bool:
     """The partner went away and has not come back (as the event log says)."""
-    partner = _partner(session.connection(), run)
-    return partner is not None and _noted_away(session.connection(), run, int(partner.id))
+    partner = seats_of(session.connection(), run).partner
+    return partner is not None and partner.noted_away
 
 
 def _noted_away(connection: Connection, run: Run, pid: int) -> bool:
@@ -704,42 +764,39 @@ def _log_presence(session: Session, run: Run, pid: int, kind: str, now: datetime
     announcer.announce(_seats(session, run))
 
 
-def _check_partner(session: Session, run: Run, res: Resources) -> None:
-    connection = session.connection()
-    state = connection.execute(
-        select(_PAIRS.c.state).where(_PAIRS.c.id == run.pair_id)
-    ).scalar_one()
-    partner = _partner(connection, run)
-    if state != "playing" or partner is None:
-        session.commit()
-        return
+def _check_partner(session: Session, run: Run, res: Resources) -> Kept:
+    """The presence checks of a playing participant, who has just shown a sign of life: one
+    read when nothing is due (the usual case), the log and the policy when something is."""
+    seats = seats_of(session.connection(), run)
+    me, partner = seats.me, seats.partner
+    if seats.pair_state != "playing" or partner is None:
+        return Kept(changed=False, seats=seats)
     now = utcnow()
     # This participant's own return first: whoever comes back says so at once, rather than
     # when the partner's page next looks.
-    live_at = connection.execute(select(_P.c.live_at).where(_P.c.id == run.id)).scalar_one()
-    if now < _away_since(live_at) and _noted_away(connection, run, run.id):
-        _log_presence(session, run, run.id, "back", now)
-    away_since = _away_since(partner.live_at)
-    noted_away = _noted_away(session.connection(), run, int(partner.id))
-    if now < away_since:
-        if noted_away:
-            _log_presence(session, run, int(partner.id), "back", now)
-        else:
-            session.commit()
-        return
-    if not noted_away:
-        _log_presence(session, run, int(partner.id), "away", now)
+    if me.noted_away:
+        _log_presence(session, run, me.id, "back", now)
+        me = replace(me, noted_away=False)
+    if now < partner.away_since:
+        if partner.noted_away:
+            _log_presence(session, run, partner.id, "back", now)
+            partner = replace(partner, noted_away=False)
+        return Kept(changed=False, seats=replace(seats, me=me, partner=partner))
+    if not partner.noted_away:
+        _log_presence(session, run, partner.id, "away", now)
+        partner = replace(partner, noted_away=True)
     grace = people_settings(_study(session, run).config).grace_s
-    if now >= away_since + timedelta(seconds=grace):
-        _partner_gone(session, run, int(partner.id), res)
-    else:
-        session.commit()
+    if now >= partner.away_since + timedelta(seconds=grace):
+        _partner_gone(session, run, partner.id, res)
+        return Kept(changed=True)
+    return Kept(changed=False, seats=replace(seats, me=me, partner=partner))
 
 
-def next_due_s(session: Session, run: Run) -> float | None:
+def next_due_s(session: Session, run: Run, seats: Seats | None = None) -> float | None:
     """Seconds until something falls due for this participant that no announcement will
     tell: the lobby's wait ends, the partner's sign of life lapses (away), the grace period
-    ends. The event stream looks again then rather than at its next timer tick."""
+    ends. The event stream looks again then rather than at its next timer tick. ``seats``:
+    the pair as just read, else read here."""
     connection = session.connection()
     now = utcnow()
     if run.state == "lobby":
@@ -747,11 +804,11 @@ def next_due_s(session: Session, run: Run) -> float | None:
         return seconds_left(_study(session, run), lobby_at)
     if run.state != "task" or run.pair_id is None:
         return None
-    partner = _partner(connection, run)
+    partner = (seats or seats_of(connection, run)).partner
     if partner is None or partner.state != "task":
         return None
-    due = _away_since(partner.live_at)
-    if _noted_away(connection, run, int(partner.id)):
+    due = partner.away_since
+    if partner.noted_away:
         due += timedelta(seconds=people_settings(_study(session, run).config).grace_s)
     return max(0.0, (due - now).total_seconds())
 
