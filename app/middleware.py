@@ -40,6 +40,7 @@ NEVER_FRAMED = [
     (b"content-security-policy", b"frame-ancestors 'none'"),
     (b"x-frame-options", b"DENY"),  # for browsers without CSP level 2
 ]
+PRESENCE_SUFFIX = "/presence"
 FRAMABLE_PREFIXES = ("/s/", "/p/", "/static/")
 """The participant pages (entry, preview, the run) and what they load: MTurk shows an
 ExternalQuestion HIT inside a frame on its worker site."""
@@ -202,16 +203,22 @@ class ForwardedHeaders:
         await self.proxy(scope, receive, send)  # type: ignore[arg-type]
 
 
+def _framed_by(sources: list[str]) -> list[tuple[bytes, bytes]]:
+    unique = list(dict.fromkeys(sources))
+    return [(b"content-security-policy", b"frame-ancestors " + " ".join(unique).encode())]
+
+
 class SecurityHeaders:
     """nosniff, no Referer (participant tokens sit in URLs) and framing rules (clickjacking):
-    participant pages may be framed by ``frame_ancestors`` only, every other page by nobody."""
+    participant pages may be framed by ``frame_ancestors`` only, every other page by nobody;
+    a game page's presence frame (``/p/TOKEN/presence``) by the page itself too."""
 
     def __init__(self, app: ASGIApp, frame_ancestors: list[str]) -> None:
         self.app = app
-        framable = [
-            (b"content-security-policy", b"frame-ancestors " + " ".join(frame_ancestors).encode())
-        ]
-        self.framable = SECURITY_HEADERS + framable
+        self.framable = SECURITY_HEADERS + _framed_by(frame_ancestors)
+        self.self_framed = SECURITY_HEADERS + _framed_by(
+            [s for s in frame_ancestors if s != "'none'"] + ["'self'"]
+        )
         self.never_framed = SECURITY_HEADERS + NEVER_FRAMED
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -220,6 +227,8 @@ class SecurityHeaders:
             return
         path: str = scope["path"]
         extra = self.framable if path.startswith(FRAMABLE_PREFIXES) else self.never_framed
+        if path.startswith("/p/") and path.endswith(PRESENCE_SUFFIX):
+            extra = self.self_framed
 
         async def with_headers(message: Message) -> None:
             if message["type"] == "http.response.start":

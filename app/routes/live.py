@@ -25,6 +25,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response, StreamingResponse
 from sqlalchemy.orm import Session, sessionmaker
 
+from app.deps import SessionDep
 from app.services.assets.resources import Resources
 from app.services.errors import Invalid
 from app.services.game import pairs
@@ -155,3 +156,32 @@ async def events(
 
     headers = {"Cache-Control": "no-store", "X-Accel-Buffering": "no"}
     return StreamingResponse(stream(), media_type="text/event-stream", headers=headers)
+
+
+PRESENCE_REFRESH_S = 5
+"""How often the presence frame of a page without JavaScript looks again."""
+
+
+@router.get("/p/{token}/presence")
+def presence(token: str, request: Request, session: SessionDep) -> Response:
+    """For a page without JavaScript that asks for an answer (it cannot refresh: typing
+    would be lost): a small frame that refreshes itself, says whether the partner is here,
+    counts as the participant's sign of life, and offers the way on once the game changed
+    (the partner left and the policy applied)."""
+    run = runs.by_token(session, token)
+    kept = pairs.keep_going(session, run, request.app.state.resources, note_life=False)
+    if kept.changed:
+        run = runs.by_token(session, token)
+    here = None  # None: the game changed, the page should move on
+    seats = kept.seats
+    playing = seats is not None and seats.pair_state == "playing" and run.state == "task"
+    if seats is not None and playing and run.study.status != "closed":
+        pairs.touch(session, run)
+        here = not seats.partner_away
+    context = {"p": run, "here": here, "refresh_s": PRESENCE_REFRESH_S}
+    return request.app.state.templates.TemplateResponse(
+        request=request,
+        name="game_presence.html",
+        context=context,
+        headers={"Cache-Control": "no-store"},
+    )

@@ -325,3 +325,46 @@ def test_a_page_with_nothing_to_follow_gets_no_stream(client: TestClient) -> Non
     assert participant(client, page).state == "task"
     assert client.get(f"{page}/events").status_code == 204
     assert client.head(f"{page}/events").status_code == 204
+
+
+PRESENCE = re.compile(r'<iframe class="presence" id="presence-frame" src="(/p/[^"]+/presence)"')
+
+
+def test_a_page_without_javascript_is_told_in_its_frame_that_the_partner_left(
+    client: TestClient,
+) -> None:
+    """A form page cannot refresh without JavaScript: its presence frame (in <noscript>)
+    refreshes itself, keeps its player live, says whether the partner is here, and once the
+    dropout policy applied offers the way on; the page itself may frame it."""
+    study = people_study(client, dropout_policy="end", grace_s=5)
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    html_a, html_b = client.get(page_a).text, b.get(page_b).text
+    speaker, s_page, s_html = (
+        (client, page_a, html_a) if "Tell your partner" in html_a else (b, page_b, html_b)
+    )
+    listener, l_page, l_html = (
+        (b, page_b, html_b) if speaker is client else (client, page_a, html_a)
+    )
+    frame = PRESENCE.search(s_html)  # the speaker's form: a frame
+    assert frame and frame.group(1) == f"{s_page}/presence"
+    assert PRESENCE.search(l_html) is None  # the listener's waiting page refreshes itself
+    shown = speaker.get(frame.group(1))
+    assert shown.status_code == 200
+    assert "Your partner is here" in shown.text and 'http-equiv="refresh"' in shown.text
+    assert "'self'" in shown.headers["content-security-policy"]
+    before = participant(speaker, s_page).live_at
+    _age(speaker, s_page, live_at=timedelta(seconds=20))
+    speaker.get(frame.group(1))  # a sign of life
+    after = participant(speaker, s_page).live_at
+    assert before is not None and after is not None
+    assert (utcnow() - after.replace(tzinfo=utcnow().tzinfo)).total_seconds() < 5
+    _age(listener, l_page, live_at=timedelta(seconds=31))  # the listener's tab closed
+    away = speaker.get(frame.group(1)).text
+    assert "Your partner seems to be away" in away and 'http-equiv="refresh"' in away
+    _age(listener, l_page, live_at=timedelta(seconds=37))  # past grace_s: the game ends
+    moved = speaker.get(frame.group(1)).text
+    assert 'target="_top"' in moved and 'http-equiv="refresh"' not in moved
+    assert participant(speaker, s_page).outcome == "partner_left"
+    assert "Your partner left" in speaker.get(s_page).text
+    assert client.get("/p/not-a-token/presence").status_code == 404

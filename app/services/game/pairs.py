@@ -213,6 +213,12 @@ class Seats:
     me: Seat
     partner: Seat | None
 
+    @property
+    def partner_away(self) -> bool:
+        """The partner's last sign of life has lapsed (told as soon as it has, before the
+        log says so)."""
+        return self.partner is not None and self.partner.away_since <= utcnow()
+
 
 _PRESENCE = (
     select(_E.c.kind)
@@ -516,8 +522,7 @@ def round_state(session: Session, run: Run, index: int, seats: Seats | None = No
         ).all()
     )
     text = logged.get(f"message:{index}")
-    partner = (seats or seats_of(connection, run)).partner
-    away = partner is not None and partner.away_since <= utcnow()
+    away = (seats or seats_of(connection, run)).partner_away
     message = None if text is None else str(text["text"])
     return RoundState(message, away, read=f"read:{index}" in logged)
 
