@@ -299,6 +299,10 @@ def test_without_javascript_a_pair_completes_by_refreshing(
         assert heading(speaker) in (SENT, READING)  # READING once the listener's page shows it
         assert label in shows(listener, "#partner-message", timeout=15).text
         shot_of(listener, f"listener-reads-nojs-{number}")
+        # The pick form cannot refresh: its frame (scripts off: a real one) tells presence.
+        listener.switch_to.frame(listener.find_element(By.ID, "presence-frame"))
+        assert "Your partner is here" in shows(listener, "#presence").text
+        listener.switch_to.default_content()
         moves_on(listener, "#pick-1")
         for driver in (listener, speaker):
             assert shows(driver, "#result", timeout=15).text in ("Right!", "Not this time")
