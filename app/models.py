@@ -16,11 +16,13 @@ from sqlalchemy import (
     DateTime,
     Float,
     ForeignKey,
+    Index,
     Integer,
     String,
     Text,
     UniqueConstraint,
     false,
+    text,
 )
 from sqlalchemy.orm import DeclarativeBase, Mapped, mapped_column, relationship
 
@@ -90,10 +92,18 @@ class Participant(Base):
     __tablename__ = "participants"
     __table_args__ = (
         UniqueConstraint("study_id", "worker_key"),
-        # One design slot per group (real and pilot runs apart): the slot picks the
-        # participant's row of the counterbalanced design (app.services.design).
-        UniqueConstraint(
-            "condition_id", "pilot", "slot", name="uq_participants_condition_pilot_slot"
+        # One holder per design slot of a group (real and pilot runs apart): the slot picks
+        # the participant's row of the counterbalanced design (app.services.design). A holder
+        # who abandoned gives the slot back (``slot_released_at``) and keeps its number, so a
+        # late return still knows its design (app.services.participation.assignment).
+        Index(
+            "uq_participants_slot_holder",
+            "condition_id",
+            "pilot",
+            "slot",
+            unique=True,
+            sqlite_where=text("slot_released_at IS NULL"),
+            postgresql_where=text("slot_released_at IS NULL"),
         ),
     )
 
@@ -111,7 +121,13 @@ class Participant(Base):
     )
     state: Mapped[str] = mapped_column(String(16), default="consent")
     slot: Mapped[int | None] = mapped_column(Integer, nullable=True)
-    """The participant's row in their group's design: 0, 1, 2, ... in order of starting."""
+    """The participant's row in their group's design: 0, 1, 2, ... in order of starting, or
+    an abandoned slot given back (see ``slot_released_at``)."""
+    slot_released_at: Mapped[datetime | None] = mapped_column(
+        DateTime(timezone=True), nullable=True
+    )
+    """When the participant's slot went to a later starter because they had not finished
+    within the study's ``abandon_after``; they may still finish (a late return)."""
     pilot: Mapped[bool] = mapped_column(Boolean, default=False)
     created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
     consented_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True), nullable=True)

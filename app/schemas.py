@@ -128,6 +128,12 @@ STUDY_NAME_MAX = 200
 """Most characters in a study's name."""
 
 
+ABANDON_AFTER_MIN = 60
+"""The default ``abandon_after``: MTurk's default assignment duration (one hour), and more than
+Prolific's maximum time (2 + X + 2√X minutes for an estimated X) for studies of up to 40
+minutes."""
+
+
 class StudyCreate(BaseModel):
     """What an experimenter fills in to create a study."""
 
@@ -152,6 +158,11 @@ class StudyCreate(BaseModel):
     completion_codes: Literal["per-participant", "fixed"] = "per-participant"
     """``per-participant``: each finisher gets their own verifiable code (an HMAC of study and
     worker); ``fixed``: everyone is shown ``completion_code`` (the default when one is given)."""
+    abandon_after: int | None = Field(default=ABANDON_AFTER_MIN, ge=1, le=10_080)
+    """Minutes after their start at which a participant who has not finished counts as
+    abandoned: their design slot goes to the next starter, so those who finish stay balanced
+    (they may still finish, late). Set it to the platform's timeout: MTurk's assignment
+    duration, Prolific's maximum time. Empty: slots are never given back."""
     consent_text: str | None = Field(default=None, max_length=20_000)
     """The consent page's text (Markdown, sanitised); empty: the service's default text."""
     instructions_text: str | None = Field(default=None, max_length=20_000)

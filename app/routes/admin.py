@@ -39,6 +39,7 @@ from app.services.analysis_view import (
 from app.services.auth import COOKIE, COOKIE_MAX_AGE
 from app.services.errors import Invalid, ServiceError
 from app.services.game import pairs, watch
+from app.services.participation import assignment
 
 router = APIRouter(prefix="", tags=["admin"], include_in_schema=False)
 
@@ -97,6 +98,7 @@ LABELS = {
     "candidates": "Pictures per round (game studies)",
     "sigma": "Channel noise σ (game studies)",
     "bonus_per_point": "Bonus per point (game studies)",
+    "abandon_after": "Abandoned after (minutes; empty: never give a slot back)",
 }
 """Labels where the field name alone says too little; other fields get their name."""
 GAME_ONLY = (
@@ -468,8 +470,10 @@ def _study_context(
     }
     if study.has_people:
         context["live_games"] = watch.live_games(session, study, include_pilot)
+    context["slot_history"] = history = assignment.slot_history(session, study)
     try:
-        context["plan"] = design.plan(study, res, DESIGN_SLOTS)
+        slots = max(DESIGN_SLOTS, assignment.slots_in_use(history))
+        context["plan"] = design.plan(study, res, slots)
     except ServiceError as exc:
         context["plan_error"] = str(exc)
     return context

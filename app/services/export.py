@@ -51,6 +51,8 @@ RESPONSE_COLUMNS = (
     "token",
     "labelled_tokens",
     "image_order",
+    "slot",
+    "slot_reassigned",
 )
 CAPTION_COLUMNS = (
     "study_id",
@@ -73,6 +75,8 @@ CAPTION_COLUMNS = (
     "hit_id",
     "completed",
     "completion_code",
+    "slot",
+    "slot_reassigned",
 )
 ROUND_COLUMNS = (
     "study_id",
@@ -114,6 +118,8 @@ ROUND_COLUMNS = (
     "hit_id",
     "completed",
     "completion_code",
+    "slot",
+    "slot_reassigned",
 )
 """rounds.csv: one row per played game round (``role`` is the participant's). A round two
 people played has two rows, the speaker's and the listener's (each in their screen order);
@@ -245,9 +251,14 @@ def _played_rounds(
 
 
 def participant_columns(key: bytes, study: Study, participant: Participant) -> dict[str, object]:
-    """Platform ids, whether the run is complete, and the code it earned (complete only)."""
+    """Platform ids, whether the run is complete, the code it earned (complete only), and
+    the participant's design slot; ``slot_reassigned`` marks a run whose slot went to a later
+    starter because it was not finished in time (finished anyway: a late return;
+    app.services.participation.assignment)."""
     done = participant.state == "done"
     return {
+        "slot": participant.slot,
+        "slot_reassigned": participant.slot_released_at is not None,
         "platform": participant.platform,
         "assignment_id": participant.assignment_id,
         "hit_id": participant.hit_id,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from datetime import datetime
 
-from sqlalchemy import Table, bindparam, update
+from sqlalchemy import Integer, Table, bindparam, func, update
 from sqlalchemy.orm import Session, joinedload
 
 from app.models import Condition, Participant, Study, Trial, utcnow
@@ -17,8 +17,7 @@ from app.services import design
 from app.services.assets.resources import Resources
 from app.services.errors import Conflict
 from app.services.game import play
-from app.services.participation import runs
-from app.services.participation.assignment import assign_group, lock_group, next_slot
+from app.services.participation import assignment, runs
 from app.services.participation.runs import STUDY_CLOSED, STUDY_CLOSED_TITLE, Run
 
 _P: Table = Participant.__table__  # type: ignore[assignment]
@@ -35,7 +34,13 @@ _START = (
     .values(
         state="task",
         condition_id=bindparam("condition"),
-        slot=next_slot(bindparam("condition"), bindparam("is_pilot", type_=_P.c.pilot.type)),
+        # An abandoned slot given back (assignment.release_abandoned), else a new one.
+        slot=func.coalesce(
+            bindparam("reused", type_=Integer()),
+            assignment.next_slot(
+                bindparam("condition"), bindparam("is_pilot", type_=_P.c.pilot.type)
+            ),
+        ),
         started_at=_NOW,
     )
     .returning(_P.c.slot)
@@ -69,8 +74,8 @@ def consent(session: Session, run: Run, agree: bool) -> None:
 
 
 def start(session: Session, run: Run, res: Resources) -> None:
-    """Assign a group and the next slot of its design, and draw that slot's trials
-    (idempotent once started)."""
+    """Assign a group and a slot of its design (an abandoned one given back, else the next),
+    and draw that slot's trials (idempotent once started)."""
     if run.state != "instructions":
         return
     if run.study.status == "closed":
@@ -90,14 +95,18 @@ def start(session: Session, run: Run, res: Resources) -> None:
 def _claim_slot(
     session: Session, run: Run, study: Study, res: Resources
 ) -> tuple[datetime, list[design.TrialSpec]] | None:
-    """Put ``run`` in the next free slot of the emptiest group and draw that slot's trials
-    (not committed). None when a simultaneous start of the same run won the race."""
-    condition = assign_group(session, study, run.pilot)
-    lock_group(session, condition)  # until the commit: the group's starters take turns
+    """Put ``run`` in the emptiest group's lowest abandoned slot, or its next new one, and
+    draw that slot's trials (not committed). None when a simultaneous start of the same run
+    won the race."""
     now = utcnow()
+    cutoff = assignment.abandon_cutoff(study, now)
+    condition = assignment.assign_group(session, study, run.pilot, cutoff)
+    assignment.lock_group(session, condition)  # until the commit: the group's starters take turns
     params = {"participant": run.id, "condition": condition.id, "is_pilot": run.pilot, "now": now}
+    params["reused"] = assignment.release_abandoned(session, condition, run.pilot, cutoff, now)
     slot = session.connection().execute(_START, params).scalar_one_or_none()
     if slot is None:
+        session.rollback()  # the slot taken back for this run stays its holder's
         return None
     if condition.source == "human":  # their rounds are drawn when they are paired
         session.connection().execute(

@@ -111,6 +111,7 @@ def test_page_shows_every_setting_and_the_design(
             pair,
             *[f"{c}," for c in row.classes[:-1]],
             row.classes[-1],
+            "–",  # nobody has held the slot yet
         ]
 
 
@@ -131,7 +132,7 @@ def test_caption_page_shows_its_settings_and_counterbalanced_design(
     assert setting(html, "classes") == "cat, dog, ship, truck, bird"
     assert setting(html, "split") == "train"
     table = re.search(r'<table class="grid" id="design">(.*?)</table>', html, re.S).group(1)
-    shown = re.findall(r"<tr><td>all</td><td>\d+</td><td>(.*?)</td></tr>", table)
+    shown = re.findall(r"<tr><td>all</td><td>\d+</td><td>(.*?)</td><td class=", table)
     seen = [c.strip() for row in shown for c in row.split(",")]
     assert len(shown) == 12 and set(seen) == {"cat", "dog", "ship", "truck", "bird"}
 
