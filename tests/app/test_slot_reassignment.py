@@ -18,8 +18,10 @@ from sqlalchemy import select, update
 from sqlalchemy.orm import Session
 from study_helpers import ADMIN_TOKEN, answer_token_trial, consent_and_start, create_study, enter
 
+from agents import data
 from app.models import Participant, Study, Trial, utcnow
 from app.services import start
+from app.services.game import play
 from app.services.participation import entry, runs
 
 ABANDON = 30
@@ -46,12 +48,14 @@ def begin(session: Session, study_id: int, worker: str, res: Any) -> runs.Run:
     return run
 
 
-def answer(session: Session, run: runs.Run) -> None:
+def answer(session: Session, run: runs.Run, res: Any) -> None:
     """Answer the run's current trial (a choice or three labels)."""
     trial = runs.current_trial(session, run)
     assert trial is not None
     if run.study.kind == "token":
         runs.submit_choice(session, run, trial.public_id, trial.image_keys[0])
+    elif run.study.kind == "game":  # the participant speaks to the baseline's listener
+        play.play(session, run, trial.public_id, res, message="the one on the left")
     else:
         runs.submit_labels(session, run, trial.public_id, ["one", "two", "three"], 60)
 
@@ -153,7 +157,7 @@ def simulate(
             abandoned += 1
             gone.append((run.id, rng.randint(2, 10)))
             continue
-        answer(session, run)
+        answer(session, run, res)
         if run.state != "done":
             active.append((run, leaves))
     return started, abandoned
@@ -187,6 +191,9 @@ def balance_faults(groups: dict[int, list[list[Trial]]], kind: str) -> list[str]
     if max(sizes) - min(sizes) > 1:
         faults.append(f"group sizes {sizes}")
     for group, people in groups.items():
+        if kind == "game":
+            faults += _game_faults(group, people)
+            continue
         if kind == "caption":
             classes = Counter(t.target_class for trials in people for t in trials)
             if spread(classes, [str(c) for c in classes] or [""]) > 1 or len(classes) < 10:
@@ -206,13 +213,29 @@ def balance_faults(groups: dict[int, list[list[Trial]]], kind: str) -> list[str]
     return faults
 
 
-@pytest.mark.parametrize("kind", ["caption", "token"])
+def _game_faults(group: int, people: list[list[Trial]]) -> list[str]:
+    """Game studies (the participant speaks, two pictures, all ten classes): per round,
+    the target's position within one over the participants (blocks of two) and its class
+    within one over them (blocks of ten)."""
+    faults = []
+    for index in range(len(people[0])):
+        rounds = [trials[index] for trials in people]
+        places = Counter(r.image_ids.index(str(r.target_image)) for r in rounds)
+        classes = Counter(r.target_class for r in rounds)
+        if spread(places, [0, 1]) > 1 or spread(classes, list(data.CLASSES)) > 1:
+            faults.append(f"group {group} round {index}: {dict(places)} {dict(classes)}")
+    return faults
+
+
+@pytest.mark.parametrize("kind", ["caption", "token", "game"])
 def test_a_fifth_abandoning_leaves_those_who_finished_balanced(
     client: TestClient, admin: dict, kind: str
 ) -> None:
     spec: dict[str, Any] = {"kind": kind, "trials_per_participant": 4, "conditions": TWO_GROUPS}
     if kind == "caption":
         spec["conditions"] = []  # one group: caption studies compare no conditions
+    if kind == "game":
+        spec.update(roles="speaker", completion_code=None)
     kept = create_study(client, admin, name="given back", abandon_after=ABANDON, **spec)
     held = create_study(client, admin, name="never given back", abandon_after=None, **spec)
     with Session(_engine(client)) as session:
@@ -324,8 +347,8 @@ def test_the_plan_shows_each_slots_history(client: TestClient, admin: dict) -> N
         time_out(session, first.id)
         time_out(session, stays.id)
         taker = begin(session, study["id"], "taker", _res(client))
-        answer(session, taker)
-        answer(session, first)  # back late, and finishes
+        answer(session, taker, _res(client))
+        answer(session, first, _res(client))  # back late, and finishes
     assert client.post("/admin/login", data={"token": ADMIN_TOKEN}).status_code == 200
     html = client.get(f"/admin/studies/{study['id']}").text
     cell = re.search(r'data-group="BERT" data-slot="0">(.*?)</td>', html, re.S)
