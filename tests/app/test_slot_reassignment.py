@@ -13,12 +13,15 @@ from datetime import timedelta
 from typing import Any
 
 import pytest
+from alembic import command
 from fastapi.testclient import TestClient
-from sqlalchemy import select, update
+from sqlalchemy import create_engine, select, text, update
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 from study_helpers import ADMIN_TOKEN, answer_token_trial, consent_and_start, create_study, enter
 
 from agents import data
+from app import db
 from app.models import Participant, Study, Trial, utcnow
 from app.services import start
 from app.services.game import play
@@ -385,3 +388,70 @@ def test_games_between_people_keep_their_slots(client: TestClient, admin: dict) 
         later = begin(session, study["id"], "w2", _res(client))
         assert holder(session, later.id).slot == 1
         assert holder(session, waiting.id).slot_released_at is None
+
+
+def test_the_migration_keeps_existing_studies_and_their_slots(database_url: str) -> None:
+    """Upgrading a database with a study under way: its participants keep their slots and
+    the study keeps its slots (no abandon_after); a slot given back survives a downgrade."""
+    cfg = db.alembic_config(database_url)
+    command.upgrade(cfg, "0009-1")
+    engine = create_engine(database_url)
+    with engine.begin() as connection:
+        connection.execute(
+            text(
+                "INSERT INTO studies (id, slug, name, kind, status, trials_per_participant,"
+                " attention_checks, config, created_at) VALUES (1, 's', 'S', 'token', 'open',"
+                " 2, 0, :config, :now)"
+            ),
+            {"config": '{"seed": 3}', "now": utcnow()},
+        )
+        connection.execute(
+            text(
+                "INSERT INTO conditions (id, study_id, name, source, position, adapt)"
+                " VALUES (1, 1, 'BERT', 'baseline', 0, false)"
+            )
+        )
+        for pid, slot in ((1, 0), (2, 1)):
+            connection.execute(
+                text(
+                    "INSERT INTO participants (id, study_id, token, worker_key, platform,"
+                    " condition_id, state, slot, pilot, created_at) VALUES (:id, 1, :token,"
+                    " :worker, 'direct', 1, 'task', :slot, false, :now)"
+                ),
+                {
+                    "id": pid,
+                    "token": f"t{pid}",
+                    "worker": f"direct:w{pid}",
+                    "slot": slot,
+                    "now": utcnow(),
+                },
+            )
+    command.upgrade(cfg, "0009")
+    with Session(engine) as session:
+        study = session.get(Study, 1)
+        assert study is not None and study.config == {"seed": 3, "abandon_after": None}
+        assert [p.slot for p in session.scalars(select(Participant).order_by(Participant.id))] == [
+            0,
+            1,
+        ]
+        session.execute(
+            update(Participant).where(Participant.id == 1).values(slot_released_at=utcnow())
+        )
+        session.execute(
+            text(
+                "INSERT INTO participants (id, study_id, token, worker_key, platform,"
+                " condition_id, state, slot, pilot, created_at) VALUES (3, 1, 't3',"
+                " 'direct:w3', 'direct', 1, 'task', 0, false, :now)"
+            ),
+            {"now": utcnow()},
+        )
+        session.commit()  # the one-holder index allows a second participant on slot 0
+        with pytest.raises(IntegrityError):  # but never two holders
+            session.execute(update(Participant).where(Participant.id == 2).values(slot=0))
+            session.commit()
+        session.rollback()
+    command.downgrade(cfg, "0009-1")
+    with engine.connect() as connection:
+        slots = connection.execute(text("SELECT id, slot FROM participants ORDER BY id")).all()
+    assert [tuple(r) for r in slots] == [(1, None), (2, 1), (3, 0)]
+    engine.dispose()

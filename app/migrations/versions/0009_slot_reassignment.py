@@ -20,6 +20,7 @@ _HOLDER = sa.text("slot_released_at IS NULL")
 
 
 def upgrade() -> None:
+    _keep_slots_of_existing_studies()
     with op.batch_alter_table("participants") as batch:
         batch.add_column(sa.Column("slot_released_at", sa.DateTime(timezone=True), nullable=True))
         batch.drop_constraint("uq_participants_condition_pilot_slot", type_="unique")
@@ -31,6 +32,18 @@ def upgrade() -> None:
         sqlite_where=_HOLDER,
         postgresql_where=_HOLDER,
     )
+
+
+def _keep_slots_of_existing_studies() -> None:
+    """Studies made before keep their slots (``abandon_after`` empty): giving slots back
+    mid-study would change how a running study assigns its participants."""
+    studies = sa.table("studies", sa.column("id", sa.Integer), sa.column("config", sa.JSON))
+    connection = op.get_bind()
+    for study_id, config in connection.execute(sa.select(studies.c.id, studies.c.config)).all():
+        if "abandon_after" in (config or {}):
+            continue
+        kept = {**(config or {}), "abandon_after": None}
+        connection.execute(studies.update().where(studies.c.id == study_id).values(config=kept))
 
 
 def downgrade() -> None:
