@@ -7,14 +7,18 @@ a Pearson chi-square test on the 2x2 table (group x correct) without continuity
 correction. Every group is also tested against chance (binomial), so a study with a
 single group, or no baseline, is analyzed too. For the paper's table (BERT 393/597 vs
 pooled Proto 1035/1496) this gives chi2(1, N=2093) = 3.21, p = .073.
+
+That chi-square treats answers as independent; the primary test of each comparison is
+agents.stats.clustered's (participants as clusters), reported beside it. Which answers
+count is agents.stats.exclusion's (pilot runs, duplicates, failed checks, the time rule).
 """
 
 from __future__ import annotations
 
 import csv
 import math
-from collections.abc import Iterable, Mapping, Sequence
-from dataclasses import dataclass
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Annotated, Protocol, TypeVar
 
@@ -24,6 +28,10 @@ from scipy import stats
 
 from agents.config import settings
 from agents.errors import AnalysisError
+from agents.stats import clustered, exclusion
+from agents.stats.exclusion import time_filter
+
+__all__ = ["time_filter"]  # the game analysis's too
 
 REQUIRED_COLUMNS = ("group", "worker_id", "correct", "duration_ms")
 TRUE = {"1", "true", "True", "TRUE", "yes"}
@@ -45,11 +53,20 @@ class AnalysisConfig:
     """Accuracy under guessing (two images)."""
     drop_failed_checks: bool = False
     """Drop every trial of a worker who failed an attention check (off, as in the paper)."""
+    drop_duplicates: bool = True
+    """Drop the later runs of a worker id seen in an earlier run."""
+    drop_pilots: bool = True
+    """Drop pilot runs (rows with pilot=1)."""
 
     @model_validator(mode="after")
     def _baseline_is_kept(self) -> AnalysisConfig:
         check_baseline_kept(self.baseline, self.exclude)
         return self
+
+    def rules(self) -> exclusion.Rules:
+        return exclusion.Rules(
+            self.drop_pilots, self.drop_duplicates, self.drop_failed_checks, self.sd_filter
+        )
 
 
 def check_baseline_kept(baseline: str | None, exclude: tuple[str, ...]) -> None:
@@ -91,6 +108,9 @@ class Response:
     duration_ms: float
     attention: bool = False
     """An attention-check trial: never scored, only used to find inattentive workers."""
+    participant: str = ""
+    """The run's participant id (empty in exports without one: the worker is the run)."""
+    pilot: bool = False
 
 
 @dataclass(frozen=True)
@@ -124,10 +144,20 @@ class Analysis:
     """Workers who failed at least one attention check."""
     dropped_by_checks: int = 0
     """Trials dropped because their worker failed a check (drop_failed_checks)."""
+    pooled_clustered: clustered.Clustered | None = None
+    """The primary test of ``pooled``: participants as clusters."""
+    per_group_clustered: dict[str, clustered.Clustered] = field(default_factory=dict)
+    flow: dict[str, dict[str, int]] = field(default_factory=dict)
+    """Per group: participants with answers, excluded by each rule, analysed."""
 
     def to_json(self) -> dict[str, object]:
         """The shape ``protocomm analyze --json`` prints."""
         return {
+            "primary": clustered.PRIMARY,
+            "pooled_clustered": self.pooled_clustered.to_json() if self.pooled_clustered else None,
+            "per_group_clustered": {n: c.to_json() for n, c in self.per_group_clustered.items()},
+            "paper_test": clustered.PAPER,
+            "flow": self.flow,
             "groups": {
                 name: {
                     "samples": g.samples,
@@ -212,18 +242,11 @@ def parse_rows(rows: Iterable[Mapping[str, str]]) -> list[Response]:
                 correct=flag_value(row["correct"].strip(), "correct", line),
                 duration_ms=duration,
                 attention=(row.get("attention_check") or "").strip() in TRUE,
+                participant=(row.get("participant_id") or "").strip(),
+                pilot=(row.get("pilot") or "").strip() in TRUE,
             )
         )
     return responses
-
-
-def time_filter(responses: Sequence[S], sds: float | None) -> list[S]:
-    """Keep trials within mean +- ``sds`` standard deviations of duration (all trials)."""
-    if sds is None or len(responses) < 2:
-        return list(responses)
-    durations = np.array([r.duration_ms for r in responses])  # (n,)
-    mean, sd = float(durations.mean()), float(durations.std())
-    return [r for r in responses if abs(r.duration_ms - mean) <= sds * sd]
 
 
 def wilson(correct: int, n: int, z: float = 1.959963984540054) -> tuple[float, float]:
@@ -276,17 +299,11 @@ def analyze(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
     Raises: AnalysisError when no scored trial is left, or the baseline has none.
     """
     check_known_groups(cfg.exclude, {r.group for r in responses})
-    failed = {r.worker for r in responses if r.attention and not r.correct}
-    scored = [r for r in responses if not r.attention and r.group not in cfg.exclude]
-    if cfg.drop_failed_checks:
-        dropped_workers = [r for r in scored if r.worker in failed]
-        scored = [r for r in scored if r.worker not in failed]
-    else:
-        dropped_workers = []
-    kept_groups = scored
-    kept = time_filter(kept_groups, cfg.sd_filter)
+    screened = exclusion.screen(
+        [r for r in responses if r.group not in cfg.exclude], cfg.rules()
+    )
     by_group: dict[str, list[Response]] = {}
-    for r in kept:
+    for r in screened.kept:
         by_group.setdefault(r.group, []).append(r)
     if not by_group:
         raise AnalysisError("no scored responses are left to analyze")
@@ -296,15 +313,39 @@ def analyze(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
         )
     groups = {name: group_stats(by_group[name], cfg.chance) for name in sorted(by_group)}
     pooled, per_group = compare_with_baseline(groups, cfg.baseline)
+    pooled_c, per_group_c = clustered_with_baseline(
+        {name: by_group[name] for name in groups}, cfg.baseline, exclusion.key_of
+    )
     return Analysis(
         groups,
         pooled,
         per_group,
-        len(kept_groups) - len(kept),
-        len(kept),
-        failed_checks=len(failed),
-        dropped_by_checks=len(dropped_workers),
+        screened.dropped_by_time,
+        len(screened.kept),
+        failed_checks=screened.failed_checks,
+        dropped_by_checks=screened.dropped_by_checks,
+        pooled_clustered=pooled_c,
+        per_group_clustered=per_group_c,
+        flow=exclusion.flow_counts(responses, screened, lambda r: r.group),
     )
+
+
+def clustered_with_baseline(
+    by_group: Mapping[str, Sequence[S]], baseline: str | None, cluster: Callable[[S], str]
+) -> tuple[clustered.Clustered | None, dict[str, clustered.Clustered]]:
+    """The clustered tests beside compare_with_baseline's chi-squares (same pairs)."""
+    others = [name for name in by_group if name != baseline]
+    if baseline is None or not others:
+        return None, {}
+    base = by_group[baseline]
+    pooled = clustered.compare_sets(
+        {baseline: base, "pooled others": [r for n in others for r in by_group[n]]}, cluster
+    )
+    per_group = {
+        name: clustered.compare_sets({baseline: base, name: by_group[name]}, cluster)
+        for name in others
+    }
+    return pooled, per_group
 
 
 def compare_with_baseline(
@@ -336,18 +377,45 @@ def format_report(result: Analysis, cfg: AnalysisConfig) -> str:
             f"{name:12s} {g.samples:7d} {g.unique_workers:7d} {g.accuracy:8.2%}  "
             f"[{g.ci_low:.3f}, {g.ci_high:.3f}]  {g.binom_p:.3g}"
         )
-    if (p := result.pooled) is not None:
-        lines.append(
-            f"{cfg.baseline} vs pooled others: chi2({p.dof}, N={p.n}) = {p.chi2:.2f}, p = {p.p:.3g}"
+    if result.pooled is not None:
+        lines += comparison_lines(
+            f"{cfg.baseline} vs pooled others", result.pooled, result.pooled_clustered
         )
     else:
         lines.append("no baseline comparison: each group is tested against chance only")
     for name, c in result.per_group.items():
-        lines.append(f"{cfg.baseline} vs {name}: chi2(1, N={c.n}) = {c.chi2:.2f}, p = {c.p:.3g}")
+        lines += comparison_lines(
+            f"{cfg.baseline} vs {name}", c, result.per_group_clustered.get(name)
+        )
     filt = "off" if cfg.sd_filter is None else f"{cfg.sd_filter:g} SD"
     lines.append(f"time filter {filt}: dropped {result.dropped_by_time}, kept {result.kept}")
     checks = f"{result.failed_checks} worker(s) failed an attention check"
     if cfg.drop_failed_checks:
         checks += f"; their {result.dropped_by_checks} trials were dropped"
     lines.append(checks)
+    lines += flow_lines(result.flow)
     return "\n".join(lines)
+
+
+def chi_text(c: ChiSquare) -> str:
+    return f"chi2({c.dof}, N={c.n}) = {c.chi2:.2f}, p = {c.p:.3g}"
+
+
+def comparison_lines(label: str, chi: ChiSquare, test: clustered.Clustered | None) -> list[str]:
+    """A comparison as reports print it: the primary clustered test, the paper's beside."""
+    lines = [f"{label}: {chi_text(chi)}  [{clustered.PAPER}]"]
+    if test is not None:
+        lines.append(f"  primary: {clustered.text(test)}")
+    return lines
+
+
+def flow_lines(flow: Mapping[str, Mapping[str, int]]) -> list[str]:
+    """The participants each rule excluded, per group (the export's part of the flow)."""
+    lines = ["participants with answers, excluded by each rule, analysed:"]
+    for group, counts in flow.items():
+        rules = ", ".join(f"{exclusion.RULE_TITLES[r]} {counts[r]}" for r in exclusion.RULES)
+        lines.append(
+            f"  {group}: {counts['answered']} answered; excluded: {rules}; "
+            f"{counts['analysed']} analysed"
+        )
+    return lines

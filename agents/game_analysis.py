@@ -18,6 +18,11 @@ Added here:
   rounds treated as independent. Data that determine no finite slope (one round number,
   all right or all wrong, correctness separated by round number) get a sentence instead.
 
+The chi-squares and that slope treat rounds as independent (the paper's way); beside each
+is the primary test, participants as clusters (agents.stats.clustered: GEE, exchangeable,
+robust SEs, clustered by the pair where two people played a round together). Which rounds
+count is agents.stats.exclusion's: pilot runs, duplicates and the time rule within each role.
+
 Games between people: a group whose participants play each other ("partner: human") is
 compared with the agent groups as one more condition (human-human vs human-agent); its
 rounds played with the group's fallback team, after the lobby's wait or after a partner
@@ -44,19 +49,23 @@ from pydantic import Field, model_validator
 from statsmodels.discrete.discrete_model import Logit
 
 from agents.analysis import (
+    TRUE,
     ChiSquare,
     GroupStats,
     check_baseline_kept,
     check_known_groups,
     chi_square_table,
+    clustered_with_baseline,
     compare_with_baseline,
+    comparison_lines,
     flag_value,
+    flow_lines,
     group_stats,
-    time_filter,
     vars_of,
 )
 from agents.config import settings
 from agents.errors import AnalysisError
+from agents.stats import clustered, exclusion
 
 ROLES = ("speaker", "listener")
 """The participant's role in a round, as rounds.csv names it."""
@@ -98,11 +107,18 @@ class RoundsConfig:
     None keeps all."""
     block_rounds: Annotated[int, Field(ge=1)] = 5
     """Rounds per block of the accuracy table and the learning curve."""
+    drop_duplicates: bool = True
+    """Drop the later runs of a worker id seen in an earlier run."""
+    drop_pilots: bool = True
+    """Drop pilot runs (rows with pilot=1)."""
 
     @model_validator(mode="after")
     def _baseline_is_kept(self) -> RoundsConfig:
         check_baseline_kept(self.baseline, self.exclude)
         return self
+
+    def rules(self) -> exclusion.Rules:
+        return exclusion.Rules(self.drop_pilots, self.drop_duplicates, False, self.sd_filter)
 
 
 @dataclass(frozen=True)
@@ -122,6 +138,23 @@ class PlayedRound:
     """One of PARTNERS."""
     pair: str = ""
     """The pair's id where two people played the round (its two rows share it)."""
+    participant: str = ""
+    pilot: bool = False
+
+    @property
+    def attention(self) -> bool:
+        """Game rounds are never attention checks."""
+        return False
+
+    @property
+    def study_group(self) -> str:
+        """The study's group (``group`` without a fallback partner's suffix)."""
+        return self.group.removesuffix(f" · {self.partner}")
+
+    @property
+    def cluster(self) -> str:
+        """Whose answers are correlated: the pair where two people played, else the run."""
+        return f"pair {self.pair}" if self.pair else exclusion.key_of(self)
 
 
 def condition_of(group: str, partner: str) -> str:
@@ -156,6 +189,10 @@ class RoleTest:
     """The baseline against each other condition (with a baseline)."""
     note: str | None = None
     """Why a test is missing."""
+    conditions_clustered: clustered.Clustered | None = None
+    """The primary tests beside the chi-squares above (participants as clusters)."""
+    pooled_clustered: clustered.Clustered | None = None
+    per_group_clustered: dict[str, clustered.Clustered] | None = None
 
 
 @dataclass(frozen=True)
@@ -179,6 +216,9 @@ class LearningFit:
     last_accuracy: float | None = None
     note: str | None = None
     """Why no slope was fitted."""
+    clustered_slope: clustered.Interval | None = None
+    """The primary fit: the GEE slope, participants as clusters, with its 95% interval."""
+    clustered_p: float | None = None
 
 
 @dataclass(frozen=True)
@@ -198,6 +238,8 @@ class RoundsAnalysis:
     dropped_by_time: int
     partners: dict[str, str] = dataclasses.field(default_factory=dict)
     """Each condition's partner (one of PARTNERS): human-human, human-agent, fallback..."""
+    flow: dict[str, dict[str, int]] = dataclasses.field(default_factory=dict)
+    """Per study group: participants with rounds, excluded by each rule, analysed."""
 
     def cell(
         self, condition: str, role: str, targets: str = "all", block: int | None = None
@@ -239,6 +281,9 @@ class RoundsAnalysis:
         """The shape ``protocomm analyze --json`` prints for a rounds.csv."""
         return {
             "kind": "rounds",
+            "primary": clustered.PRIMARY,
+            "paper_test": clustered.PAPER,
+            "flow": self.flow,
             "rounds": self.rounds,
             "workers": self.workers,
             "pictures": self.pictures,
@@ -258,7 +303,7 @@ class RoundsAnalysis:
                 for c in self.cells
             ],
             "tests": {role: _test_json(test) for role, test in self.tests.items()},
-            "learning": [vars(fit) for fit in self.learning],
+            "learning": [_fit_json(fit) for fit in self.learning],
         }
 
 
@@ -274,12 +319,27 @@ def _stats_json(g: GroupStats) -> dict[str, object]:
 
 
 def _test_json(test: RoleTest) -> dict[str, object]:
+    def primary(c: clustered.Clustered | None) -> dict[str, object] | None:
+        return None if c is None else c.to_json()
+
     return {
         "conditions": vars_of(test.conditions) if test.conditions else None,
         "pooled": vars_of(test.pooled) if test.pooled else None,
         "per_group": {n: vars_of(c) for n, c in (test.per_group or {}).items()},
         "note": test.note,
+        "conditions_clustered": primary(test.conditions_clustered),
+        "pooled_clustered": primary(test.pooled_clustered),
+        "per_group_clustered": {
+            n: c.to_json() for n, c in (test.per_group_clustered or {}).items()
+        },
     }
+
+
+def _fit_json(fit: LearningFit) -> dict[str, object]:
+    values = {k: v for k, v in vars(fit).items() if k != "clustered_slope"}
+    s = fit.clustered_slope
+    values["clustered_slope"] = None if s is None else [s.estimate, s.low, s.high]
+    return values
 
 
 # --- reading ---------------------------------------------------------------------------------
@@ -328,6 +388,8 @@ def _played_round(row: Mapping[str, str], line: int) -> PlayedRound:
         candidates=candidates,
         partner=partner,
         pair=(row.get("pair_id") or "").strip() if partner == "human" else "",
+        participant=(row.get("participant_id") or "").strip(),
+        pilot=(row.get("pilot") or "").strip() in TRUE,
     )
 
 
@@ -341,8 +403,10 @@ def analyze_rounds(played: Sequence[PlayedRound], cfg: RoundsConfig) -> RoundsAn
     mix numbers of pictures (two studies' exports in one file).
     """
     check_known_groups(cfg.exclude, {r.group for r in played})
-    kept_groups = [r for r in played if r.group not in cfg.exclude]
-    kept = [r for role in ROLES for r in time_filter(_in_role(kept_groups, role), cfg.sd_filter)]
+    screened = exclusion.screen(
+        [r for r in played if r.group not in cfg.exclude], cfg.rules(), lambda r: r.role
+    )
+    kept = [r for role in ROLES for r in _in_role(screened.kept, role)]
     if not kept:
         raise AnalysisError("no rounds are left to analyze")
     if cfg.baseline is not None and cfg.baseline not in {r.group for r in kept}:
@@ -369,8 +433,9 @@ def analyze_rounds(played: Sequence[PlayedRound], cfg: RoundsConfig) -> RoundsAn
         last_round=max(r.number for r in kept),
         rounds=len(kept),
         workers=len({r.worker for r in kept}),
-        dropped_by_time=len(kept_groups) - len(kept),
+        dropped_by_time=screened.dropped_by_time,
         partners={r.group: r.partner for r in kept},
+        flow=exclusion.flow_counts(played, screened, lambda r: r.study_group),
     )
 
 
@@ -408,12 +473,17 @@ def _role_test(played: Sequence[PlayedRound], baseline: str | None, chance: floa
     if math.isnan(test.chi2):
         everyone = "right" if all(r.correct for r in played) else "wrong"
         return RoleTest(None, note=f"every round of this role was {everyone}: no test")
-    if baseline is None:
-        return RoleTest(test)
-    if baseline not in stats:
-        return RoleTest(test, note=f"{baseline} did not play this role: all conditions compared")
+    by_group = {g: [r for r in played if r.group == g] for g in groups}
+    if baseline is None or baseline not in stats:
+        note = None if baseline is None else f"{baseline} did not play this role: "
+        note = note and note + "all conditions compared"
+        every = clustered.compare_sets(by_group, lambda r: r.cluster)
+        return RoleTest(test, note=note, conditions_clustered=every)
     pooled, per_group = compare_with_baseline(stats, baseline)
-    return RoleTest(None, pooled, per_group)
+    pooled_c, per_group_c = clustered_with_baseline(by_group, baseline, lambda r: r.cluster)
+    return RoleTest(
+        None, pooled, per_group, pooled_clustered=pooled_c, per_group_clustered=per_group_c
+    )
 
 
 def _fits(played: Sequence[PlayedRound], group: str) -> list[LearningFit]:
@@ -448,8 +518,11 @@ def learning_fit(condition: str, role: str, played: Sequence[PlayedRound]) -> Le
         return dataclasses.replace(base, note="the logistic regression did not converge")
     (low, high), slope, p = fit.conf_int(0.05)[1], fit.params[1], fit.pvalues[1]
     first, last = fit.predict(np.array([[1.0, x.min()], [1.0, x.max()]]))
+    gee = clustered.slope(y, x, [r.cluster for r in played])
     return dataclasses.replace(
         base,
+        clustered_slope=None if gee is None else gee[0],
+        clustered_p=None if gee is None else gee[1],
         slope=float(slope),
         ci_low=float(low),
         ci_high=float(high),
@@ -498,7 +571,11 @@ def format_report(result: RoundsAnalysis, cfg: RoundsConfig) -> str:
         + "  ".join(f"{t + ' targets' if t == 'all' else t:26s}" for t in TARGETS).rstrip(),
     ]
     lines += _accuracy_rows(result)
-    lines += ["", "chi-square between conditions (Pearson, no continuity correction), per role"]
+    lines += [
+        "",
+        f"tests between conditions, per role: primary {clustered.PRIMARY}; beside it the "
+        "chi-square (Pearson, no continuity correction)",
+    ]
     lines += _test_lines(result, cfg.baseline)
     lines += [
         "",
@@ -506,6 +583,7 @@ def format_report(result: RoundsAnalysis, cfg: RoundsConfig) -> str:
         "(slope: change in log-odds per round)",
     ]
     lines += [_fit_line(fit) for fit in result.learning]
+    lines += flow_lines(result.flow)
     return "\n".join(lines)
 
 
@@ -543,18 +621,20 @@ def _test_lines(result: RoundsAnalysis, baseline: str | None) -> list[str]:
     lines = []
     for role, test in result.tests.items():
         if test.conditions is not None:
-            lines.append(f"{role}: all conditions: {_chi_text(test.conditions)}")
+            lines += comparison_lines(
+                f"{role}: all conditions", test.conditions, test.conditions_clustered
+            )
         if test.pooled is not None:
-            lines.append(f"{role}: {baseline} vs pooled others: {_chi_text(test.pooled)}")
+            lines += comparison_lines(
+                f"{role}: {baseline} vs pooled others", test.pooled, test.pooled_clustered
+            )
         for name, c in (test.per_group or {}).items():
-            lines.append(f"{role}: {baseline} vs {name}: {_chi_text(c)}")
+            lines += comparison_lines(
+                f"{role}: {baseline} vs {name}", c, (test.per_group_clustered or {}).get(name)
+            )
         if test.note:
             lines.append(f"{role}: {test.note}")
     return lines
-
-
-def _chi_text(c: ChiSquare) -> str:
-    return f"chi2({c.dof}, N={c.n}) = {c.chi2:.2f}, p = {c.p:.3g}"
 
 
 def _fit_line(fit: LearningFit) -> str:
@@ -562,7 +642,19 @@ def _fit_line(fit: LearningFit) -> str:
     if fit.note is not None:
         return f"{head} {fit.note}"
     return (
-        f"{head} slope {fit.slope:+.3f} [{fit.ci_low:+.3f}, {fit.ci_high:+.3f}], p = {fit.p:.3g}; "
+        f"{head} {clustered_slope_text(fit)}; rounds as independent: "
+        f"slope {fit.slope:+.3f} [{fit.ci_low:+.3f}, {fit.ci_high:+.3f}], p = {fit.p:.3g}; "
         f"fitted accuracy {fit.first_accuracy:.0%} at round {fit.first_round}, "
         f"{fit.last_accuracy:.0%} at round {fit.last_round}"
+    )
+
+
+def clustered_slope_text(fit: LearningFit) -> str:
+    """The primary learning slope in words (the report's and the admin page's)."""
+    s = fit.clustered_slope
+    if s is None or fit.clustered_p is None:
+        return "clustered slope: the GEE did not converge"
+    return (
+        f"clustered slope (GEE) {s.estimate:+.3f} [{s.low:+.3f}, {s.high:+.3f}], "
+        f"p = {fit.clustered_p:.3g}"
     )

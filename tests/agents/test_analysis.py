@@ -26,7 +26,8 @@ PAPER = {
 
 
 def write_export(path: Path, groups: dict[str, tuple[int, float]], outliers: int = 0) -> None:
-    """A responses.csv with the given counts; workers cycle through 30 ids per group."""
+    """A responses.csv with the given counts; workers (one run each) cycle through 30 ids per
+    group."""
     columns = [
         "study_id",
         "participant_id",
@@ -44,11 +45,12 @@ def write_export(path: Path, groups: dict[str, tuple[int, float]], outliers: int
             correct = round(n * acc)
             for i in range(n):
                 duration = 4000 + (i % 7) * 100
-                writer.writerow([1, i, f"{name}-w{i % 30}", name, i, int(i < correct), duration, 0])
+                worker = f"{name}-w{i % 30}"
+                writer.writerow([1, worker, worker, name, i, int(i < correct), duration, 0])
         # Attention checks are never scored; outliers are dropped by the 3-SD rule.
-        writer.writerow([1, 0, "x", "BERT", 99, 0, 4000, 1])
+        writer.writerow([1, "x", "x", "BERT", 99, 0, 4000, 1])
         for i in range(outliers):
-            writer.writerow([1, 0, "slow", "BERT", 100 + i, 0, 10_000_000, 0])
+            writer.writerow([1, "slow", "slow", "BERT", 100 + i, 0, 10_000_000, 0])
 
 
 def test_paper_chi_square_is_reproduced(tmp_path: Path) -> None:
