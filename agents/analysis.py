@@ -298,10 +298,7 @@ def analyze(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
 
     Raises: AnalysisError when no scored trial is left, or the baseline has none.
     """
-    check_known_groups(cfg.exclude, {r.group for r in responses})
-    screened = exclusion.screen(
-        [r for r in responses if r.group not in cfg.exclude], cfg.rules()
-    )
+    screened, flow = screen_responses(responses, cfg)
     by_group: dict[str, list[Response]] = {}
     for r in screened.kept:
         by_group.setdefault(r.group, []).append(r)
@@ -326,8 +323,19 @@ def analyze(responses: Sequence[Response], cfg: AnalysisConfig) -> Analysis:
         dropped_by_checks=screened.dropped_by_checks,
         pooled_clustered=pooled_c,
         per_group_clustered=per_group_c,
-        flow=exclusion.flow_counts(responses, screened, lambda r: r.group),
+        flow=flow,
     )
+
+
+def screen_responses(
+    responses: Sequence[Response], cfg: AnalysisConfig
+) -> tuple[exclusion.Screened[Response], dict[str, dict[str, int]]]:
+    """The responses the analysis keeps (cfg's groups, its exclusion rules) and the flow:
+    per group, participants with answers, excluded by each rule, analysed."""
+    check_known_groups(cfg.exclude, {r.group for r in responses})
+    chosen = [r for r in responses if r.group not in cfg.exclude]
+    screened = exclusion.screen(chosen, cfg.rules())
+    return screened, exclusion.flow_counts(chosen, screened, lambda r: r.group)
 
 
 def clustered_with_baseline(

@@ -402,10 +402,7 @@ def analyze_rounds(played: Sequence[PlayedRound], cfg: RoundsConfig) -> RoundsAn
     Raises: AnalysisError when no round is left, the baseline has none, or the rounds
     mix numbers of pictures (two studies' exports in one file).
     """
-    check_known_groups(cfg.exclude, {r.group for r in played})
-    screened = exclusion.screen(
-        [r for r in played if r.group not in cfg.exclude], cfg.rules(), lambda r: r.role
-    )
+    screened, flow = screen_rounds(played, cfg)
     kept = [r for role in ROLES for r in _in_role(screened.kept, role)]
     if not kept:
         raise AnalysisError("no rounds are left to analyze")
@@ -435,8 +432,19 @@ def analyze_rounds(played: Sequence[PlayedRound], cfg: RoundsConfig) -> RoundsAn
         workers=len({r.worker for r in kept}),
         dropped_by_time=screened.dropped_by_time,
         partners={r.group: r.partner for r in kept},
-        flow=exclusion.flow_counts(played, screened, lambda r: r.study_group),
+        flow=flow,
     )
+
+
+def screen_rounds(
+    played: Sequence[PlayedRound], cfg: RoundsConfig
+) -> tuple[exclusion.Screened[PlayedRound], dict[str, dict[str, int]]]:
+    """The rounds the analysis keeps (cfg's conditions, its exclusion rules, the time rule
+    within each role) and the flow per study group (as analysis.screen_responses)."""
+    check_known_groups(cfg.exclude, {r.group for r in played})
+    chosen = [r for r in played if r.group not in cfg.exclude]
+    screened = exclusion.screen(chosen, cfg.rules(), lambda r: r.role)
+    return screened, exclusion.flow_counts(chosen, screened, lambda r: r.study_group)
 
 
 def _in_role(played: Sequence[PlayedRound], role: str) -> list[PlayedRound]:

@@ -185,6 +185,16 @@ class StudyCreate(BaseModel):
     dropout_policy: Literal["end", "takeover"] = "end"
     """Games between people, when a partner leaves: ``end`` (the other finishes with a code and
     pro-rata pay) or ``takeover`` (the group's fallback team plays the missing seat)."""
+    exclude_pilots: Literal["yes", "no"] = "yes"
+    """Analysis: leave out pilot runs (the pilot bots), as the paper's sample has none."""
+    exclude_duplicates: Literal["yes", "no"] = "yes"
+    """Analysis: leave out a worker id's later runs (entered again, e.g. from another
+    platform); the paper counts unique workers."""
+    exclude_failed_checks: Literal["yes", "no"] = "no"
+    """Analysis: leave out participants who failed an attention check (the paper had none)."""
+    time_filter_sds: float = Field(default=3.0, ge=0.0, le=10.0)
+    """Analysis: drop answers whose completion time lies outside the mean +- this many SDs
+    (the paper's 3); 0 keeps every answer."""
 
     @field_validator("redirect_url")
     @classmethod

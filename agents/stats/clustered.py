@@ -107,13 +107,18 @@ def _interval_json(i: Interval | None) -> list[float] | None:
 
 
 def compare(
-    correct: Sequence[bool], group: Sequence[str], cluster: Sequence[str], order: Sequence[str]
+    correct: Sequence[bool] | np.ndarray,
+    group: Sequence[str] | np.ndarray,
+    cluster: Sequence[str] | np.ndarray,
+    order: Sequence[str],
+    mixed: bool = True,
 ) -> Clustered:
     """The clustered test of accuracy between the groups ``order`` names (first: reference).
 
     Args:
         correct, group, cluster: one entry per answer; ``cluster`` names its participant
             (or the pair, where two people played a round together).
+        mixed: also fit the random-intercept model (two groups).
     """
     y = np.asarray(correct, dtype=float)  # (n,)
     g = np.array([order.index(name) for name in group])  # (n,)
@@ -142,7 +147,7 @@ def compare(
         result,
         odds_ratio=Interval(*np.exp([b[1], b[1] - Z95 * se, b[1] + Z95 * se]).tolist()),
         difference=Interval(p1 - p0, p1 - p0 - Z95 * diff_se, p1 - p0 + Z95 * diff_se),
-        mixed=_mixed(y, g, codes),
+        mixed=_mixed(y, g, codes) if mixed else None,
     )
 
 
@@ -180,7 +185,7 @@ def gee_fit(
 
 
 def slope(
-    correct: Sequence[bool], x: Sequence[float], cluster: Sequence[str]
+    correct: Sequence[bool] | np.ndarray, x: Sequence[float] | np.ndarray, cluster: Sequence[str]
 ) -> tuple[Interval, float] | None:
     """GEE slope of log-odds on ``x`` (round number), clustered, with its 95% interval and
     p-value; None if it did not converge."""
@@ -245,9 +250,7 @@ def random_intercept(
 
     def nll(theta: np.ndarray) -> float:
         eta = theta[group][:, None] + math.exp(theta[-1]) * NORMAL_NODES[None, :]  # (cells, q)
-        cell_ll = right[:, None] * special.log_expit(eta) + wrong[:, None] * special.log_expit(
-            -eta
-        )
+        cell_ll = right[:, None] * special.log_expit(eta) + wrong[:, None] * special.log_expit(-eta)
         per_person = np.add.reduceat(cell_ll, starts, axis=0)  # (persons, q)
         return -float(special.logsumexp(per_person, b=NORMAL_WEIGHTS[None, :], axis=1).sum())
 

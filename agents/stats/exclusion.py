@@ -78,9 +78,7 @@ def key_of(row: Screenable) -> str:
     return row.participant or row.worker
 
 
-def screen(
-    rows: Sequence[R], rules: Rules, pool: Callable[[R], str] = lambda r: ""
-) -> Screened[R]:
+def screen(rows: Sequence[R], rules: Rules, pool: Callable[[R], str] = lambda r: "") -> Screened[R]:
     """Apply the rules to answers in export order (participants in order of entry)."""
     excluded: dict[str, str] = {}
     first_run: dict[str, str] = {}

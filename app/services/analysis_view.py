@@ -1,5 +1,6 @@
-"""The admin page's analysis: the CLI's analysis (agents.analysis, agents.game_analysis)
-run on a study's export."""
+"""The service's analysis: the CLI's analysis (agents.analysis, agents.game_analysis) run on
+a study's export, under the study's exclusion rules (study_analysis.rules). The admin page,
+the JSON API and ``protocomm analyze`` on the same export all show this one computation."""
 
 from __future__ import annotations
 
@@ -10,9 +11,14 @@ from sqlalchemy.orm import Session
 
 from agents import analysis, config, game_analysis
 from agents.errors import ConfigError
+from agents.stats.exclusion import Rules, Screened
 from app.models import Study
 from app.services import export, plot
 from app.services.errors import Invalid
+
+Flow = dict[str, dict[str, int]]
+PAPER_RULES = Rules()
+"""The paper's exclusion rules (a study's defaults)."""
 
 ROLE_TITLES = {
     "speaker": "Participant speaks, partner listens",
@@ -27,30 +33,60 @@ PARTNER_NAMES = {
 """How the analysis page names each condition's partner (rounds.csv's partner_source)."""
 
 
+def rule_settings(rules: Rules) -> dict[str, object]:
+    """The rules as the analyses' config fields (AnalysisConfig's, RoundsConfig's)."""
+    return {
+        "sd_filter": rules.time_sds,
+        "drop_pilots": rules.pilots,
+        "drop_duplicates": rules.duplicates,
+    }
+
+
+def screen_study(
+    session: Session, study: Study, rules: Rules, include_partial: bool = False
+) -> tuple[Screened[analysis.Response] | Screened[game_analysis.PlayedRound], Flow]:
+    """A token or game study's answers as its analysis keeps them under ``rules`` (every
+    group), and the flow (per group: with answers, excluded by each rule, analysed)."""
+    game = study.kind == "game"
+    text = export.export_csv(
+        session, study, "rounds" if game else "responses", True, include_partial
+    )
+    reader = csv.DictReader(io.StringIO(text))
+    try:
+        if game:
+            cfg = config.build(game_analysis.RoundsConfig, **rule_settings(rules))
+            return game_analysis.screen_rounds(game_analysis.parse_rows(reader), cfg)
+        token_cfg = config.build(
+            analysis.AnalysisConfig, drop_failed_checks=rules.failed_checks, **rule_settings(rules)
+        )
+        return analysis.screen_responses(analysis.parse_rows(reader), token_cfg)
+    except (ConfigError, analysis.AnalysisError) as exc:
+        raise Invalid(str(exc)) from exc
+
+
 def analyze_study(
     session: Session,
     study: Study,
     baseline: str | None,
     exclude: tuple[str, ...] = (),
-    sd_filter: float | None = 3.0,
-    include_pilot: bool = False,
-    drop_failed_checks: bool = False,
+    rules: Rules = PAPER_RULES,
     include_partial: bool = False,
 ) -> tuple[analysis.Analysis, analysis.AnalysisConfig, str]:
-    """Analyze the study's responses exactly as `protocomm analyze` would its CSV export:
-    completed participants only, unless ``include_partial`` adds the unfinished runs.
+    """Analyze the study's responses exactly as `protocomm analyze` would its CSV export
+    (with pilot runs, which ``rules`` screen): completed participants only, unless
+    ``include_partial`` adds the unfinished runs.
 
     Returns: the result, its config, and an SVG bar chart of accuracy per group.
     """
-    text = export.export_csv(session, study, "responses", include_pilot, include_partial)
+    text = export.export_csv(session, study, "responses", True, include_partial)
     rows = analysis.parse_rows(csv.DictReader(io.StringIO(text)))
     try:
         cfg = config.build(
             analysis.AnalysisConfig,
             baseline=baseline,
             exclude=exclude,
-            sd_filter=sd_filter,
-            drop_failed_checks=drop_failed_checks,
+            drop_failed_checks=rules.failed_checks,
+            **rule_settings(rules),
         )
         result = analysis.analyze(rows, cfg)
     except (ConfigError, analysis.AnalysisError) as exc:
@@ -66,14 +102,14 @@ def analyze_game_study(
     study: Study,
     baseline: str | None = None,
     exclude: tuple[str, ...] = (),
-    sd_filter: float | None = 3.0,
+    rules: Rules = PAPER_RULES,
     block_rounds: int | None = None,
-    include_pilot: bool = False,
     include_partial: bool = False,
 ) -> tuple[game_analysis.RoundsAnalysis, game_analysis.RoundsConfig]:
-    """Analyze a game study's rounds exactly as `protocomm analyze` would its rounds.csv;
-    blocks of the study's ``block_rounds`` unless given."""
-    text = export.export_csv(session, study, "rounds", include_pilot, include_partial)
+    """Analyze a game study's rounds exactly as `protocomm analyze` would its rounds.csv
+    (with pilot runs, which ``rules`` screen); blocks of the study's ``block_rounds`` unless
+    given."""
+    text = export.export_csv(session, study, "rounds", True, include_partial)
     rows = game_analysis.parse_rows(csv.DictReader(io.StringIO(text)))
     if not rows:
         raise Invalid(
@@ -87,8 +123,8 @@ def analyze_game_study(
             game_analysis.RoundsConfig,
             baseline=baseline,
             exclude=exclude,
-            sd_filter=sd_filter,
             block_rounds=study.config["block_rounds"] if block_rounds is None else block_rounds,
+            **rule_settings(rules),
         )
         return game_analysis.analyze_rounds(rows, cfg), cfg
     except (ConfigError, analysis.AnalysisError) as exc:
