@@ -1,5 +1,5 @@
 """The ``protocomm`` command as installed: the science commands of ``agents.cli`` plus the
-service's own (``serve``, ``pilot``, ``evaluate-captions``).
+service's own (``serve``, ``pilot``, ``evaluate-captions``, ``power``).
 
 The entry point lives here, above both packages, so that ``agents`` never imports ``app``.
 """
@@ -65,8 +65,43 @@ def _cmd_evaluate_captions(args: argparse.Namespace) -> None:
     print(json.dumps(scores, indent=2))
 
 
+@_service_errors_are_usage_errors
+def _cmd_power(args: argparse.Namespace) -> None:
+    from app.services.study_analysis.power import format_power, power_from_settings
+
+    result = power_from_settings(
+        args.study, args.effect, args.baseline, args.other, args.role, args.reps, args.seed
+    )
+    print(json.dumps(result.to_json(), indent=2) if args.json else format_power(result))
+
+
+def _add_power(commands: science.Commands) -> None:
+    power = commands.add_parser(
+        "power",
+        help="the participants per group a study needs (simulated from its pilot)",
+        description="Simulate the study at N participants per group from its participants "
+        "(or its pilot runs while it has too few) and report the power of the clustered "
+        "test, and the N for 80% and 90% power.",
+    )
+    power.add_argument("study", help="study id or slug")
+    power.add_argument(
+        "--effect",
+        type=float,
+        help="the difference in accuracy to detect, e.g. 0.10 (default: the observed one)",
+    )
+    power.add_argument("--baseline", help="the first group (default: the study's first)")
+    power.add_argument("--other", help="the group compared with it (default: the next)")
+    power.add_argument(
+        "--role", choices=["speaker", "listener"], help="game studies: one role's rounds only"
+    )
+    power.add_argument("--reps", type=int, default=1000, help="simulated studies per N")
+    power.add_argument("--seed", type=int, default=0)
+    power.add_argument("--json", action="store_true", help="print JSON instead of the report")
+    power.set_defaults(run=_cmd_power)
+
+
 def add_service_commands(commands: science.Commands) -> None:
-    """``serve``, ``pilot`` and ``evaluate-captions``."""
+    """``serve``, ``pilot``, ``evaluate-captions`` and ``power``."""
     serve = commands.add_parser("serve", help="run the web service")
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
@@ -107,6 +142,7 @@ def add_service_commands(commands: science.Commands) -> None:
         "--include-pilot", action="store_true", help="also use `protocomm pilot` captions"
     )
     loop.set_defaults(run=_cmd_evaluate_captions)
+    _add_power(commands)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

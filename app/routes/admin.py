@@ -17,6 +17,8 @@ from fastapi.responses import RedirectResponse, Response
 from pydantic import ValidationError
 from pydantic.fields import FieldInfo
 
+from agents import analysis, game_analysis
+from agents.stats import clustered, exclusion
 from app.deps import (
     AdminPageDep,
     ResourcesDep,
@@ -39,6 +41,8 @@ from app.services.analysis_view import (
 from app.services.auth import COOKIE, COOKIE_MAX_AGE
 from app.services.errors import Invalid, ServiceError
 from app.services.game import pairs, watch
+from app.services.study_analysis import flow, power
+from app.services.study_analysis.rules import study_rules
 
 router = APIRouter(prefix="", tags=["admin"], include_in_schema=False)
 
@@ -97,6 +101,7 @@ LABELS = {
     "candidates": "Pictures per round (game studies)",
     "sigma": "Channel noise σ (game studies)",
     "bonus_per_point": "Bonus per point (game studies)",
+    "time_filter_sds": "Time filter: SDs around the mean completion time (0: off)",
 }
 """Labels where the field name alone says too little; other fields get their name."""
 GAME_ONLY = (
@@ -111,8 +116,12 @@ GAME_ONLY = (
     "grace_s",
     "dropout_policy",
 )
+ANALYSED = ("exclude_pilots", "exclude_duplicates", "time_filter_sds")
+"""Exclusion rules of the studies that have an analysis (token and game)."""
 KINDS = {
     "attention_checks": ("token", "caption"),
+    "exclude_failed_checks": ("token",),
+    **dict.fromkeys(ANALYSED, ("token", "game")),
     "classes": ("caption",),
     "pairs": ("token",),
     **dict.fromkeys(GAME_ONLY, ("game",)),
@@ -496,8 +505,8 @@ def study_page(
     res: ResourcesDep,
     baseline: str | None = None,
     exclude: Annotated[list[str], Query()] = [],  # noqa: B006 - FastAPI query list default
-    time_filter: str = "on",
-    drop_failed_checks: bool = False,
+    time_filter: str | None = None,
+    drop_failed_checks: bool | None = None,
     include_pilot: str | None = None,
     include_partial: bool = False,
     block_rounds: int | None = None,
@@ -510,17 +519,26 @@ def study_page(
     study = studies.get_study(session, study_id)
     pilots = _flag(include_pilot)
     context = _study_context(request, session, res, study, pilots)
+    # The study's exclusion rules, unless the analysis form chose otherwise.
+    chosen_filter = None if time_filter is None else time_filter != "off"
+    rules = study_rules(study, pilots, chosen_filter, drop_failed_checks)
     context.update(
         baseline=baseline,
         exclude=exclude,
-        time_filter=time_filter,
-        drop_failed_checks=drop_failed_checks,
+        time_filter="on" if rules.time_sds else "off",
+        drop_failed_checks=rules.failed_checks,
         include_partial=include_partial,
         piloted=piloted,
         edited=edited,
         released=released,
         copied=copied,
         cleared=cleared,
+        primary_text=clustered.text,
+        chi_text=analysis.chi_text,
+        slope_text=game_analysis.clustered_slope_text,
+        paper_test=clustered.PAPER,
+        primary_test=clustered.PRIMARY,
+        rule_titles=exclusion.RULE_TITLES,
     )
     # Like a game study's, a token study's analysis shows by itself once there are answers
     # (the first group the baseline where there are several); an empty baseline means "no
@@ -532,14 +550,7 @@ def study_page(
     if study.kind == "token" and baseline is not None:
         try:
             result, cfg, chart = analyze_study(
-                session,
-                study,
-                baseline or None,
-                tuple(exclude),
-                3.0 if time_filter == "on" else None,
-                include_pilot=pilots,
-                drop_failed_checks=drop_failed_checks,
-                include_partial=include_partial,
+                session, study, baseline or None, tuple(exclude), rules, include_partial
             )
             context.update(result=result, chart=chart, cfg=cfg)
         except ServiceError as exc:
@@ -548,15 +559,9 @@ def study_page(
     if study.kind == "game" and any(g.responses for g in context["counts"].groups.values()):
         try:
             rounds, rounds_cfg = analyze_game_study(
-                session,
-                study,
-                baseline or None,
-                tuple(exclude),
-                3.0 if time_filter == "on" else None,
-                block_rounds,
-                include_pilot=pilots,
-                include_partial=include_partial,
-            )
+                session, study, baseline or None, tuple(exclude), rules, block_rounds,
+                include_partial,
+            )  # fmt: skip
             context.update(
                 rounds=rounds,
                 rounds_cfg=rounds_cfg,
@@ -565,7 +570,23 @@ def study_page(
             )
         except ServiceError as exc:
             context["analysis_error"] = str(exc)
+    if study.kind in ("token", "game"):
+        context.update(_flow_and_power(session, study, rules, baseline, include_partial))
     return _page(request, "admin_study.html", context)
+
+
+def _flow_and_power(
+    session: Any, study: Any, rules: Any, baseline: str | None, include_partial: bool
+) -> dict[str, Any]:
+    """The page's participant flow and the power of its first comparison (or why not)."""
+    context: dict[str, Any] = {"flow": flow.study_flow(session, study, rules, include_partial)}
+    try:
+        context["power"] = power.power_of(
+            session, study, rules, baseline=baseline or None, reps=power.PAGE_REPS
+        )
+    except ServiceError as exc:
+        context["power_error"] = str(exc)
+    return context
 
 
 @router.get("/admin/studies/{study_id}/live")

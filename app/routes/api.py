@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Body, Query, Request
 from fastapi.responses import Response
 
+from agents import analysis, game_analysis
 from app.deps import AdminDep, ResourcesDep, SessionDep
 from app.models import Study
 from app.schemas import (
@@ -22,6 +23,8 @@ from app.services import export, loop, studies
 from app.services.analysis_view import analyze_game_study, analyze_study
 from app.services.errors import Invalid
 from app.services.game import pairs, watch
+from app.services.study_analysis import flow, power
+from app.services.study_analysis.rules import study_rules
 
 router = APIRouter(prefix="/api/v1/studies", tags=["studies"])
 
@@ -196,7 +199,9 @@ def export_csv(
     failed an attention check are left out unless ``include_failed_checks``), or for game
     studies ``rounds`` (one row per played round) and ``bonuses`` (one row per worker:
     points and bonus, waiting and pro-rata pay, for payment) and, where a group pairs
-    people, ``events`` (the log of games between people, to replay them). Another name
+    people, ``events`` (the log of games between people, to replay them); token and game
+    studies' ``flow`` is the participant flow (per group: entered to analysed, excluded by
+    each of the study's exclusion rules; pilot runs are its own rule). Another name
     answers 404 naming the study's exports. All hold completed participants only (with
     their completion codes) unless ``include_partial``. ``excel`` starts the file with a
     byte-order mark, so that Excel reads its UTF-8 (non-Latin captions) correctly."""
@@ -205,6 +210,8 @@ def export_csv(
         body = loop.caption_texts_csv(
             session, study, include_pilot, include_failed_checks, include_partial
         )
+    elif what == "flow" and what in export.exports_of(study):
+        body = flow.flow_csv(session, study, study_rules(study, include_pilot), include_partial)
     else:
         body = export.export_csv(session, study, what, include_pilot, include_partial)
     filename = f"study-{study.id}-{what}{'-excel' if excel else ''}.csv"
@@ -222,46 +229,60 @@ def analysis_json(
     _: AdminDep,
     baseline: str | None = None,
     exclude: Annotated[list[str], Query()] = [],  # noqa: B006 - FastAPI query list default
-    time_filter: bool = True,
+    time_filter: bool | None = None,
     include_pilot: bool = False,
-    drop_failed_checks: bool = False,
+    drop_failed_checks: bool | None = None,
     include_partial: bool = False,
     block_rounds: int | None = None,
 ) -> dict[str, object]:
     """The same analysis as `protocomm analyze --json` on this study's responses (completed
-    participants, or every run with ``include_partial``); without ``baseline``, each group
-    is only tested against chance (binomial). A game study's is that of its rounds.csv
-    (blocks of ``block_rounds``, by default the study's)."""
+    participants, or every run with ``include_partial``) under the study's exclusion rules
+    (``time_filter``, ``drop_failed_checks`` and ``include_pilot`` override them); without
+    ``baseline``, each group is only tested against chance (binomial). A game study's is
+    that of its rounds.csv (blocks of ``block_rounds``, by default the study's).
+    ``participant_flow`` adds the flow's counts before the export (flow.csv's rows)."""
     study = studies.get_study(session, study_id)
-    if study.kind == "game":
-        if drop_failed_checks:
-            raise Invalid("drop_failed_checks: game studies have no attention checks")
-        rounds, _rounds_cfg = analyze_game_study(
-            session,
-            study,
-            baseline,
-            tuple(exclude),
-            3.0 if time_filter else None,
-            block_rounds,
-            include_pilot,
-            include_partial,
-        )
-        return rounds.to_json()
-    if block_rounds is not None:
-        raise Invalid("block_rounds applies to game studies only")
+    if study.kind == "game" and drop_failed_checks:
+        raise Invalid("drop_failed_checks: game studies have no attention checks")
     if study.kind == "caption":
         raise Invalid("caption studies have no analysis; export captions.csv for their labels")
-    result, _cfg, _chart = analyze_study(
-        session,
-        study,
-        baseline,
-        tuple(exclude),
-        3.0 if time_filter else None,
-        include_pilot,
-        drop_failed_checks,
-        include_partial,
-    )
-    return result.to_json()
+    rules = study_rules(study, include_pilot, time_filter, drop_failed_checks)
+    result: analysis.Analysis | game_analysis.RoundsAnalysis
+    if study.kind == "game":
+        result, _rounds_cfg = analyze_game_study(
+            session, study, baseline, tuple(exclude), rules, block_rounds, include_partial
+        )
+    else:
+        if block_rounds is not None:
+            raise Invalid("block_rounds applies to game studies only")
+        result, _cfg, _chart = analyze_study(
+            session, study, baseline, tuple(exclude), rules, include_partial
+        )
+    flow_of_study = flow.study_flow(session, study, rules, include_partial)
+    return {**result.to_json(), "participant_flow": flow_of_study}
+
+
+@router.get("/{study_id}/power")
+def power_json(
+    study_id: int,
+    session: SessionDep,
+    _: AdminDep,
+    effect: float | None = None,
+    baseline: str | None = None,
+    other: str | None = None,
+    role: Literal["speaker", "listener"] | None = None,
+    reps: int = power.REPS,
+    seed: int = 0,
+) -> dict[str, object]:
+    """The power of ``baseline`` vs ``other`` (default: the first two groups) under the
+    clustered test, simulated from the study's participants (or its pilot runs while it has
+    too few), for its observed difference or ``effect`` (a difference in accuracy), with
+    the participants per group recommended for 80% and 90% power (``protocomm power``)."""
+    study = studies.get_study(session, study_id)
+    rules = study_rules(study)
+    return power.power_of(
+        session, study, rules, effect, baseline, other, role, reps, seed
+    ).to_json()
 
 
 @router.post("/{study_id}/evaluate")

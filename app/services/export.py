@@ -415,10 +415,12 @@ EXCEL_BOM = "\ufeff"
 
 
 def exports_of(study: Study) -> tuple[str, ...]:
-    """The exports a study has, by name (``caption-texts`` is ``loop.caption_texts_csv``)."""
+    """The exports a study has, by name (``caption-texts`` is ``loop.caption_texts_csv``,
+    ``flow`` app.services.study_analysis.flow's)."""
     if study.kind == "game":
-        return ("rounds", "bonuses", "events") if study.has_people else ("rounds", "bonuses")
-    return ("captions", "caption-texts") if study.kind == "caption" else ("responses",)
+        played = ("rounds", "bonuses", "events") if study.has_people else ("rounds", "bonuses")
+        return (*played, "flow")
+    return ("captions", "caption-texts") if study.kind == "caption" else ("responses", "flow")
 
 
 def export_csv(

@@ -141,7 +141,7 @@ def test_analysis_page_can_drop_workers_who_failed_a_check(
     url = f"/admin/studies/{study['id']}"
     kept = client.get(url, params={"baseline": "BERT", "time_filter": "off"}).text
     assert f"{len(failed)} worker(s) failed an attention check." in kept
-    assert 'id="drop-failed-checks" ' in kept and "checked" not in kept.split("drop-failed")[1][:40]
+    assert '<option value="false" selected>keep their trials' in kept  # the study's rule
     params = {"baseline": "BERT", "time_filter": "off", "drop_failed_checks": "true"}
     dropped = client.get(url, params=params).text
     assert f"their {scored_of_failed} trial(s) were dropped" in dropped

@@ -139,3 +139,55 @@ def power_of(
         raise Invalid("reps (simulated studies per N) must be 10 to 100000")
     screened, _flow = screen_study(session, study, dataclasses.replace(rules, pilots=False))
     return study_power(study, screened.kept, effect, baseline, other, role, reps, seed)
+
+
+def power_from_settings(
+    ref: str,
+    effect: float | None,
+    baseline: str | None,
+    other: str | None,
+    role: str | None,
+    reps: int,
+    seed: int,
+) -> StudyPower:
+    """``power_of`` the study ``ref`` (id or slug) in the database the settings name, under
+    its own exclusion rules."""
+    from app.services.assets.standalone import service_session
+    from app.services.pilot import find_study
+    from app.services.study_analysis.rules import study_rules
+
+    with service_session() as (session, _res):
+        study = find_study(session, ref)
+        return power_of(
+            session, study, study_rules(study), effect, baseline, other, role, reps, seed
+        )
+
+
+def format_power(result: StudyPower) -> str:
+    """The report ``protocomm power`` prints."""
+    r = result.report
+    kind = "observed" if r.observed else "named"
+    role = f" ({result.role} rounds)" if result.role else ""
+    lines = [
+        f"{result.groups[0]} vs {result.groups[1]}{role}, simulated from the {result.source} "
+        f"({result.people[0]} and {result.people[1]} people): accuracy {r.accuracy[0]:.3f} vs "
+        f"{r.accuracy[1]:.3f} ({kind} difference {r.effect:+.3f}), per-person intercept SD "
+        f"{r.intercept_sd:.2f} (log-odds), {r.trials} answers per person",
+        f"{r.reps} simulated studies per N, each tested by a Welch t-test on the people's "
+        f"accuracies (alpha {r.alpha:g}); [95% Clopper-Pearson interval of the power]",
+    ]
+    if r.current is not None:
+        c = r.current
+        lines.append(f"now, {c.n} per group: power {c.power:.1%} [{c.low:.1%}, {c.high:.1%}]")
+    for rec in r.recommendations:
+        if rec.n is None or rec.at_n is None:
+            lines.append(f"{rec.target:.0%} power: more than {simulation.MAX_N} per group")
+            continue
+        a = rec.at_n
+        high = rec.n_high if rec.n_high is not None else f">{simulation.MAX_N}"
+        lines.append(
+            f"{rec.target:.0%} power: {rec.n} per group (power {a.power:.1%} "
+            f"[{a.low:.1%}, {a.high:.1%}]; within the simulation's uncertainty "
+            f"{rec.n_low}-{high})"
+        )
+    return "\n".join(lines)
