@@ -96,7 +96,10 @@ def test_the_admin_page_and_the_api_analyze_a_played_game(
     )
     # The study's blocks are 2 rounds; the command's default is 5.
     assert cli.main(["analyze", str(exported), "--json", "--block-rounds", "2"]) == 0
+    # The API adds the flow's counts from before the export (entered ... completed).
+    flow = api.pop("participant_flow")
     assert json.loads(capsys.readouterr().out) == api
+    assert flow[-1]["analysed"] == 4 and flow[-1]["entered"] == 5
     assert (api["rounds"], api["workers"], api["block_rounds"]) == (16, 4, 2)
     assert api["chance"] == 0.5 and set(api["tests"]) == {"speaker", "listener"}
     for role in ("speaker", "listener"):
