@@ -113,7 +113,10 @@ def test_a_group_all_right_has_a_sentence_instead_of_numbers() -> None:
     group = ["a"] * 6 + ["b"] * 6
     person = ["1", "1", "2", "2", "3", "3", "4", "4", "5", "5", "6", "6"]
     result = clustered.compare(y, group, person, ["a", "b"])
-    assert result.p is None and result.note == "every answer of a was right: the odds ratio is not finite"
+    assert (
+        result.p is None
+        and result.note == "every answer of a was right: the odds ratio is not finite"
+    )
     one = clustered.compare(y, group, ["1"] * 6 + ["2"] * 6, ["a", "b"])
     assert one.note is not None and "1 participant(s)" in one.note
 
