@@ -46,7 +46,7 @@ def test_the_gee_is_statsmodels_own_fit() -> None:
     codes = np.unique(person, return_inverse=True)[1]
     exog = np.column_stack([np.ones(len(y)), group == "b"])
     fit = GEE(y.astype(float), exog, groups=codes, family=Binomial(), cov_struct=Exchangeable())
-    ref = fit.fit()
+    ref = fit.fit(cov_type="bias_reduced")
     assert result.odds_ratio is not None and result.p is not None
     assert result.odds_ratio.estimate == pytest.approx(math.exp(ref.params[1]), rel=1e-6)
     low, high = np.exp(ref.conf_int()[1])
