@@ -2,13 +2,14 @@
 
 The primary test of a comparison between groups is a logistic GEE (statsmodels) of
 correctness on group, clustered by participant, with an exchangeable working correlation
-and robust (sandwich) standard errors, bias-reduced for few clusters (Mancl and DeRouen): a Wald test of "no difference", the odds ratio of
-the second group against the first and the difference in accuracy (delta method), each
-with a 95% interval. Beside it, a mixed-effects logistic model with a random intercept per
-participant, fitted by maximum likelihood with Gauss-Hermite quadrature over per-person
-counts (``random_intercept``): its odds ratio is conditional on the person (larger than the
-GEE's population-averaged one when people differ) and its intercept SD measures how much
-they differ. Pearson's chi-square over answers, the paper's test, treats answers as
+and robust (sandwich) standard errors, bias-reduced for few clusters (Mancl and DeRouen):
+a Wald test of "no difference", the odds ratio of the second group against the first and
+the difference in accuracy (delta method), each with a 95% interval. Beside it, a
+mixed-effects logistic model with a random intercept per participant, fitted by maximum
+likelihood with Gauss-Hermite quadrature over per-person counts (``random_intercept``): its
+odds ratio is conditional on the person (larger than the GEE's population-averaged one when
+people differ) and its intercept SD measures how much they differ. Pearson's chi-square
+over answers, the paper's test, treats answers as
 independent and over-rejects whenever people differ; it is kept beside these for fidelity.
 
 Where the data determine no finite estimate (a group all right or all wrong, a group of one
