@@ -9,8 +9,8 @@ mixed-effects logistic model with a random intercept per participant, fitted by 
 likelihood with Gauss-Hermite quadrature over per-person counts (``random_intercept``): its
 odds ratio is conditional on the person (larger than the GEE's population-averaged one when
 people differ) and its intercept SD measures how much they differ. Pearson's chi-square
-over answers, the paper's test, treats answers as
-independent and over-rejects whenever people differ; it is kept beside these for fidelity.
+over answers, the paper's test, treats answers as independent and over-rejects whenever
+people differ; it is kept beside these for fidelity.
 
 Where the data determine no finite estimate (a group all right or all wrong, a group of one
 participant) a comparison carries a sentence instead of numbers.
