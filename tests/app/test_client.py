@@ -128,6 +128,10 @@ def test_a_study_from_creation_to_its_responses_and_analysis(
     result = admin.analysis(study.id, baseline="BERT", time_filter=False)
     assert sum(g["samples"] for g in result["groups"].values()) == 4
     assert set(result["groups"]) <= {"BERT", "T"}
+    assert result["participant_flow"][-1]["analysed"] == 2
+    # One participant per group: too few for power (the client passes the API's sentence).
+    with pytest.raises(pc.InvalidRequest, match="power needs a pilot of 2 or more"):
+        admin.power(study.id, 0.2, reps=50)
     captions = admin.create_study(name="Captions", kind="caption", trials_per_participant=2)
     with pytest.raises(pc.InvalidRequest, match="this study has no captions to evaluate with yet"):
         admin.evaluate(captions.id, teams["zero-shot"], trials=10)

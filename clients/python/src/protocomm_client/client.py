@@ -271,14 +271,17 @@ class Client:
         baseline: str | None = None,
         exclude: Sequence[str] = (),
         *,
-        time_filter: bool = True,
+        time_filter: bool | None = None,
         include_pilot: bool = False,
-        drop_failed_checks: bool = False,
+        drop_failed_checks: bool | None = None,
         include_partial: bool = False,
         block_rounds: int | None = None,
     ) -> dict[str, Any]:
         """The service's analysis (as ``protocomm analyze --json``): accuracy, Wilson
-        intervals and binomial tests per group, chi-square tests against ``baseline``."""
+        intervals and binomial tests per group, the participant-clustered tests against
+        ``baseline`` (the primary ones) beside the paper's chi-square, and the participant
+        flow. ``time_filter`` and ``drop_failed_checks`` override the study's exclusion
+        rules; None keeps them."""
         params: dict[str, Any] = {
             "baseline": baseline,
             "exclude": list(exclude),
@@ -289,6 +292,30 @@ class Client:
             "block_rounds": block_rounds,
         }
         return dict(self._json("GET", f"/api/v1/studies/{study_id}/analysis", params=params))
+
+    def power(
+        self,
+        study_id: int,
+        effect: float | None = None,
+        *,
+        baseline: str | None = None,
+        other: str | None = None,
+        role: str | None = None,
+        reps: int = 1000,
+        seed: int = 0,
+    ) -> dict[str, Any]:
+        """The power of the clustered test between two groups (as ``protocomm power
+        --json``), simulated from the study's participants or pilot runs, for the observed
+        difference or ``effect``; with the participants per group for 80% and 90% power."""
+        params: dict[str, Any] = {
+            "effect": effect,
+            "baseline": baseline,
+            "other": other,
+            "role": role,
+            "reps": reps,
+            "seed": seed,
+        }
+        return dict(self._json("GET", f"/api/v1/studies/{study_id}/power", params=params))
 
     def evaluate(
         self,
