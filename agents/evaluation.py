@@ -199,14 +199,9 @@ def evaluate(
     Returns: {"label_in": acc, "label_in_reward": mean reward, ...}; conditions that do
         not apply (Out for a team with no holdout, Caption for one-hot) are absent.
     """
-    holdout = tuple(data.CLASSES.index(c) for c in team.holdout) if team.holdout else ()
-    seen = tuple(i for i in range(len(data.CLASSES)) if i not in holdout)
-    groups = {"in": seen, "out": holdout}
     label_messages = _label_messages(team, embed)
     results: dict[str, float] = {}
-    for split, classes in groups.items():
-        if len(classes) < 2:
-            continue
+    for split, classes in _splits(team).items():
         batch = draw_trials(labels, classes, trials, seed)
         target_classes = labels[batch.target]
         sources: dict[str, np.ndarray | None] = {
@@ -222,6 +217,46 @@ def evaluate(
             results[f"{source}_{split}"] = accuracy(records)
             results[f"{source}_{split}_reward"] = float(np.mean([r.reward for r in records]))
     return results
+
+
+def _splits(team: Team) -> dict[str, tuple[int, ...]]:
+    """The classes of "in" (seen in training) and "out" (held out), where 2 or more."""
+    holdout = tuple(data.CLASSES.index(c) for c in team.holdout) if team.holdout else ()
+    seen = tuple(i for i in range(len(data.CLASSES)) if i not in holdout)
+    return {split: c for split, c in (("in", seen), ("out", holdout)) if len(c) >= 2}
+
+
+def caption_answers(
+    team: Team,
+    features: np.ndarray,
+    labels: np.ndarray,
+    captions: dict[int, list[str]],
+    embed: Callable[[list[str]], np.ndarray],
+    trials: int = TRIALS,
+    seed: int = 0,
+) -> dict[str, tuple[list[bool], list[tuple[int, int]]]]:
+    """The Caption conditions' trials exactly as :func:`evaluate` plays them: per split,
+    each trial's correctness and the caption it sent, as (class, index in
+    ``captions[class]``), so that a caller can tell whose caption it was."""
+    answers = {}
+    for split, classes in _splits(team).items():
+        batch = draw_trials(labels, classes, trials, seed)
+        target_classes = labels[batch.target]
+        messages = _caption_messages(team, captions, embed, target_classes, seed)
+        if messages is None:
+            raise ValueError(f"team {team.id!r} does not read Sentence-BERT captions")
+        records = play(team, features, labels, batch, messages)
+        chosen = _caption_choices(captions, target_classes, seed)
+        answers[split] = ([r.correct for r in records], chosen)
+    return answers
+
+
+def _caption_choices(
+    captions: dict[int, list[str]], target_classes: np.ndarray, seed: int
+) -> list[tuple[int, int]]:
+    """Per trial, the caption drawn for its target: (class, index in captions[class])."""
+    rng = np.random.default_rng(seed)
+    return [(int(c), int(rng.integers(len(captions[int(c)])))) for c in target_classes]
 
 
 def _label_messages(
@@ -249,8 +284,7 @@ def _caption_messages(
     missing = sorted({data.CLASSES[c] for c in target_classes if c not in captions})
     if missing:
         raise ValueError(f"the caption file has no caption of class {', '.join(missing)}")
-    rng = np.random.default_rng(seed)
-    texts = [captions[int(c)][rng.integers(len(captions[int(c)]))] for c in target_classes]
+    texts = [captions[c][i] for c, i in _caption_choices(captions, target_classes, seed)]
     unique = sorted(set(texts))
     vectors = dict(zip(unique, embed(unique)))
     return team.language_messages(np.stack([vectors[t] for t in texts]))

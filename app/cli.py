@@ -59,10 +59,11 @@ def _cmd_pilot(args: argparse.Namespace) -> None:
 def _cmd_evaluate_captions(args: argparse.Namespace) -> None:
     from app.services.loop import evaluate_from_settings
 
-    scores = evaluate_from_settings(
+    scores, comparison = evaluate_from_settings(
         args.study, args.team, args.trials, args.seed, args.include_pilot
     )
-    print(json.dumps(scores, indent=2))
+    # The scores, and the clustered comparison the API's ``caption_in_vs_out`` holds.
+    print(json.dumps({**scores, "caption_in_vs_out": comparison.to_json()}, indent=2))
 
 
 @_service_errors_are_usage_errors

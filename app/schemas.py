@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import unicodedata
 from datetime import UTC, datetime
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import (
     AfterValidator,
@@ -430,3 +430,6 @@ class CaptionEvaluation(BaseModel):
     team: str
     study_id: int
     scores: dict[str, float]
+    caption_in_vs_out: dict[str, Any] | None = None
+    """Caption Out against Caption In by the participant-clustered test (each captioner a
+    cluster; agents.stats.clustered's JSON), on the very trials of the scores."""

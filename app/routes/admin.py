@@ -758,6 +758,8 @@ def evaluate_team(
     context.update(eval_team=team, eval_pilots=pilots, eval_failed=failed)
     try:
         context["scores"] = loop.evaluate_team(session, study, res, team, 500, 0, pilots, failed)
+        comparison = loop.caption_comparison(session, study, res, team, 500, 0, pilots, failed)
+        context["eval_comparison"] = clustered.text(comparison)
         texts = loop.caption_texts(session, study, pilots, failed)
         context["eval_used"] = loop.captions_used(texts, pilots, failed)
     except ServiceError as exc:

@@ -289,16 +289,12 @@ def power_json(
 def evaluate(
     study_id: int, body: EvaluateRequest, session: SessionDep, res: ResourcesDep, _: AdminDep
 ) -> CaptionEvaluation:
-    """Evaluate a listener team with this caption study's labels (Caption In / Out)."""
+    """Evaluate a listener team with this caption study's labels (Caption In / Out), and
+    compare Caption Out with Caption In by the participant-clustered test."""
     study = studies.get_study(session, study_id)
-    scores = loop.evaluate_team(
-        session,
-        study,
-        res,
-        body.team,
-        body.trials,
-        body.seed,
-        body.include_pilot,
-        body.include_failed_checks,
+    args = (body.team, body.trials, body.seed, body.include_pilot, body.include_failed_checks)
+    scores = loop.evaluate_team(session, study, res, *args)
+    comparison = loop.caption_comparison(session, study, res, *args)
+    return CaptionEvaluation(
+        team=body.team, study_id=study.id, scores=scores, caption_in_vs_out=comparison.to_json()
     )
-    return CaptionEvaluation(team=body.team, study_id=study.id, scores=scores)

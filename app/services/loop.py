@@ -3,6 +3,10 @@
 The labels participants typed become the caption pool of ``agents.evaluation`` (texts per
 class), which embeds them with the team's Sentence-BERT + PCA and plays 500 trials
 per condition on test images, as in the paper's AMT columns.
+
+Caption Out against Caption In is also compared by the participant-clustered test
+(agents.stats.clustered), each captioner a cluster: trials that send one person's labels
+share that person's way of describing, so they are not independent.
 """
 
 from __future__ import annotations
@@ -13,6 +17,8 @@ import io
 from sqlalchemy.orm import Session
 
 from agents import data, methods
+from agents.stats import clustered
+from agents.team import Team
 from app.models import Study
 from app.services import export
 from app.services.assets.resources import Resources
@@ -32,19 +38,33 @@ def caption_texts(
     attention check, unless ``include_failed_checks``; unfinished runs are left out unless
     ``include_partial``, as in the exports.
     """
+    labels = caption_labels(session, study, include_pilot, include_failed_checks, include_partial)
+    return {cls: [text for _, text in pairs] for cls, pairs in labels.items()}
+
+
+def caption_labels(
+    session: Session,
+    study: Study,
+    include_pilot: bool = False,
+    include_failed_checks: bool = False,
+    include_partial: bool = False,
+) -> dict[int, list[tuple[str, str]]]:
+    """``caption_texts`` with each label's author: class index -> (participant id, label),
+    in the same order."""
     if study.kind != "caption":
         raise Invalid("only caption-collection studies have captions to evaluate with")
     rows = list(export.caption_rows(session, study, include_pilot, include_partial))
     failed = set() if include_failed_checks else _failed_check_workers(rows)
-    texts: dict[int, list[str]] = {}
+    labels: dict[int, list[tuple[str, str]]] = {}
     for row in rows:
         if row["attention_check"] or row["participant_id"] in failed:
             continue
         cls = data.CLASSES.index(str(row["class"]))
-        texts.setdefault(cls, []).extend(
-            str(row[c]) for c in ("label_1", "label_2", "label_3") if row[c]
+        author = str(row["participant_id"])
+        labels.setdefault(cls, []).extend(
+            (author, str(row[c])) for c in ("label_1", "label_2", "label_3") if row[c]
         )
-    return texts
+    return labels
 
 
 def _failed_check_workers(rows: list[dict]) -> set[int]:
@@ -94,16 +114,8 @@ def evaluate_team(
     """
     from agents import evaluation
 
-    team = res.team(team_id)
-    if team.lexicon is None or team.embedder != "bert":
-        raise Invalid(
-            f"team {team.id!r} ({team.method}) does not read Sentence-BERT captions; use a "
-            f"{' or '.join(methods.reading('bert'))} team"
-        )
-    captions = caption_texts(session, study, include_pilot, include_failed_checks)
-    used = captions_used(captions, include_pilot, include_failed_checks)
-    if not captions:
-        raise Invalid(f"this study has no captions to evaluate with yet ({used})")
+    team = _caption_team(res, team_id)
+    _, captions, used = _caption_pool(session, study, include_pilot, include_failed_checks)
     features, labels = res.image_features_table("test")
     try:
         return evaluation.evaluate(
@@ -111,6 +123,61 @@ def evaluate_team(
         )
     except ValueError as exc:
         raise Invalid(f"{exc} (the captions used: {used})") from exc
+
+
+def _caption_pool(
+    session: Session, study: Study, include_pilot: bool, include_failed_checks: bool
+) -> tuple[dict[int, list[tuple[str, str]]], dict[int, list[str]], str]:
+    """The labels with their authors, the texts per class, and which were used in words.
+    Raises: Invalid when there is none."""
+    labels = caption_labels(session, study, include_pilot, include_failed_checks)
+    captions = {cls: [text for _, text in pairs] for cls, pairs in labels.items()}
+    used = captions_used(captions, include_pilot, include_failed_checks)
+    if not captions:
+        raise Invalid(f"this study has no captions to evaluate with yet ({used})")
+    return labels, captions, used
+
+
+def _caption_team(res: Resources, team_id: str) -> Team:
+    """The team, if it reads Sentence-BERT captions. Raises: Invalid otherwise."""
+    team = res.team(team_id)
+    if team.lexicon is None or team.embedder != "bert":
+        raise Invalid(
+            f"team {team.id!r} ({team.method}) does not read Sentence-BERT captions; use a "
+            f"{' or '.join(methods.reading('bert'))} team"
+        )
+    return team
+
+
+def caption_comparison(
+    session: Session,
+    study: Study,
+    res: Resources,
+    team_id: str,
+    trials: int = 500,
+    seed: int = 0,
+    include_pilot: bool = False,
+    include_failed_checks: bool = False,
+) -> clustered.Clustered:
+    """Caption Out against Caption In on ``evaluate_team``'s very trials, by the clustered
+    test (each captioner a cluster). Raises as ``evaluate_team`` does."""
+    from agents import evaluation
+
+    team = _caption_team(res, team_id)
+    labels, captions, used = _caption_pool(session, study, include_pilot, include_failed_checks)
+    features, classes = res.image_features_table("test")
+    try:
+        answers = evaluation.caption_answers(
+            team, features, classes, captions, res.embedder().embed, trials, seed
+        )
+    except ValueError as exc:
+        raise Invalid(f"{exc} (the captions used: {used})") from exc
+    correct, split, author = [], [], []
+    for name, (right, chosen) in answers.items():
+        correct += right
+        split += [f"caption_{name}"] * len(right)
+        author += [labels[c][i][0] for c, i in chosen]
+    return clustered.compare(correct, split, author, sorted(set(split)))
 
 
 def captions_used(
@@ -129,11 +196,14 @@ def captions_used(
 
 def evaluate_from_settings(
     ref: str, team_id: str, trials: int, seed: int, include_pilot: bool = False
-) -> dict[str, float]:
-    """``evaluate_team`` against the database and models the ``PROTOCOMM_*`` settings name."""
+) -> tuple[dict[str, float], clustered.Clustered]:
+    """``evaluate_team`` and ``caption_comparison`` against the database and models the
+    ``PROTOCOMM_*`` settings name."""
     from app.services.assets.standalone import service_session
     from app.services.pilot import find_study
 
     with service_session() as (session, res):
         study = find_study(session, ref)
-        return evaluate_team(session, study, res, team_id, trials, seed, include_pilot)
+        scores = evaluate_team(session, study, res, team_id, trials, seed, include_pilot)
+        comparison = caption_comparison(session, study, res, team_id, trials, seed, include_pilot)
+        return scores, comparison

@@ -18,7 +18,7 @@ from study_helpers import (
     enter,
 )
 
-from agents import data
+from agents import data, evaluation
 from app import cli
 from app.config import Settings
 
@@ -196,18 +196,37 @@ def test_caption_study_evaluates_a_listener_team(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     study = create_study(client, admin, kind="caption", trials_per_participant=10, conditions=[])
-    page = enter(client, study["slug"], participant="captioner")
-    consent_and_start(client, page)
-    for _ in range(10):  # one picture of each class
-        answer_caption_trial(client, page, ["thing", "pixel", "photo"])
+    for worker, words in (("captioner", ["thing", "pixel", "photo"]), ("other", ["object", "picture", "image"])):
+        page = enter(client, study["slug"], participant=worker)
+        consent_and_start(client, page)
+        for _ in range(10):  # one picture of each class
+            answer_caption_trial(client, page, words)
     url = f"/api/v1/studies/{study['id']}/evaluate"
     body = {"team": teams["zero-shot"], "trials": 50}
-    scores = client.post(url, json=body, headers=admin).json()["scores"]
+    evaluated = client.post(url, json=body, headers=admin).json()
+    scores = evaluated["scores"]
     assert 0 <= scores["caption_in"] <= 1 and 0 <= scores["caption_out"] <= 1
+    # Caption Out vs In by the clustered test, each captioner a cluster, on the same trials
+    # as the scores.
+    compared = evaluated["caption_in_vs_out"]
+    assert compared["groups"] == ["caption_in", "caption_out"]
+    assert (compared["n"], compared["clusters"]) == (100, 2)
+    res = client.app.state.resources  # type: ignore[attr-defined]
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        from app.services import loop
+        from app.services.pilot import find_study
+
+        captions = loop.caption_texts(session, find_study(session, study["slug"]))
+    features, labels = res.image_features_table("test")
+    answers = evaluation.caption_answers(
+        res.team(teams["zero-shot"]), features, labels, captions, res.embedder().embed, 50
+    )
+    for split in ("in", "out"):
+        assert np.mean(answers[split][0]) == scores[f"caption_{split}"]
     texts = client.get(
         f"/api/v1/studies/{study['id']}/export/caption-texts.csv", headers=admin
     ).text.splitlines()
-    assert texts[0] == "class,text" and len(texts) == 1 + 10 * 3
+    assert texts[0] == "class,text" and len(texts) == 1 + 10 * 6
     assert {line.split(",")[0] for line in texts[1:]} == set(data.CLASSES)
     wrong = client.post(url, json={**body, "team": teams["human"]}, headers=admin)
     assert wrong.status_code == 422 and "Sentence-BERT" in wrong.json()["detail"]
@@ -217,7 +236,9 @@ def test_caption_study_evaluates_a_listener_team(
     monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(settings.models_dir))
     args = ["evaluate-captions", str(study["id"]), "--team", teams["zero-shot"], "--trials", "50"]
     assert cli.main(args) == 0
-    assert json.loads(capsys.readouterr().out)["caption_in"] == scores["caption_in"]
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["caption_in"] == scores["caption_in"]
+    assert printed["caption_in_vs_out"] == compared
 
 
 def test_caption_evaluation_needs_captions(
