@@ -196,7 +196,8 @@ def test_caption_study_evaluates_a_listener_team(
     capsys: pytest.CaptureFixture[str],
 ) -> None:
     study = create_study(client, admin, kind="caption", trials_per_participant=10, conditions=[])
-    for worker, words in (("captioner", ["thing", "pixel", "photo"]), ("other", ["object", "picture", "image"])):
+    captioners = {"captioner": ["thing", "pixel", "photo"], "other": ["object", "picture", "image"]}
+    for worker, words in captioners.items():
         page = enter(client, study["slug"], participant=worker)
         consent_and_start(client, page)
         for _ in range(10):  # one picture of each class
