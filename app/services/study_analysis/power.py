@@ -81,8 +81,9 @@ def study_power(
     if min(people) < MIN_PEOPLE:
         raise Invalid(
             f"power needs a pilot of {MIN_PEOPLE} or more participants in each of {first} and "
-            f"{second} (there are {people[0]} and {people[1]}); run `protocomm pilot "
-            f"{study.slug}` or wait for the first participants"
+            f"{second} (it has {_people(real, first)} and {_people(real, second)} analysed, "
+            f"{people[0]} and {people[1]} in pilot runs); run `protocomm pilot {study.slug}` "
+            "or wait for more participants"
         )
     pair = [r for r in chosen if r.group in (first, second)]
     y = np.array([r.correct for r in pair], dtype=float)
