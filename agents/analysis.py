@@ -29,9 +29,6 @@ from scipy import stats
 from agents.config import settings
 from agents.errors import AnalysisError
 from agents.stats import clustered, exclusion
-from agents.stats.exclusion import time_filter
-
-__all__ = ["time_filter"]  # the game analysis's too
 
 REQUIRED_COLUMNS = ("group", "worker_id", "correct", "duration_ms")
 TRUE = {"1", "true", "True", "TRUE", "yes"}

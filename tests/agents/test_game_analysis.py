@@ -19,6 +19,7 @@ from agents import analysis, cli
 from agents import game_analysis as ga
 from agents.config import build
 from agents.errors import AnalysisError, ConfigError
+from agents.stats import exclusion
 
 COLUMNS = (
     "study_id",
@@ -249,7 +250,7 @@ def test_the_time_filter_works_within_each_role(tmp_path: Path) -> None:
     assert on.dropped_by_time == 2 and on.rounds == 400
     assert off.dropped_by_time == 0 and off.rounds == 402
     # One filter over both roles would drop nothing: 12-s speaker rounds widen the SD.
-    both = analysis.time_filter(ga.parse_rows(analysis.read_csv(path)[1]), 3.0)
+    both = exclusion.time_filter(ga.parse_rows(analysis.read_csv(path)[1]), 3.0)
     assert len(both) == 402
 
 
