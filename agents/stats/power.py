@@ -140,9 +140,12 @@ def power_report(
     reps: int = 1000,
     seed: int = 0,
     alpha: float = 0.05,
+    recommend: bool = True,
 ) -> PowerReport:
     """Simulated power of the fitted model's two groups (or of group 0 and group 0 +
-    ``effect``), at the current N and at the N recommended for each of TARGETS.
+    ``effect``), at the current N and (``recommend``) at the N recommended for each of
+    TARGETS: the search simulates studies of up to MAX_N people per group many times over,
+    seconds of work where the current N alone is one simulation.
 
     Raises: AnalysisError for an effect that leaves 0..1, or no effect at all.
     """
@@ -173,6 +176,7 @@ def power_report(
             smallest(lambda n, t=target: at(n).low >= t),  # type: ignore[misc]
         )
         for target in TARGETS
+        if recommend
     ]
     recommendations = [
         Recommendation(r.target, r.n, None if r.n is None else at(r.n), r.n_low, r.n_high)

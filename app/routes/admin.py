@@ -16,9 +16,11 @@ from fastapi import APIRouter, Depends, Form, Query, Request
 from fastapi.responses import RedirectResponse, Response
 from pydantic import ValidationError
 from pydantic.fields import FieldInfo
+from sqlalchemy.orm import Session
 
 from agents import analysis, game_analysis
 from agents.stats import clustered, exclusion
+from agents.stats.exclusion import Rules
 from app.deps import (
     AdminPageDep,
     ResourcesDep,
@@ -29,6 +31,7 @@ from app.deps import (
     set_private_cookie,
     throttle_key,
 )
+from app.models import Study
 from app.schemas import ConditionCreate, StudyCreate
 from app.services import auth, design, loop, pilot, studies
 from app.services.agent_api import api_keys
@@ -513,6 +516,7 @@ def study_page(
     drop_failed_checks: bool | None = None,
     include_pilot: str | None = None,
     include_partial: bool = False,
+    recommend_n: bool = False,
     block_rounds: int | None = None,
     piloted: int | None = None,
     edited: bool = False,
@@ -575,18 +579,34 @@ def study_page(
         except ServiceError as exc:
             context["analysis_error"] = str(exc)
     if study.kind in ("token", "game"):
-        context.update(_flow_and_power(session, study, rules, baseline, include_partial))
+        context.update(
+            _flow_and_power(session, study, rules, baseline, include_partial, recommend_n)
+        )
+        recommend = request.url.include_query_params(recommend_n="true")
+        context["recommend_url"] = f"{recommend}#power-heading"
     return _page(request, "admin_study.html", context)
 
 
 def _flow_and_power(
-    session: Any, study: Any, rules: Any, baseline: str | None, include_partial: bool
+    session: Session,
+    study: Study,
+    rules: Rules,
+    baseline: str | None,
+    include_partial: bool,
+    recommend_n: bool,
 ) -> dict[str, Any]:
-    """The page's participant flow and the power of its first comparison (or why not)."""
+    """The page's participant flow and the power of its first comparison at the current N
+    (or why not); ``recommend_n``: also the N for 80% and 90% power, seconds of simulation,
+    so only when asked."""
     context: dict[str, Any] = {"flow": flow.study_flow(session, study, rules, include_partial)}
     try:
         context["power"] = power.power_of(
-            session, study, rules, baseline=baseline or None, reps=power.PAGE_REPS
+            session,
+            study,
+            rules,
+            baseline=baseline or None,
+            reps=power.PAGE_REPS,
+            recommend=recommend_n,
         )
     except ServiceError as exc:
         context["power_error"] = str(exc)

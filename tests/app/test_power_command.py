@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import html
 import json
+import re
 
 import pytest
 from fastapi.testclient import TestClient
@@ -66,6 +68,13 @@ def test_power_from_a_pilot(
     client.post("/admin/login", data={"token": ADMIN_TOKEN})
     page = client.get(f"/admin/studies/{study['id']}").text
     assert 'id="power"' in page and "simulated from the pilot runs (4 and 4 people)" in page
+    # The sample size a study needs takes seconds of simulation: the page offers it.
+    assert 'data-target="0.8"' not in page
+    asked = re.search(r'<li id="power-recommend"><a href="([^"]+)"', page)
+    assert asked, page[page.find('id="power"') :][:2000]
+    recommended = client.get(html.unescape(asked.group(1))).text
+    assert 'data-target="0.8"' in recommended and 'data-target="0.9"' in recommended
+    assert 'id="power-recommend"' not in recommended
 
 
 @pytest.mark.parametrize(

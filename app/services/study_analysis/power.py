@@ -62,8 +62,10 @@ def study_power(
     role: str | None = None,
     reps: int = REPS,
     seed: int = 0,
+    recommend: bool = True,
 ) -> StudyPower:
-    """Power of ``baseline`` vs ``other`` from the study's answers (screened with pilots).
+    """Power of ``baseline`` vs ``other`` from the study's answers (screened with pilots);
+    ``recommend``: also the N for each target power (seconds of simulation).
 
     Raises: Invalid for a study or groups with nothing to compare, a pilot too small, or an
         effect the model cannot have.
@@ -97,7 +99,9 @@ def study_power(
         )
     current = min(_people(real, first), _people(real, second))
     try:
-        report = simulation.power_report(fit, int(np.median(total)), current, effect, reps, seed)
+        report = simulation.power_report(
+            fit, int(np.median(total)), current, effect, reps, seed, recommend=recommend
+        )
     except AnalysisError as exc:
         raise Invalid(str(exc)) from exc
     return StudyPower((first, second), source, people, role, report)
@@ -131,6 +135,7 @@ def power_of(
     role: str | None = None,
     reps: int = REPS,
     seed: int = 0,
+    recommend: bool = True,
 ) -> StudyPower:
     """``study_power`` of the study's answers screened under ``rules`` (pilot runs kept:
     they are the pilot where the study has no participants yet)."""
@@ -139,7 +144,7 @@ def power_of(
     if not 10 <= reps <= 100_000:
         raise Invalid("reps (simulated studies per N) must be 10 to 100000")
     screened, _flow = screen_study(session, study, dataclasses.replace(rules, pilots=False))
-    return study_power(study, screened.kept, effect, baseline, other, role, reps, seed)
+    return study_power(study, screened.kept, effect, baseline, other, role, reps, seed, recommend)
 
 
 def power_from_settings(
