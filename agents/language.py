@@ -207,6 +207,13 @@ class SentenceEncoder:
             out[rows] = run([texts[i] for i in rows])
         return out
 
+    def pieces(self, text: str) -> list[str]:
+        """MiniLM's wordpieces of ``text`` ("[UNK]" for what its vocabulary lacks), by the
+        tokenizer of the backend in use (one vocabulary, so the same pieces)."""
+        if self.onnx is not None:
+            return list(self.onnx.tokenizer.encode(text, add_special_tokens=False).tokens)
+        return list(self.model.tokenizer.tokenize(text))
+
     def library_encode(self, texts: list[str], batch_size: int = 64) -> np.ndarray:
         """``SentenceTransformer.encode`` itself: the fallback, and the load benchmark's
         baseline."""
@@ -309,6 +316,43 @@ def check_texts(texts: list[str]) -> list[str]:
     return cleaned
 
 
+READABLE_SIMILARITY = 0.28
+"""A message whose embedding's cosine to every PCA sentence is below this carries almost no
+meaning for the encoder: measured on English captions (lowest 0.31) and on other languages,
+scripts, emoji and gibberish (highest 0.40, most below 0.28), docs/game.md."""
+
+
+@dataclass(frozen=True)
+class Readability:
+    """How much of a text MiniLM, an English model, can read (``BertEmbedder.readability``).
+
+    Sentence-BERT embeds anything, but emoji, other scripts and other languages come out
+    near one another and near nothing the agent learned: their tokens are noise."""
+
+    similarity: float
+    """The embedding's highest cosine to the 68 PCA sentences (the agent's words)."""
+    known_words: float
+    """The share of the text's words that MiniLM's vocabulary holds whole (not "[UNK]", not
+    broken into pieces): 0 for emoji, Chinese, Cyrillic, "Hund", "qwertyuiop"."""
+
+    @property
+    def readable(self) -> bool:
+        """Near the agent's words, and at least one word the vocabulary knows."""
+        return self.similarity >= READABLE_SIMILARITY and self.known_words > 0
+
+
+def known_word_share(encoder: SentenceEncoder, text: str) -> float:
+    """The share of ``text``'s words (runs of letters and digits) that are one wordpiece."""
+    words = "".join(c if c.isalnum() else " " for c in text).split()
+    if not words:
+        return 0.0
+    known = 0
+    for word in words:
+        pieces = encoder.pieces(word)
+        known += len(pieces) == 1 and pieces[0] != "[UNK]"
+    return known / len(words)
+
+
 @dataclass
 class BertEmbedder:
     """Sentence-BERT (MiniLM) followed by the fixed 3-D PCA."""
@@ -322,6 +366,20 @@ class BertEmbedder:
     def embed(self, texts: list[str]) -> np.ndarray:
         """(n,) texts -> (n, 3) float32 tokens."""
         return project(self.encoder.encode(check_texts(texts)), self.mean, self.components)
+
+    @cached_property
+    def sentence_vectors(self) -> np.ndarray:
+        """(68, 384) MiniLM embeddings of the PCA sentences (normalized)."""
+        return self.encoder.encode([sentence for _, sentence in pca_sentences()])
+
+    def readability(self, texts: list[str]) -> list[Readability]:
+        """How readable each text is to MiniLM (see ``Readability``); texts as ``embed``'s."""
+        cleaned = check_texts(texts)
+        similarity = (self.encoder.encode(cleaned) @ self.sentence_vectors.T).max(axis=1)  # (n,)
+        return [
+            Readability(round(float(s), 4), round(known_word_share(self.encoder, t), 4))
+            for s, t in zip(similarity, cleaned, strict=True)
+        ]
 
 
 @dataclass

@@ -272,6 +272,11 @@ class GameEvent(Base):
     """Adaptive conditions: the hash of the partner's memory this round was played with."""
 
 
+REFUSAL_EVENT = "refusal"
+"""The ``GameEvent`` kind of a message sent back to its writer, unread: the agent could
+hardly read it (app.services.game.reading). Agent games log it too, without a pair."""
+
+
 class Secret(Base):
     """Values generated once per deployment (admin token hash, session key, id salt)."""
 

@@ -19,7 +19,7 @@ from datetime import datetime
 from sqlalchemy import Select, select
 from sqlalchemy.orm import Session, selectinload
 
-from app.models import GameEvent, Participant, Round, Study, Trial
+from app.models import REFUSAL_EVENT, GameEvent, Participant, Round, Study, Trial
 from app.services.errors import NotFound
 from app.services.participation import completion
 
@@ -157,6 +157,28 @@ EVENT_COLUMNS = (
 )
 """events.csv: the append-only log of games between people, one row per event in order
 (``seq``: its sequence number), enough to replay a game (app.services.game.replay)."""
+REFUSAL_COLUMNS = (
+    "study_id",
+    "participant_id",
+    "worker_id",
+    "group",
+    "round",
+    "at",
+    "message",
+    "similarity",
+    "known_words",
+    "threshold",
+    "pilot",
+    "platform",
+    "assignment_id",
+    "hit_id",
+    "completed",
+    "completion_code",
+)
+"""refusals.csv: one row per message sent back because the agent could hardly read it
+(app.services.game.reading): the message, its highest cosine to the agent's words
+(``similarity``, asked below ``threshold``) and the share of its words MiniLM knows whole.
+The round's played message, the participant's second, is in rounds.csv."""
 ENDED_EARLY = ("partner_left", "left")
 """Outcomes of a game between people that ended before its last round."""
 JSON_ROUND_COLUMNS = (
@@ -390,6 +412,37 @@ def event_rows(
             }
 
 
+def refusal_rows(
+    session: Session, study: Study, include_pilot: bool = False, include_partial: bool = False
+) -> Iterator[dict]:
+    """The messages sent back to the exported participants, in order."""
+    people = {
+        p.id: p for p in session.scalars(_participants(study, include_pilot, include_partial))
+    }
+    refusals = (
+        select(GameEvent)
+        .where(GameEvent.study_id == study.id, GameEvent.kind == REFUSAL_EVENT)
+        .order_by(GameEvent.id)
+    )
+    key = completion.code_key(session)
+    for event in session.scalars(refusals):
+        who = people.get(event.participant_id or 0)
+        if who is None:
+            continue
+        yield {
+            "study_id": study.id,
+            "participant_id": who.id,
+            "worker_id": worker_id(who),
+            "group": who.condition.name if who.condition else "",
+            "round": event.round,
+            "at": event.at,
+            **{c: (event.data or {}).get(c) for c in ("message", "similarity", "known_words")},
+            "threshold": (event.data or {}).get("threshold"),
+            "pilot": who.pilot,
+            **participant_columns(key, study, who),
+        }
+
+
 def to_csv(rows: Iterator[dict], columns: tuple[str, ...]) -> str:
     """Rows as CSV text with a header; every cell through ``safe_cell``."""
     out = io.StringIO()
@@ -406,6 +459,7 @@ EXPORTS = {
     "rounds": (round_rows, ROUND_COLUMNS),
     "bonuses": (bonus_rows, BONUS_COLUMNS),
     "events": (event_rows, EVENT_COLUMNS),
+    "refusals": (refusal_rows, REFUSAL_COLUMNS),
 }
 """Each export's rows and columns, by name."""
 
@@ -417,7 +471,8 @@ EXCEL_BOM = "\ufeff"
 def exports_of(study: Study) -> tuple[str, ...]:
     """The exports a study has, by name (``caption-texts`` is ``loop.caption_texts_csv``)."""
     if study.kind == "game":
-        return ("rounds", "bonuses", "events") if study.has_people else ("rounds", "bonuses")
+        played = ("rounds", "bonuses", "refusals")
+        return (*played, "events") if study.has_people else played
     return ("captions", "caption-texts") if study.kind == "caption" else ("responses",)
 
 
@@ -429,7 +484,7 @@ def export_csv(
     include_partial: bool = False,
 ) -> str:
     """``what`` is "responses" (token studies), "captions" (caption studies), "rounds",
-    "bonuses" or "events" (game studies)."""
+    "bonuses", "refusals" or "events" (game studies)."""
     if what not in EXPORTS or what not in exports_of(study):
         names = ", ".join(f"{name}.csv" for name in exports_of(study))
         raise NotFound(f"{what}.csv is not an export of this {study.kind} study; it has {names}")

@@ -40,9 +40,9 @@ def test_an_export_of_another_kind_is_refused(client: TestClient, admin: dict[st
 def test_a_game_without_people_has_no_events() -> None:
     agents = Study(kind="game", conditions=[Condition(name="a", source="team")])
     people = Study(kind="game", conditions=[Condition(name="p", source="human")])
-    assert export.exports_of(agents) == ("rounds", "bonuses")
-    assert export.exports_of(people) == ("rounds", "bonuses", "events")
-    with pytest.raises(NotFound, match="it has rounds.csv, bonuses.csv$"):
+    assert export.exports_of(agents) == ("rounds", "bonuses", "refusals")
+    assert export.exports_of(people) == ("rounds", "bonuses", "refusals", "events")
+    with pytest.raises(NotFound, match="it has rounds.csv, bonuses.csv, refusals.csv$"):
         export.export_csv(None, agents, "events")  # type: ignore[arg-type]
     with pytest.raises(NotFound, match="not an export of this game study"):
         export.export_csv(None, people, "responses")  # type: ignore[arg-type]

@@ -796,7 +796,8 @@ def _partner_gone(session: Session, run: Run, gone_id: int, res: Resources) -> N
 
 def _play_sent_message(session: Session, run: Run, res: Resources) -> None:
     """A message the remaining speaker sent before the takeover goes to the fallback team,
-    which picks at once (the participant does not type it again)."""
+    which picks at once (the participant does not type it again, so it is not sent back
+    as unreadable: a person read it when it was sent)."""
     fresh = participants.by_token(session, run.token)
     index = next((i for i, done in enumerate(fresh.answered) if not done), None)
     if index is None or fresh.trials[index].role != "speaker":
@@ -809,7 +810,8 @@ def _play_sent_message(session: Session, run: Run, res: Resources) -> None:
         .scalar_one_or_none()
     )
     if sent is not None:
-        game.play(session, fresh, fresh.trials[index].public_id, res, message=str(sent["text"]))
+        public_id, text = fresh.trials[index].public_id, str(sent["text"])
+        game.play(session, fresh, public_id, res, message=text, ask_unreadable=False)
 
 
 def _take_over(

@@ -45,7 +45,7 @@ from app.models import Condition, Round, Study, Trial
 from app.services import design
 from app.services.assets.resources import Resources
 from app.services.errors import Invalid, NotFound
-from app.services.game import adaptation
+from app.services.game import adaptation, reading
 from app.services.participation import runs
 from app.services.participation.runs import Run, TrialContent
 from app.services.text.plain import visible_text
@@ -352,14 +352,17 @@ def play(
     res: Resources,
     message: str | None = None,
     choice: str | None = None,
+    ask_unreadable: bool = True,
 ) -> None:
     """Play the participant's current round: their ``message`` to the agent's listener
     (they speak) or their ``choice``, an image key (they listen). Committed with its log
-    row; a round already played is left as it is.
+    row; a round already played is left as it is. A message Sentence-BERT can hardly read
+    is sent back once (``reading.ask_once``) unless ``ask_unreadable`` is False.
 
     Raises: Invalid (nothing stored) for a missing, empty, invisible or overlong message
-        or a choice that is not one of the round's pictures; Conflict when the study is
-        closed or the round is not the current one.
+        or a choice that is not one of the round's pictures; Invalid (the refusal stored)
+        asking for English, the first time a round's message is unreadable; Conflict when
+        the study is closed or the round is not the current one.
     """
     index = runs.answerable(run, trial_id)
     if index is None:
@@ -375,6 +378,8 @@ def play(
     heard = None
     if trial.role == "speaker":
         text = check_message(message, res.settings.max_caption_chars)
+        if ask_unreadable and reading.reads_by_sentence_bert(team):
+            reading.ask_once(session, run, index, res, text)
         config = _config(session, run)
         rng = np.random.default_rng([config.seed, run.id, index])
         width = team.comm_dim if team is not None else 3
