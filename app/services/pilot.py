@@ -438,7 +438,8 @@ def _play_round(
     if trial.role == "speaker":
         said = answers.captions[data.CLASSES.index(str(trial.target_class))]
         caption = said[int(rng.integers(len(said)))]
-        play.play(session, run, trial.public_id, res, message=caption)
+        # The caption file is what the simulated participant says, read or not.
+        play.play(session, run, trial.public_id, res, message=caption, ask_unreadable=False)
     else:
         choice = _choose(trial, res, answers.team, rng)
         play.play(session, run, trial.public_id, res, choice=choice)

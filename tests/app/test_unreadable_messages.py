@@ -9,7 +9,7 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
-from game_fixtures import game_client, game_models  # noqa: F401 - fixtures, by name
+from game_fixtures import LISTENS_AND_SPEAKS, game_client, game_models  # noqa: F401 - fixtures
 from sqlalchemy import select
 from study_helpers import TRIAL_FORM, enter
 from test_game_study import create_game, export, rounds_of, start
@@ -150,4 +150,18 @@ def test_a_person_who_listens_gets_the_message_as_it_is_written(client: TestClie
     sent = speaker.post(action.group(1), data={"message": "кошка на снегу"}, follow_redirects=False)
     assert sent.status_code == 303  # sent at once: a person reads it
     assert "кошка на снегу" in listener.get(listener_page).text
+    assert refusals(client) == []
+
+
+def test_an_adaptive_listener_plays_every_message(
+    client: TestClient, admin: dict[str, str]
+) -> None:
+    # It learns the participant's own words, in whatever language.
+    adaptive = [{"name": "adaptive", "team": LISTENS_AND_SPEAKS, "adapt": True}]
+    study = create_game(client, admin, trials_per_participant=2, conditions=adaptive)
+    _, html = start(client, study["slug"], "teacher")
+    action = TRIAL_FORM.search(html)
+    assert action
+    sent = client.post(action.group(1), data={"message": "кошка на снегу"}, follow_redirects=False)
+    assert sent.status_code == 303
     assert refusals(client) == []

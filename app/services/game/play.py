@@ -357,7 +357,8 @@ def play(
     """Play the participant's current round: their ``message`` to the agent's listener
     (they speak) or their ``choice``, an image key (they listen). Committed with its log
     row; a round already played is left as it is. A message Sentence-BERT can hardly read
-    is sent back once (``reading.ask_once``) unless ``ask_unreadable`` is False.
+    is sent back once (``reading.ask_once``) to a listener that does not adapt, unless
+    ``ask_unreadable`` is False (a pilot's simulated participant, who cannot answer).
 
     Raises: Invalid (nothing stored) for a missing, empty, invisible or overlong message
         or a choice that is not one of the round's pictures; Invalid (the refusal stored)
@@ -378,7 +379,8 @@ def play(
     heard = None
     if trial.role == "speaker":
         text = check_message(message, res.settings.max_caption_chars)
-        if ask_unreadable and reading.reads_by_sentence_bert(team):
+        # An adaptive listener learns the participant's own words, in any language.
+        if ask_unreadable and memory is None and reading.reads_by_sentence_bert(team):
             reading.ask_once(session, run, index, res, text)
         config = _config(session, run)
         rng = np.random.default_rng([config.seed, run.id, index])

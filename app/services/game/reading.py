@@ -8,8 +8,10 @@ exported as refusals.csv. The second
 message of the round is played as it is, readable or not: the participant was told once.
 
 Only agent listeners that read by Sentence-BERT ask (the baseline's and the teams' "bert"
-embedder); the hand-crafted embedder refuses every word but its ten outright. A person who
-listens (a game between people) reads the message as it is: they are not asked for.
+embedder); the hand-crafted embedder refuses every word but its ten outright. An adaptive
+listener (``Condition.adapt``) learns the participant's own words, in whatever language,
+so it plays every message; so do pilots (a simulated participant cannot answer). A person
+who listens (a game between people) reads the message as it is: nothing is sent back.
 """
 
 from __future__ import annotations
