@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The whole test suite, as `make test` (README, "Set-up") and CI run it; arguments go to pytest.
 # Installs the browser the browser tests need when it is missing (Debian's chromium), and
-# Node.js for the jsPsych plugin's build and unit tests.
+# Node.js for the jsPsych plugin's build and unit tests and for axe-core.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if ! command -v chromium >/dev/null || ! command -v chromedriver >/dev/null; then
@@ -25,6 +25,10 @@ if [ "$#" -eq 0 ] || [ ! -f clients/jspsych/dist/index.browser.js ]; then
     npm ci --no-audit --no-fund --loglevel=error
     if [ "$#" -eq 0 ]; then npm test; else npm run build; fi
   )
+fi
+# axe-core, which the browser tests run on every page they look at (tests/browser/axe).
+if [ ! -f tests/browser/axe/node_modules/axe-core/axe.min.js ]; then
+  (cd tests/browser/axe && npm ci --no-audit --no-fund --loglevel=error)
 fi
 export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1
 mkdir -p test-artifacts

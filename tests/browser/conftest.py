@@ -1,17 +1,20 @@
 """Browser-test fixtures: a live uvicorn server on a throwaway database, headless Chromium.
 
 The service fixtures (data, features, teams, the embedder) are shared with tests/app.
-Screenshots of every page go to test-artifacts/browser/.
+Screenshots of every page go to test-artifacts/browser/; every page screenshotted is also
+checked by axe-core (``accessibility_findings``): a serious or critical finding fails the test.
 """
 
 from __future__ import annotations
 
 import contextlib
+import json
 import shutil
 import sys
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import pytest
 from selenium.common.exceptions import WebDriverException
@@ -168,17 +171,62 @@ def save_screenshot(driver: WebDriver, path: Path) -> Path:
     return path
 
 
+AXE = Path(__file__).resolve().parent / "axe" / "node_modules" / "axe-core" / "axe.min.js"
+"""axe-core from the npm registry (tests/browser/axe/package.json; scripts/test.sh installs it)."""
+SERIOUS = ("serious", "critical")
+_RUN_AXE = """
+const done = arguments[arguments.length - 1];
+axe.run(document, {resultTypes: ["violations"]})
+  .then((result) => done(result.violations.map((v) => ({
+    id: v.id, impact: v.impact, help: v.help,
+    nodes: v.nodes.map((n) => n.target.join(" ") + ": " + n.failureSummary)}))))
+  .catch((error) => done([{id: "axe-error", impact: "critical", help: String(error), nodes: []}]));
+"""
+
+
+def accessibility_findings(driver: WebDriver, impacts: tuple[str, ...] = SERIOUS) -> list[dict]:
+    """axe-core's findings of ``impacts`` on the driver's page as it is now: each with the
+    rule's id, its help and the offending elements."""
+    if not AXE.is_file():
+        raise RuntimeError(
+            f"axe-core is missing ({AXE}): `npm ci` in tests/browser/axe (scripts/test.sh does it)"
+        )
+    if not driver.execute_script("return typeof window.axe === 'object'"):
+        driver.execute_script(AXE.read_text(encoding="utf-8"))
+    driver.set_script_timeout(60)
+    found = driver.execute_async_script(_RUN_AXE)
+    return [v for v in found if v["impact"] in impacts]
+
+
+DRAWN_BY_LIBRARIES = ("/docs", "/redoc")
+"""Pages axe-core does not judge: Swagger UI's and ReDoc's API references, drawn entirely by
+those libraries for developers (their own contrast and markup), not pages of a study."""
+
+
+def assert_accessible(driver: WebDriver, name: str) -> None:
+    """Fail with axe-core's serious and critical findings on the page, one a line."""
+    if urlsplit(driver.current_url).path in DRAWN_BY_LIBRARIES:
+        return
+    findings = accessibility_findings(driver)
+    assert not findings, f"axe-core on {name} ({driver.current_url}):\n" + "\n".join(
+        f"{f['impact']} {f['id']}: {f['help']}; {json.dumps(f['nodes'][:3])}" for f in findings
+    )
+
+
 @pytest.fixture
 def shot_of(request: pytest.FixtureRequest) -> Callable[[WebDriver, str], Path]:
     """``shot_of(driver, name)`` saves a PNG of the driver's page as
-    test-artifacts/browser/TEST-NN-name.png."""
+    test-artifacts/browser/TEST-NN-name.png, and checks the page with axe-core
+    (``assert_accessible``)."""
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     counter = {"n": 0}
     test = request.node.name.replace("[", "-").replace("]", "")
 
     def take(driver: WebDriver, name: str) -> Path:
         counter["n"] += 1
-        return save_screenshot(driver, ARTIFACTS / f"{test}-{counter['n']:02d}-{name}.png")
+        path = save_screenshot(driver, ARTIFACTS / f"{test}-{counter['n']:02d}-{name}.png")
+        assert_accessible(driver, name)
+        return path
 
     return take
 
