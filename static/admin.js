@@ -1,7 +1,7 @@
 // The admin pages' small conveniences; every page works without them.
 // - "Add" buttons of the team picker append a group line to the groups text area.
 // - "Copy" buttons put an entry link on the clipboard.
-// - The game team picker's search box hides the teams it does not match; a metric's
+// - A team picker's search box (token and game studies) hides the teams it does not match; a metric's
 //   heading sorts the teams by it (highest first, again: lowest first).
 // - The study form shows the team pickers and the settings of the chosen kind only.
 // - The study page's counts table refreshes itself from the counts JSON every few seconds.

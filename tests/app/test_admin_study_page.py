@@ -381,7 +381,7 @@ def test_team_picker_lists_only_teams_that_fit_with_their_metrics(
         login(client)
         picker = re.search(r'id="conditions-teams">(.*?)</table>', client.get("/admin").text, re.S)
         listed = text_of(picker.group(1))
-        assert teams["human"] in listed and "self_in 0.914" in listed
+        assert teams["human"] in listed and "self_in" in listed and "0.914" in listed
         assert "train_s" not in listed
         for other in ("zero-shot", "hand"):
             assert teams[other] not in listed, other
