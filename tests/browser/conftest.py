@@ -18,6 +18,7 @@ from urllib.parse import urlsplit
 
 import pytest
 from selenium.common.exceptions import WebDriverException
+from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "app"))
@@ -107,6 +108,7 @@ def chromium(
     options.add_experimental_option("prefs", prefs)
     driver = webdriver.Chrome(options=options, service=Service(driver_path))
     driver.downloads = downloads  # type: ignore[attr-defined]
+    driver.javascript = javascript  # type: ignore[attr-defined]
     driver.set_page_load_timeout(30)
     if size[0] < HEADLESS_MIN_WIDTH:
         emulate_screen(driver, size)
@@ -176,7 +178,7 @@ AXE = Path(__file__).resolve().parent / "axe" / "node_modules" / "axe-core" / "a
 SERIOUS = ("serious", "critical")
 _RUN_AXE = """
 const done = arguments[arguments.length - 1];
-axe.run(document, {resultTypes: ["violations"]})
+axe.run(document, {resultTypes: ["violations"], iframes: false})
   .then((result) => done(result.violations.map((v) => ({
     id: v.id, impact: v.impact, help: v.help,
     nodes: v.nodes.map((n) => n.target.join(" ") + ": " + n.failureSummary)}))))
@@ -185,16 +187,22 @@ axe.run(document, {resultTypes: ["violations"]})
 
 
 def accessibility_findings(driver: WebDriver, impacts: tuple[str, ...] = SERIOUS) -> list[dict]:
-    """axe-core's findings of ``impacts`` on the driver's page as it is now: each with the
-    rule's id, its help and the offending elements."""
+    """axe-core's findings of ``impacts`` on the driver's page as it is now, and on the pages
+    of its frames (a HIT's study page, cross-site): each with the rule's id, its help and the
+    offending elements."""
     if not AXE.is_file():
         raise RuntimeError(
             f"axe-core is missing ({AXE}): `npm ci` in tests/browser/axe (scripts/test.sh does it)"
         )
-    if not driver.execute_script("return typeof window.axe === 'object'"):
-        driver.execute_script(AXE.read_text(encoding="utf-8"))
     driver.set_script_timeout(60)
-    found = driver.execute_async_script(_RUN_AXE)
+    # One script: axe-core and its run in the same document, which a live page may replace.
+    found = driver.execute_async_script(AXE.read_text(encoding="utf-8") + _RUN_AXE)
+    for frame in driver.find_elements(By.TAG_NAME, "iframe"):
+        driver.switch_to.frame(frame)
+        try:
+            found += accessibility_findings(driver, impacts)
+        finally:
+            driver.switch_to.parent_frame()
     return [v for v in found if v["impact"] in impacts]
 
 
@@ -207,6 +215,8 @@ def assert_accessible(driver: WebDriver, name: str) -> None:
     """Fail with axe-core's serious and critical findings on the page, one a line."""
     if urlsplit(driver.current_url).path in DRAWN_BY_LIBRARIES:
         return
+    if not getattr(driver, "javascript", True):
+        return  # axe-core is a script; the same pages are checked in browsers that run them
     findings = accessibility_findings(driver)
     assert not findings, f"axe-core on {name} ({driver.current_url}):\n" + "\n".join(
         f"{f['impact']} {f['id']}: {f['help']}; {json.dumps(f['nodes'][:3])}" for f in findings

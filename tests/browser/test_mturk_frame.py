@@ -50,8 +50,8 @@ def _stand_in_handler(stand_in: StandIn) -> type[BaseHTTPRequestHandler]:
         def do_GET(self) -> None:  # noqa: N802 - http.server's naming
             entry = parse_qs(urlsplit(self.path).query).get("entry", [""])[0]
             self._answer(
-                "<!doctype html><title>HIT</title><h1>Stand-in MTurk HIT</h1>"
-                f'<iframe id="hit" src="{html.escape(entry)}" '
+                '<!doctype html><html lang="en"><title>HIT</title><h1>Stand-in MTurk HIT</h1>'
+                f'<iframe id="hit" title="The study" src="{html.escape(entry)}" '
                 'style="width:100%;height:800px;border:2px solid #888"></iframe>'
             )
 
@@ -59,7 +59,9 @@ def _stand_in_handler(stand_in: StandIn) -> type[BaseHTTPRequestHandler]:
             body = self.rfile.read(int(self.headers.get("content-length") or 0)).decode()
             if urlsplit(self.path).path == "/mturk/externalSubmit":
                 stand_in.submissions.append(parse_qs(body))
-            self._answer("<!doctype html><title>Submitted</title><h1>HIT submitted</h1>")
+            self._answer(
+                '<!doctype html><html lang="en"><title>Submitted</title><h1>HIT submitted</h1>'
+            )
 
         def _answer(self, page: str) -> None:
             body = page.encode()
