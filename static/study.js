@@ -105,6 +105,9 @@ function keepLabels(main) {
 function show(page, { newEntry }) {
   const main = page.querySelector("main");
   if (!main) throw new Error("no page in the answer");
+  // DOMParser parses without scripts, so a <noscript>'s content is real elements here (the
+  // presence frame would load, refreshing itself): a page with scripts needs none of it.
+  for (const fallback of main.querySelectorAll("noscript")) fallback.remove();
   document.title = page.title;
   document.querySelector("main").replaceWith(main);
   const refresh = page.querySelector('head > meta[http-equiv="refresh"]'); // not a <noscript> one

@@ -12,16 +12,13 @@ screenshotted into test-artifacts/browser/.
 from __future__ import annotations
 
 import functools
+import time
 from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 from game_fixtures import LISTENS_AND_SPEAKS, GameServer
-from selenium.common.exceptions import (
-    StaleElementReferenceException,
-    TimeoutException,
-    WebDriverException,
-)
+from selenium.common.exceptions import TimeoutException, WebDriverException
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
 from selenium.webdriver.remote.webelement import WebElement
@@ -69,12 +66,13 @@ def screen_name(driver: WebDriver) -> str:
 
 def heading(driver: WebDriver) -> str:
     """The page's heading; read again if the page was replaced meanwhile (both seats'
-    ``paired`` events may arrive apart, and the page follows each)."""
+    ``paired`` events may arrive apart, and the page follows each; a page without scripts
+    refreshes itself)."""
     for _ in range(5):
         try:
             return str(driver.find_element(By.TAG_NAME, "h1").text)
-        except StaleElementReferenceException:
-            continue
+        except WebDriverException:  # stale, or a node of the document just replaced
+            time.sleep(0.2)
     raise AssertionError("the page kept changing under its heading")
 
 
