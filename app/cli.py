@@ -65,8 +65,82 @@ def _cmd_evaluate_captions(args: argparse.Namespace) -> None:
     print(json.dumps(scores, indent=2))
 
 
+def _read_password(args: argparse.Namespace) -> str:
+    """From standard input (``--password-stdin``: one line) or a prompt, never an argument,
+    which every user of the machine could read in ``ps``."""
+    import getpass
+
+    if args.password_stdin:
+        return sys.stdin.readline().rstrip("\r\n")
+    if not sys.stdin.isatty():
+        raise UsageError("no terminal to ask for the password on: pipe it in with --password-stdin")
+    first = getpass.getpass(f"password for {args.name}: ")
+    if getpass.getpass("again: ") != first:
+        raise UsageError("the two passwords differ; nothing was changed")
+    return first
+
+
+@_service_errors_are_usage_errors
+def _cmd_users(args: argparse.Namespace) -> None:
+    from app.services.accounts import audit, users
+    from app.services.accounts.principal import COMMAND_LINE
+    from app.services.assets.standalone import database_session
+
+    password = _read_password(args) if args.action in ("add", "reset-password") else ""
+    with database_session() as session:
+        if args.action == "list":
+            for user in users.list_users(session):
+                print(users.describe_user(user))
+            return
+        if args.action == "add":
+            user = users.create_user(session, args.name, password, args.role)
+            audit.record(session, COMMAND_LINE, "user_created", user=user.name, role=user.role)
+            print(f"{user.name} ({user.role}) can log in at /admin/login")
+            return
+        user = users.find_user(session, args.name)
+        if args.action == "disable":
+            users.disable_user(session, user)
+            audit.record(session, COMMAND_LINE, "user_disabled", user=user.name)
+            print(f"{user.name} is disabled: their sessions and tokens stopped")
+        elif args.action == "enable":
+            users.enable_user(session, user)
+            audit.record(session, COMMAND_LINE, "user_enabled", user=user.name)
+            print(f"{user.name} can log in again")
+        else:
+            users.reset_password(session, user, password)
+            audit.record(session, COMMAND_LINE, "password_changed", user=user.name)
+            print(f"{user.name} has a new password; their sessions ended")
+
+
+def _add_users(commands: science.Commands) -> None:
+    from app.services.accounts.principal import ROLES
+
+    group = commands.add_parser(
+        "users", help="experimenter accounts", description="experimenter accounts"
+    ).add_subparsers(dest="action", required=True, metavar="ACTION")
+    add = group.add_parser("add", help="a new user (asks for the password)")
+    add.add_argument("name")
+    add.add_argument("--role", choices=ROLES, default="experimenter")
+    group.add_parser("list", help="every user, their role and state")
+    for action, text in (
+        ("disable", "stop a user: their sessions and tokens end at once"),
+        ("enable", "let a disabled user log in again"),
+        ("reset-password", "a new password (asks for it); the user's sessions end"),
+    ):
+        group.add_parser(action, help=text).add_argument("name")
+    for parser in (add, group.choices["reset-password"]):
+        parser.add_argument(
+            "--password-stdin",
+            action="store_true",
+            help="read the password from the first line of standard input (for scripts)",
+        )
+    for parser in group.choices.values():
+        parser.set_defaults(run=_cmd_users)
+
+
 def add_service_commands(commands: science.Commands) -> None:
-    """``serve``, ``pilot`` and ``evaluate-captions``."""
+    """``serve``, ``pilot``, ``evaluate-captions`` and ``users``."""
+    _add_users(commands)
     serve = commands.add_parser("serve", help="run the web service")
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import ipaddress
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Annotated
@@ -14,9 +14,14 @@ from fastapi.responses import RedirectResponse
 from sqlalchemy.orm import Session
 
 from app.config import Settings
-from app.services import auth
+from app.models import Study
+from app.services import auth, export
+from app.services.accounts import membership, tokens, users
+from app.services.accounts.membership import Need
+from app.services.accounts.principal import BREAK_GLASS, Principal
 from app.services.assets.resources import Resources
 from app.services.auth import COOKIE, DEVICE_COOKIE, DEVICE_MAX_AGE, Secrets
+from app.services.errors import Forbidden
 
 # The dependencies are ``async`` although they do no I/O of their own: FastAPI runs a
 # plain ``def`` dependency in the thread pool, a hop per dependency per request. A session
@@ -58,11 +63,17 @@ SecretsDep = Annotated[Secrets, Depends(get_secrets)]
 
 @dataclass(frozen=True)
 class Verdict:
-    """What a request's admin credentials are worth."""
+    """What a request's credentials are worth."""
 
-    admin: bool
+    who: Principal | None = None
+    """The account (or the admin token) they open; None: none."""
     retry_after: int = 0
     """Seconds the client must wait (too many failures); 0 when not throttled."""
+
+    @property
+    def admin(self) -> bool:
+        """Whether they open the experimenters' side at all (any role)."""
+        return self.who is not None
 
 
 def bearer_token(request: Request) -> str | None:
@@ -70,12 +81,16 @@ def bearer_token(request: Request) -> str | None:
     return header[7:].strip() if header.lower().startswith("bearer ") else None
 
 
+def client_address(request: Request) -> str:
+    return request.client.host if request.client else "unknown"
+
+
 def throttle_key(request: Request, secrets: Secrets) -> str:
     """The client whose failures count: its device cookie if genuine, else its address."""
     device = secrets.device_id(request.cookies.get(DEVICE_COOKIE, ""))
     if device:
         return f"device:{device}"
-    return f"address:{address_key(request.client.host if request.client else 'unknown')}"
+    return f"address:{address_key(client_address(request))}"
 
 
 def address_key(host: str) -> str:
@@ -91,28 +106,49 @@ def address_key(host: str) -> str:
     return str(address)
 
 
+def _session_principal(session: Session, secrets: Secrets, cookie: str) -> Principal | None:
+    row = auth.live_session(session, secrets, cookie)
+    if row is None:
+        return None
+    if row.user_id is None:
+        return BREAK_GLASS
+    user = users.active_user(session, row.user_id)
+    return users.principal(user) if user is not None else None
+
+
+def _token_principal(session: Session, secrets: Secrets, bearer: str) -> Principal | None:
+    if secrets.check_token(bearer):
+        return BREAK_GLASS
+    user = tokens.user_of(session, bearer) if tokens.looks_personal(bearer) else None
+    return users.principal(user) if user is not None else None
+
+
 def authenticate(request: Request, secrets: Secrets) -> Verdict:
-    """Check the session cookie, then a bearer token; every failure counts against the client.
+    """Check the session cookie, then a bearer token (the admin token or a personal one);
+    every failure counts against the client.
 
     A live session passes even when the client is throttled: its id (32 random bytes) cannot
     be guessed, and an attacker's failures from the same address must not end it. Opens its
     own database session, so call it from a thread, not the event loop.
     """
     cookie, bearer = request.cookies.get(COOKIE), bearer_token(request)
+    address = client_address(request)
     if cookie:
         with request.app.state.sessions() as session:
-            if auth.session_valid(session, secrets, cookie):
-                return Verdict(admin=True)
+            if who := _session_principal(session, secrets, cookie):
+                return Verdict(who.at(address))
     if cookie is None and bearer is None:
-        return Verdict(admin=False)  # no attempt at all, nothing to count
+        return Verdict()  # no attempt at all, nothing to count
     throttle, client = request.app.state.login_throttle, throttle_key(request, secrets)
     if wait := throttle.retry_after(client):
-        return Verdict(admin=False, retry_after=wait)
-    if bearer is not None and secrets.check_token(bearer):
-        throttle.succeed(client)
-        return Verdict(admin=True)
+        return Verdict(retry_after=wait)
+    if bearer is not None:
+        with request.app.state.sessions() as session:
+            if who := _token_principal(session, secrets, bearer):
+                throttle.succeed(client)
+                return Verdict(who.at(address))
     throttle.fail(client)
-    return Verdict(admin=False)
+    return Verdict()
 
 
 def is_admin(request: Request, secrets: Secrets) -> bool:
@@ -167,7 +203,7 @@ def remember_device(request: Request, response: Response, secrets: Secrets) -> N
         )
 
 
-def require_admin(request: Request, response: Response, secrets: SecretsDep) -> None:
+def require_user(request: Request, response: Response, secrets: SecretsDep) -> Principal:
     # A plain def: FastAPI runs it in a thread, where authenticate may query the database.
     verdict = authenticate(request, secrets)
     if verdict.retry_after:
@@ -177,7 +213,7 @@ def require_admin(request: Request, response: Response, secrets: SecretsDep) -> 
             f"{verdict.retry_after} s",
             headers={"Retry-After": str(verdict.retry_after)},
         )
-    if not verdict.admin:
+    if verdict.who is None:
         raise HTTPException(
             status_code=401,
             detail="admin login required: send `Authorization: Bearer TOKEN` or log in at "
@@ -186,9 +222,35 @@ def require_admin(request: Request, response: Response, secrets: SecretsDep) -> 
         )
     if bearer_token(request) is not None:
         remember_device(request, response, secrets)
+    return verdict.who
 
 
-AdminDep = Annotated[None, Depends(require_admin)]
+UserDep = Annotated[Principal, Depends(require_user)]
+"""Anyone signed in: a user of any role, or the admin token."""
+
+
+def _admin_only(who: Principal) -> Principal:
+    if not who.is_admin:
+        raise Forbidden("this needs an admin account")
+    return who
+
+
+def require_admin(who: UserDep) -> Principal:
+    return _admin_only(who)
+
+
+AdminDep = Annotated[Principal, Depends(require_admin)]
+"""An admin: a user with the admin role, or the admin token."""
+
+
+def require_writer(who: UserDep) -> Principal:
+    if not who.writes:
+        raise Forbidden("a viewer reads studies; this needs an experimenter or an admin")
+    return who
+
+
+WriterDep = Annotated[Principal, Depends(require_writer)]
+"""Anyone signed in but a viewer (the agent API's keys, new studies)."""
 
 
 class LoginRequired(Exception):
@@ -203,12 +265,61 @@ def login_redirect() -> Response:
     return response
 
 
-def require_admin_page(request: Request, secrets: SecretsDep) -> None:
-    # A plain def, as require_admin: authenticate may query the database. Listed before a
+def require_user_page(request: Request, secrets: SecretsDep) -> Principal:
+    # A plain def, as require_user: authenticate may query the database. Listed before a
     # page's form, so a missing login redirects rather than failing the form's validation.
-    if not is_admin(request, secrets):
+    who = authenticate(request, secrets).who
+    if who is None:
         raise LoginRequired
+    return who
 
 
-AdminPageDep = Annotated[None, Depends(require_admin_page)]
+UserPageDep = Annotated[Principal, Depends(require_user_page)]
 """An experimenter's page: without a login, a redirect to the login page (not a 401)."""
+
+
+def require_admin_page(who: UserPageDep) -> Principal:
+    return _admin_only(who)
+
+
+AdminPageDep = Annotated[Principal, Depends(require_admin_page)]
+"""An admin's page (users, the whole audit trail)."""
+
+
+def require_writer_page(who: UserPageDep) -> Principal:
+    return require_writer(who)
+
+
+WriterPageDep = Annotated[Principal, Depends(require_writer_page)]
+
+
+# --- studies: every route reaches a study through these, which check role and membership ---
+
+
+def _study_access(need: Need, page: bool) -> Callable[..., Study]:
+    if page:
+
+        def on_page(study_id: int, session: SessionDep, who: UserPageDep) -> Study:
+            return membership.study_for(session, who, study_id, need)
+
+        return on_page
+
+    def on_api(study_id: int, session: SessionDep, who: UserDep) -> Study:
+        return membership.study_for(session, who, study_id, need)
+
+    return on_api
+
+
+def export_access(study_id: int, what: str, session: SessionDep, who: UserDep) -> Study:
+    """An export's study: one naming workers needs more than reading (not for viewers)."""
+    need = Need.EDIT if export.identifies_workers(what) else Need.READ
+    return membership.study_for(session, who, study_id, need)
+
+
+ReadStudy = Annotated[Study, Depends(_study_access(Need.READ, page=False))]
+EditStudy = Annotated[Study, Depends(_study_access(Need.EDIT, page=False))]
+ManageStudy = Annotated[Study, Depends(_study_access(Need.MANAGE, page=False))]
+ExportStudy = Annotated[Study, Depends(export_access)]
+ReadStudyPage = Annotated[Study, Depends(_study_access(Need.READ, page=True))]
+EditStudyPage = Annotated[Study, Depends(_study_access(Need.EDIT, page=True))]
+ManageStudyPage = Annotated[Study, Depends(_study_access(Need.MANAGE, page=True))]

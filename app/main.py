@@ -34,7 +34,7 @@ from app.config import Settings, read_settings
 from app.cors import ApiCORS
 from app.deps import LoginRequired, login_redirect
 from app.middleware import ASGIApp, Message, Receive, Scope, Send
-from app.routes import admin, api, api_keys, listener, live, participant, turns
+from app.routes import admin, api, api_keys, listener, live, participant, turns, users
 from app.schemas import ErrorItem, ErrorResponse
 from app.services.agent_api.api_keys import ApiKeys
 from app.services.agent_api.disclosure import OpenStudies
@@ -109,7 +109,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.resources = Resources.load(settings)
     app.state.templates = Jinja2Templates(directory=str(settings.templates_dir))
     app.mount("/static", StaticFiles(directory=str(settings.static_dir)), name="static")
-    for module in (participant, live, admin, api, api_keys, listener, turns):
+    for module in (participant, live, admin, api, api_keys, users, listener, turns):
         app.include_router(module.router, responses=ERROR_RESPONSES)
     _install_docs(app)
     _install_favicon(app, settings)

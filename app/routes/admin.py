@@ -18,10 +18,16 @@ from pydantic import ValidationError
 from pydantic.fields import FieldInfo
 
 from app.deps import (
-    AdminPageDep,
+    EditStudyPage,
+    ManageStudyPage,
+    ReadStudyPage,
     ResourcesDep,
     SecretsDep,
     SessionDep,
+    UserPageDep,
+    WriterPageDep,
+    authenticate,
+    client_address,
     login_redirect,
     remember_device,
     set_private_cookie,
@@ -29,6 +35,9 @@ from app.deps import (
 )
 from app.schemas import ConditionCreate, StudyCreate
 from app.services import auth, design, loop, pilot, studies
+from app.services.accounts import audit, audited, membership, users
+from app.services.accounts.membership import Need
+from app.services.accounts.principal import BREAK_GLASS, Principal
 from app.services.agent_api import api_keys
 from app.services.analysis_view import (
     PARTNER_NAMES,
@@ -46,6 +55,8 @@ DESIGN_SLOTS = 12
 """Design rows shown per group on the study page (the design repeats after its cycle)."""
 PILOT_MAX = 200
 """Most simulated participants one press of the page's pilot button runs."""
+AUDIT_ON_STUDY_PAGE = 20
+"""Newest audit lines the study page shows (the audit page and audit.csv have them all)."""
 
 
 def _page(request: Request, name: str, context: dict[str, Any], status: int = 200) -> Response:
@@ -335,28 +346,50 @@ def login(
     request: Request,
     session: SessionDep,
     secrets: SecretsDep,
+    name: Annotated[str, Form()] = "",
+    password: Annotated[str, Form()] = "",
     token: Annotated[str, Form()] = "",
 ) -> Response:
-    throttle, client = request.app.state.login_throttle, throttle_key(request, secrets)
-    if wait := throttle.retry_after(client):
+    """A user name and password, or (break-glass) the admin token. Failures count against
+    the client and, for a name, against that user: a guesser spreading over addresses
+    still waits, and the answer is the same for a wrong password and an unknown name."""
+    throttle = request.app.state.login_throttle
+    name = name.strip()[:64]
+    counted = [throttle_key(request, secrets)] + ([f"user:{name.lower()}"] if name else [])
+    if wait := max(throttle.retry_after(c) for c in counted):
         error = f"too many failed logins; try again in {wait} s"
-        response = _page(request, "login.html", {"error": error}, 429)
+        response = _page(request, "login.html", {"error": error, "name": name}, 429)
         response.headers["Retry-After"] = str(wait)
         return response
-    if not secrets.check_token(token.strip()):
-        throttle.fail(client)
-        return _page(request, "login.html", {"error": "that token is not the admin token"}, 401)
-    throttle.succeed(client)
+    address = client_address(request)
+    who: Principal | None
+    if token.strip():
+        who = BREAK_GLASS if secrets.check_token(token.strip()) else None
+        claimed, error = BREAK_GLASS.name, "that token is not the admin token"
+    else:
+        user = users.check_login(session, name, password)
+        who = users.principal(user) if user is not None else None
+        claimed, error = name or "(no name)", "wrong user name or password"
+    if who is None:
+        for c in counted:
+            throttle.fail(c)
+        audit.record(session, Principal(None, claimed, "", address), "login_failed")
+        return _page(request, "login.html", {"error": error, "name": name}, 401)
+    for c in counted:
+        throttle.succeed(c)
+    audit.record(session, who.at(address), "login")
     response = RedirectResponse("/admin", status_code=303)
-    cookie = auth.open_session(session, secrets)
+    cookie = auth.open_session(session, secrets, who.user_id)
     set_private_cookie(request, response, COOKIE, cookie, COOKIE_MAX_AGE)
     remember_device(request, response, secrets)
     return response
 
 
 @router.post("/admin/logout")
-def logout(request: Request, session: SessionDep) -> Response:
+def logout(request: Request, session: SessionDep, secrets: SecretsDep) -> Response:
     if cookie := request.cookies.get(COOKIE):
+        if who := authenticate(request, secrets).who:
+            audit.record(session, who, "logout")
         auth.close_session(session, cookie)
     return login_redirect()
 
@@ -369,14 +402,17 @@ def _dashboard(
     session: Any,
     res: Any,
     form: dict[str, str],
+    who: Principal,
     error: str | None = None,
     status: int = 200,
     key_message: str | None = None,
     new_key: str | None = None,
 ) -> Response:
     archived = _flag(request.query_params.get("archived"))
-    rows = [(s, studies.counts(session, s)) for s in studies.list_studies(session, archived)]
+    listed = membership.list_studies(session, who, archived)
+    rows = [(s, studies.counts(session, s)) for s in listed]
     context = {
+        "who": who,
         "rows": rows,
         "archived": archived,
         "deleted": request.query_params.get("deleted"),
@@ -387,7 +423,7 @@ def _dashboard(
         "game_metrics": studies.GAME_METRICS,
         "error": error,
         "api_access": request.app.state.settings.api_access,
-        "api_keys": api_keys.list_keys(session),
+        "api_keys": api_keys.list_keys(session) if who.writes else [],
         "key_message": key_message,
         "new_key": new_key,
     }
@@ -396,48 +432,49 @@ def _dashboard(
 
 @router.get("/admin")
 def dashboard(
-    request: Request, session: SessionDep, _admin: AdminPageDep, res: ResourcesDep
+    request: Request, session: SessionDep, who: UserPageDep, res: ResourcesDep
 ) -> Response:
-    return _dashboard(request, session, res, _defaults())
+    return _dashboard(request, session, res, _defaults(), who)
 
 
 @router.post("/admin/studies")
 def create_from_form(
-    request: Request, session: SessionDep, _admin: AdminPageDep, res: ResourcesDep, form: FormDep
+    request: Request, session: SessionDep, who: WriterPageDep, res: ResourcesDep, form: FormDep
 ) -> Response:
     try:
-        study = studies.create_study(session, StudyCreate(**spec_args(form)), res)
+        study = audited.create_study(session, StudyCreate(**spec_args(form)), res, who)
     except ValidationError as exc:
-        return _dashboard(request, session, res, form, studies.describe(exc, ERROR_LABELS), 422)
+        error = studies.describe(exc, ERROR_LABELS)
+        return _dashboard(request, session, res, form, who, error, 422)
     except ServiceError as exc:
-        return _dashboard(request, session, res, form, str(exc), exc.status)
+        return _dashboard(request, session, res, form, who, str(exc), exc.status)
     request.app.state.open_studies.forget()
     return RedirectResponse(f"/admin/studies/{study.id}", status_code=303)
 
 
 @router.post("/admin/api-keys")
 def create_api_key(
-    request: Request, session: SessionDep, _admin: AdminPageDep, res: ResourcesDep, form: FormDep
+    request: Request, session: SessionDep, who: WriterPageDep, res: ResourcesDep, form: FormDep
 ) -> Response:
     """A new API key, shown on the page this once."""
     try:
         _, key = api_keys.create_key(session, form.get("label", ""))
     except ServiceError as exc:
         return _dashboard(
-            request, session, res, _defaults(), key_message=str(exc), status=exc.status
+            request, session, res, _defaults(), who, key_message=str(exc), status=exc.status
         )
-    return _dashboard(request, session, res, _defaults(), new_key=key)
+    return _dashboard(request, session, res, _defaults(), who, new_key=key)
 
 
 @router.post("/admin/api-keys/{key_id}/revoke")
 def revoke_api_key(
-    key_id: str, request: Request, session: SessionDep, _admin: AdminPageDep, res: ResourcesDep
+    key_id: str, request: Request, session: SessionDep, who: WriterPageDep, res: ResourcesDep
 ) -> Response:
     try:
         api_keys.revoke_key(session, key_id)
     except ServiceError as exc:
         return _dashboard(
-            request, session, res, _defaults(), key_message=str(exc), status=exc.status
+            request, session, res, _defaults(), who, key_message=str(exc), status=exc.status
         )
     request.app.state.api_keys.forget(key_id)
     return RedirectResponse("/admin#api-keys", status_code=303)
@@ -447,11 +484,24 @@ def revoke_api_key(
 
 
 def _study_context(
-    request: Request, session: Any, res: Any, study: Any, include_pilot: bool = False
+    request: Request,
+    session: Any,
+    res: Any,
+    study: Any,
+    who: Principal,
+    include_pilot: bool = False,
 ) -> dict[str, Any]:
     spec = studies.spec_of(study)
+    most = membership.allowed(session, who, study, Need.READ)
     context: dict[str, Any] = {
         "study": study,
+        "who": who,
+        "can_edit": most is not None and most >= Need.EDIT,
+        "can_manage": most == Need.MANAGE,
+        "owner": membership.owner_name(session, study),
+        "members": membership.members(session, study),
+        "audit_lines": audit.entries(session, study.id, AUDIT_ON_STUDY_PAGE),
+        "describe": audit.describe,
         "settings": setting_rows(spec),
         "fields": FORM_FIELDS,
         "form": form_values(spec),
@@ -489,10 +539,10 @@ def _flag(value: str | None) -> bool:
 
 @router.get("/admin/studies/{study_id}")
 def study_page(
-    study_id: int,
+    study: ReadStudyPage,
     request: Request,
     session: SessionDep,
-    _admin: AdminPageDep,
+    who: UserPageDep,
     res: ResourcesDep,
     baseline: str | None = None,
     exclude: Annotated[list[str], Query()] = [],  # noqa: B006 - FastAPI query list default
@@ -507,9 +557,8 @@ def study_page(
     copied: int | None = None,
     cleared: int | None = None,
 ) -> Response:
-    study = studies.get_study(session, study_id)
     pilots = _flag(include_pilot)
-    context = _study_context(request, session, res, study, pilots)
+    context = _study_context(request, session, res, study, who, pilots)
     context.update(
         baseline=baseline,
         exclude=exclude,
@@ -570,61 +619,55 @@ def study_page(
 
 @router.get("/admin/studies/{study_id}/live")
 def live_games_fragment(
-    study_id: int,
+    study: ReadStudyPage,
     request: Request,
     session: SessionDep,
-    _admin: AdminPageDep,
     include_pilot: str | None = None,
 ) -> Response:
     """The study page's lobby-and-pairs section alone (static/admin.js refreshes it)."""
-    study = studies.get_study(session, study_id)
     games = watch.live_games(session, study, _flag(include_pilot))
     context = {"study": study, "live_games": games, "include_pilot": _flag(include_pilot)}
     return _page(request, "_live_games.html", context)
 
 
 @router.post("/admin/studies/{study_id}/release")
-def release_everyone(
-    study_id: int, request: Request, session: SessionDep, _admin: AdminPageDep
-) -> Response:
+def release_everyone(study: EditStudyPage, request: Request, session: SessionDep) -> Response:
     """Release everyone waiting in the lobby (the page's button)."""
-    released = pairs.release_everyone(session, studies.get_study(session, study_id))
-    return RedirectResponse(f"/admin/studies/{study_id}?released={released}#live", status_code=303)
+    released = pairs.release_everyone(session, study)
+    return RedirectResponse(f"/admin/studies/{study.id}?released={released}#live", status_code=303)
 
 
 @router.post("/admin/studies/{study_id}/settings")
 def edit_settings(
-    study_id: int,
+    study: EditStudyPage,
     request: Request,
     session: SessionDep,
-    _admin: AdminPageDep,
+    who: UserPageDep,
     res: ResourcesDep,
     form: FormDep,
 ) -> Response:
     """Change the settings of a study nobody has started (the page's settings form)."""
-    study = studies.get_study(session, study_id)
     try:
-        studies.update_study(session, study, spec_args(form), res, ERROR_LABELS)
+        audited.update_study(session, study, spec_args(form), res, who, ERROR_LABELS)
     except ServiceError as exc:
         session.rollback()
-        context = _study_context(request, session, res, study)
+        context = _study_context(request, session, res, study, who)
         context.update(form=form, edit_error=str(exc))
         return _page(request, "admin_study.html", context, exc.status)
     request.app.state.open_studies.forget()
-    return RedirectResponse(f"/admin/studies/{study_id}?edited=true", status_code=303)
+    return RedirectResponse(f"/admin/studies/{study.id}?edited=true", status_code=303)
 
 
 @router.post("/admin/studies/{study_id}/pilot")
 def run_pilot(
-    study_id: int,
+    study: EditStudyPage,
     request: Request,
     session: SessionDep,
-    _admin: AdminPageDep,
+    who: UserPageDep,
     res: ResourcesDep,
     form: FormDep,
 ) -> Response:
     """Run simulated participants through the study (``protocomm pilot`` from the page)."""
-    study = studies.get_study(session, study_id)
     try:
         n = int(form.get("participants", "").strip() or 0)
         seed = int(form.get("seed", "").strip() or 0)
@@ -636,102 +679,103 @@ def run_pilot(
                 f"a pilot from this page runs 1 to {PILOT_MAX} participants with a seed of 0 "
                 "or more; use `protocomm pilot` for more"
             )
-        report = pilot.run_pilot(session, study, res, n, form.get("team") or None, seed)
+        report = audited.run_pilot(session, study, res, n, form.get("team") or None, seed, who)
     except ServiceError as exc:
         session.rollback()
-        context = _study_context(request, session, res, study, include_pilot=True)
+        context = _study_context(request, session, res, study, who, include_pilot=True)
         context["pilot_error"] = str(exc)
         return _page(request, "admin_study.html", context, exc.status)
-    url = f"/admin/studies/{study_id}?include_pilot=true&piloted={report.participants}#counts"
+    url = f"/admin/studies/{study.id}?include_pilot=true&piloted={report.participants}#counts"
     return RedirectResponse(url, status_code=303)
 
 
 @router.post("/admin/studies/{study_id}/status")
 def study_status(
-    study_id: int,
+    study: EditStudyPage,
     request: Request,
     session: SessionDep,
-    _admin: AdminPageDep,
+    who: UserPageDep,
     status: Annotated[str, Form()] = "",  # optional so a missing login redirects, not 422
 ) -> Response:
-    studies.set_status(session, studies.get_study(session, study_id), status)
+    audited.set_status(session, study, status, who)
     request.app.state.open_studies.forget()
-    return RedirectResponse(f"/admin/studies/{study_id}", status_code=303)
+    return RedirectResponse(f"/admin/studies/{study.id}", status_code=303)
 
 
 def _life_refused(
-    request: Request, session: Any, res: Any, study: Any, exc: ServiceError
+    request: Request, session: Any, res: Any, study: Any, who: Principal, exc: ServiceError
 ) -> Response:
     """The study page again, saying why a duplicate or a delete was refused."""
-    context = _study_context(request, session, res, study)
+    context = _study_context(request, session, res, study, who)
     context["life_error"] = str(exc)
     return _page(request, "admin_study.html", context, exc.status)
 
 
 @router.post("/admin/studies/{study_id}/duplicate")
 def duplicate_study(
-    study_id: int, request: Request, session: SessionDep, _admin: AdminPageDep, res: ResourcesDep
+    study: EditStudyPage,
+    request: Request,
+    session: SessionDep,
+    who: UserPageDep,
+    res: ResourcesDep,
 ) -> Response:
     """A copy of the study (a new slug, no participants), opened at its settings form."""
-    study = studies.get_study(session, study_id)
     try:
-        copy = studies.duplicate_study(session, study, res)
+        copy = audited.duplicate_study(session, study, res, who)
     except ServiceError as exc:
-        return _life_refused(request, session, res, study, exc)
+        return _life_refused(request, session, res, study, who, exc)
     request.app.state.open_studies.forget()
     return RedirectResponse(f"/admin/studies/{copy.id}?copied={study.id}#edit", status_code=303)
 
 
 @router.post("/admin/studies/{study_id}/archive")
 def archive_study(
-    study_id: int, session: SessionDep, _admin: AdminPageDep, form: FormDep
+    study: EditStudyPage, session: SessionDep, who: UserPageDep, form: FormDep
 ) -> Response:
     """Archive the study (off the list, data kept) or, with ``archived=false``, restore it."""
     archived = _flag(form.get("archived", "true"))
-    studies.archive_study(session, studies.get_study(session, study_id), archived)
-    return RedirectResponse(f"/admin/studies/{study_id}", status_code=303)
+    audited.archive_study(session, study, archived, who)
+    return RedirectResponse(f"/admin/studies/{study.id}", status_code=303)
 
 
 @router.post("/admin/studies/{study_id}/delete")
 def delete_study(
-    study_id: int,
+    study: ManageStudyPage,
     request: Request,
     session: SessionDep,
-    _admin: AdminPageDep,
+    who: UserPageDep,
     res: ResourcesDep,
     form: FormDep,
 ) -> Response:
     """Delete the study and all its data, once its name was typed to confirm."""
-    study = studies.get_study(session, study_id)
     name = study.name
     try:
-        studies.delete_study(session, study, form.get("confirm", ""))
+        audited.delete_study(session, study, form.get("confirm", ""), who)
     except ServiceError as exc:
-        return _life_refused(request, session, res, study, exc)
+        return _life_refused(request, session, res, study, who, exc)
     request.app.state.open_studies.forget()
     return RedirectResponse(f"/admin?{urlencode({'deleted': name})}", status_code=303)
 
 
 @router.post("/admin/studies/{study_id}/clear-pilots")
-def clear_pilots(study_id: int, session: SessionDep, _admin: AdminPageDep) -> Response:
+def clear_pilots(study: EditStudyPage, session: SessionDep, who: UserPageDep) -> Response:
     """Delete the study's pilot runs, its settings unchanged."""
-    cleared = studies.clear_pilots(session, studies.get_study(session, study_id))
-    return RedirectResponse(f"/admin/studies/{study_id}?cleared={cleared}#pilot", status_code=303)
+    cleared = audited.clear_pilots(session, study, who)
+    return RedirectResponse(f"/admin/studies/{study.id}?cleared={cleared}#pilot", status_code=303)
 
 
 @router.post("/admin/studies/{study_id}/evaluate")
 def evaluate_team(
-    study_id: int,
+    study: ReadStudyPage,
     request: Request,
     session: SessionDep,
-    _admin: AdminPageDep,
+    who: UserPageDep,
     res: ResourcesDep,
     form: FormDep,
 ) -> Response:
     """Evaluate a listener team with this caption study's labels; shows the scores and
     which captions were used."""
-    study = studies.get_study(session, study_id)
-    context = _study_context(request, session, res, study)
+    context = _study_context(request, session, res, study, who)
     team = form.get("team", "")
     pilots, failed = _flag(form.get("include_pilot")), _flag(form.get("include_failed_checks"))
     context.update(eval_team=team, eval_pilots=pilots, eval_failed=failed)

@@ -7,7 +7,16 @@ from typing import Annotated, Any
 from fastapi import APIRouter, Body, Query, Request
 from fastapi.responses import Response
 
-from app.deps import AdminDep, ResourcesDep, SessionDep
+from app.deps import (
+    EditStudy,
+    ExportStudy,
+    ManageStudy,
+    ReadStudy,
+    ResourcesDep,
+    SessionDep,
+    UserDep,
+    WriterDep,
+)
 from app.models import Study
 from app.schemas import (
     CaptionEvaluation,
@@ -19,6 +28,7 @@ from app.schemas import (
     StudyPublic,
 )
 from app.services import export, loop, studies
+from app.services.accounts import audit, audited, membership
 from app.services.analysis_view import analyze_game_study, analyze_study
 from app.services.errors import Invalid
 from app.services.game import pairs, watch
@@ -58,30 +68,29 @@ def study_public(study: Study, request: Request) -> StudyPublic:
 
 @router.post("", status_code=201)
 def create(
-    spec: StudyCreate, request: Request, session: SessionDep, res: ResourcesDep, _: AdminDep
+    who: WriterDep, spec: StudyCreate, request: Request, session: SessionDep, res: ResourcesDep
 ) -> StudyPublic:
-    """Create a study with its conditions (groups)."""
-    study = studies.create_study(session, spec, res)
+    """Create a study with its conditions (groups), owned by the caller (viewers may not)."""
+    study = audited.create_study(session, spec, res, who)
     request.app.state.open_studies.forget()
     return study_public(study, request)
 
 
 @router.get("")
 def list_all(
-    request: Request, session: SessionDep, _: AdminDep, archived: bool = False
+    request: Request, session: SessionDep, who: UserDep, archived: bool = False
 ) -> list[StudyPublic]:
-    """The studies, newest first; ``archived``: the archived ones instead."""
-    return [study_public(s, request) for s in studies.list_studies(session, archived)]
+    """The studies the caller may see, newest first; ``archived``: the archived ones."""
+    return [study_public(s, request) for s in membership.list_studies(session, who, archived)]
 
 
 @router.get("/{study_id}")
-def get_one(study_id: int, request: Request, session: SessionDep, _: AdminDep) -> StudyPublic:
-    return study_public(studies.get_study(session, study_id), request)
+def get_one(study: ReadStudy, request: Request) -> StudyPublic:
+    return study_public(study, request)
 
 
 @router.patch("/{study_id}")
 def edit(
-    study_id: int,
     changes: Annotated[
         dict[str, Any],
         Body(
@@ -92,87 +101,87 @@ def edit(
     request: Request,
     session: SessionDep,
     res: ResourcesDep,
-    _: AdminDep,
+    study: EditStudy,
+    who: UserDep,
 ) -> StudyPublic:
     """Change a study's settings, validated as for a new study; 409 once a participant
     started (pilot runs aside: an edit deletes them, they followed the old design)."""
-    study = studies.update_study(session, studies.get_study(session, study_id), changes, res)
+    study = audited.update_study(session, study, changes, res, who)
     request.app.state.open_studies.forget()
     return study_public(study, request)
 
 
 @router.post("/{study_id}/duplicate", status_code=201)
 def duplicate(
-    study_id: int, request: Request, session: SessionDep, res: ResourcesDep, _: AdminDep
+    study: EditStudy, request: Request, session: SessionDep, res: ResourcesDep, who: UserDep
 ) -> StudyPublic:
     """A copy of the study's settings and groups as a new study ("NAME (copy)", a new
-    slug, no participants), editable with PATCH until its first participant starts."""
-    copy = studies.duplicate_study(session, studies.get_study(session, study_id), res)
+    slug, no participants, the caller its owner), editable with PATCH until its first
+    participant starts."""
+    copy = audited.duplicate_study(session, study, res, who)
     request.app.state.open_studies.forget()
     return study_public(copy, request)
 
 
 @router.post("/{study_id}/archive")
 def archive(
-    study_id: int,
+    study: EditStudy,
     request: Request,
     session: SessionDep,
-    _: AdminDep,
+    who: UserDep,
     archived: Annotated[bool, Body(embed=True)] = True,
 ) -> StudyPublic:
     """Take the study off the list (``{"archived": false}``: put it back); its data stay,
     its links work as its status says."""
-    study = studies.archive_study(session, studies.get_study(session, study_id), archived)
-    return study_public(study, request)
+    return study_public(audited.archive_study(session, study, archived, who), request)
 
 
 @router.delete("/{study_id}", status_code=204)
 def delete(
-    study_id: int, request: Request, session: SessionDep, _: AdminDep, confirm: str = ""
+    study: ManageStudy, request: Request, session: SessionDep, who: UserDep, confirm: str = ""
 ) -> Response:
-    """Delete the study with all its participants and data; ``confirm`` must be its name."""
-    studies.delete_study(session, studies.get_study(session, study_id), confirm)
+    """Delete the study with all its participants and data; ``confirm`` must be its name
+    (the study's owner or an admin)."""
+    audited.delete_study(session, study, confirm, who)
     request.app.state.open_studies.forget()
     return Response(status_code=204)
 
 
 @router.delete("/{study_id}/pilots")
-def clear_pilots(study_id: int, session: SessionDep, _: AdminDep) -> dict[str, int]:
+def clear_pilots(study: EditStudy, session: SessionDep, who: UserDep) -> dict[str, int]:
     """Delete the study's pilot runs, its settings unchanged; how many were deleted."""
-    return {"deleted": studies.clear_pilots(session, studies.get_study(session, study_id))}
+    return {"deleted": audited.clear_pilots(session, study, who)}
 
 
 @router.post("/{study_id}/status")
 def change_status(
-    study_id: int, change: StatusChange, request: Request, session: SessionDep, _: AdminDep
+    study: EditStudy, change: StatusChange, request: Request, session: SessionDep, who: UserDep
 ) -> StudyPublic:
     """Open, pause (no new participants) or close (no more responses) a study."""
-    study = studies.set_status(session, studies.get_study(session, study_id), change.status)
+    audited.set_status(session, study, change.status, who)
     request.app.state.open_studies.forget()
     return study_public(study, request)
 
 
 @router.get("/{study_id}/counts")
-def live_counts(
-    study_id: int, session: SessionDep, _: AdminDep, include_pilot: bool = False
-) -> StudyCounts:
-    return studies.counts(session, studies.get_study(session, study_id), include_pilot)
+def live_counts(study: ReadStudy, session: SessionDep, include_pilot: bool = False) -> StudyCounts:
+    return studies.counts(session, study, include_pilot)
 
 
 @router.get("/{study_id}/live")
 def live_games(
-    study_id: int, session: SessionDep, _: AdminDep, include_pilot: bool = False
+    study: ReadStudy, session: SessionDep, include_pilot: bool = False
 ) -> watch.LiveGames:
     """Games between people now: who waits in the lobby and for how long, the pairs playing
     and their round, the latest dropouts, takeovers and releases."""
-    return watch.live_games(session, studies.get_study(session, study_id), include_pilot)
+    return watch.live_games(session, study, include_pilot)
 
 
 @router.post("/{study_id}/release")
-def release_everyone(study_id: int, session: SessionDep, _: AdminDep) -> dict[str, int]:
+def release_everyone(study: EditStudy, session: SessionDep) -> dict[str, int]:
     """Release everyone waiting in the study's lobby (each finishes with a code and the
     study's waiting pay); how many were released."""
-    return {"released": pairs.release_everyone(session, studies.get_study(session, study_id))}
+    return {"released": pairs.release_everyone(session, study)}
 
 
 @router.get(
@@ -181,10 +190,10 @@ def release_everyone(study_id: int, session: SessionDep, _: AdminDep) -> dict[st
     responses={200: {"content": {"text/csv": {}}, "description": "The CSV file"}},
 )
 def export_csv(
-    study_id: int,
+    study: ExportStudy,
     what: str,
     session: SessionDep,
-    _: AdminDep,
+    who: UserDep,
     include_pilot: bool = False,
     include_failed_checks: bool = False,
     include_partial: bool = False,
@@ -199,8 +208,9 @@ def export_csv(
     people, ``events`` (the log of games between people, to replay them). Another name
     answers 404 naming the study's exports. All hold completed participants only (with
     their completion codes) unless ``include_partial``. ``excel`` starts the file with a
-    byte-order mark, so that Excel reads its UTF-8 (non-Latin captions) correctly."""
-    study = studies.get_study(session, study_id)
+    byte-order mark, so that Excel reads its UTF-8 (non-Latin captions) correctly. Viewers
+    get only the exports that name no workers (``events``, ``caption-texts``). Each
+    download is written to the audit trail with its row count."""
     if what == "caption-texts" and study.kind == "caption":
         body = loop.caption_texts_csv(
             session, study, include_pilot, include_failed_checks, include_partial
@@ -208,6 +218,7 @@ def export_csv(
     else:
         body = export.export_csv(session, study, what, include_pilot, include_partial)
     filename = f"study-{study.id}-{what}{'-excel' if excel else ''}.csv"
+    audit.record(session, who, "export", study.id, file=filename, rows=export.row_count(body))
     return Response(
         (export.EXCEL_BOM if excel else "") + body,
         media_type="text/csv; charset=utf-8",
@@ -217,9 +228,8 @@ def export_csv(
 
 @router.get("/{study_id}/analysis")
 def analysis_json(
-    study_id: int,
+    study: ReadStudy,
     session: SessionDep,
-    _: AdminDep,
     baseline: str | None = None,
     exclude: Annotated[list[str], Query()] = [],  # noqa: B006 - FastAPI query list default
     time_filter: bool = True,
@@ -232,7 +242,6 @@ def analysis_json(
     participants, or every run with ``include_partial``); without ``baseline``, each group
     is only tested against chance (binomial). A game study's is that of its rounds.csv
     (blocks of ``block_rounds``, by default the study's)."""
-    study = studies.get_study(session, study_id)
     if study.kind == "game":
         if drop_failed_checks:
             raise Invalid("drop_failed_checks: game studies have no attention checks")
@@ -266,10 +275,9 @@ def analysis_json(
 
 @router.post("/{study_id}/evaluate")
 def evaluate(
-    study_id: int, body: EvaluateRequest, session: SessionDep, res: ResourcesDep, _: AdminDep
+    study: ReadStudy, body: EvaluateRequest, session: SessionDep, res: ResourcesDep
 ) -> CaptionEvaluation:
     """Evaluate a listener team with this caption study's labels (Caption In / Out)."""
-    study = studies.get_study(session, study_id)
     scores = loop.evaluate_team(
         session,
         study,

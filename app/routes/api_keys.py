@@ -1,4 +1,5 @@
-"""The experimenters' API keys for the listener, embed and image API (admin only)."""
+"""The experimenters' API keys for the listener, embed and image API (admins and
+experimenters; not viewers)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from fastapi import APIRouter, Request, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.config import ORIGIN
-from app.deps import AdminDep, SessionDep, SettingsDep
+from app.deps import SessionDep, SettingsDep, WriterDep
 from app.services.agent_api import api_keys
 
 Origin = Annotated[str, Field(pattern=ORIGIN.pattern, max_length=200)]
@@ -43,7 +44,7 @@ class ApiKeyCreated(ApiKeyPublic):
 
 @router.post("", status_code=201)
 def create(
-    body: ApiKeyCreate, session: SessionDep, settings: SettingsDep, _: AdminDep
+    body: ApiKeyCreate, session: SessionDep, settings: SettingsDep, _: WriterDep
 ) -> ApiKeyCreated:
     """A new API key (a browser key with ``origins``); the answer is the only time the key
     itself is shown."""
@@ -55,13 +56,13 @@ def create(
 
 
 @router.get("")
-def list_all(session: SessionDep, _: AdminDep) -> list[ApiKeyPublic]:
+def list_all(session: SessionDep, _: WriterDep) -> list[ApiKeyPublic]:
     """The keys created so far (without the keys)."""
     return [ApiKeyPublic(**vars(info)) for info in api_keys.list_keys(session)]
 
 
 @router.delete("/{key_id}", status_code=204, response_class=Response)
-def revoke(key_id: str, request: Request, session: SessionDep, _: AdminDep) -> Response:
+def revoke(key_id: str, request: Request, session: SessionDep, _: WriterDep) -> Response:
     """Revoke a key: this worker refuses it at once, the others within 5 s."""
     api_keys.revoke_key(session, key_id)
     request.app.state.api_keys.forget(key_id)

@@ -19,7 +19,7 @@ import hmac
 import logging
 import secrets
 from dataclasses import dataclass
-from datetime import UTC, timedelta
+from datetime import UTC, datetime, timedelta
 
 from itsdangerous import BadData, URLSafeTimedSerializer
 from sqlalchemy import delete
@@ -80,8 +80,9 @@ def _id_hash(cookie: str) -> str:
     return hashlib.sha256(cookie.encode()).hexdigest()
 
 
-def open_session(session: Session, keys: Secrets) -> str:
-    """Store a new admin session (forgetting expired ones); returns the cookie's value."""
+def open_session(session: Session, keys: Secrets, user_id: int | None = None) -> str:
+    """Store a new session of ``user_id`` (None: the admin token's), forgetting expired
+    ones; returns the cookie's value."""
     now = utcnow()
     session.execute(delete(AdminSession).where(AdminSession.expires_at <= now))
     cookie = secrets.token_urlsafe(32)
@@ -90,6 +91,7 @@ def open_session(session: Session, keys: Secrets) -> str:
         AdminSession(
             id_sha256=_id_hash(cookie),
             credential=keys.credential,
+            user_id=user_id,
             created_at=now,
             expires_at=expires,
         )
@@ -98,15 +100,17 @@ def open_session(session: Session, keys: Secrets) -> str:
     return cookie
 
 
-def session_valid(session: Session, keys: Secrets, cookie: str) -> bool:
-    """Whether ``cookie`` names an unexpired session opened with the current admin token."""
+def live_session(session: Session, keys: Secrets, cookie: str) -> AdminSession | None:
+    """The unexpired session ``cookie`` names, opened under the current admin token."""
     row = session.get(AdminSession, _id_hash(cookie))
     if row is None or not hmac.compare_digest(row.credential, keys.credential):
-        return False
-    expires = row.expires_at
-    if expires.tzinfo is None:  # SQLite keeps no offset; every stored time is UTC
-        expires = expires.replace(tzinfo=UTC)
-    return expires > utcnow()
+        return None
+    return row if aware(row.expires_at) > utcnow() else None
+
+
+def aware(moment: datetime) -> datetime:
+    """A stored time with its zone: SQLite keeps no offset, and every stored time is UTC."""
+    return moment if moment.tzinfo is not None else moment.replace(tzinfo=UTC)
 
 
 def close_session(session: Session, cookie: str) -> None:

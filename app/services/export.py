@@ -421,6 +421,17 @@ def exports_of(study: Study) -> tuple[str, ...]:
     return ("captions", "caption-texts") if study.kind == "caption" else ("responses",)
 
 
+def row_count(body: str) -> int:
+    """The rows of a CSV that ``to_csv`` wrote, its header aside (a cell may hold a newline)."""
+    return sum(1 for _ in csv.reader(io.StringIO(body))) - 1
+
+
+def identifies_workers(what: str) -> bool:
+    """Whether the export names workers (a viewer may not download it): every export but
+    ``events`` and ``caption-texts``; an unknown name counts as one."""
+    return what != "caption-texts" and "worker_id" in EXPORTS.get(what, ((), ("worker_id",)))[1]
+
+
 def export_csv(
     session: Session,
     study: Study,

@@ -8,7 +8,7 @@ from dataclasses import dataclass, replace
 from typing import Any
 
 from pydantic import ValidationError
-from sqlalchemy import delete, func, select
+from sqlalchemy import ColumnElement, delete, func, select
 from sqlalchemy.orm import Session
 
 from app.models import Condition, Pair, Participant, Study, Trial, utcnow
@@ -34,14 +34,17 @@ def new_slug() -> str:
     return slug
 
 
-def create_study(session: Session, spec: StudyCreate, resources: Resources) -> Study:
-    """Validate the design against what is installed, store the study and commit.
+def create_study(
+    session: Session, spec: StudyCreate, resources: Resources, owner_id: int | None = None
+) -> Study:
+    """Validate the design against what is installed, store the study (owned by the user
+    ``owner_id``; None: admins' alone) and commit.
 
     Raises: Invalid for unknown teams, teams a token study cannot plot in 2-D, or teams
         that cannot play a game study's roles; Unavailable when the baseline's embedder is
         not installed.
     """
-    study = Study(slug=new_slug(), status="open")
+    study = Study(slug=new_slug(), status="open", owner_id=owner_id)
     _apply(study, spec)
     study.conditions.extend(_conditions(spec, resources))
     session.add(study)
@@ -192,9 +195,12 @@ def clear_pilots(session: Session, study: Study) -> int:
     return count
 
 
-def duplicate_study(session: Session, study: Study, resources: Resources) -> Study:
+def duplicate_study(
+    session: Session, study: Study, resources: Resources, owner_id: int | None = None
+) -> Study:
     """A new study with ``study``'s settings and groups, a new slug and no participants,
-    named "NAME (copy)"; its settings stay editable until its first participant starts.
+    named "NAME (copy)", owned by ``owner_id``; its settings stay editable until its first
+    participant starts.
 
     Raises: Invalid where the settings are refused today (or their teams are gone).
     """
@@ -203,7 +209,7 @@ def duplicate_study(session: Session, study: Study, resources: Resources) -> Stu
         spec = StudyCreate.model_validate(settings)
     except ValidationError as exc:
         raise Invalid(f"this study cannot be copied as it is: {describe(exc)}") from exc
-    return create_study(session, spec, resources)
+    return create_study(session, spec, resources, owner_id)
 
 
 def archive_study(session: Session, study: Study, archived: bool = True) -> Study:
@@ -300,10 +306,16 @@ def get_study_by_slug(session: Session, slug: str) -> Study:
     return study
 
 
-def list_studies(session: Session, archived: bool = False) -> list[Study]:
-    """The studies, newest first: those not archived, or (``archived``) the archived ones."""
+def list_studies(
+    session: Session, archived: bool = False, where: ColumnElement[bool] | None = None
+) -> list[Study]:
+    """The studies, newest first: those not archived, or (``archived``) the archived ones;
+    ``where``: only those (app.services.accounts.membership: the ones a user may see)."""
     shown = Study.archived_at.is_not(None) if archived else Study.archived_at.is_(None)
-    return list(session.scalars(select(Study).where(shown).order_by(Study.id.desc())))
+    query = select(Study).where(shown)
+    if where is not None:
+        query = query.where(where)
+    return list(session.scalars(query.order_by(Study.id.desc())))
 
 
 def set_status(session: Session, study: Study, status: str) -> Study:

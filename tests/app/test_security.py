@@ -22,7 +22,14 @@ from app.models import Trial
 from app.services.auth import COOKIE, DEVICE_COOKIE
 from app.services.throttle import LoginThrottle
 
-PARAMS = {"study_id": "1", "what": "responses", "key_id": "0123456789ab"}
+PARAMS = {
+    "study_id": "1",
+    "what": "responses",
+    "key_id": "0123456789ab",
+    "user_id": "1",
+    "change": "role",
+    "token_id": "1",
+}
 
 STUDY_SPEC = {
     "name": "x",
@@ -37,7 +44,8 @@ def _admin_routes(client: TestClient) -> list[tuple[str, str]]:
     found = []
     for route in _walk(client.app.routes):  # type: ignore[attr-defined]
         path = route.path
-        if not path.startswith(("/admin", "/api/v1/studies", "/api/v1/api-keys")):
+        experimenters = ("/admin", "/api/v1/studies", "/api/v1/api-keys", "/api/v1/tokens")
+        if not path.startswith((*experimenters, "/api/v1/audit")):
             continue
         for method in sorted(route.methods - {"HEAD"}):
             if path == "/admin/login":
