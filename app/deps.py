@@ -151,11 +151,6 @@ def authenticate(request: Request, secrets: Secrets) -> Verdict:
     return Verdict()
 
 
-def is_admin(request: Request, secrets: Secrets) -> bool:
-    """A valid ``Authorization: Bearer TOKEN`` header or a live login session cookie."""
-    return authenticate(request, secrets).admin
-
-
 def set_private_cookie(
     request: Request, response: Response, name: str, value: str, max_age: int
 ) -> None:

@@ -60,6 +60,7 @@ class Study(Base):
     conditions: Mapped[list[Condition]] = relationship(
         back_populates="study", order_by="Condition.position", cascade="all, delete-orphan"
     )
+    owner: Mapped[User | None] = relationship()
 
     @property
     def has_people(self) -> bool:

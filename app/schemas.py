@@ -326,6 +326,9 @@ class StudyPublic(BaseModel):
     created_at: UtcDatetime
     archived_at: UtcDatetime | None = None
     """When the study was archived (off the list, data kept); None while it is listed."""
+    owner: str | None = None
+    """The user who created it; None: made before accounts or with the admin token (only
+    admins see such a study)."""
     conditions: list[ConditionPublic]
     entry_url: str
 

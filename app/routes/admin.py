@@ -498,7 +498,7 @@ def _study_context(
         "who": who,
         "can_edit": most is not None and most >= Need.EDIT,
         "can_manage": most == Need.MANAGE,
-        "owner": membership.owner_name(session, study),
+        "owner": study.owner.name if study.owner else None,
         "members": membership.members(session, study),
         "audit_lines": audit.entries(session, study.id, AUDIT_ON_STUDY_PAGE),
         "describe": audit.describe,

@@ -50,6 +50,7 @@ def study_public(study: Study, request: Request) -> StudyPublic:
         config=dict(study.config),
         created_at=study.created_at,
         archived_at=study.archived_at,
+        owner=study.owner.name if study.owner else None,
         conditions=[
             ConditionPublic(
                 name=c.name,

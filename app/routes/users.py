@@ -5,22 +5,26 @@ from __future__ import annotations
 
 from typing import Annotated, Any
 
-from fastapi import APIRouter, Depends, Request
+from fastapi import APIRouter, Depends, Query, Request
 from fastapi.responses import RedirectResponse, Response
 from pydantic import BaseModel, ConfigDict, Field
 
 from app.deps import (
     AdminDep,
     AdminPageDep,
+    ManageStudy,
     ManageStudyPage,
+    ReadStudy,
     SessionDep,
     UserDep,
     UserPageDep,
 )
-from app.models import AuditEntry, User, UserToken
+from app.models import AuditEntry, Study, User, UserToken
+from app.schemas import UtcDatetime
 from app.services.accounts import audit, membership, tokens, users
 from app.services.accounts.principal import ROLES, Principal
 from app.services.errors import Invalid, NotFound, ServiceError
+from app.services.studies import MAX_ID
 
 router = APIRouter(prefix="", tags=["accounts"])
 pages = APIRouter(prefix="/admin", include_in_schema=False)
@@ -231,6 +235,19 @@ def change_password(
 # --- study members (the owner's) ------------------------------------------------------------
 
 
+def add_member_audited(session: Any, who: Principal, study: Study, name: str) -> User:
+    user = users.find_user(session, name.strip())
+    membership.add_member(session, study, user)
+    audit.record(session, who, "member_added", study.id, user=user.name)
+    return user
+
+
+def remove_member_audited(session: Any, who: Principal, study: Study, user_id: int) -> None:
+    user = users.get_user(session, user_id)
+    membership.remove_member(session, study, user)
+    audit.record(session, who, "member_removed", study.id, user=user.name)
+
+
 def _members_refused(request: Request, study: Any, exc: ServiceError) -> Response:
     return _page(
         request,
@@ -249,11 +266,9 @@ def add_member(
     form: FormDep,
 ) -> Response:
     try:
-        user = users.find_user(session, form.get("name", "").strip())
-        membership.add_member(session, study, user)
+        add_member_audited(session, who, study, form.get("name", ""))
     except ServiceError as exc:
         return _members_refused(request, study, exc)
-    audit.record(session, who, "member_added", study.id, user=user.name)
     return RedirectResponse(f"/admin/studies/{study.id}#members", status_code=303)
 
 
@@ -262,11 +277,9 @@ def remove_member(
     study: ManageStudyPage, user_id: int, request: Request, session: SessionDep, who: UserPageDep
 ) -> Response:
     try:
-        user = users.get_user(session, user_id)
-        membership.remove_member(session, study, user)
+        remove_member_audited(session, who, study, user_id)
     except ServiceError as exc:
         return _members_refused(request, study, exc)
-    audit.record(session, who, "member_removed", study.id, user=user.name)
     return RedirectResponse(f"/admin/studies/{study.id}#members", status_code=303)
 
 
@@ -279,22 +292,18 @@ def audit_page(request: Request, session: SessionDep, who: AdminPageDep) -> Resp
     return _page(request, "audit.html", context)
 
 
-def audit_download(session: Any, who: Principal, study_id: int | None) -> Response:
-    """audit.csv, itself written to the trail (an export like the others)."""
-    body, rows = audit.audit_csv(session, study_id)
-    filename = "audit.csv" if study_id is None else f"study-{study_id}-audit.csv"
-    audit.record(session, who, "export", study_id, file=filename, rows=rows)
-    return _csv(body, filename)
+# Reading the trail is not itself written to it: it holds no participant's data, and a
+# download that changed what the next one holds would differ from its own HEAD.
 
 
 @pages.get("/audit.csv")
 def audit_csv(session: SessionDep, who: AdminPageDep) -> Response:
-    return audit_download(session, who, None)
+    return _csv(audit.audit_csv(session), "audit.csv")
 
 
 @pages.get("/studies/{study_id}/audit.csv")
-def study_audit_csv(study: ManageStudyPage, session: SessionDep, who: UserPageDep) -> Response:
-    return audit_download(session, who, study.id)
+def study_audit_csv(study: ManageStudyPage, session: SessionDep) -> Response:
+    return _csv(audit.audit_csv(session, study.id), f"study-{study.id}-audit.csv")
 
 
 # --- the same for scripts: /api/v1 ----------------------------------------------------------
@@ -311,8 +320,8 @@ class TokenCreate(BaseModel):
 class TokenPublic(BaseModel):
     id: int
     name: str
-    created_at: Any
-    expires_at: Any
+    created_at: UtcDatetime
+    expires_at: UtcDatetime
     revoked: bool
 
 
@@ -352,9 +361,46 @@ def api_revoke_token(token_id: int, session: SessionDep, who: UserDep) -> Respon
     return Response(status_code=204)
 
 
+class Member(BaseModel):
+    id: int
+    name: str
+    role: str
+
+
+class MemberAdd(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+    name: str = Field(min_length=1, max_length=64)
+
+
+@router.get("/api/v1/studies/{study_id}/members")
+def api_members(study: ReadStudy, session: SessionDep) -> list[Member]:
+    """The study's members (its owner aside: ``GET /api/v1/studies/ID`` has ``owner``)."""
+    return [Member(id=u.id, name=u.name, role=u.role) for u in membership.members(session, study)]
+
+
+@router.post("/api/v1/studies/{study_id}/members", status_code=201)
+def api_add_member(
+    study: ManageStudy, body: MemberAdd, session: SessionDep, who: UserDep
+) -> Member:
+    """Let a user into the study (its owner or an admin): they do what their role allows."""
+    user = add_member_audited(session, who, study, body.name)
+    return Member(id=user.id, name=user.name, role=user.role)
+
+
+@router.delete(
+    "/api/v1/studies/{study_id}/members/{user_id}", status_code=204, response_class=Response
+)
+def api_remove_member(
+    study: ManageStudy, user_id: int, session: SessionDep, who: UserDep
+) -> Response:
+    remove_member_audited(session, who, study, user_id)
+    return Response(status_code=204)
+
+
 class AuditLine(BaseModel):
     id: int
-    at: Any
+    at: UtcDatetime
     actor: str
     user_id: int | None
     action: str
@@ -377,7 +423,11 @@ def _line(e: AuditEntry) -> AuditLine:
 
 
 @router.get("/api/v1/audit")
-def api_audit(session: SessionDep, who: AdminDep, study_id: int | None = None) -> list[AuditLine]:
+def api_audit(
+    session: SessionDep,
+    who: AdminDep,
+    study_id: Annotated[int | None, Query(ge=1, le=MAX_ID)] = None,
+) -> list[AuditLine]:
     """The newest lines of the audit trail (admins), or those about one study."""
     return [_line(e) for e in audit.entries(session, study_id)]
 

@@ -157,6 +157,14 @@ def test_a_member_sees_the_study_and_the_owner_manages_members(
     removed = alice.post(f"/admin/studies/{study['id']}/members/{bob_id}/remove")
     assert removed.status_code == 200
     assert _reads(bob, study["id"]) == [404] * 5
+    # The same through the API, for scripts.
+    members = f"{STUDIES}/{study['id']}/members"
+    assert alice.post(members, json={"name": "bob"}).json()["name"] == "bob"
+    assert [m["name"] for m in bob.get(members).json()] == ["bob"]
+    assert bob.get(f"{STUDIES}/{study['id']}").json()["owner"] == "alice"
+    assert bob.delete(f"{members}/{bob_id}").status_code == 403
+    assert alice.delete(f"{members}/{bob_id}").status_code == 204
+    assert bob.get(members).status_code == 404
 
 
 # --- roles: a viewer reads, never exports worker ids nor edits -------------------------------
@@ -432,7 +440,6 @@ def test_the_audit_trail_records_each_action_with_its_user(
     table = list(csv.DictReader(io.StringIO(body.text)))
     assert body.headers["content-disposition"] == 'attachment; filename="audit.csv"'
     assert [r["action"] for r in table][-1] == "logout" and len(table) == len(lines)
-    assert _audit(client, admin)[-1] == ("admin token", "export")  # audit.csv itself
 
 
 def test_the_study_page_shows_owner_members_and_its_audit_lines(
@@ -502,10 +509,15 @@ def test_the_python_client_takes_a_personal_token(
     assert token.startswith("pcu_")
     transport = _AppTransport(TestClient(client.app))
     with pc.Client("http://testserver", key=token, transport=transport, retries=0) as lab:
-        assert [s.id for s in lab.studies()] == [sid]
+        assert [(s.id, s.owner) for s in lab.studies()] == [(sid, "alice")]
         with pytest.raises(pc.ApiError) as missing:
             lab.study(sid + 1)
         assert missing.value.status == 404
+        second = lab.create_token("cron job", days=7)
+        assert second.token and second.token.startswith("pcu_")
+        assert {t.name for t in lab.tokens()} == {"analysis notebook", "cron job"}
+        lab.revoke_token(second.id)
+        assert [t.revoked for t in lab.tokens() if t.name == "cron job"] == [True]
     with pc.Client(
         "http://testserver", key="pcu_" + "x" * 43, transport=transport, retries=0
     ) as wrong:

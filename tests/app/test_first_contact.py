@@ -95,6 +95,9 @@ def _example_paths(client: TestClient, admin: dict[str, str], teams: dict[str, s
         "study_id": str(caption["id"]),
         "what": "captions",
         "image_id": "test-00001",
+        "user_id": "1",
+        "change": "role",
+        "token_id": "1",
         "/p/{token}/img/{key}.png": re.search(r'src="(/p/[^"]+\.png)"', trial_html).group(1),
         "/s/{slug}/preview/{key}.png": re.search(r'src="(/s/[^"]+\.png)"', preview_html).group(1),
     }

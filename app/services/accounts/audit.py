@@ -99,7 +99,6 @@ def _rows(lines: list[AuditEntry]) -> Iterator[dict[str, object]]:
         }
 
 
-def audit_csv(session: Session, study_id: int | None = None) -> tuple[str, int]:
-    """audit.csv (every line, or one study's) and its number of rows."""
-    lines = entries(session, study_id, limit=None)
-    return to_csv(_rows(lines), COLUMNS), len(lines)
+def audit_csv(session: Session, study_id: int | None = None) -> str:
+    """audit.csv: every line, or one study's, oldest first."""
+    return to_csv(_rows(entries(session, study_id, limit=None)), COLUMNS)

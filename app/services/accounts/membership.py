@@ -100,8 +100,3 @@ def remove_member(session: Session, study: Study, user: User) -> None:
         delete(StudyMember).where(StudyMember.study_id == study.id, StudyMember.user_id == user.id)
     )
     session.commit()
-
-
-def owner_name(session: Session, study: Study) -> str | None:
-    owner = session.get(User, study.owner_id) if study.owner_id is not None else None
-    return owner.name if owner is not None else None

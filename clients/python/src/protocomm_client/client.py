@@ -18,6 +18,7 @@ from protocomm_client.models import (
     CaptionEvaluation,
     Embedding,
     Image,
+    PersonalToken,
     Prediction,
     SpeakerMap,
     Study,
@@ -38,11 +39,12 @@ PredictItem = tuple[str, Sequence[str]] | tuple[str, Sequence[str], str | None]
 
 
 class Client:
-    """The protocomm service at ``url``, with an API key or the admin token as ``key``.
+    """The protocomm service at ``url``, with an API key, a personal API token (``pcu_…``:
+    the account's role and studies) or the admin token as ``key``.
 
     Public calls (listener, embed, images, teams, speaker maps) need a key only when the
     service runs with ``PROTOCOMM_API_ACCESS=keys``; experimenter calls (studies, counts,
-    exports, analysis, API keys) need the admin token. A 503 is sent again up to
+    exports, analysis, API keys) need the admin token or a personal token. A 503 is sent again up to
     ``retries`` times, after the ``Retry-After`` the service asks for (else ``backoff_s``,
     doubling each time), never waiting longer than ``max_wait_s`` at once; so is a request
     that could not connect. Any other error status raises a ``ClientError`` (4xx) or
@@ -319,3 +321,17 @@ class Client:
 
     def revoke_api_key(self, key_id: str) -> None:
         self.request("DELETE", f"/api/v1/api-keys/{key_id}")
+
+    # --- experimenters: personal API tokens ---------------------------------------------------
+
+    def tokens(self) -> list[PersonalToken]:
+        """The calling account's tokens (without the tokens)."""
+        return [PersonalToken.from_json(t) for t in self._json("GET", "/api/v1/tokens")]
+
+    def create_token(self, name: str, days: int = 90) -> PersonalToken:
+        """A new token of the calling account, valid ``days`` days (``.token`` only now)."""
+        body = {"name": name, "days": days}
+        return PersonalToken.from_json(self._json("POST", "/api/v1/tokens", json=body))
+
+    def revoke_token(self, token_id: int) -> None:
+        self.request("DELETE", f"/api/v1/tokens/{token_id}")

@@ -98,6 +98,8 @@ class Study:
     created_at: datetime
     conditions: list[Condition]
     entry_url: str
+    owner: str | None = None
+    """The user who created it (None: made before accounts or with the admin token)."""
 
     @classmethod
     def from_json(cls, body: dict[str, Any]) -> Study:
@@ -164,4 +166,28 @@ class ApiKey:
             datetime.fromisoformat(body["created_at"]),
             body.get("origins"),
             body.get("key"),
+        )
+
+
+@dataclass(frozen=True)
+class PersonalToken:
+    """A personal API token of the caller's account; ``token`` itself only in the answer
+    that created it. It acts with the account's role and studies until ``expires_at``."""
+
+    id: int
+    name: str
+    created_at: datetime
+    expires_at: datetime
+    revoked: bool
+    token: str | None = None
+
+    @classmethod
+    def from_json(cls, body: dict[str, Any]) -> PersonalToken:
+        return cls(
+            body["id"],
+            body["name"],
+            datetime.fromisoformat(body["created_at"]),
+            datetime.fromisoformat(body["expires_at"]),
+            body["revoked"],
+            body.get("token"),
         )
