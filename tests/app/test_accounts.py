@@ -14,6 +14,8 @@ import pytest
 from fastapi.testclient import TestClient
 from study_helpers import ADMIN_TOKEN, create_study
 
+from app import cli
+from app.config import Settings
 from app.services.auth import COOKIE
 
 PASSWORD = "owl-bench-lantern-7731"
@@ -524,3 +526,58 @@ def test_the_python_client_takes_a_personal_token(
         with pytest.raises(pc.ApiError) as refused:
             wrong.studies()
         assert refused.value.status == 401
+
+
+# --- protocomm users ------------------------------------------------------------------------
+
+
+def test_protocomm_users_makes_lists_resets_and_disables_accounts(
+    client: TestClient,
+    admin: dict[str, str],
+    settings: Settings,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    monkeypatch.setenv("PROTOCOMM_DATABASE_URL", settings.resolved_database_url)
+    monkeypatch.setenv("PROTOCOMM_DATA_DIR", str(settings.data_dir))
+    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(settings.models_dir))
+
+    def users(*args: str, stdin: str = "") -> tuple[int, str]:
+        monkeypatch.setattr("sys.stdin", io.StringIO(stdin))
+        code = cli.main(["users", *args])
+        out = capsys.readouterr()
+        return code, out.out + out.err
+
+    assert users("add", "ada", "--role", "admin", "--password-stdin", stdin=PASSWORD + "\n") == (
+        0,
+        "ada (admin) can log in at /admin/login\n",
+    )
+    ada = _log_in(client, "ada")
+    assert ada.get("/admin/users").status_code == 200
+    code, out = users("list")
+    assert code == 0 and out.startswith("ada\tadmin\tactive\tcreated ")
+    # Mistakes are one sentence and exit 2; a password is never an argument.
+    for args, stdin, words in (
+        (("add", "bo", "--password-stdin"), "short\n", "at least 12 characters"),
+        (("add", "bo"), PASSWORD, "no terminal to ask for the password on"),
+        (("add", "ADA", "--password-stdin"), PASSWORD, "exists already"),
+        (("disable", "ada"), "", "ada is the last admin"),
+        (("reset-password", "nobody", "--password-stdin"), PASSWORD, "no user named"),
+    ):
+        code, out = users(*args, stdin=stdin)
+        assert code == 2 and words in out and "Traceback" not in out, (args, out)
+    with pytest.raises(SystemExit) as refused:
+        cli.main(["users", "add", "bo", "--password", PASSWORD])
+    assert refused.value.code == 2
+    capsys.readouterr()
+
+    code, out = users("reset-password", "ada", "--password-stdin", stdin="new-" + PASSWORD)
+    assert code == 0 and "sessions ended" in out
+    assert ada.get(STUDIES).status_code == 401
+    _add_user(client, admin, "bo", "experimenter")
+    bo = _log_in(client, "bo")
+    assert users("disable", "bo")[0] == 0
+    assert bo.get(STUDIES).status_code == 401
+    assert users("enable", "bo")[0] == 0
+    _log_in(client, "bo")
+    assert ("command line", "user_disabled") in _audit(client, admin)
