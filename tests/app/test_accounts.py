@@ -430,6 +430,8 @@ def test_the_audit_trail_records_each_action_with_its_user(
     export = next(line for line in lines if line["action"] == "export")
     assert export["detail"] == {"file": f"study-{sid}-responses.csv", "rows": rows}
     assert export["study_id"] == sid and export["address"] == "testclient"
+    edited = next(line for line in lines if line["action"] == "study_edited")
+    assert edited["detail"] == {"fields": "trials_per_participant"}
     failed = next(line for line in lines if line["action"] == "login_failed")
     assert failed["user_id"] is None  # the name claimed, not an account
     # The study's lines outlive it; the admin pages show them and audit.csv has them all.

@@ -40,9 +40,17 @@ def update_study(
     who: Principal,
     labels: Mapping[str, str] | None = None,
 ) -> Study:
+    before = _settings(study)
     studies.update_study(session, study, dict(changes), res, labels)
-    audit.record(session, who, "study_edited", study.id, fields=",".join(sorted(changes)))
+    after = _settings(study)
+    changed = ",".join(sorted(k for k in after if after[k] != before[k]))
+    audit.record(session, who, "study_edited", study.id, fields=changed)
     return study
+
+
+def _settings(study: Study) -> dict[str, Any]:
+    spec = studies.spec_of(study)
+    return {name: getattr(spec, name) for name in StudyCreate.model_fields}
 
 
 def set_status(session: Session, study: Study, status: str, who: Principal) -> Study:
