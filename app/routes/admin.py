@@ -492,7 +492,7 @@ def _study_context(
     include_pilot: bool = False,
 ) -> dict[str, Any]:
     spec = studies.spec_of(study)
-    most = membership.allowed(session, who, study, Need.READ)
+    most = membership.allowed(session, who, study)
     context: dict[str, Any] = {
         "study": study,
         "who": who,

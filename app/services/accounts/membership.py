@@ -49,22 +49,21 @@ def is_member(session: Session, study: Study, user_id: int | None) -> bool:
     return session.get(StudyMember, (study.id, user_id)) is not None
 
 
-def allowed(session: Session, who: Principal, study: Study, need: Need) -> Need | None:
-    """The most ``who`` may do with ``study`` if that covers ``need``; else None."""
+def allowed(session: Session, who: Principal, study: Study) -> Need | None:
+    """The most ``who`` may do with ``study``; None when they may not even see it."""
     if who.is_admin:
         return Need.MANAGE
     owner = study.owner_id is not None and study.owner_id == who.user_id
     if not owner and not is_member(session, study, who.user_id):
         return None
-    most = Need.READ if not who.writes else (Need.MANAGE if owner else Need.EDIT)
-    return most
+    return Need.READ if not who.writes else (Need.MANAGE if owner else Need.EDIT)
 
 
 def study_for(session: Session, who: Principal, study_id: int, need: Need) -> Study:
     """The study if ``who`` may do ``need`` with it. NotFound (as for a study that does not
     exist) when they cannot see it, Forbidden with a sentence when they can but not that."""
     study = studies.get_study(session, study_id)
-    most = allowed(session, who, study, need)
+    most = allowed(session, who, study)
     if most is None:
         raise NotFound(f"no study with id {study_id}")
     if most < need:
