@@ -495,8 +495,10 @@ def row_count(body: str) -> int:
 
 def identifies_workers(what: str) -> bool:
     """Whether the export names workers (a viewer may not download it): every export but
-    ``events`` and ``caption-texts``; an unknown name counts as one."""
-    return what != "caption-texts" and "worker_id" in EXPORTS.get(what, ((), ("worker_id",)))[1]
+    ``events``, ``caption-texts`` and ``flow`` (counts); an unknown name counts as one."""
+    if what in ("caption-texts", "flow"):
+        return False
+    return "worker_id" in EXPORTS.get(what, ((), ("worker_id",)))[1]
 
 
 def export_csv(

@@ -192,6 +192,8 @@ def test_a_viewer_reads_the_analysis_but_cannot_export_worker_ids_or_edit(
     for what in ("responses", "captions", "rounds", "bonuses"):
         refused = vic.get(f"{STUDIES}/{sid}/export/{what}.csv")
         assert refused.status_code == 403 and "viewer" in refused.json()["detail"], what
+    flow = vic.get(f"{STUDIES}/{sid}/export/flow.csv?include_pilot=true")  # counts, no ids
+    assert flow.status_code == 200 and "worker" not in flow.text, flow.text
     for method, path, body in (
         ("PATCH", f"{STUDIES}/{sid}", {"trials_per_participant": 6}),
         ("POST", f"{STUDIES}/{sid}/status", {"status": "closed"}),
