@@ -3,8 +3,14 @@
 from __future__ import annotations
 
 import re
+import threading
+from typing import Any
 
 from fastapi.testclient import TestClient
+from sqlalchemy.orm import Session
+
+from app.services import start
+from app.services.participation import runs
 
 ADMIN_TOKEN = "test-admin-token-0123456789"
 TRIAL_FORM = re.compile(r'action="(/p/[^"]+/trial/[^"]+)"')
@@ -60,3 +66,26 @@ def answer_caption_trial(client: TestClient, page: str, labels: list[str]) -> st
     response = client.post(action.group(1), data=form)
     assert response.status_code == 200, response.text
     return html
+
+
+def start_at_once(engine: Any, res: Any, pages: list[str]) -> None:
+    """Start these consented participants at the same moment, each in a thread with its own
+    session (as two workers would); fails with whatever a start raised."""
+    barrier = threading.Barrier(len(pages))
+    errors: list[BaseException] = []
+
+    def start_one(page: str) -> None:
+        with Session(engine) as session:
+            run = runs.by_token(session, page.rsplit("/", 1)[1])
+            barrier.wait()
+            try:
+                start.start(session, run, res)
+            except BaseException as exc:  # reported below, not lost in the thread
+                errors.append(exc)
+
+    threads = [threading.Thread(target=start_one, args=(page,)) for page in pages]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join()
+    assert not errors, errors

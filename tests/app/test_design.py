@@ -4,7 +4,6 @@
 from __future__ import annotations
 
 import math
-import threading
 from collections import Counter
 from collections.abc import Sequence
 from typing import Any
@@ -14,7 +13,7 @@ import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import select
 from sqlalchemy.orm import Session
-from study_helpers import create_study, enter
+from study_helpers import create_study, enter, start_at_once
 
 from agents import data
 from app.models import Condition, Participant, Study
@@ -435,24 +434,7 @@ def test_simultaneous_starts_take_distinct_slots(client: TestClient, admin: dict
         assert client.post(f"{page}/consent", data={"agree": "yes"}).status_code == 200
     engine = client.app.state.engine  # type: ignore[attr-defined]
     res = client.app.state.resources  # type: ignore[attr-defined]
-    barrier = threading.Barrier(len(pages))
-    errors: list[BaseException] = []
-
-    def start_one(page: str) -> None:
-        with Session(engine) as session:
-            run = runs.by_token(session, page.rsplit("/", 1)[1])
-            barrier.wait()
-            try:
-                start.start(session, run, res)
-            except BaseException as exc:  # reported below, not lost in the thread
-                errors.append(exc)
-
-    threads = [threading.Thread(target=start_one, args=(page,)) for page in pages]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    assert not errors
+    start_at_once(engine, res, pages)
     with Session(engine) as session:
         assert _slots(session, study["id"]) == {("BERT", False): [0, 1, 2, 3, 4, 5]}
 

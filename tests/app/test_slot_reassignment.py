@@ -7,7 +7,6 @@ import csv
 import io
 import random
 import re
-import threading
 from collections import Counter
 from datetime import timedelta
 from typing import Any
@@ -18,7 +17,14 @@ from fastapi.testclient import TestClient
 from sqlalchemy import create_engine, select, text, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
-from study_helpers import ADMIN_TOKEN, answer_token_trial, consent_and_start, create_study, enter
+from study_helpers import (
+    ADMIN_TOKEN,
+    answer_token_trial,
+    consent_and_start,
+    create_study,
+    enter,
+    start_at_once,
+)
 
 from agents import data
 from app import db
@@ -262,24 +268,7 @@ def test_racing_starters_reuse_one_abandoned_slot_once(client: TestClient, admin
     pages = [enter(client, study["slug"], participant=f"r{i}") for i in range(5)]
     for page in pages:
         assert client.post(f"{page}/consent", data={"agree": "yes"}).status_code == 200
-    barrier = threading.Barrier(len(pages))
-    errors: list[BaseException] = []
-
-    def start_one(page: str) -> None:
-        with Session(engine) as session:
-            run = runs.by_token(session, page.rsplit("/", 1)[1])
-            barrier.wait()
-            try:
-                start.start(session, run, res)
-            except BaseException as exc:  # reported below, not lost in the thread
-                errors.append(exc)
-
-    threads = [threading.Thread(target=start_one, args=(page,)) for page in pages]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    assert not errors
+    start_at_once(engine, res, pages)
     with Session(engine) as session:
         rows = session.execute(
             select(Participant.slot, Participant.slot_released_at.is_not(None)).where(
