@@ -6,9 +6,11 @@ import re
 import threading
 from typing import Any
 
+import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy.orm import Session
 
+from app.config import Settings
 from app.services import start
 from app.services.participation import runs
 
@@ -89,3 +91,12 @@ def start_at_once(engine: Any, res: Any, pages: list[str]) -> None:
     for thread in threads:
         thread.join()
     assert not errors, errors
+
+
+def use_database(monkeypatch: pytest.MonkeyPatch, settings: Settings) -> None:
+    """Point the ``protocomm`` commands run in this test at the test service's database,
+    pictures and models."""
+    monkeypatch.setenv("PROTOCOMM_DATABASE_URL", settings.resolved_database_url)
+    monkeypatch.setenv("PROTOCOMM_DATA_DIR", str(settings.data_dir))
+    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(settings.models_dir))
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")

@@ -12,7 +12,7 @@ import httpx
 import protocomm_client as pc
 import pytest
 from fastapi.testclient import TestClient
-from study_helpers import ADMIN_TOKEN, create_study
+from study_helpers import ADMIN_TOKEN, create_study, use_database
 
 from app import cli
 from app.config import Settings
@@ -542,9 +542,7 @@ def test_protocomm_users_makes_lists_resets_and_disables_accounts(
     monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    monkeypatch.setenv("PROTOCOMM_DATABASE_URL", settings.resolved_database_url)
-    monkeypatch.setenv("PROTOCOMM_DATA_DIR", str(settings.data_dir))
-    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(settings.models_dir))
+    use_database(monkeypatch, settings)
 
     def users(*args: str, stdin: str = "") -> tuple[int, str]:
         monkeypatch.setattr("sys.stdin", io.StringIO(stdin))

@@ -12,7 +12,7 @@ import pytest
 from fastapi.testclient import TestClient
 from live_server import free_port
 from sqlalchemy import func, select
-from study_helpers import ADMIN_TOKEN, create_study
+from study_helpers import ADMIN_TOKEN, create_study, use_database
 
 from app import cli
 from app.config import Settings
@@ -34,10 +34,7 @@ def test_pilot_runs_participants_end_to_end(
         attention_checks=1,
         conditions=[{"name": "A", "baseline": True}, {"name": "B", "baseline": True}],
     )
-    monkeypatch.setenv("PROTOCOMM_DATABASE_URL", settings.resolved_database_url)
-    monkeypatch.setenv("PROTOCOMM_DATA_DIR", str(settings.data_dir))
-    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(settings.models_dir))
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    use_database(monkeypatch, settings)
     assert cli.main(["pilot", study["slug"], "--participants", "4", "--seed", "3"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["participants"] == 4 and report["trials"] == 16
@@ -56,9 +53,7 @@ def test_pilot_runs_participants_end_to_end(
 def test_pilot_unknown_study_is_one_sentence(
     settings: Settings, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    monkeypatch.setenv("PROTOCOMM_DATABASE_URL", settings.resolved_database_url)
-    monkeypatch.setenv("PROTOCOMM_DATA_DIR", str(settings.data_dir))
-    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(settings.models_dir))
+    use_database(monkeypatch, settings)
     assert cli.main(["pilot", "no-such-study"]) == 2
     assert "no study 'no-such-study'" in capsys.readouterr().err
 

@@ -8,17 +8,10 @@ import re
 
 import pytest
 from fastapi.testclient import TestClient
-from study_helpers import ADMIN_TOKEN, create_study
+from study_helpers import ADMIN_TOKEN, create_study, use_database
 
 from app import cli
 from app.config import Settings
-
-
-def use_database(monkeypatch: pytest.MonkeyPatch, settings: Settings) -> None:
-    monkeypatch.setenv("PROTOCOMM_DATABASE_URL", settings.resolved_database_url)
-    monkeypatch.setenv("PROTOCOMM_DATA_DIR", str(settings.data_dir))
-    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(settings.models_dir))
-    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
 
 
 def test_power_from_a_pilot(

@@ -16,6 +16,7 @@ from study_helpers import (
     consent_and_start,
     create_study,
     enter,
+    use_database,
 )
 
 from agents import data, evaluation
@@ -232,9 +233,7 @@ def test_caption_study_evaluates_a_listener_team(
     wrong = client.post(url, json={**body, "team": teams["human"]}, headers=admin)
     assert wrong.status_code == 422 and "Sentence-BERT" in wrong.json()["detail"]
     # The same from the command line.
-    monkeypatch.setenv("PROTOCOMM_DATABASE_URL", settings.resolved_database_url)
-    monkeypatch.setenv("PROTOCOMM_DATA_DIR", str(settings.data_dir))
-    monkeypatch.setenv("PROTOCOMM_MODELS_DIR", str(settings.models_dir))
+    use_database(monkeypatch, settings)
     args = ["evaluate-captions", str(study["id"]), "--team", teams["zero-shot"], "--trials", "50"]
     assert cli.main(args) == 0
     printed = json.loads(capsys.readouterr().out)
