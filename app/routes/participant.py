@@ -285,9 +285,18 @@ def _person_round_page(
 
 def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) -> Response:
     """What the partner picked or meant, the reward and the score; a round not played yet
-    sends the participant to their current page."""
+    sends the participant to their current page, or, the speaker of a round against a
+    person, shows that round's waiting page here (it refreshes back to this address): a
+    redirect would let the partner's pick land in between, and the current page would be
+    the next round's, the feedback skipped."""
     shown = play.feedback(session, p, trial_id)
     if shown is None:
+        index = next(i for i, t in enumerate(p.trials) if t.public_id == trial_id)
+        trial = p.trials[index]
+        current = not p.answered[index] and p.answered.index(False) == index
+        if current and p.state == "task" and pairs.plays_a_person(p, trial):
+            max_chars = request.app.state.resources.settings.max_caption_chars
+            return _round_page(request, session, p, trial, max_chars)
         return RedirectResponse(f"/p/{p.token}", status_code=303)
     context = {
         "study": p.study,

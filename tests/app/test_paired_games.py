@@ -368,3 +368,34 @@ def test_a_page_without_javascript_is_told_in_its_frame_that_the_partner_left(
     assert participant(speaker, s_page).outcome == "partner_left"
     assert "Your partner left" in speaker.get(s_page).text
     assert client.get("/p/not-a-token/presence").status_code == 404
+
+
+def test_the_speakers_refresh_before_the_pick_waits_at_the_feedback_address(
+    client: TestClient,
+) -> None:
+    """Without JavaScript the speaker's waiting page refreshes to the round's feedback
+    address: before the pick it shows the waiting page there (a redirect to the current page
+    could land after the pick, on the next round, and skip this round's feedback)."""
+    study = people_study(client)
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    html_a = client.get(page_a).text
+    (speaker, s_page, s_html), (listener, l_page) = (
+        ((client, page_a, html_a), (b, page_b))
+        if "Tell your partner" in html_a
+        else ((b, page_b, b.get(page_b).text), (client, page_a))
+    )
+    action = TRIAL_FORM.search(s_html)
+    assert action
+    speaker.post(action.group(1), data={"message": describe(trial_of(speaker, s_html))})
+    refresh = REFRESH.search(speaker.get(s_page).text)
+    assert refresh
+    early = speaker.get(refresh.group(1), follow_redirects=False)
+    assert early.status_code == 200 and "Message sent" in early.text, early.text[-800:]
+    assert REFRESH.search(early.text).group(1) == refresh.group(1)  # type: ignore[union-attr]
+    listening = listener.get(l_page).text
+    pick = TRIAL_FORM.search(listening)
+    assert pick
+    listener.post(pick.group(1), data={"choice": CHOICE.findall(listening)[0]})
+    feedback = speaker.get(refresh.group(1), follow_redirects=False)
+    assert feedback.status_code == 200 and "Your partner picked" in feedback.text

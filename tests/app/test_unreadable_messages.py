@@ -127,11 +127,12 @@ def test_the_instructions_say_which_language_the_agent_reads(
     page = enter(client, study["slug"], participant="reader-2")
     shown = client.post(f"{page}/consent", data={"agree": "yes"}).text
     said = re.sub(r"\s+", " ", shown)
-    assert "Write your messages in English." in said and "all-MiniLM-L6-v2" in said
+    assert "Write your messages in English." in said and "reads English only" in said
+    assert "MiniLM" not in said and "BERT" not in said  # the model could tell the group
     listening = create_game(client, admin, roles="listener")
     page = enter(client, listening["slug"], participant="reader-3")
     shown = client.post(f"{page}/consent", data={"agree": "yes"}).text
-    assert "all-MiniLM-L6-v2" not in shown  # nothing to write: nothing to say
+    assert "Write your messages in English." not in shown  # nothing to write: nothing to say
 
 
 def test_a_person_who_listens_gets_the_message_as_it_is_written(client: TestClient) -> None:
