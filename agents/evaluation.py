@@ -199,8 +199,22 @@ def evaluate(
     Returns: {"label_in": acc, "label_in_reward": mean reward, ...}; conditions that do
         not apply (Out for a team with no holdout, Caption for one-hot) are absent.
     """
+    return scores(play_conditions(team, features, labels, captions, embed, trials, seed))
+
+
+def play_conditions(
+    team: Team,
+    features: np.ndarray,
+    labels: np.ndarray,
+    captions: dict[int, list[str]] | None = None,
+    embed: Callable[[list[str]], np.ndarray] | None = None,
+    trials: int = TRIALS,
+    seed: int = 0,
+) -> dict[str, list[Interaction]]:
+    """:func:`evaluate`'s trials, played: each condition's records, keyed as its scores
+    ("self_in", "caption_out", ...), for a caller that needs more than the means."""
     label_messages = _label_messages(team, embed)
-    results: dict[str, float] = {}
+    played: dict[str, list[Interaction]] = {}
     for split, classes in _splits(team).items():
         batch = draw_trials(labels, classes, trials, seed)
         target_classes = labels[batch.target]
@@ -211,11 +225,17 @@ def evaluate(
             "binary": _binary_messages(team, embed, target_classes),
         }
         for source, messages in sources.items():
-            if messages is None:
-                continue
-            records = play(team, features, labels, batch, messages)
-            results[f"{source}_{split}"] = accuracy(records)
-            results[f"{source}_{split}_reward"] = float(np.mean([r.reward for r in records]))
+            if messages is not None:
+                played[f"{source}_{split}"] = play(team, features, labels, batch, messages)
+    return played
+
+
+def scores(played: dict[str, list[Interaction]]) -> dict[str, float]:
+    """Each condition's accuracy and mean reward: {"label_in": acc, "label_in_reward": r}."""
+    results: dict[str, float] = {}
+    for condition, records in played.items():
+        results[condition] = accuracy(records)
+        results[f"{condition}_reward"] = float(np.mean([r.reward for r in records]))
     return results
 
 
@@ -226,29 +246,12 @@ def _splits(team: Team) -> dict[str, tuple[int, ...]]:
     return {split: c for split, c in (("in", seen), ("out", holdout)) if len(c) >= 2}
 
 
-def caption_answers(
-    team: Team,
-    features: np.ndarray,
-    labels: np.ndarray,
-    captions: dict[int, list[str]],
-    embed: Callable[[list[str]], np.ndarray],
-    trials: int = TRIALS,
-    seed: int = 0,
-) -> dict[str, tuple[list[bool], list[tuple[int, int]]]]:
-    """The Caption conditions' trials exactly as :func:`evaluate` plays them: per split,
-    each trial's correctness and the caption it sent, as (class, index in
-    ``captions[class]``), so that a caller can tell whose caption it was."""
-    answers = {}
-    for split, classes in _splits(team).items():
-        batch = draw_trials(labels, classes, trials, seed)
-        target_classes = labels[batch.target]
-        messages = _caption_messages(team, captions, embed, target_classes, seed)
-        if messages is None:
-            raise ValueError(f"team {team.id!r} does not read Sentence-BERT captions")
-        records = play(team, features, labels, batch, messages)
-        chosen = _caption_choices(captions, target_classes, seed)
-        answers[split] = ([r.correct for r in records], chosen)
-    return answers
+def caption_sent(
+    captions: dict[int, list[str]], records: list[Interaction], seed: int = 0
+) -> list[tuple[int, int]]:
+    """Per record of a Caption condition that :func:`play_conditions` played with ``seed``,
+    the caption it sent, as (class, index in ``captions[class]``): whose caption it was."""
+    return _caption_choices(captions, np.array([r.target for r in records]), seed)
 
 
 def _caption_choices(

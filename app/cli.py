@@ -59,11 +59,12 @@ def _cmd_pilot(args: argparse.Namespace) -> None:
 def _cmd_evaluate_captions(args: argparse.Namespace) -> None:
     from app.services.loop import evaluate_from_settings
 
-    scores, comparison = evaluate_from_settings(
+    evaluated = evaluate_from_settings(
         args.study, args.team, args.trials, args.seed, args.include_pilot
     )
     # The scores, and the clustered comparison the API's ``caption_in_vs_out`` holds.
-    print(json.dumps({**scores, "caption_in_vs_out": comparison.to_json()}, indent=2))
+    comparison = evaluated.caption_in_vs_out.to_json()
+    print(json.dumps({**evaluated.scores, "caption_in_vs_out": comparison}, indent=2))
 
 
 @_service_errors_are_usage_errors

@@ -827,11 +827,10 @@ def evaluate_team(
     pilots, failed = _flag(form.get("include_pilot")), _flag(form.get("include_failed_checks"))
     context.update(eval_team=team, eval_pilots=pilots, eval_failed=failed)
     try:
-        context["scores"] = loop.evaluate_team(session, study, res, team, 500, 0, pilots, failed)
-        comparison = loop.caption_comparison(session, study, res, team, 500, 0, pilots, failed)
-        context["eval_comparison"] = clustered.text(comparison)
-        texts = loop.caption_texts(session, study, pilots, failed)
-        context["eval_used"] = loop.captions_used(texts, pilots, failed)
+        evaluated = loop.evaluate_captions(session, study, res, team, 500, 0, pilots, failed)
+        context["scores"] = evaluated.scores
+        context["eval_comparison"] = clustered.text(evaluated.caption_in_vs_out)
+        context["eval_used"] = evaluated.used
     except ServiceError as exc:
         context["eval_error"] = str(exc)
     return _page(request, "admin_study.html", context)

@@ -300,8 +300,10 @@ def evaluate(
     """Evaluate a listener team with this caption study's labels (Caption In / Out), and
     compare Caption Out with Caption In by the participant-clustered test."""
     args = (body.team, body.trials, body.seed, body.include_pilot, body.include_failed_checks)
-    scores = loop.evaluate_team(session, study, res, *args)
-    comparison = loop.caption_comparison(session, study, res, *args)
+    evaluated = loop.evaluate_captions(session, study, res, *args)
     return CaptionEvaluation(
-        team=body.team, study_id=study.id, scores=scores, caption_in_vs_out=comparison.to_json()
+        team=body.team,
+        study_id=study.id,
+        scores=evaluated.scores,
+        caption_in_vs_out=evaluated.caption_in_vs_out.to_json(),
     )

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import csv
 import io
+from dataclasses import dataclass
 
 from sqlalchemy.orm import Session
 
@@ -96,7 +97,20 @@ def caption_texts_csv(
     return out.getvalue()
 
 
-def evaluate_team(
+@dataclass(frozen=True)
+class CaptionScores:
+    """A team evaluated with a study's captions."""
+
+    scores: dict[str, float]
+    """``agents.evaluation.evaluate``'s scores: caption_in, caption_out, label_in, ..."""
+    caption_in_vs_out: clustered.Clustered
+    """Caption Out against Caption In on the very trials of the scores, by the clustered
+    test (each captioner a cluster)."""
+    used: str
+    """Which captions were used, in words."""
+
+
+def evaluate_captions(
     session: Session,
     study: Study,
     res: Resources,
@@ -105,8 +119,9 @@ def evaluate_team(
     seed: int = 0,
     include_pilot: bool = False,
     include_failed_checks: bool = False,
-) -> dict[str, float]:
-    """Run ``agents.evaluation.evaluate`` with this study's captions; returns each score.
+) -> CaptionScores:
+    """Evaluate a team with this study's captions (``agents.evaluation.evaluate``), and
+    compare Caption Out with Caption In on the same trials, played once.
 
     Raises: Invalid when the team reads no Sentence-BERT tokens or a needed class has no
         caption (saying which captions were used); Unavailable when features or the
@@ -115,14 +130,22 @@ def evaluate_team(
     from agents import evaluation
 
     team = _caption_team(res, team_id)
-    _, captions, used = _caption_pool(session, study, include_pilot, include_failed_checks)
-    features, labels = res.image_features_table("test")
+    labels, captions, used = _caption_pool(session, study, include_pilot, include_failed_checks)
+    features, classes = res.image_features_table("test")
     try:
-        return evaluation.evaluate(
-            team, features, labels, captions, res.embedder().embed, trials, seed
+        played = evaluation.play_conditions(
+            team, features, classes, captions, res.embedder().embed, trials, seed
         )
     except ValueError as exc:
         raise Invalid(f"{exc} (the captions used: {used})") from exc
+    correct, split, author = [], [], []
+    for condition in ("caption_in", "caption_out"):
+        records = played.get(condition, [])
+        correct += [r.correct for r in records]
+        split += [condition] * len(records)
+        author += [labels[c][i][0] for c, i in evaluation.caption_sent(captions, records, seed)]
+    comparison = clustered.compare(correct, split, author, sorted(set(split)))
+    return CaptionScores(evaluation.scores(played), comparison, used)
 
 
 def _caption_pool(
@@ -149,37 +172,6 @@ def _caption_team(res: Resources, team_id: str) -> Team:
     return team
 
 
-def caption_comparison(
-    session: Session,
-    study: Study,
-    res: Resources,
-    team_id: str,
-    trials: int = 500,
-    seed: int = 0,
-    include_pilot: bool = False,
-    include_failed_checks: bool = False,
-) -> clustered.Clustered:
-    """Caption Out against Caption In on ``evaluate_team``'s very trials, by the clustered
-    test (each captioner a cluster). Raises as ``evaluate_team`` does."""
-    from agents import evaluation
-
-    team = _caption_team(res, team_id)
-    labels, captions, used = _caption_pool(session, study, include_pilot, include_failed_checks)
-    features, classes = res.image_features_table("test")
-    try:
-        answers = evaluation.caption_answers(
-            team, features, classes, captions, res.embedder().embed, trials, seed
-        )
-    except ValueError as exc:
-        raise Invalid(f"{exc} (the captions used: {used})") from exc
-    correct, split, author = [], [], []
-    for name, (right, chosen) in answers.items():
-        correct += right
-        split += [f"caption_{name}"] * len(right)
-        author += [labels[c][i][0] for c, i in chosen]
-    return clustered.compare(correct, split, author, sorted(set(split)))
-
-
 def captions_used(
     captions: dict[int, list[str]], include_pilot: bool, include_failed_checks: bool
 ) -> str:
@@ -196,14 +188,12 @@ def captions_used(
 
 def evaluate_from_settings(
     ref: str, team_id: str, trials: int, seed: int, include_pilot: bool = False
-) -> tuple[dict[str, float], clustered.Clustered]:
-    """``evaluate_team`` and ``caption_comparison`` against the database and models the
-    ``PROTOCOMM_*`` settings name."""
+) -> CaptionScores:
+    """``evaluate_captions`` against the database and models the ``PROTOCOMM_*`` settings
+    name."""
     from app.services.assets.standalone import service_session
     from app.services.pilot import find_study
 
     with service_session() as (session, res):
         study = find_study(session, ref)
-        scores = evaluate_team(session, study, res, team_id, trials, seed, include_pilot)
-        comparison = caption_comparison(session, study, res, team_id, trials, seed, include_pilot)
-        return scores, comparison
+        return evaluate_captions(session, study, res, team_id, trials, seed, include_pilot)

@@ -220,11 +220,11 @@ def test_caption_study_evaluates_a_listener_team(
 
         captions = loop.caption_texts(session, find_study(session, study["slug"]))
     features, labels = res.image_features_table("test")
-    answers = evaluation.caption_answers(
+    played = evaluation.play_conditions(
         res.team(teams["zero-shot"]), features, labels, captions, res.embedder().embed, 50
     )
     for split in ("in", "out"):
-        assert np.mean(answers[split][0]) == scores[f"caption_{split}"]
+        assert evaluation.accuracy(played[f"caption_{split}"]) == scores[f"caption_{split}"]
     texts = client.get(
         f"/api/v1/studies/{study['id']}/export/caption-texts.csv", headers=admin
     ).text.splitlines()
