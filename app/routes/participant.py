@@ -270,7 +270,7 @@ def _person_round_page(
     index = context["number"] - 1
     state = pairs.round_state(session, p, index, seats)
     if trial.role == "listener" and state.message is not None and not state.read:
-        pairs.mark_read(session, p, index)
+        pairs.mark_read(session, p, index, seats)
     context.update(_live(session, p), sent=state.message, partner_away=state.partner_away)
     context["read"] = state.read
     # The page is the participant's sign of life; a form (the answer is theirs) for longer.

@@ -219,6 +219,11 @@ class Seats:
         log says so)."""
         return self.partner is not None and self.partner.away_since <= utcnow()
 
+    @property
+    def ids(self) -> list[int]:
+        """Both seats' participant ids (one, before a partner is seated)."""
+        return [self.me.id] + ([self.partner.id] if self.partner is not None else [])
+
 
 _PRESENCE = (
     select(_E.c.kind)
@@ -527,17 +532,23 @@ def round_state(session: Session, run: Run, index: int, seats: Seats | None = No
     return RoundState(message, away, read=f"read:{index}" in logged)
 
 
-def mark_read(session: Session, run: Run, index: int) -> None:
+def mark_read(session: Session, run: Run, index: int, seats: Seats | None = None) -> None:
     """The listener's page shows the partner's message: the speaker may see that they are
-    reading (logged once per round; shown before: nothing to tell)."""
-    _log_once(session, run, "read", index)
+    reading (logged once per round; shown before: nothing to tell). ``seats``: the pair as
+    the page read it, if it did."""
+    _log_once(session, run, "read", index, seats=seats)
 
 
 def _log_once(
-    session: Session, run: Run, kind: str, index: int, data: dict[str, Any] | None = None
+    session: Session,
+    run: Run,
+    kind: str,
+    index: int,
+    data: dict[str, Any] | None = None,
+    seats: Seats | None = None,
 ) -> None:
     """Log the pair's ``kind`` of round ``index`` unless it is logged already (a repeat
-    changes nothing), commit and tell both seats."""
+    changes nothing), commit and tell both seats (``seats``, if read already)."""
     try:
         log_event(
             session.connection(),
@@ -554,7 +565,7 @@ def _log_once(
     except IntegrityError:
         session.rollback()
         return
-    announcer.announce(_seats(session, run))
+    announcer.announce(seats.ids if seats is not None else _seats(session, run))
 
 
 def play(
