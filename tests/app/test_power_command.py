@@ -13,6 +13,13 @@ from study_helpers import ADMIN_TOKEN, create_study, use_database
 from app import cli
 from app.config import Settings
 
+TWO_GROUPS = [{"name": "A", "baseline": True}, {"name": "B", "baseline": True}]
+
+
+def two_group_study(client: TestClient, admin: dict[str, str], trials: int) -> dict:
+    """A token study of two baseline groups, A and B, of ``trials`` trials each."""
+    return create_study(client, admin, trials_per_participant=trials, conditions=TWO_GROUPS)
+
 
 def test_power_from_a_pilot(
     client: TestClient,
@@ -21,12 +28,7 @@ def test_power_from_a_pilot(
     monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
 ) -> None:
-    study = create_study(
-        client,
-        admin,
-        trials_per_participant=6,
-        conditions=[{"name": "A", "baseline": True}, {"name": "B", "baseline": True}],
-    )
+    study = two_group_study(client, admin, trials=6)
     use_database(monkeypatch, settings)
     slug = study["slug"]
     assert cli.main(["power", slug]) == 2
@@ -88,12 +90,7 @@ def test_bad_power_input_is_one_sentence(
     flags: list[str],
     message: str,
 ) -> None:
-    study = create_study(
-        client,
-        admin,
-        trials_per_participant=3,
-        conditions=[{"name": "A", "baseline": True}, {"name": "B", "baseline": True}],
-    )
+    study = two_group_study(client, admin, trials=3)
     use_database(monkeypatch, settings)
     assert cli.main(["pilot", study["slug"], "--participants", "4"]) == 0
     capsys.readouterr()
