@@ -20,6 +20,7 @@ import pytest
 from selenium.common.exceptions import WebDriverException
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
+from selenium.webdriver.support.ui import WebDriverWait
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "app"))
 
@@ -154,6 +155,33 @@ def more_browsers(tmp_path: Path) -> Iterator[Callable[..., WebDriver]]:
             # A test may have quit one already (a participant who closes their tab).
             with contextlib.suppress(WebDriverException):
                 driver.quit()
+
+
+def click(browser: WebDriver, css: str, timeout: float = 30) -> None:
+    """Click something that loads the next page and wait until it shows (every click
+    given here submits or navigates).
+
+    The next page is a new document (links, plain forms, pages without JavaScript) or a
+    new ``<main>`` that static/study.js swapped in; either way the marked old ``<main>``
+    is gone. A page that refreshes itself may be replaced between the marking and the
+    click: then both are tried again on the new document.
+    """
+    for attempt in range(3):
+        try:
+            browser.execute_script("document.querySelector('main').dataset.old = 'yes'")
+            browser.find_element(By.CSS_SELECTOR, css).click()
+            break
+        except WebDriverException:
+            if attempt == 2:
+                raise
+    # Calls made while a document is being replaced may fail (chromedriver may even say
+    # the node "does not belong to the document"); the wait retries them.
+    WebDriverWait(browser, timeout, ignored_exceptions=(WebDriverException,)).until(
+        lambda b: b.execute_script(
+            "const main = document.querySelector('main');"
+            "return document.readyState === 'complete' && main !== null && !main.dataset.old"
+        )
+    )
 
 
 def save_screenshot(driver: WebDriver, path: Path) -> Path:

@@ -8,12 +8,11 @@ import re
 
 import httpx
 import pytest
-from conftest import accessibility_findings
+from conftest import accessibility_findings, click
 from game_fixtures import LISTENS_AND_SPEAKS, GameServer
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
 from test_game_pages import new_game
-from test_participant_runs import click
 
 from agents import language
 

@@ -4,10 +4,11 @@ accounts on the users page, each logs in and makes a study, and neither sees the
 from __future__ import annotations
 
 import pytest
+from conftest import click
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
 from selenium.webdriver.support.ui import Select
-from test_admin_pages import click, type_into
+from test_admin_pages import type_into
 
 pytestmark = pytest.mark.browser
 

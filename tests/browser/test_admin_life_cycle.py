@@ -15,13 +15,14 @@ from pathlib import Path
 
 import httpx
 import pytest
+from conftest import click
 from game_fixtures import REPO, GameServer
 from live_server import serve_in_thread
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
 from service_fixtures import make_settings
 from test_admin_pages import type_into
-from test_participant_runs import api, click
+from test_participant_runs import api
 
 pytestmark = pytest.mark.browser
 

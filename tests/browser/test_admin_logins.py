@@ -5,10 +5,9 @@ from __future__ import annotations
 
 import httpx
 import pytest
+from conftest import click
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
-from selenium.webdriver.support import expected_conditions
-from selenium.webdriver.support.ui import WebDriverWait
 
 from app.services.auth import COOKIE, DEVICE_COOKIE
 
@@ -17,9 +16,7 @@ pytestmark = pytest.mark.browser
 
 def _submit(browser: WebDriver, css: str) -> str:
     """Click a submit button, wait for the next page; returns its heading."""
-    old = browser.find_element(By.TAG_NAME, "html")
-    browser.find_element(By.CSS_SELECTOR, css).click()
-    WebDriverWait(browser, 30).until(expected_conditions.staleness_of(old))
+    click(browser, css)
     return str(browser.find_element(By.TAG_NAME, "h1").text)
 
 

@@ -11,24 +11,12 @@ import re
 
 import httpx
 import pytest
-from selenium.common.exceptions import WebDriverException
+from conftest import click
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
 from selenium.webdriver.support.ui import Select, WebDriverWait
 
 pytestmark = pytest.mark.browser
-
-
-def click(browser: WebDriver, css: str) -> None:
-    """Click something that loads a new page and wait until it has."""
-    browser.execute_script("document.querySelector('main').dataset.old = 'yes'")
-    browser.find_element(By.CSS_SELECTOR, css).click()
-    WebDriverWait(browser, 30, ignored_exceptions=(WebDriverException,)).until(
-        lambda b: b.execute_script(
-            "const main = document.querySelector('main');"
-            "return document.readyState === 'complete' && main !== null && !main.dataset.old"
-        )
-    )
 
 
 def type_into(browser: WebDriver, element_id: str, text: str) -> None:

@@ -11,11 +11,12 @@ import io
 from typing import Any
 
 import pytest
+from conftest import click
 from game_fixtures import LISTENS_AND_SPEAKS, SPEAKS_2D, GameServer
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
 from sqlalchemy import select
-from test_participant_runs import DATASET_ID, api, click, fits_phone
+from test_participant_runs import DATASET_ID, api, fits_phone
 
 from agents import data, language
 from app.models import Trial

@@ -12,6 +12,7 @@ from pathlib import Path
 from urllib.parse import urlencode
 
 import pytest
+from conftest import click
 from game_fixtures import LISTENS_AND_SPEAKS, GameServer
 from live_server import serve_in_thread
 from selenium.common.exceptions import WebDriverException
@@ -23,7 +24,7 @@ from selenium.webdriver.support.ui import WebDriverWait
 from service_fixtures import make_settings
 from test_game_pages import marked_label, new_game
 from test_mturk_frame import StandIn, _serve_stand_in
-from test_participant_runs import api, click
+from test_participant_runs import api
 from test_participant_ux import back, settled
 
 pytestmark = pytest.mark.browser

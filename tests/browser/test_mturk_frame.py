@@ -23,13 +23,13 @@ from urllib.parse import parse_qs, quote, urlencode, urlsplit
 
 import httpx
 import pytest
+from conftest import click
 from live_server import free_port, serve_in_thread
 from selenium.common.exceptions import WebDriverException
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
 from selenium.webdriver.support.ui import WebDriverWait
 from service_fixtures import make_settings
-from test_participant_runs import click
 
 pytestmark = pytest.mark.browser
 

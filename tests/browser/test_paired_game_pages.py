@@ -17,6 +17,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from conftest import click
 from game_fixtures import LISTENS_AND_SPEAKS, GameServer
 from selenium.common.exceptions import TimeoutException, WebDriverException
 from selenium.webdriver.common.by import By
@@ -26,7 +27,7 @@ from selenium.webdriver.support import expected_conditions as seen
 from selenium.webdriver.support.ui import WebDriverWait
 from sqlalchemy import select
 from test_game_pages import PHONE, marked_label, new_game, play
-from test_participant_runs import click, fits_phone
+from test_participant_runs import fits_phone
 
 from app.models import GameEvent, Participant, Round
 
@@ -256,18 +257,10 @@ def announced(driver: WebDriver) -> str:
 
 
 def moves_on(driver: WebDriver, css: str) -> None:
-    """Click ``css`` and wait for the next document (pages without JavaScript). A page
-    that refreshes itself may be replaced between finding the control and the click:
-    then the click is tried again on the new document."""
-    for attempt in range(3):
-        old = driver.find_element(By.TAG_NAME, "main")
-        try:
-            shows(driver, css).click()
-            break
-        except WebDriverException:
-            if attempt == 2:
-                raise
-    WebDriverWait(driver, 20).until(seen.staleness_of(old))
+    """Click ``css`` once it shows and wait for the next document (pages without
+    JavaScript refresh themselves, so the control may take a refresh to appear)."""
+    shows(driver, css)
+    click(driver, css, timeout=20)
 
 
 @pytest.mark.slow

@@ -7,8 +7,9 @@ from __future__ import annotations
 import re
 
 import pytest
+from conftest import click
 from selenium.webdriver.common.by import By
-from test_participant_runs import api, click
+from test_participant_runs import api
 
 pytestmark = pytest.mark.browser
 

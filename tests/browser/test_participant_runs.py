@@ -14,10 +14,9 @@ import time
 
 import httpx
 import pytest
-from selenium.common.exceptions import WebDriverException
+from conftest import click
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
-from selenium.webdriver.support.ui import WebDriverWait
 
 from agents import data
 
@@ -28,23 +27,6 @@ DATASET_ID = re.compile(r"(test|train)-\d{5}")
 
 def api(server, admin: dict[str, str]) -> httpx.Client:  # type: ignore[no-untyped-def]
     return httpx.Client(base_url=server.url, headers=admin, follow_redirects=True, timeout=30)
-
-
-def click(browser: WebDriver, css: str) -> None:
-    """Click and wait until the next page shows (every click here submits or navigates).
-
-    The next page is a new document (links, plain forms) or a new ``<main>`` that
-    static/study.js swapped in; either way the marked old ``<main>`` is gone.
-    """
-    browser.execute_script("document.querySelector('main').dataset.old = 'yes'")
-    browser.find_element(By.CSS_SELECTOR, css).click()
-    # Script calls made while a document is being replaced may fail; the wait retries them.
-    WebDriverWait(browser, 20, ignored_exceptions=(WebDriverException,)).until(
-        lambda b: b.execute_script(
-            "const main = document.querySelector('main');"
-            "return document.readyState === 'complete' && main !== null && !main.dataset.old"
-        )
-    )
 
 
 def fits_phone(browser: WebDriver) -> bool:

@@ -10,10 +10,11 @@ import re
 
 import httpx
 import pytest
+from conftest import click
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
 from selenium.webdriver.support.ui import WebDriverWait
-from test_participant_runs import api, click, fits_phone
+from test_participant_runs import api, fits_phone
 
 pytestmark = pytest.mark.browser
 
