@@ -90,6 +90,8 @@ class Scored(Protocol):
     def correct(self) -> bool: ...
     @property
     def duration_ms(self) -> float: ...
+    @property
+    def image(self) -> str: ...
 
 
 S = TypeVar("S", bound=Scored)
@@ -108,6 +110,8 @@ class Response:
     participant: str = ""
     """The run's participant id (empty in exports without one: the worker is the run)."""
     pilot: bool = False
+    image: str = ""
+    """The target image's id (empty in exports without one)."""
 
 
 @dataclass(frozen=True)
@@ -241,6 +245,7 @@ def parse_rows(rows: Iterable[Mapping[str, str]]) -> list[Response]:
                 attention=(row.get("attention_check") or "").strip() in TRUE,
                 participant=(row.get("participant_id") or "").strip(),
                 pilot=(row.get("pilot") or "").strip() in TRUE,
+                image=(row.get("target_image") or "").strip(),
             )
         )
     return responses

@@ -140,6 +140,8 @@ class PlayedRound:
     """The pair's id where two people played the round (its two rows share it)."""
     participant: str = ""
     pilot: bool = False
+    image: str = ""
+    """The target image's id (empty in exports without one)."""
 
     @property
     def attention(self) -> bool:
@@ -390,6 +392,7 @@ def _played_round(row: Mapping[str, str], line: int) -> PlayedRound:
         pair=(row.get("pair_id") or "").strip() if partner == "human" else "",
         participant=(row.get("participant_id") or "").strip(),
         pilot=(row.get("pilot") or "").strip() in TRUE,
+        image=(row.get("target_image") or "").strip(),
     )
 
 

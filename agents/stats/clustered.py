@@ -12,6 +12,15 @@ people differ) and its intercept SD measures how much they differ. Pearson's chi
 over answers, the paper's test, treats answers as independent and over-rejects whenever
 people differ; it is kept beside these for fidelity.
 
+Where the same images recur across participants, answers to one image are not independent
+either (an easy picture is easy for everyone): beside the others, a logistic model with
+standard errors clustered two ways, by participant and by image (Cameron, Gelbach and
+Miller's two-way cluster-robust covariance, statsmodels), says whether the difference
+holds once images are treated as a sample too. A crossed random-intercept model (person and
+image) is not fitted: statsmodels' only crossed logistic mixed model is variational Bayes,
+whose 95% intervals covered the true effect in 55% of 20 simulated studies (person and image
+SD 1); the two-way sandwich covered it in 94.5% of 200.
+
 Where the data determine no finite estimate (a group all right or all wrong, a group of one
 participant) a comparison carries a sentence instead of numbers.
 """
@@ -29,6 +38,7 @@ from scipy import optimize, special, stats
 from statsmodels.genmod.cov_struct import Exchangeable
 from statsmodels.genmod.families import Binomial
 from statsmodels.genmod.generalized_estimating_equations import GEE
+from statsmodels.genmod.generalized_linear_model import GLM
 from statsmodels.tools.numdiff import approx_hess3
 
 Z95 = 1.959963984540054
@@ -40,6 +50,8 @@ NORMAL_NODES = math.sqrt(2) * _GH_X
 NORMAL_WEIGHTS = _GH_W / math.sqrt(math.pi)
 PRIMARY = "GEE, participant-clustered (exchangeable, bias-reduced robust SEs)"
 """How reports name the primary test."""
+BY_IMAGE = "logistic, clustered by participant and by image (two-way robust SEs)"
+"""How reports name the test beside the primary where images recur."""
 PAPER = "paper's test (treats answers as independent)"
 """How reports label the chi-square."""
 
@@ -63,6 +75,17 @@ class Mixed:
 
 
 @dataclass(frozen=True)
+class ByImage:
+    """A two-group comparison with errors clustered by participant and by image."""
+
+    odds_ratio: Interval
+    """Second group against the first (population-averaged)."""
+    p: float
+    images: int
+    """Images answered by two or more participants."""
+
+
+@dataclass(frozen=True)
 class Clustered:
     """The participant-clustered test of groups' accuracies (GEE primary, mixed beside)."""
 
@@ -78,6 +101,8 @@ class Clustered:
     difference: Interval | None = None
     """Two groups: the second's accuracy minus the first's."""
     mixed: Mixed | None = None
+    by_image: ByImage | None = None
+    """Two groups whose images recur across participants: clustered by image too."""
     note: str | None = None
     """Why the test is missing."""
 
@@ -99,6 +124,14 @@ class Clustered:
                 "p": self.mixed.p,
                 "intercept_sd": self.mixed.intercept_sd,
             },
+            "by_image": None
+            if self.by_image is None
+            else {
+                "test": BY_IMAGE,
+                "odds_ratio": _interval_json(self.by_image.odds_ratio),
+                "p": self.by_image.p,
+                "images": self.by_image.images,
+            },
             "note": self.note,
         }
 
@@ -113,6 +146,7 @@ def compare(
     cluster: Sequence[str] | np.ndarray,
     order: Sequence[str],
     mixed: bool = True,
+    image: Sequence[str] | np.ndarray | None = None,
 ) -> Clustered:
     """The clustered test of accuracy between the groups ``order`` names (first: reference).
 
@@ -120,6 +154,8 @@ def compare(
         correct, group, cluster: one entry per answer; ``cluster`` names its participant
             (or the pair, where two people played a round together).
         mixed: also fit the random-intercept model (two groups).
+        image: per answer, the image it was about ("" where unknown): two groups whose
+            images recur across participants are also compared clustered by image.
     """
     y = np.asarray(correct, dtype=float)  # (n,)
     g = np.array([order.index(name) for name in group])  # (n,)
@@ -149,7 +185,35 @@ def compare(
         odds_ratio=Interval(*np.exp([b[1], b[1] - Z95 * se, b[1] + Z95 * se]).tolist()),
         difference=Interval(p1 - p0, p1 - p0 - Z95 * diff_se, p1 - p0 + Z95 * diff_se),
         mixed=_mixed(y, g, codes) if mixed else None,
+        by_image=None if image is None else _by_image(y, g, codes, np.asarray(image, dtype=str)),
     )
+
+
+def _by_image(y: np.ndarray, g: np.ndarray, codes: np.ndarray, image: np.ndarray) -> ByImage | None:
+    """The two-way (participant, image) clustered logistic test; None where no image is
+    answered by two or more participants (or an image is unknown) or the fit fails."""
+    if (image == "").any():
+        return None
+    images = np.unique(image, return_inverse=True)[1]
+    people_per_image = np.bincount(np.unique(np.column_stack([images, codes]), axis=0)[:, 0])
+    recurring = int((people_per_image >= 2).sum())
+    if recurring == 0:
+        return None
+    exog = np.column_stack([np.ones_like(y), g == 1])
+    groups = np.column_stack([codes, images])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # perfect-separation and domain warnings: checked below
+        try:
+            fit = GLM(y, exog, family=Binomial()).fit(
+                cov_type="cluster", cov_kwds={"groups": groups}
+            )
+        except (ValueError, np.linalg.LinAlgError):
+            return None
+    b, se = float(fit.params[1]), float(fit.bse[1])
+    if not (math.isfinite(b) and math.isfinite(se) and se > 0):
+        return None
+    odds = Interval(*np.exp([b, b - Z95 * se, b + Z95 * se]).tolist())
+    return ByImage(odds, float(2 * stats.norm.sf(abs(b) / se)), recurring)
 
 
 def _with(c: Clustered, **changes: object) -> Clustered:
@@ -314,6 +378,12 @@ def text(c: Clustered) -> str:
             f"odds ratio {m.odds_ratio.estimate:.2f} [{m.odds_ratio.low:.2f}, "
             f"{m.odds_ratio.high:.2f}], p = {m.p:.3g}"
         )
+    if (i := c.by_image) is not None:
+        line += (
+            f"; clustered by participant and image ({i.images} images recur): odds ratio "
+            f"{i.odds_ratio.estimate:.2f} [{i.odds_ratio.low:.2f}, {i.odds_ratio.high:.2f}], "
+            f"p = {i.p:.3g}"
+        )
     return line
 
 
@@ -321,14 +391,20 @@ class Answer(Protocol):
     @property
     def correct(self) -> bool: ...
 
+    @property
+    def image(self) -> str:
+        """The image the answer was about ("" where unknown)."""
+        ...
+
 
 A = TypeVar("A", bound=Answer)
 
 
 def compare_sets(sets: Mapping[str, Sequence[A]], cluster: Callable[[A], str]) -> Clustered:
-    """``compare`` of named sets of answers (the first set is the reference)."""
+    """``compare`` of named sets of answers (the first set is the reference), by image too
+    where their images recur."""
     rows = [(r, name) for name, members in sets.items() for r in members]
     return compare(
         [r.correct for r, _ in rows], [name for _, name in rows], [cluster(r) for r, _ in rows],
-        list(sets),
+        list(sets), image=[r.image for r, _ in rows],
     )  # fmt: skip

@@ -138,13 +138,14 @@ def evaluate_captions(
         )
     except ValueError as exc:
         raise Invalid(f"{exc} (the captions used: {used})") from exc
-    correct, split, author = [], [], []
+    correct, split, author, image = [], [], [], []
     for condition in ("caption_in", "caption_out"):
         records = played.get(condition, [])
         correct += [r.correct for r in records]
         split += [condition] * len(records)
         author += [labels[c][i][0] for c, i in evaluation.caption_sent(captions, records, seed)]
-    comparison = clustered.compare(correct, split, author, sorted(set(split)))
+        image += [r.candidates[r.target_slot] for r in records]
+    comparison = clustered.compare(correct, split, author, sorted(set(split)), image=image)
     return CaptionScores(evaluation.scores(played), comparison, used)
 
 

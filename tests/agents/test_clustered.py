@@ -18,6 +18,7 @@ from statsmodels.discrete.discrete_model import Logit
 from statsmodels.genmod.cov_struct import Exchangeable
 from statsmodels.genmod.families import Binomial
 from statsmodels.genmod.generalized_estimating_equations import GEE
+from statsmodels.genmod.generalized_linear_model import GLM
 
 from agents.stats import clustered
 
@@ -119,6 +120,70 @@ def test_a_group_all_right_has_a_sentence_instead_of_numbers() -> None:
     )
     one = clustered.compare(y, group, ["1"] * 6 + ["2"] * 6, ["a", "b"])
     assert one.note is not None and "1 participant(s)" in one.note
+
+
+def simulate_images(
+    rng: np.random.Generator, images: int = 20, answers: int = 20
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """No effect; people differ (SD 0.5) and images differ more (SD 1), and each group sees
+    images of its own (``images`` each, drawn with replacement): the design in which the
+    images' sample is part of the difference (the "language-as-fixed-effect fallacy")."""
+    in_b = np.repeat([0, 1], PERSONS // 2)
+    person = np.repeat(np.arange(PERSONS), answers)
+    image = np.repeat(in_b, answers) * images + rng.integers(images, size=len(person))
+    eta = 0.5 + rng.normal(0, 0.5, PERSONS)[person] + rng.normal(0, 1.0, 2 * images)[image]
+    right = rng.random(len(eta)) < special.expit(eta)
+    group = np.where(np.repeat(in_b, answers) == 1, "b", "a")
+    return right, group, person.astype(str), np.char.add("test-", image.astype(str))
+
+
+def test_where_images_recur_the_test_clustered_by_image_holds_its_level() -> None:
+    """No effect, images nested in groups: the participant-clustered GEE over-rejects
+    (images are a sample too); the two-way (participant, image) test does not, up to its
+    small-sample liberality with 40 images (within 5% + 3 binomial SE at 100 studies)."""
+    rng = np.random.default_rng(5)
+    gee_rejects = image_rejects = 0
+    reps = REPS // 2
+    for _ in range(reps):
+        y, group, person, image = simulate_images(rng)
+        result = clustered.compare(y, group, person, ["a", "b"], mixed=False, image=image)
+        assert result.p is not None and result.by_image is not None
+        assert result.by_image.images == 40
+        gee_rejects += result.p < 0.05
+        image_rejects += result.by_image.p < 0.05
+    se = math.sqrt(0.05 * 0.95 / reps)
+    assert image_rejects / reps <= 0.05 + 3 * se, image_rejects / reps
+    assert gee_rejects / reps >= 0.12, gee_rejects / reps
+
+
+def test_the_test_by_image_is_statsmodels_two_way_clustered_fit_and_is_reported() -> None:
+    y, group, person, image = simulate_images(np.random.default_rng(6))
+    result = clustered.compare(y, group, person, ["a", "b"], image=image)
+    exog = np.column_stack([np.ones(len(y)), group == "b"])
+    groups = np.column_stack(
+        [np.unique(person, return_inverse=True)[1], np.unique(image, return_inverse=True)[1]]
+    )
+    ref = GLM(y.astype(float), exog, family=Binomial()).fit(
+        cov_type="cluster", cov_kwds={"groups": groups}
+    )
+    by_image = result.by_image
+    assert by_image is not None
+    assert by_image.odds_ratio.estimate == pytest.approx(math.exp(ref.params[1]), rel=1e-6)
+    assert by_image.p == pytest.approx(ref.pvalues[1], rel=1e-5)
+    reported = result.to_json()["by_image"]
+    assert isinstance(reported, dict) and reported["images"] == 40
+    assert reported["test"] == clustered.BY_IMAGE
+    assert "clustered by participant and image (40 images recur)" in clustered.text(result)
+
+
+def test_images_that_do_not_recur_or_are_unknown_get_no_test_by_image() -> None:
+    y, group, person = simulate(np.random.default_rng(7))
+    once = [f"test-{i}" for i in range(len(y))]  # every answer its own image
+    assert clustered.compare(y, group, person, ["a", "b"], image=once).by_image is None
+    unknown = [""] * len(y)
+    assert clustered.compare(y, group, person, ["a", "b"], image=unknown).by_image is None
+    plain = clustered.compare(y, group, person, ["a", "b"])
+    assert plain.by_image is None and "image" not in clustered.text(plain)
 
 
 def test_a_clustered_slope_covers_the_true_learning_rate() -> None:

@@ -381,3 +381,25 @@ def test_paired_rounds_are_compared_with_agent_rounds_by_partner(tmp_path: Path)
         )
     with pytest.raises(AnalysisError, match="partner_source must be one of"):
         run(path)
+
+
+def test_rounds_whose_target_images_recur_are_compared_by_image_too(tmp_path: Path) -> None:
+    """rounds.csv's target_image: where the same pictures recur across participants, the
+    comparison with the baseline also clusters by image (agents.stats.clustered)."""
+    path = write_rounds(tmp_path / "rounds.csv", {"up": rising(20, 20), "flat": flat})
+    _, rows = analysis.read_csv(path)
+    for row in rows:
+        row["target_image"] = f"test-{int(row['round']) % 5:05d}"  # 5 pictures, everyone's
+    played = ga.parse_rows(rows)
+    assert {r.image for r in played} == {f"test-{k:05d}" for k in range(5)}
+    result = ga.analyze_rounds(played, build(ga.RoundsConfig, baseline="flat"))
+    compared = (result.tests["speaker"].per_group_clustered or {})["up"]
+    assert compared.by_image is not None and compared.by_image.images == 5
+    assert "clustered by participant and image (5 images recur)" in ga.format_report(
+        result, build(ga.RoundsConfig, baseline="flat")
+    )
+    # Without the column (older exports) there is no test by image.
+    without = ga.analyze_rounds(
+        ga.parse_rows(analysis.read_csv(path)[1]), build(ga.RoundsConfig, baseline="flat")
+    )
+    assert (without.tests["speaker"].per_group_clustered or {})["up"].by_image is None
