@@ -583,3 +583,32 @@ def test_protocomm_users_makes_lists_resets_and_disables_accounts(
     assert users("enable", "bo")[0] == 0
     _log_in(client, "bo")
     assert ("command line", "user_disabled") in _audit(client, admin)
+
+
+def test_the_database_keeps_names_unique_in_any_case_and_the_audit_trail_append_only(
+    client: TestClient, admin: dict[str, str]
+) -> None:
+    """What the service's own checks promise, the database holds too (migration 0010): two
+    names that differ only in case, written past the service's check (two made at the same
+    moment), are refused; a line of the audit trail cannot be changed or deleted."""
+    from sqlalchemy import delete, update
+    from sqlalchemy.exc import DBAPIError, IntegrityError
+
+    from app.models import AuditEntry, User
+
+    _add_user(client, admin, "Grace", "experimenter")
+    sessions = client.app.state.sessions  # type: ignore[attr-defined]
+    with sessions() as session:
+        session.add(User(name="grace", password_hash="x", role="viewer"))
+        with pytest.raises(IntegrityError):
+            session.commit()
+    with sessions() as session:
+        line = session.query(AuditEntry).filter_by(action="user_created").one()
+        for change in (
+            update(AuditEntry).where(AuditEntry.id == line.id).values(actor="someone else"),
+            delete(AuditEntry).where(AuditEntry.id == line.id),
+        ):
+            with pytest.raises(DBAPIError, match="the audit trail is append-only"):
+                session.execute(change)
+            session.rollback()
+        assert session.get(AuditEntry, line.id).actor == "admin token"

@@ -12,6 +12,7 @@ import re
 from argon2 import PasswordHasher
 from argon2.exceptions import InvalidHashError, VerificationError
 from sqlalchemy import func, select
+from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session
 
 from app.models import User, utcnow
@@ -76,7 +77,11 @@ def create_user(session: Session, name: str, password: str, role: str) -> User:
         raise Conflict(f"a user named {name!r} exists already")
     user = User(name=name, password_hash=_hasher.hash(password), role=role)
     session.add(user)
-    session.commit()
+    try:
+        session.commit()
+    except IntegrityError:  # the same name (in any case) made at the same moment
+        session.rollback()
+        raise Conflict(f"a user named {name!r} exists already") from None
     return user
 
 
