@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import re
 import shutil
 import sys
 from collections.abc import Callable, Iterator
@@ -16,6 +17,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
+import httpx
 import pytest
 from selenium.common.exceptions import WebDriverException
 from selenium.webdriver.common.by import By
@@ -182,6 +184,25 @@ def click(browser: WebDriver, css: str, timeout: float = 30) -> None:
             "return document.readyState === 'complete' && main !== null && !main.dataset.old"
         )
     )
+
+
+TRIAL_FORM = re.compile(r'action="(/p/[^"]+/trial/[^"]+)"')
+
+
+def walk_over_http(url: str, slug: str, worker: str, answer: Callable[[str], dict]) -> None:
+    """One participant over plain HTTP (so the experimenter has data): enters, consents,
+    starts and answers every trial page with the form ``answer(page's HTML)`` gives."""
+    with httpx.Client(base_url=url, follow_redirects=True, timeout=30) as client:
+        path = client.get(f"/s/{slug}", params={"participant": worker}).url.path
+        client.post(f"{path}/consent", data={"agree": "yes"})
+        html = client.post(f"{path}/start").text
+        while (action := TRIAL_FORM.search(html)) is not None:
+            html = client.post(action.group(1), data=answer(html)).text
+
+
+def picks(index: int) -> Callable[[str], dict]:
+    """An ``answer`` for :func:`walk_over_http` that picks the ``index``-th picture."""
+    return lambda html: {"choice": re.findall(r'name="choice" value="([^"]+)"', html)[index]}
 
 
 def save_screenshot(driver: WebDriver, path: Path) -> Path:

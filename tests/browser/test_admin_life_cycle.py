@@ -15,7 +15,7 @@ from pathlib import Path
 
 import httpx
 import pytest
-from conftest import click
+from conftest import click, walk_over_http
 from game_fixtures import REPO, GameServer
 from live_server import serve_in_thread
 from selenium.webdriver.common.by import By
@@ -129,15 +129,9 @@ def downloaded(browser: WebDriver, name: str) -> Path:
     return target
 
 
-def caption_participant(url: str, slug: str, worker: str) -> None:
-    """One participant over plain HTTP who labels every picture with non-Latin words."""
-    with httpx.Client(base_url=url, follow_redirects=True, timeout=30) as client:
-        path = client.get(f"/s/{slug}", params={"participant": worker}).url.path
-        client.post(f"{path}/consent", data={"agree": "yes"})
-        html = client.post(f"{path}/start").text
-        while (action := re.search(r'action="(/p/[^"]+/trial/[^"]+)"', html)) is not None:
-            labels = {f"label_{i}": word for i, word in enumerate(NON_LATIN, start=1)}
-            html = client.post(action.group(1), data=labels).text
+def non_latin_labels(html: str) -> dict:
+    """An ``answer`` for ``walk_over_http``: every picture labelled with non-Latin words."""
+    return {f"label_{i}": word for i, word in enumerate(NON_LATIN, start=1)}
 
 
 def test_the_excel_download_opens_with_the_right_characters(  # type: ignore[no-untyped-def]
@@ -148,7 +142,7 @@ def test_the_excel_download_opens_with_the_right_characters(  # type: ignore[no-
             "/api/v1/studies",
             json={"name": "Words", "kind": "caption", "trials_per_participant": 2},
         ).json()
-    caption_participant(live_server.url, study["slug"], "W-words")
+    walk_over_http(live_server.url, study["slug"], "W-words", non_latin_labels)
     log_in(browser, live_server.url)
     browser.get(f"{live_server.url}/admin/studies/{study['id']}")
     shot("caption-study")

@@ -9,9 +9,8 @@ from __future__ import annotations
 
 import re
 
-import httpx
 import pytest
-from conftest import click
+from conftest import click, picks, walk_over_http
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
 from selenium.webdriver.support.ui import Select, WebDriverWait
@@ -23,17 +22,6 @@ def type_into(browser: WebDriver, element_id: str, text: str) -> None:
     box = browser.find_element(By.ID, element_id)
     box.clear()
     box.send_keys(text)
-
-
-def walk(url: str, slug: str, worker: str) -> None:
-    """One real participant over plain HTTP, answering every trial."""
-    with httpx.Client(base_url=url, follow_redirects=True, timeout=30) as client:
-        path = client.get(f"/s/{slug}", params={"participant": worker}).url.path
-        client.post(f"{path}/consent", data={"agree": "yes"})
-        html = client.post(f"{path}/start").text
-        while (action := re.search(r'action="(/p/[^"]+/trial/[^"]+)"', html)) is not None:
-            keys = re.findall(r'name="choice" value="([^"]+)"', html)
-            html = client.post(action.group(1), data={"choice": keys[0]}).text
 
 
 def started(browser: WebDriver, group: str) -> str:
@@ -95,7 +83,7 @@ def test_newcomer_creates_edits_pilots_and_watches_counts(  # type: ignore[no-un
     browser.get(study_url.split("?")[0])
     assert started(browser, "BERT") == "0"
     slug = re.search(r"/s/([\w-]+)\?participant", browser.page_source).group(1)
-    walk(live_server.url, slug, "real-1")
+    walk_over_http(live_server.url, slug, "real-1", picks(0))
     WebDriverWait(browser, 20).until(lambda b: b.find_element(By.ID, "total-started").text == "1")
     assert "Updated" in browser.find_element(By.ID, "counts-updated").text
     shot("counts-live")

@@ -14,7 +14,7 @@ import time
 
 import httpx
 import pytest
-from conftest import click
+from conftest import click, picks, walk_over_http
 from selenium.webdriver.common.by import By
 from selenium.webdriver.remote.webdriver import WebDriver
 
@@ -142,18 +142,6 @@ def fill(browser: WebDriver, labels: list[str]) -> None:
     click(browser, "#submit")
 
 
-def walk(server, slug: str, worker: str, pick: int) -> None:  # type: ignore[no-untyped-def]
-    """One participant over plain HTTP (so the experimenter has data to export)."""
-    with httpx.Client(base_url=server.url, follow_redirects=True, timeout=30) as client:
-        page = client.get(f"/s/{slug}", params={"participant": worker})
-        path = page.url.path
-        client.post(f"{path}/consent", data={"agree": "yes"})
-        html = client.post(f"{path}/start").text
-        while (action := re.search(r'action="(/p/[^"]+/trial/[^"]+)"', html)) is not None:
-            keys = re.findall(r'name="choice" value="([^"]+)"', html)
-            html = client.post(action.group(1), data={"choice": keys[pick]}).text
-
-
 def test_experimenter_creates_analyses_and_exports(
     live_server, browser, shot, admin, teams
 ) -> None:  # type: ignore[no-untyped-def]
@@ -179,7 +167,7 @@ def test_experimenter_creates_analyses_and_exports(
     assert "Human study" in browser.find_element(By.TAG_NAME, "h1").text
     slug = re.search(r"/s/([\w-]+)\?participant", browser.page_source).group(1)
     for i in range(4):
-        walk(live_server, slug, f"worker-{i}", pick=i % 2)
+        walk_over_http(live_server.url, slug, f"worker-{i}", picks(i % 2))
     browser.refresh()
     counts = browser.find_element(By.ID, "counts").text
     assert "BERT" in counts and "Proto-1" in counts
