@@ -291,10 +291,14 @@ def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) ->
     the next round's, the feedback skipped."""
     shown = play.feedback(session, p, trial_id)
     if shown is None:
-        index = next(i for i, t in enumerate(p.trials) if t.public_id == trial_id)
-        trial = p.trials[index]
-        current = not p.answered[index] and p.answered.index(False) == index
-        if current and p.state == "task" and pairs.plays_a_person(p, trial):
+        index = runs.current_index(p)
+        trial = p.trials[index] if index is not None else None
+        if (
+            trial is not None
+            and trial.public_id == trial_id
+            and p.state == "task"
+            and pairs.plays_a_person(p, trial)
+        ):
             max_chars = request.app.state.resources.settings.max_caption_chars
             return _round_page(request, session, p, trial, max_chars)
         return RedirectResponse(f"/p/{p.token}", status_code=303)

@@ -207,7 +207,7 @@ def current_trial(session: Session, run: Run) -> TrialContent | None:
     (``start`` or the previous answer), so showing a page writes nothing; a trial without
     one (rows from before that rule) gets it here, on first display (committed).
     """
-    index = _first_unanswered(run)
+    index = current_index(run)
     if index is None:
         return None
     if run.unshown[index]:
@@ -217,7 +217,8 @@ def current_trial(session: Session, run: Run) -> TrialContent | None:
     return run.trials[index]
 
 
-def _first_unanswered(run: Run) -> int | None:
+def current_index(run: Run) -> int | None:
+    """The position of the first unanswered trial (None: every trial is answered)."""
     return next((i for i, answered in enumerate(run.answered) if not answered), None)
 
 
@@ -234,7 +235,7 @@ def answerable(run: Run, trial_id: str) -> int | None:
         raise NotFound("that trial does not belong to this participant")
     if run.answered[index]:
         return None
-    if _first_unanswered(run) != index:
+    if current_index(run) != index:
         raise Conflict("answer the trials in order; reload the page to see the current one")
     return index
 
@@ -327,7 +328,7 @@ def _finish_trial(
     if log is not None:
         log(connection, now)
     run.answered[index] = True
-    following = _first_unanswered(run)
+    following = current_index(run)
     if following is None:
         connection.execute(_DONE, {"participant": run.id, "now": now})
         run.state = "done"
