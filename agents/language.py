@@ -14,7 +14,7 @@ from __future__ import annotations
 import logging
 import os
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
 from pathlib import Path
@@ -372,14 +372,29 @@ class BertEmbedder:
         """(68, 384) MiniLM embeddings of the PCA sentences (normalized)."""
         return self.encoder.encode([sentence for _, sentence in pca_sentences()])
 
-    def readability(self, texts: list[str]) -> list[Readability]:
-        """How readable each text is to MiniLM (see ``Readability``); texts as ``embed``'s."""
+    def embed_scored(self, texts: list[str]) -> tuple[np.ndarray, np.ndarray]:
+        """``embed``'s (n, 3) tokens and the texts' (n,) ``Readability.similarity``, from one
+        encode (a game's message is both played and checked for meaning)."""
+        vectors = self.encoder.encode(check_texts(texts))
+        return project(vectors, self.mean, self.components), self._similarity(vectors)
+
+    def readability(
+        self, texts: list[str], similarity: Sequence[float] | None = None
+    ) -> list[Readability]:
+        """How readable each text is to MiniLM (see ``Readability``); texts as ``embed``'s.
+        ``similarity``: the texts' own, from ``embed_scored`` (no encode then)."""
         cleaned = check_texts(texts)
-        similarity = (self.encoder.encode(cleaned) @ self.sentence_vectors.T).max(axis=1)  # (n,)
+        scores = (
+            self._similarity(self.encoder.encode(cleaned)) if similarity is None else similarity
+        )
         return [
             Readability(round(float(s), 4), round(known_word_share(self.encoder, t), 4))
-            for s, t in zip(similarity, cleaned, strict=True)
+            for s, t in zip(scores, cleaned, strict=True)
         ]
+
+    def _similarity(self, vectors: np.ndarray) -> np.ndarray:
+        """(n, 384) normalized embeddings -> (n,) highest cosine to the PCA sentences."""
+        return np.asarray((vectors @ self.sentence_vectors.T).max(axis=1), dtype=np.float64)
 
 
 @dataclass

@@ -166,3 +166,32 @@ def test_an_adaptive_listener_plays_every_message(
     sent = client.post(action.group(1), data={"message": "кошка на снегу"}, follow_redirects=False)
     assert sent.status_code == 303
     assert refusals(client) == []
+
+
+def test_a_message_is_encoded_once_for_its_token_and_its_meaning_check(
+    client: TestClient, admin: dict[str, str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    encoder = client.app.state.resources.embedder().encoder  # type: ignore[attr-defined]
+    encoded: list[str] = []
+    real = encoder.encode
+
+    def counting(texts: list[str], *args: object, **kwargs: object) -> object:
+        encoded.extend(texts)
+        return real(texts, *args, **kwargs)
+
+    monkeypatch.setattr(encoder, "encode", counting)  # the real encode, counted
+    study = create_game(client, admin, trials_per_participant=2)
+    _, html = start(client, study["slug"], "once")
+    action = TRIAL_FORM.search(html)
+    assert action
+    unread = "kot na sniegu lezy tutaj"
+    assert client.post(action.group(1), data={"message": unread}).status_code == 422
+    sent = client.post(action.group(1), data={"message": unread}, follow_redirects=False)
+    assert sent.status_code == 303
+    assert encoded.count(unread) == 1  # asked, then played: one encode for both
+    (refusal,) = refusals(client)
+    assert refusal.data is not None
+    monkeypatch.undo()
+    (direct,) = client.app.state.resources.embedder().readability([unread])  # type: ignore[attr-defined]
+    assert refusal.data["similarity"] == direct.similarity
+    assert refusal.data["known_words"] == direct.known_words

@@ -11,15 +11,19 @@ import contextlib
 import logging
 import threading
 from dataclasses import dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from agents import data, registry
 from app.config import Settings
 from app.services.assets import pools
-from app.services.assets.batching import EncodeBatcher
+from app.services.assets.batching import BatchingConfig, EncodeBatcher
+from app.services.assets.lru import LruCache
 from app.services.errors import NotFound, Unavailable
+
+if TYPE_CHECKING:  # torch loads only with the embedder
+    from agents.language import Readability
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +50,33 @@ class BaselineTokens:
     version: str
 
 
+class ScoredCaptions:
+    """Sentence-BERT tokens for the caption batcher, keeping each text's similarity to the
+    agent's words (``Readability.similarity``) from the same encode: a game's message is
+    played and checked for meaning, and before this it was encoded twice (about 11 ms of
+    CPU each, in the load benchmark's speaker rounds)."""
+
+    def __init__(self, embedder: Any) -> None:
+        self.embedder = embedder  # agents.language.BertEmbedder
+        # More than the batcher's tokens: a text whose token is cached keeps its similarity.
+        self._similarity: LruCache[str, float] = LruCache(2 * BatchingConfig().cache_size)
+
+    def embed(self, texts: list[str]) -> np.ndarray:
+        """(n, 3) tokens; called by the batcher's worker thread."""
+        tokens, similarity = self.embedder.embed_scored(texts)
+        for text, score in zip(texts, similarity, strict=True):
+            self._similarity.put(text, float(score))
+        return np.asarray(tokens)
+
+    def readability(self, text: str) -> Readability:
+        """``text``'s Readability; encodes again only if its similarity was forgotten."""
+        known = self._similarity.get(text)
+        score: Readability = self.embedder.readability([text], None if known is None else [known])[
+            0
+        ]
+        return score
+
+
 @dataclass
 class Resources:
     """Loaded models and data, plus what could not be loaded."""
@@ -58,6 +89,7 @@ class Resources:
     _embedder: Any = None
     _baseline: BaselineTokens | None = None
     _batcher: EncodeBatcher | None = None
+    _captions: ScoredCaptions | None = None
     _public: dict[str, np.ndarray] = field(default_factory=dict)
     _lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -233,9 +265,18 @@ class Resources:
         """The Sentence-BERT embedder behind a micro-batcher and an LRU cache of captions."""
         embedder = self.embedder()
         with self._lock:
-            if self._batcher is None or self._batcher.encode != embedder.embed:
-                self._batcher = EncodeBatcher(embedder.embed)
+            if self._captions is None or self._captions.embedder is not embedder:
+                self._captions = ScoredCaptions(embedder)
+                self._batcher = EncodeBatcher(self._captions.embed)
+            assert self._batcher is not None
             return self._batcher
+
+    def readability(self, text: str) -> Readability:
+        """How readable ``text`` is to MiniLM (``agents.language.Readability``), from the
+        encode that makes its token: on the caption batcher's thread, once for both."""
+        self.caption_batcher().embed([text])
+        assert self._captions is not None
+        return self._captions.readability(text)
 
     def loaded_caption_batcher(self) -> EncodeBatcher | None:
         """The caption batcher if it is ready, without loading anything (for the event loop)."""

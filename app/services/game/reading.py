@@ -57,7 +57,7 @@ def ask_once(session: Session, run: Run, index: int, res: Resources, text: str) 
     Raises: Invalid (the request for English) when ``text`` carries almost no meaning for
         Sentence-BERT and the round has not asked yet.
     """
-    (score,) = res.embedder().readability([text])
+    score = res.readability(text)
     if score.readable or asked(session, run, index):
         return
     session.add(
