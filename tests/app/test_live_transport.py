@@ -38,13 +38,15 @@ from live_players import (
 from live_server import LiveServer, connections_per_process, free_port, server_env
 from service_fixtures import _postgres_database
 from sqlalchemy import Engine, create_engine, select
+from sqlalchemy.orm import Session
 from study_helpers import ADMIN_TOKEN
 
-from app.models import GameEvent, Pair, Participant, Round
+from app.models import GameEvent, Pair, Participant, Round, utcnow
 from app.routes.live import HEARTBEAT_S
 from app.services.game import pairs
 from app.services.game.live import IDLE_S
 from app.services.game.pairs import CLOSED_LAPSE_S
+from app.services.participation import runs
 
 # Slow: the two hosts take about 36 s to start on two cores, before the first test.
 pytestmark = [pytest.mark.postgres, pytest.mark.slow]
@@ -430,3 +432,29 @@ def test_a_worker_killed_mid_game_its_stream_resumes_on_another(
     assert_played_once(database, pair_id, 4)
     assert victim not in host.worker_pids()
     resumed.close()
+
+
+def test_a_pairs_events_commit_in_the_order_of_their_ids(
+    hosts: list[LiveServer], database: Engine
+) -> None:
+    """The streams send a pair's events after the last id they sent, so an event whose id
+    came first must commit first: a second move of the pair waits on the first's lock."""
+    study = people_study(hosts[0].url)
+    a, b = pair_of(hosts[0].url, hosts[1].url, study["slug"])
+    pair_id = row(database, a.token).pair_id
+    with Session(database) as first, Session(database) as second:
+        run_a = runs.by_token(first, a.token)
+        pairs.lock_pair(first.connection(), pair_id)  # a move under way, not committed yet
+        pairs.log_event(first.connection(), run_a.study.id, "away", utcnow(), pair_id=pair_id)
+        run_b = runs.by_token(second, b.token)
+        moved = threading.Thread(target=pairs.mark_read, args=(second, run_b, 0))
+        moved.start()
+        moved.join(timeout=1.0)
+        assert moved.is_alive()  # the second move waits; it has no id yet
+        assert ("read", 0) not in kinds_of(database, pair_id)
+        first.commit()
+        moved.join(timeout=30)
+        assert not moved.is_alive()
+    assert kinds_of(database, pair_id)[-2:] == [("away", None), ("read", 0)]
+    for player in (a, b):
+        player.close()

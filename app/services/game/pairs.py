@@ -98,6 +98,18 @@ def other(role: str) -> str:
 # --- the event log -----------------------------------------------------------------------------
 
 
+def lock_pair(connection: Connection, pair_id: int | None) -> None:
+    """Hold the pair's row until the commit, before logging one of its events.
+
+    The streams read a pair's events after the last id they sent, so the pair's events must
+    commit in the order of their ids: two moves at once (a pick and the partner noted away,
+    on two workers) each take an id as they insert, and the later id could commit first; a
+    stream that read it then would never send the earlier one. Under the lock, the id is
+    taken only after the previous event of the pair has committed."""
+    if pair_id is not None:  # an UPDATE, not FOR UPDATE: on SQLite it takes the write lock now
+        connection.execute(update(_PAIRS).where(_PAIRS.c.id == pair_id).values(id=_PAIRS.c.id))
+
+
 def log_event(
     connection: Connection,
     study_id: int,
@@ -550,6 +562,7 @@ def _log_once(
     """Log the pair's ``kind`` of round ``index`` unless it is logged already (a repeat
     changes nothing), commit and tell both seats (``seats``, if read already)."""
     try:
+        lock_pair(session.connection(), run.pair_id)
         log_event(
             session.connection(),
             run.study.id,
@@ -607,14 +620,16 @@ def _pick(
     res: Resources,
 ) -> None:
     connection = session.connection()
+    lock_pair(connection, run.pair_id)  # first: the pick's claims of both trials come after it
     sent = connection.execute(
         select(_E.c.data, _E.c.at, _E.c.participant_id).where(
             _E.c.pair_id == run.pair_id, _E.c.once == f"message:{index}"
         )
     ).one_or_none()
-    if sent is None:
-        raise Conflict("your partner has not sent their message yet; wait for it")
-    if choice is None or choice not in trial.image_keys:
+    if sent is None or choice is None or choice not in trial.image_keys:
+        session.rollback()  # the pair's lock goes at once, not after the error page
+        if sent is None:
+            raise Conflict("your partner has not sent their message yet; wait for it")
         raise Invalid("choose one of the pictures shown")
     chosen = trial.image_ids[trial.image_keys.index(choice)]
     partner_trial = connection.execute(
@@ -771,7 +786,7 @@ def _log_presence(session: Session, run: Run, pid: int, kind: str, now: datetime
     """Log ``pid`` away or back, once: both seats' pages look, maybe on two workers at once,
     so under the pair's row lock and only if the log does not already say so."""
     connection = session.connection()
-    connection.execute(update(_PAIRS).where(_PAIRS.c.id == run.pair_id).values(id=_PAIRS.c.id))
+    lock_pair(connection, run.pair_id)
     if _noted_away(connection, run, pid) == (kind == "away"):
         session.commit()
         return
