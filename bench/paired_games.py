@@ -12,8 +12,9 @@ person is served by one of the two servers (alternating), so most pairs span the
    its event stream in the lobby. From the database: people paired twice, pairs without
    two players, the longest time two or more live people of the group waited at once
    (target <= 1 s), and the longest wait (everyone paired or released by ``max_wait_s`` +
-   5 s). Then the pairs play their ``--rounds`` rounds at once, each player pausing
-   0.5-1.5 s (uniform) before each action: from the moment a message or pick is posted to
+   5 s). Then the pairs play their ``--rounds`` rounds at once, with the requests the
+   pages' script makes (``play_pair``), each player pausing 0.5-1.5 s (uniform) before
+   each action: from the moment a message or pick is posted to
    the moment the partner's event stream delivers it (targets p95 < 150 ms, p99 < 500 ms);
    round duration against the lone pair's, with the pauses (the same distribution, not the
    same draws) taken out: ``(mean pause + overhead under load) / (mean pause + lone
@@ -72,7 +73,6 @@ from bench.serve_load import (  # noqa: E402
 )
 
 REDIS_URL = "redis://127.0.0.1:6379/0"
-REFRESH = re.compile(r'http-equiv="refresh" content="\d+;url=([^"]+)"')
 PAUSE = (0.5, 1.5)
 """Seconds a player pauses before each action (uniform)."""
 
@@ -168,10 +168,20 @@ class PlayStats:
     """Rounds abandoned because an event never came (30 s)."""
 
 
+INLINE = {"X-Next-Page": "inline"}
+"""How static/study.js posts an answer: the response is the next page, not a redirect."""
+GO = re.compile(r'data-go="([^"]+)"')
+
+
 async def play_pair(
     a: Person, b: Person, rounds: int, rng: np.random.Generator, st: PlayStats, stop: int = -1
 ) -> None:
-    """Both players' rounds, as the pages play them; ``stop``: return at that round."""
+    """Both players' rounds, with the requests static/study.js makes (one event stream per
+    person for the whole game; answers posted inline; Next shown in place): the speaker
+    posts the message (the answer is its waiting page), looks again when the listener
+    reads it and fetches the feedback when the pick comes; the listener fetches its page
+    when the message comes and posts the pick (the answer is the feedback); both then ask
+    for the next round. ``stop``: return at that round."""
     last_pick: float | None = None
     last_pause = 0.0
     for r in range(rounds):
@@ -191,11 +201,11 @@ async def play_pair(
         await asyncio.sleep(p1)
         text = f"round {r} of {s.name}: the {['red', 'big', 'small'][r % 3]} one"
         sent = time.perf_counter()
-        posted = await s.client.post(form.group(1), data={"message": text})
-        waiting = posted.text
+        posted = await s.client.post(form.group(1), data={"message": text}, headers=INLINE)
+        go = GO.search(posted.text)
         st.acked[s.page, r] = text
         heard = await listener.wait_for("message", r, 30)
-        if heard is None:
+        if heard is None or go is None:
             st.stalls += 1
             return
         st.latency["message"].append(heard - sent)
@@ -207,15 +217,14 @@ async def play_pair(
         p2 = float(rng.uniform(*PAUSE))
         await asyncio.sleep(p2)
         picked = time.perf_counter()
-        await listener.client.post(action.group(1), data={"choice": str(rng.choice(keys))})
+        choice = {"choice": str(rng.choice(keys))}
+        await listener.client.post(action.group(1), data=choice, headers=INLINE)
         seen = await s.wait_for("pick", r, 30)
         if seen is None:
             st.stalls += 1
             return
         st.latency["pick"].append(seen - picked)
-        feedback = REFRESH.search(waiting)
-        if feedback:
-            await s.client.get(feedback.group(1))
+        await s.client.get(go.group(1))
         if last_pick is not None:
             duration = picked - last_pick
             st.rounds.append(duration)

@@ -102,7 +102,7 @@ function keepLabels(main) {
   });
 }
 
-function show(page, { newEntry }) {
+function show(page, { newEntry, address }) {
   const main = page.querySelector("main");
   if (!main) throw new Error("no page in the answer");
   // DOMParser parses without scripts, so a <noscript>'s content is real elements here (the
@@ -112,7 +112,8 @@ function show(page, { newEntry }) {
   document.querySelector("main").replaceWith(main);
   const refresh = page.querySelector('head > meta[http-equiv="refresh"]'); // not a <noscript> one
   if (refresh) document.head.append(refresh); // the done page's return to the platform
-  const url = main.dataset.url || location.href; // a feedback page: its own address
+  // A feedback page has its own address; a page a link asked for, the link's.
+  const url = main.dataset.url || address || location.href;
   if (newEntry) history.pushState({ study: "page" }, "", url);
   else if (main.dataset.url) history.replaceState(history.state || { study: "page" }, "", url);
   window.scrollTo(0, 0);
@@ -145,45 +146,85 @@ async function showCurrent() {
 // away or back shows or hides the notice; any other event (paired, a message, a pick, the
 // game's end) shows what the server says is current, a pick on the speaker's page its
 // round's feedback (data-go). A feedback page (data-stay) follows the stream only for the
-// notice (and as the participant's sign of life): its Next button moves on. The browser's
-// EventSource reconnects by itself and resumes after the last event it received
-// (Last-Event-ID). The participant's own move stops the stream first (stopFollowing), so
-// that the move's own event does not move the page past the answer's feedback.
+// notice (and as the participant's sign of life): its Next button moves on. A "read" on
+// the speaker's waiting page shows its data-read texts in place.
+//
+// One stream per document: the pages shown in place (an answer's, an event's, Next's) keep
+// following it, so moving on costs no reconnect (each would cost the server a full look at
+// presence, the partner and the deadlines, and a closed stream counts towards "away"). The
+// browser's EventSource reconnects by itself after a network error and resumes after the
+// last event it received (Last-Event-ID). A page knows the last event it reflects (its
+// stream address's after=N): events up to it change nothing on it. While the next page is
+// on its way (the participant's own move, or a page an event asked for), events wait and
+// are handled once it shows: the move's own event is then one the page reflects.
 let stream = null;
+let streamPath = "";
+let following = null; // { main, live, after }: the page shown; null while the next one comes
+let held = []; // events received while no page followed
 
 function stopFollowing() {
   if (stream) stream.close();
   stream = null;
+  following = null;
+  held = [];
+}
+
+function holdEvents() {
+  following = null;
 }
 
 function followLive(main) {
-  stopFollowing();
   const live = main.querySelector("[data-live]");
-  if (!live || !window.EventSource) return;
+  if (!live || !window.EventSource) return stopFollowing();
+  const url = new URL(live.dataset.live, location.href);
+  if (!stream || stream.readyState === EventSource.CLOSED || url.pathname !== streamPath) {
+    stopFollowing();
+    const source = new EventSource(url.href);
+    source.addEventListener("game", (message) => {
+      if (source !== stream) return; // a stream this page no longer follows
+      const event = JSON.parse(message.data);
+      if (following) react(event);
+      else held.push(event);
+    });
+    stream = source;
+    streamPath = url.pathname;
+  }
   const countdown = main.querySelector("#countdown");
   if (countdown) tick(countdown);
-  const source = new EventSource(live.dataset.live);
-  stream = source;
-  source.addEventListener("game", async (message) => {
-    if (source !== stream) return; // an event that arrived as the page moved on
-    const event = JSON.parse(message.data);
-    const away = main.querySelector("#partner-away");
-    if (event.kind === "away" || event.kind === "back") {
-      if (away) away.hidden = event.kind === "back";
-      if (away && event.kind === "away") announce(away.textContent.trim());
-      return;
-    }
-    if ("stay" in live.dataset) return;
-    stopFollowing();
-    const next = event.kind === "pick" && live.dataset.go ? live.dataset.go : location.href;
-    try {
-      const { page } = await fetchPage(next);
+  following = { main, live, after: Number(url.searchParams.get("after") || 0) };
+  const waiting = held;
+  held = [];
+  for (const event of waiting) if (react(event)) break;
+}
+
+// One event on the page followed; true when it moves the page on.
+function react(event) {
+  const { main, live, after } = following;
+  if (event.seq !== null && event.seq <= after) return false; // the page shows it already
+  const away = main.querySelector("#partner-away");
+  if (event.kind === "away" || event.kind === "back") {
+    if (away) away.hidden = event.kind === "back";
+    if (away && event.kind === "away") announce(away.textContent.trim());
+    return false;
+  }
+  if (event.kind === "read") {
+    // The speaker's waiting page says the partner reads: its texts for that are on it.
+    const texts = main.querySelectorAll("[data-read]");
+    for (const element of texts) element.textContent = element.dataset.read;
+    if (texts.length) return false;
+  }
+  if ("stay" in live.dataset) return false;
+  holdEvents();
+  const next = event.kind === "pick" && live.dataset.go ? live.dataset.go : location.href;
+  fetchPage(next)
+    .then(({ page }) => {
       if (main.isConnected) show(page, { newEntry: false });
-    } catch (error) {
+    })
+    .catch((error) => {
       console.warn(error);
       location.assign(next);
-    }
-  });
+    });
+  return true;
 }
 
 // The lobby's countdown, one second at a time (the server's figure is the truth).
@@ -203,7 +244,7 @@ document.addEventListener("submit", async (event) => {
   event.preventDefault();
   if (form.dataset.sending) return; // a double click sends the answer once
   form.dataset.sending = "yes";
-  stopFollowing(); // the page that answers follows the game from after this move
+  holdEvents(); // the page that answers follows the game from after this move
   try {
     const { page, ok } = await fetchPage(form.action, {
       method: "POST",
@@ -218,6 +259,25 @@ document.addEventListener("submit", async (event) => {
     console.warn(error);
     delete form.dataset.inline;
     form.requestSubmit(event.submitter);
+  }
+});
+
+// A link marked data-inline (a game round's Next) shows the next page in place, as an
+// answer does: the page's event stream goes on, and nothing else is loaded again.
+document.addEventListener("click", async (event) => {
+  const link = event.target instanceof Element ? event.target.closest("a[data-inline]") : null;
+  if (!link || event.defaultPrevented || event.button !== 0) return;
+  if (event.metaKey || event.ctrlKey || event.shiftKey || event.altKey) return; // a new tab
+  event.preventDefault();
+  if (link.dataset.sending) return; // a double click moves on once
+  link.dataset.sending = "yes";
+  holdEvents();
+  try {
+    const { page } = await fetchPage(link.href);
+    show(page, { newEntry: true, address: link.href });
+  } catch (error) {
+    console.warn(error);
+    location.assign(link.href);
   }
 });
 

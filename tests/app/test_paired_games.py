@@ -82,7 +82,10 @@ def play_round(a: TestClient, page_a: str, b: TestClient, page_b: str) -> tuple[
     assert "Message sent" in waiting and describe(trial) in waiting
     listening = listener.get(l_page).text
     assert describe(trial) in listening
-    assert "Your partner is reading your message" in speaker.get(s_page).text
+    heading = re.compile(r'id="question"[^>]*>([^<]+)<')
+    assert heading.findall(waiting) == ["Message sent"]
+    read = speaker.get(s_page).text
+    assert heading.findall(read) == ["Your partner is reading your message"]
     keys = CHOICE.findall(listening)
     action = TRIAL_FORM.search(listening)
     assert action and keys

@@ -87,6 +87,18 @@ def reads(speaker: WebDriver, timeout: float = 20) -> None:
     wait.until(lambda d: heading(d) == READING)
 
 
+def count_new_streams(driver: WebDriver) -> None:
+    """From now on, count the event streams the page's script opens (window.newStreams)."""
+    driver.execute_script(
+        """window.newStreams = 0;
+        const Real = window.EventSource;
+        window.EventSource = Object.assign(function (...args) {
+          window.newStreams += 1;
+          return new Real(...args);
+        }, { CLOSED: Real.CLOSED, OPEN: Real.OPEN, CONNECTING: Real.CONNECTING });"""
+    )
+
+
 def enter(driver: WebDriver, server: GameServer, study: dict, worker: str) -> None:
     """Open the study's link, consent and start (a person's game begins in the lobby)."""
     driver.get(f"{server.url}/s/{study['slug']}?participant={worker}")
@@ -160,13 +172,20 @@ def test_two_browsers_pair_in_the_lobby_and_play_a_whole_game_live(
     WebDriverWait(desktop, 5).until(lambda d: int(countdown.text) < first)  # it counts down
     shot_of(desktop, "lobby-desktop")
     desktop.execute_script("window.sameDocument = true")
+    count_new_streams(desktop)
     enter(phone, game_server, study, "P-phone")  # a partner: both begin round 1
+    count_new_streams(phone)
     speaker, _ = speaker_first(desktop, phone, 1, 4)
     assert desktop.execute_script("return window.sameDocument === true")  # the lobby moved on
     for number in range(1, 5):
         speaker, listener = live_round(game_server, desktop, phone, number, 4, shot_of)
         for driver in (speaker, listener):
             click(driver, "#next")
+        # The whole game in one document and on one event stream: Next shows the next
+        # round in place, and no page opened a stream of its own.
+        for driver in (desktop, phone):
+            assert driver.execute_script("return window.sameDocument === true")
+            assert driver.execute_script("return window.newStreams") == 0
     for driver, tag in ((desktop, "desktop"), (phone, "phone")):
         assert shows(driver, "#completion-code").text == "PAIRED-1"
         assert fits_phone(driver)
