@@ -176,7 +176,7 @@ def presence(token: str, request: Request, session: SessionDep) -> Response:
     seats = kept.seats
     playing = seats is not None and seats.pair_state == "playing" and run.state == "task"
     if seats is not None and playing and run.study.status != "closed":
-        pairs.touch(session, run)
+        pairs.touch(session, run, seats=seats)
         here = not seats.partner_away
     context = {"p": run, "here": here, "refresh_s": PRESENCE_REFRESH_S}
     return request.app.state.templates.TemplateResponse(

@@ -274,7 +274,8 @@ def _person_round_page(
     context.update(_live(session, p), sent=state.message, partner_away=state.partner_away)
     context["read"] = state.read
     # The page is the participant's sign of life; a form (the answer is theirs) for longer.
-    pairs.touch(session, p, answer=(trial.role == "speaker") == (state.message is None))
+    asks = (trial.role == "speaker") == (state.message is None)
+    pairs.touch(session, p, answer=asks, seats=seats)
     if trial.role == "speaker":
         assert trial.target_image is not None
         context["target"] = trial.image_ids.index(trial.target_image)
@@ -314,9 +315,10 @@ def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) ->
     if shown.played.partner_source == "human" and p.state == "task":
         # The partner plays on: the page keeps the participant's presence and tells them
         # if the partner is away (it moves on by its Next button only).
-        state = pairs.round_state(session, p, shown.number - 1)
+        seats = pairs.seats_of(session.connection(), p)
+        state = pairs.round_state(session, p, shown.number - 1, seats)
         context.update(_live(session, p), partner_away=state.partner_away)
-        pairs.touch(session, p, answer=True)
+        pairs.touch(session, p, answer=True, seats=seats)
     return _page(request, "game_feedback.html", context)
 
 

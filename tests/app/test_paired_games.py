@@ -8,6 +8,7 @@ nothing and get a sentence."""
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
 from datetime import timedelta
 
 import pytest
@@ -17,12 +18,13 @@ from game_fixtures import (  # noqa: F401 - game_client (client) and game_models
     game_client,
     game_models,
 )
-from sqlalchemy import select, update
+from sqlalchemy import event, select, update
 from study_helpers import ADMIN_TOKEN, CHOICE, TRIAL_FORM, enter
 from test_game_study import create_game, describe, refusal, trial_of
 
 from app.models import GameEvent, Pair, Participant, Round, Trial, utcnow
 from app.services.game import pairs
+from app.services.game.live import announcer
 
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 NEXT = re.compile(r'href="(/p/[^"]+)" autofocus>(Next round|Finish)<')
@@ -318,6 +320,60 @@ def test_a_page_that_waits_for_an_answer_keeps_its_player_live(client: TestClien
             assert ahead > pairs.ANSWER_S - 10
         else:  # the listener waits for the message: its page refreshes itself
             assert ahead <= 1
+
+
+def test_a_rounds_pages_write_the_sign_of_life_only_when_it_moves(client: TestClient) -> None:
+    """Every page of a round is a sign of life, but one within pairs.FRESH_S of the recorded
+    one (or before an answer page's longer one) is not written again; a lapsed one is."""
+    study = people_study(client)
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    writes: list[str] = []
+
+    def note(_conn: object, _cursor: object, statement: str, *_args: object) -> None:
+        if statement.startswith("UPDATE participants SET live_at"):
+            writes.append(statement)
+
+    engine = client.app.state.engine  # type: ignore[attr-defined]
+    event.listen(engine, "before_cursor_execute", note)
+    try:
+        play_round(client, page_a, b, page_b)  # nine pages and moves, in well under FRESH_S
+    finally:
+        event.remove(engine, "before_cursor_execute", note)
+    assert 1 <= len(writes) <= 3, writes  # each player's first answer page, at most
+    _age(b, page_b, live_at=timedelta(seconds=20))
+    b.get(page_b)
+    live_at = participant(b, page_b).live_at
+    assert live_at is not None
+    assert (utcnow() - live_at.replace(tzinfo=utcnow().tzinfo)).total_seconds() < 5
+
+
+def test_a_move_wakes_the_partners_stream_not_the_movers(client: TestClient) -> None:
+    """The page that answers a move already shows it: only the partner's stream is woken
+    (the mover's sends the event at its next look)."""
+    study = people_study(client)
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    woken: list[list[int]] = []
+    real = announcer.announce
+
+    def record(ids: Iterable[int]) -> None:
+        wanted = list(ids)
+        woken.append(wanted)
+        real(wanted)
+
+    announcer.announce = record  # type: ignore[method-assign]
+    try:
+        play_round(client, page_a, b, page_b)
+    finally:
+        del announcer.announce  # the class's method again
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        moves = session.scalars(
+            select(GameEvent).where(GameEvent.kind.in_(("message", "read", "pick")))
+        ).all()
+        seats = {r.id for r in session.scalars(select(Participant))}
+    assert [e.kind for e in moves] == ["message", "read", "pick"]
+    assert woken == [sorted(seats - {e.participant_id}) for e in moves]
 
 
 def test_a_page_with_nothing_to_follow_gets_no_stream(client: TestClient) -> None:

@@ -60,6 +60,13 @@ as away at once (``closed``)."""
 CLOSED_LAPSE_S = 4.0
 """A closed event stream counts as away this long after the close, unless the page opens a
 new one (a page that follows an event reconnects within a second)."""
+FRESH_S = 2.0
+"""A sign of life that would move the recorded one by at most this much later, or earlier,
+is not written: a round's half-dozen pages would each write and commit it, for a sign at
+most this much older than it could be (against ``LIVE_S``). Nor does a page shorten the
+time an answer page gave (``ANSWER_S``): a closed stream does (``closed``), and a page
+without JavaScript asks for an answer again within the round."""
+_FRESH = timedelta(seconds=FRESH_S)
 
 _P: Table = Participant.__table__  # type: ignore[assignment]
 _E: Table = GameEvent.__table__  # type: ignore[assignment]
@@ -177,12 +184,17 @@ def last_seq(session: Session, run: Run) -> int:
 # --- presence ------------------------------------------------------------------------------------
 
 
-def touch(session: Session, run: Run, answer: bool = False) -> None:
+def touch(session: Session, run: Run, answer: bool = False, seats: Seats | None = None) -> None:
     """Note a sign of life of a participant who waits or plays a person (committed).
-    ``answer``: the page shown asks for an answer, so it counts ``ANSWER_S`` longer."""
+    ``answer``: the page shown asks for an answer, so it counts ``ANSWER_S`` longer.
+    ``seats``: the pair as this request read it; a recorded sign at most ``FRESH_S``
+    older than the new one, or later, stays as it is."""
     if run.state == "lobby" or (run.pair_id is not None and run.state == "task"):
         stamp = utcnow() + timedelta(seconds=ANSWER_S if answer else 0)
-        session.connection().execute(update(_P).where(_P.c.id == run.id).values(live_at=stamp))
+        recorded = seats.me.live_at if seats is not None and seats.me.id == run.id else None
+        if recorded is None or stamp - _aware(recorded) > _FRESH:
+            session.connection().execute(update(_P).where(_P.c.id == run.id).values(live_at=stamp))
+        # Committed either way: the page's reads end here, in its thread, not at the close.
         session.commit()
 
 
@@ -291,7 +303,7 @@ def keep_going(session: Session, run: Run, res: Resources, note_life: bool = Tru
         return Kept(changed=False)
     kept = _check_partner(session, run, res)
     if note_life:
-        touch(session, run)
+        touch(session, run, seats=kept.seats)
     return kept
 
 
@@ -560,7 +572,9 @@ def _log_once(
     seats: Seats | None = None,
 ) -> None:
     """Log the pair's ``kind`` of round ``index`` unless it is logged already (a repeat
-    changes nothing), commit and tell both seats (``seats``, if read already)."""
+    changes nothing), commit and tell the partner (``seats``, if read already). The mover's
+    own stream is not woken: the page that answers the move already shows it, and the
+    stream sends it at its next look (its heartbeat, every few seconds): a wake-up saved."""
     try:
         lock_pair(session.connection(), run.pair_id)
         log_event(
@@ -578,7 +592,8 @@ def _log_once(
     except IntegrityError:
         session.rollback()
         return
-    announcer.announce(seats.ids if seats is not None else _seats(session, run))
+    ids = seats.ids if seats is not None else _seats(session, run)
+    announcer.announce(pid for pid in ids if pid != run.id)
 
 
 def play(
@@ -649,7 +664,7 @@ def _pick(
     )
     participants.submit_round(session, run, index, chosen, log)
     if log.written:
-        announcer.announce([run.id, log.speaker_id])
+        announcer.announce([log.speaker_id])  # the partner: as _log_once, for the same reason
 
 
 def _paired_row(
