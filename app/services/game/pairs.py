@@ -37,7 +37,7 @@ from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import Connection, Table, delete, func, insert, or_, select, update
+from sqlalchemy import Connection, Table, bindparam, delete, func, insert, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, joinedload
 
@@ -74,6 +74,15 @@ _PAIRS: Table = Pair.__table__  # type: ignore[assignment]
 _T: Table = Trial.__table__  # type: ignore[assignment]
 _R: Table = Round.__table__  # type: ignore[assignment]
 _C: Table = Condition.__table__  # type: ignore[assignment]
+# Statements of every page and move, built once (as in participation.runs): building one
+# costs the worker about as much CPU as running it.
+_LOCK_PAIR = update(_PAIRS).where(_PAIRS.c.id == bindparam("pair")).values(id=_PAIRS.c.id)
+_STAMP = bindparam("stamp", type_=_P.c.live_at.type)
+_TOUCH = update(_P).where(_P.c.id == bindparam("participant")).values(live_at=_STAMP)
+_SEAT_IDS = select(_P.c.id).where(_P.c.pair_id == bindparam("pair"))
+_MESSAGE_AND_READ = select(_E.c.once, _E.c.data).where(
+    _E.c.pair_id == bindparam("pair"), _E.c.once.in_([bindparam("message"), bindparam("read")])
+)
 
 
 @dataclass(frozen=True)
@@ -114,7 +123,7 @@ def lock_pair(connection: Connection, pair_id: int | None) -> None:
     stream that read it then would never send the earlier one. Under the lock, the id is
     taken only after the previous event of the pair has committed."""
     if pair_id is not None:  # an UPDATE, not FOR UPDATE: on SQLite it takes the write lock now
-        connection.execute(update(_PAIRS).where(_PAIRS.c.id == pair_id).values(id=_PAIRS.c.id))
+        connection.execute(_LOCK_PAIR, {"pair": pair_id})
 
 
 def log_event(
@@ -155,29 +164,34 @@ class Announced:
     round: int | None
 
 
-def _scope(participant_id: int, pair_id: int | None) -> Any:
-    """A participant's events: their lobby's and their pair's."""
-    mine = _E.c.participant_id == participant_id
-    return or_(mine, _E.c.pair_id == pair_id) if pair_id is not None else mine
+# A participant's events: their lobby's, and their pair's once they have one. Every page and
+# stream wake-up reads them, so the statements are built once (as in participation.runs).
+_MINE = _E.c.participant_id == bindparam("participant")
+_OURS = or_(_MINE, _E.c.pair_id == bindparam("pair"))
+_AFTER = _E.c.id > bindparam("after")
+_NEWS = select(_E.c.id, _E.c.kind, _E.c.round).order_by(_E.c.id)
+_NEWS_OF = {False: _NEWS.where(_MINE, _AFTER), True: _NEWS.where(_OURS, _AFTER)}
+_LATEST = select(func.max(_E.c.id))
+_LATEST_OF = {False: _LATEST.where(_MINE), True: _LATEST.where(_OURS)}
+
+
+def _scope_params(participant_id: int, pair_id: int | None) -> dict[str, int]:
+    return {"participant": participant_id} | ({"pair": pair_id} if pair_id is not None else {})
 
 
 def events_after(
     session: Session, participant_id: int, pair_id: int | None, after: int
 ) -> list[Announced]:
     """This participant's events after sequence ``after``, in order."""
-    rows = session.connection().execute(
-        select(_E.c.id, _E.c.kind, _E.c.round)
-        .where(_scope(participant_id, pair_id), _E.c.id > after)
-        .order_by(_E.c.id)
-    )
+    params = _scope_params(participant_id, pair_id) | {"after": after}
+    rows = session.connection().execute(_NEWS_OF[pair_id is not None], params)
     return [Announced(int(r.id), str(r.kind), r.round) for r in rows]
 
 
 def last_seq(session: Session, run: Run) -> int:
     """The sequence number of this participant's latest event (0: none yet)."""
-    latest = session.connection().execute(
-        select(func.max(_E.c.id)).where(_scope(run.id, run.pair_id))
-    )
+    statement = _LATEST_OF[run.pair_id is not None]
+    latest = session.connection().execute(statement, _scope_params(run.id, run.pair_id))
     return int(latest.scalar() or 0)
 
 
@@ -193,7 +207,7 @@ def touch(session: Session, run: Run, answer: bool = False, seats: Seats | None 
         stamp = utcnow() + timedelta(seconds=ANSWER_S if answer else 0)
         recorded = seats.me.live_at if seats is not None and seats.me.id == run.id else None
         if recorded is None or stamp - _aware(recorded) > _FRESH:
-            session.connection().execute(update(_P).where(_P.c.id == run.id).values(live_at=stamp))
+            session.connection().execute(_TOUCH, {"participant": run.id, "stamp": stamp})
         # Committed either way: the page's reads end here, in its thread, not at the close.
         session.commit()
 
@@ -263,13 +277,16 @@ _PRESENCE = (
 )
 
 
+_SEATS = (
+    select(_P.c.id, _P.c.live_at, _P.c.state, _PAIRS.c.state.label("pair_state"), _PRESENCE)
+    .join_from(_P, _PAIRS, _PAIRS.c.id == _P.c.pair_id)
+    .where(_P.c.pair_id == bindparam("pair"))
+)
+
+
 def seats_of(connection: Connection, run: Run) -> Seats:
     """``run``'s pair: its state, and each seat's last sign of life and noted presence."""
-    rows = connection.execute(
-        select(_P.c.id, _P.c.live_at, _P.c.state, _PAIRS.c.state.label("pair_state"), _PRESENCE)
-        .join_from(_P, _PAIRS, _PAIRS.c.id == _P.c.pair_id)
-        .where(_P.c.pair_id == run.pair_id)
-    ).all()
+    rows = connection.execute(_SEATS, {"pair": run.pair_id}).all()
     seats = {int(r.id): Seat(int(r.id), r.live_at, str(r.state), r[4] == "away") for r in rows}
     partner = next((seat for pid, seat in seats.items() if pid != run.id), None)
     return Seats(str(rows[0].pair_state), seats[run.id], partner)
@@ -543,13 +560,8 @@ def round_state(session: Session, run: Run, index: int, seats: Seats | None = No
     """Round ``index`` between the pair as its pages show it (``seats``: the pair as just
     read, else read here)."""
     connection = session.connection()
-    logged = dict(
-        connection.execute(
-            select(_E.c.once, _E.c.data).where(
-                _E.c.pair_id == run.pair_id, _E.c.once.in_((f"message:{index}", f"read:{index}"))
-            )
-        ).all()
-    )
+    onces = {"pair": run.pair_id, "message": f"message:{index}", "read": f"read:{index}"}
+    logged = dict(connection.execute(_MESSAGE_AND_READ, onces).all())
     text = logged.get(f"message:{index}")
     away = (seats or seats_of(connection, run)).partner_away
     message = None if text is None else str(text["text"])
@@ -768,7 +780,7 @@ class _PairedLog:
 
 
 def _seats(session: Session, run: Run) -> list[int]:
-    found = session.connection().execute(select(_P.c.id).where(_P.c.pair_id == run.pair_id))
+    found = session.connection().execute(_SEAT_IDS, {"pair": run.pair_id})
     return [int(r.id) for r in found]
 
 

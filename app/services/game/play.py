@@ -36,7 +36,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, Table, insert, select
+from sqlalchemy import Connection, Table, func, insert, select
 from sqlalchemy.orm import Session
 
 from agents import data, language, methods
@@ -522,14 +522,17 @@ def feedback(session: Session, run: Run, trial_id: str) -> Feedback | None:
     index = next((i for i, t in enumerate(run.trials) if t.public_id == trial_id), None)
     if index is None:
         raise NotFound("that round does not belong to this participant")
-    played = list(
-        session.scalars(select(Round).where(Round.participant_id == run.id, Round.index <= index))
-    )
-    this = next((r for r in played if r.index == index), None)
-    if this is None:
+    # This round, and the points of it and every round before (summed by the database:
+    # loading each played round would cost more with every round of the game).
+    mine = Round.participant_id == run.id
+    so_far = select(func.sum(Round.reward)).where(mine, Round.index <= index).scalar_subquery()
+    found = session.execute(
+        select(Round, so_far).where(mine, Round.index == index).order_by(Round.id).limit(1)
+    ).one_or_none()
+    if found is None:
         return None
+    this, points = found[0], float(found[1])
     trial = run.trials[index]
-    points = sum(r.reward for r in played)
     settings = _config(session, run)
     per_point = settings.bonus_per_point
     return Feedback(
