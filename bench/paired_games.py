@@ -2,9 +2,11 @@
 
 It starts ``protocomm serve --workers W`` and a second ``protocomm serve`` on another port
 (loopback), both on one fresh PostgreSQL database and one Redis (``PROTOCOMM_REDIS_URL``),
-and plays ``partner: human`` game studies with simulated people over HTTP (asyncio + httpx,
-one cookie jar per person, the event stream read as a browser's EventSource does). Each
-person is served by one of the two servers (alternating), so most pairs span them.
+and plays ``partner: human`` game studies with simulated people over HTTP (asyncio; httpx
+for entering, one cookie jar per person, and the event stream, read as a browser's
+EventSource does; the play phase's pages and moves on the lean client of bench/http1.py,
+whose CPU per request is a fraction of httpx's). Each person is served by one of the two
+servers (alternating), so most pairs span them.
 
 1. **Lone pair**: one pair plays ``--rounds`` rounds alone: the round duration to compare.
 2. **Arrival burst, then play**: ``--participants`` people (plus ``--odd`` more, who find
@@ -63,6 +65,7 @@ from live_server import LiveServer, server_env  # noqa: E402
 
 from agents import data, registry  # noqa: E402
 from app.models import GameEvent, Pair, Participant, Round  # noqa: E402
+from bench.http1 import Connection, Reply  # noqa: E402
 from bench.serve_load import (  # noqa: E402
     CHOICE,
     TOKEN,
@@ -94,6 +97,29 @@ class Person:
     stream: asyncio.Task[None] | None = None
     stream_opened: float = 0.0
     failures: int = 0
+    lean: Connection | None = None
+    cookie: str = ""
+
+    async def fetch(
+        self, method: str, path: str, data: dict[str, str] | None = None, inline: bool = False
+    ) -> Reply:
+        """A request of the play phase on the lean client (bench/http1.py), with the cookies
+        the person got on entering: httpx's own CPU per request would be taken from the
+        servers this measures. A connection the server closed while idle is opened again
+        (a repeated move changes nothing on the server)."""
+        if self.lean is None:
+            url = self.client.base_url
+            assert url.host and url.port
+            self.lean = Connection(url.host, url.port)
+            self.cookie = "; ".join(f"{c.name}={c.value}" for c in self.client.cookies.jar)
+        headers = {"cookie": self.cookie} | (INLINE if inline else {})
+        for attempt in (1, 2):
+            try:
+                return await self.lean.request(method, path, data=data, headers=headers)
+            except (OSError, asyncio.IncompleteReadError):
+                if attempt == 2:
+                    raise
+        raise AssertionError("unreachable")
 
     async def arrive(self, slug: str) -> str:
         """Entry, consent, start: the lobby page's HTML."""
@@ -187,7 +213,7 @@ async def play_pair(
     for r in range(rounds):
         if r == stop:
             return
-        html_a, html_b = (await a.client.get(a.page)).text, (await b.client.get(b.page)).text
+        html_a, html_b = (await a.fetch("GET", a.page)).text, (await b.fetch("GET", b.page)).text
         if "Tell your partner" in html_a:
             (s, s_html), (listener, _) = (a, html_a), (b, html_b)
         elif "Tell your partner" in html_b:
@@ -201,7 +227,7 @@ async def play_pair(
         await asyncio.sleep(p1)
         text = f"round {r} of {s.name}: the {['red', 'big', 'small'][r % 3]} one"
         sent = time.perf_counter()
-        posted = await s.client.post(form.group(1), data={"message": text}, headers=INLINE)
+        posted = await s.fetch("POST", form.group(1), data={"message": text}, inline=True)
         go = GO.search(posted.text)
         st.acked[s.page, r] = text
         heard = await listener.wait_for("message", r, 30)
@@ -209,7 +235,7 @@ async def play_pair(
             st.stalls += 1
             return
         st.latency["message"].append(heard - sent)
-        shown = (await listener.client.get(listener.page)).text
+        shown = (await listener.fetch("GET", listener.page)).text
         keys, action = CHOICE.findall(shown), TRIAL_FORM.search(shown)
         if not keys or action is None:
             st.stalls += 1
@@ -218,13 +244,13 @@ async def play_pair(
         await asyncio.sleep(p2)
         picked = time.perf_counter()
         choice = {"choice": str(rng.choice(keys))}
-        await listener.client.post(action.group(1), data=choice, headers=INLINE)
+        await listener.fetch("POST", action.group(1), data=choice, inline=True)
         seen = await s.wait_for("pick", r, 30)
         if seen is None:
             st.stalls += 1
             return
         st.latency["pick"].append(seen - picked)
-        await s.client.get(go.group(1))
+        await s.fetch("GET", go.group(1))
         if last_pick is not None:
             duration = picked - last_pick
             st.rounds.append(duration)
