@@ -325,4 +325,6 @@ def test_no_participant_facing_response_leaks(
             for other in others:
                 assert other not in text
             for other_worker in (w for (_, w) in runs if w != worker):
-                assert other_worker not in text
+                # As a name of its own: a random picture key may hold its three letters.
+                alone = rf"(?<![\w-]){re.escape(other_worker)}(?![\w-])"
+                assert not re.search(alone, text), other_worker
