@@ -113,13 +113,10 @@ class Person:
             self.lean = Connection(url.host, url.port)
             self.cookie = "; ".join(f"{c.name}={c.value}" for c in self.client.cookies.jar)
         headers = {"cookie": self.cookie} | (INLINE if inline else {})
-        for attempt in (1, 2):
-            try:
-                return await self.lean.request(method, path, data=data, headers=headers)
-            except (OSError, asyncio.IncompleteReadError):
-                if attempt == 2:
-                    raise
-        raise AssertionError("unreachable")
+        try:
+            return await self.lean.request(method, path, data=data, headers=headers)
+        except (OSError, asyncio.IncompleteReadError):  # the request forgot the connection
+            return await self.lean.request(method, path, data=data, headers=headers)
 
     async def arrive(self, slug: str) -> str:
         """Entry, consent, start: the lobby page's HTML."""
@@ -204,8 +201,8 @@ async def play_pair(
 ) -> None:
     """Both players' rounds, with the requests static/study.js makes (one event stream per
     person for the whole game; answers posted inline; Next shown in place): the speaker
-    posts the message (the answer is its waiting page), looks again when the listener
-    reads it and fetches the feedback when the pick comes; the listener fetches its page
+    posts the message (the answer is its waiting page, on which the listener's reading
+    shows in place) and fetches the feedback when the pick comes; the listener fetches its page
     when the message comes and posts the pick (the answer is the feedback); both then ask
     for the next round. ``stop``: return at that round."""
     last_pick: float | None = None

@@ -348,7 +348,9 @@ def test_a_rounds_pages_write_the_sign_of_life_only_when_it_moves(client: TestCl
     assert (utcnow() - live_at.replace(tzinfo=utcnow().tzinfo)).total_seconds() < 5
 
 
-def test_a_move_wakes_the_partners_stream_not_the_movers(client: TestClient) -> None:
+def test_a_move_wakes_the_partners_stream_not_the_movers(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The page that answers a move already shows it: only the partner's stream is woken
     (the mover's sends the event at its next look)."""
     study = people_study(client)
@@ -362,11 +364,9 @@ def test_a_move_wakes_the_partners_stream_not_the_movers(client: TestClient) -> 
         woken.append(wanted)
         real(wanted)
 
-    announcer.announce = record  # type: ignore[method-assign]
-    try:
-        play_round(client, page_a, b, page_b)
-    finally:
-        del announcer.announce  # the class's method again
+    monkeypatch.setattr(announcer, "announce", record)  # the real one, recorded
+    play_round(client, page_a, b, page_b)
+    monkeypatch.undo()
     with client.app.state.sessions() as session:  # type: ignore[attr-defined]
         moves = session.scalars(
             select(GameEvent).where(GameEvent.kind.in_(("message", "read", "pick")))

@@ -71,10 +71,10 @@ class ScoredCaptions:
     def readability(self, text: str) -> Readability:
         """``text``'s Readability; encodes again only if its similarity was forgotten."""
         known = self._similarity.get(text)
-        score: Readability = self.embedder.readability([text], None if known is None else [known])[
-            0
-        ]
-        return score
+        scores: list[Readability] = self.embedder.readability(
+            [text], None if known is None else [known]
+        )
+        return scores[0]
 
 
 @dataclass

@@ -64,8 +64,8 @@ FRESH_S = 2.0
 """A sign of life that would move the recorded one by at most this much later, or earlier,
 is not written: a round's half-dozen pages would each write and commit it, for a sign at
 most this much older than it could be (against ``LIVE_S``). Nor does a page shorten the
-time an answer page gave (``ANSWER_S``): a closed stream does (``closed``), and a page
-without JavaScript asks for an answer again within the round."""
+time an answer page gave (``ANSWER_S``): only a closed stream does (``closed``), so a page
+without JavaScript keeps that time until its next answer page."""
 _FRESH = timedelta(seconds=FRESH_S)
 
 _P: Table = Participant.__table__  # type: ignore[assignment]
