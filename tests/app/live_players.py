@@ -28,7 +28,9 @@ class Player:
 
     def __init__(self, base: str, slug: str, worker: str) -> None:
         self.base = base
-        self.http = httpx.Client(timeout=30)
+        # Idle connections go before the server's keep-alive timeout (5 s, httpx's own
+        # default expiry too), else a request can leave on one the server is closing.
+        self.http = httpx.Client(timeout=30, limits=httpx.Limits(keepalive_expiry=2.0))
         entered = self.http.get(f"{base}/s/{slug}", params={"participant": worker})
         assert entered.status_code == 303, entered.text
         self.page = entered.headers["location"]
