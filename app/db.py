@@ -12,6 +12,7 @@ import os
 import re
 import sqlite3
 import threading
+import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -20,7 +21,7 @@ from typing import Any, Self
 from alembic import command
 from alembic.config import Config
 from sqlalchemy import URL, Engine, create_engine, event, make_url, text
-from sqlalchemy.exc import ArgumentError, DBAPIError, NoSuchModuleError
+from sqlalchemy.exc import ArgumentError, DBAPIError, DisconnectionError, NoSuchModuleError
 from sqlalchemy.orm import Session, sessionmaker
 
 log = logging.getLogger(__name__)
@@ -65,7 +66,37 @@ def make_engine(url: str) -> Engine:
         if "connect_timeout" in make_url(url).query
         else {"connect_timeout": PG_CONNECT_TIMEOUT_S}
     )
-    return create_engine(url, pool_pre_ping=True, connect_args=timeout)
+    engine = create_engine(url, connect_args=timeout)
+    _ping_connections_that_sat_idle(engine)
+    return engine
+
+
+PING_IDLE_S = 2.0
+"""A pooled PostgreSQL connection back in the pool longer than this is pinged before use."""
+
+
+def _ping_connections_that_sat_idle(engine: Engine) -> None:
+    """SQLAlchemy's ``pool_pre_ping``, skipped for a connection that was in use within the
+    last ``PING_IDLE_S``: under load every checkout is such a one, and its ping (a round trip,
+    about one statement in five of a game's round) found nothing a query would not. A database
+    restarted under load then costs the requests in flight their 503 (the pool is invalidated
+    at the first disconnect); one restarted while the pool sat idle costs nothing."""
+
+    @event.listens_for(engine, "checkin")
+    def _returned(_dbapi_connection: Any, record: Any) -> None:
+        record.info["returned_at"] = time.monotonic()
+
+    @event.listens_for(engine, "checkout")
+    def _ping_if_idle(dbapi_connection: Any, record: Any, _proxy: Any) -> None:
+        returned = record.info.get("returned_at")  # none: a connection made just now
+        if returned is None or time.monotonic() - returned < PING_IDLE_S:
+            return
+        try:
+            engine.dialect.do_ping(dbapi_connection)
+        except engine.dialect.loaded_dbapi.Error as exc:
+            if engine.dialect.is_disconnect(exc, dbapi_connection, None):
+                raise DisconnectionError("the pooled connection was closed") from exc
+            raise
 
 
 PG_CONNECT_TIMEOUT_S = 10
