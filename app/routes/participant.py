@@ -316,8 +316,7 @@ def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) ->
         # The partner plays on: the page keeps the participant's presence and tells them
         # if the partner is away (it moves on by its Next button only).
         seats = pairs.seats_of(session.connection(), p)
-        state = pairs.round_state(session, p, shown.number - 1, seats)
-        context.update(_live(session, p), partner_away=state.partner_away)
+        context.update(_live(session, p), partner_away=seats.partner_away)
         pairs.touch(session, p, answer=True, seats=seats)
     return _page(request, "game_feedback.html", context)
 
