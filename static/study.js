@@ -147,16 +147,18 @@ async function showCurrent() {
 // game's end) shows what the server says is current, a pick on the speaker's page its
 // round's feedback (data-go). A feedback page (data-stay) follows the stream only for the
 // notice (and as the participant's sign of life): its Next button moves on. A "read" on
-// the speaker's waiting page shows its data-read texts in place.
+// the speaker's waiting page shows its data-read texts in place, and moves no page on.
 //
 // One stream per document: the pages shown in place (an answer's, an event's, Next's) keep
 // following it, so moving on costs no reconnect (each would cost the server a full look at
 // presence, the partner and the deadlines, and a closed stream counts towards "away"). The
 // browser's EventSource reconnects by itself after a network error and resumes after the
 // last event it received (Last-Event-ID). A page knows the last event it reflects (its
-// stream address's after=N): events up to it change nothing on it. While the next page is
-// on its way (the participant's own move, or a page an event asked for), events wait and
-// are handled once it shows: the move's own event is then one the page reflects.
+// stream address's after=N, read with the state it shows): events up to it change nothing
+// on it; one after it that the page shows already costs a second look, never a missed one.
+// While the next page is on its way (the participant's own move, or a page an event asked
+// for), events wait and are handled once it shows: the move's own event is then one the
+// page reflects.
 let stream = null;
 let streamPath = "";
 let following = null; // { main, live, after }: the page shown; null while the next one comes
@@ -208,10 +210,10 @@ function react(event) {
     return false;
   }
   if (event.kind === "read") {
-    // The speaker's waiting page says the partner reads: its texts for that are on it.
-    const texts = main.querySelectorAll("[data-read]");
-    for (const element of texts) element.textContent = element.dataset.read;
-    if (texts.length) return false;
+    // The speaker's waiting page says the partner reads: its texts for that are on it. Any
+    // other page it leaves as it is (the listener's own read, shown; a round moved past).
+    for (const element of main.querySelectorAll("[data-read]")) element.textContent = element.dataset.read;
+    return false;
   }
   if ("stay" in live.dataset) return false;
   holdEvents();

@@ -153,9 +153,10 @@ def _current_page(request: Request, session: Session, p: Run, settings: Settings
     return _trial_page(request, p, trial, settings.max_label_chars)
 
 
-def _live(session: Session, p: Run) -> dict[str, Any]:
-    """What a live page needs: its event stream, from the latest event it already shows."""
-    return {"live_url": f"/p/{p.token}/events?after={pairs.last_seq(session, p)}"}
+def _live(p: Run) -> dict[str, Any]:
+    """What a live page needs: its event stream, after the latest event it reflects (read
+    with the run's state, so the page's later reads may show more, never less)."""
+    return {"live_url": f"/p/{p.token}/events?after={p.last_seq}"}
 
 
 def _lobby_page(request: Request, session: Session, p: Run) -> Response:
@@ -167,7 +168,7 @@ def _lobby_page(request: Request, session: Session, p: Run) -> Response:
         "p": p,
         "seconds_left": round(left),
         "people": pairs.people_settings(study.config),
-        **_live(session, p),
+        **_live(p),
     }
     return _page(request, "game_lobby.html", context)
 
@@ -271,7 +272,7 @@ def _person_round_page(
     state = pairs.round_state(session, p, index, seats)
     if trial.role == "listener" and state.message is not None and not state.read:
         pairs.mark_read(session, p, index, seats)
-    context.update(_live(session, p), sent=state.message, partner_away=state.partner_away)
+    context.update(_live(p), sent=state.message, partner_away=state.partner_away)
     context["read"] = state.read
     # The page is the participant's sign of life; a form (the answer is theirs) for longer.
     asks = (trial.role == "speaker") == (state.message is None)
@@ -316,7 +317,7 @@ def _feedback_page(request: Request, session: Session, p: Run, trial_id: str) ->
         # The partner plays on: the page keeps the participant's presence and tells them
         # if the partner is away (it moves on by its Next button only).
         seats = pairs.seats_of(session.connection(), p)
-        context.update(_live(session, p), partner_away=seats.partner_away)
+        context.update(_live(p), partner_away=seats.partner_away)
         pairs.touch(session, p, answer=True, seats=seats)
     return _page(request, "game_feedback.html", context)
 
@@ -409,7 +410,9 @@ def _play(
         max_chars = settings.max_caption_chars
         return _round_page(request, session, p, trial, max_chars, str(exc), message or "", 422)
     if person and current is not None and current.role == "speaker":
-        return _after_post(request, session, p, settings)  # the page that waits for the pick
+        # The page that waits for the pick, read after the message: it reflects the message's
+        # event, which its stream would otherwise send it as news.
+        return _after_post(request, session, runs.by_token(session, p.token), settings)
     if request.headers.get(INLINE) == "inline":
         return _feedback_page(request, session, p, trial_id)
     return RedirectResponse(f"/p/{p.token}/feedback/{trial_id}", status_code=303)

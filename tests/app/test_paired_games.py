@@ -18,13 +18,14 @@ from game_fixtures import (  # noqa: F401 - game_client (client) and game_models
     game_client,
     game_models,
 )
-from sqlalchemy import event, select, update
+from sqlalchemy import event, func, select, update
 from study_helpers import ADMIN_TOKEN, CHOICE, TRIAL_FORM, enter
 from test_game_study import create_game, describe, refusal, trial_of
 
 from app.models import GameEvent, Pair, Participant, Round, Trial, utcnow
 from app.services.game import pairs
 from app.services.game.live import announcer
+from app.services.participation import runs
 
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
 NEXT = re.compile(r'href="(/p/[^"]+)" autofocus>(Next round|Finish)<')
@@ -458,3 +459,46 @@ def test_the_speakers_refresh_before_the_pick_waits_at_the_feedback_address(
     listener.post(pick.group(1), data={"choice": CHOICE.findall(listening)[0]})
     feedback = speaker.get(refresh.group(1), follow_redirects=False)
     assert feedback.status_code == 200 and "Your partner picked" in feedback.text
+
+
+def test_a_page_reflects_every_event_up_to_the_one_it_follows_from(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A live page follows its stream after the latest event read with the state it shows:
+    a message committed while the listener's page is being built (after its state was read)
+    comes to it as news. Before, the page read that number last, so it counted the message
+    its text did not show, and the script waited for it for ever (PostgreSQL's reads each see
+    what is committed by then; SQLite's transaction sees one moment)."""
+    study = people_study(client)
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    client.get(page_a)
+    listener, l_page, speaker_page = (b, page_b, page_a)
+    if "Tell your partner" in b.get(page_b).text:
+        listener, l_page, speaker_page = client, page_a, page_b
+    speaker_token = speaker_page.rsplit("/", 1)[1]
+    real = pairs.round_state
+
+    def message_meanwhile(session, run, index, seats=None):  # type: ignore[no-untyped-def]
+        state = real(session, run, index, seats)
+        if not sent:
+            with client.app.state.sessions() as other:  # type: ignore[attr-defined]
+                speaker = runs.by_token(other, speaker_token)
+                pairs.play(
+                    other, speaker, speaker.trials[index].public_id, resources, "the red one"
+                )
+                sent.append(other.scalar(select(func.max(GameEvent.id))))
+        return state
+
+    sent: list[int] = []
+    resources = client.app.state.resources  # type: ignore[attr-defined]
+    monkeypatch.setattr(pairs, "round_state", message_meanwhile)
+    waiting = listener.get(l_page).text
+    monkeypatch.undo()
+    after = int(re.search(r"events\?after=(\d+)", waiting).group(1))  # type: ignore[union-attr]
+    assert "Your partner is writing" in waiting and "the red one" not in waiting
+    assert sent and after < sent[0], "the page must not count the message it does not show"
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        run = runs.by_token(session, l_page.rsplit("/", 1)[1])
+        news = pairs.events_after(session, run.id, run.pair_id, after)  # what its stream sends
+    assert ("message", sent[0]) in [(e.kind, e.seq) for e in news]

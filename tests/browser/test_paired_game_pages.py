@@ -30,6 +30,7 @@ from test_game_pages import PHONE, marked_label, new_game, play
 from test_participant_runs import fits_phone
 
 from app.models import GameEvent, Participant, Round
+from app.routes.live import HEARTBEAT_S
 
 pytestmark = pytest.mark.browser
 
@@ -99,6 +100,18 @@ def count_new_streams(driver: WebDriver) -> None:
     )
 
 
+def count_requests(driver: WebDriver) -> None:
+    """From now on, count the requests the page's script makes (window.requests)."""
+    driver.execute_script(
+        """window.requests = 0;
+        if (!window.countsRequests) {
+          const real = window.fetch;
+          window.fetch = (...args) => { window.requests += 1; return real(...args); };
+          window.countsRequests = true;
+        }"""
+    )
+
+
 def enter(driver: WebDriver, server: GameServer, study: dict, worker: str) -> None:
     """Open the study's link, consent and start (a person's game begins in the lobby)."""
     driver.get(f"{server.url}/s/{study['slug']}?participant={worker}")
@@ -121,8 +134,12 @@ def live_round(
     """One round between the two browsers: the speaker writes the marked picture's label
     word, the listener sees it arrive (same document, no reload) and picks the first
     picture; the speaker's waiting page moves to the feedback by itself. Returns (speaker,
-    listener), both on their feedback pages."""
+    listener), both on their feedback pages. In the first round the two wait a heartbeat
+    once the message is read: the events each stream sends then (the mover's own, at its
+    next look) must not cost a page a second request."""
     speaker, listener = speaker_first(a, b, number, total)
+    for driver in (speaker, listener):
+        count_requests(driver)
     tag = {id(driver): screen_name(driver) for driver in (a, b)}
     assert heading(listener) == "Your partner is writing a message"
     assert not listener.find_elements(By.CSS_SELECTOR, ".pick")  # nothing to pick yet
@@ -136,6 +153,10 @@ def live_round(
     message = shows(listener, "#partner-message")
     assert label in message.text
     reads(speaker)  # told live that the partner has the message on screen
+    if number == 1:
+        time.sleep(HEARTBEAT_S + 1)
+        # The message posted (its answer the waiting page); the message's page fetched.
+        assert [d.execute_script("return window.requests") for d in (speaker, listener)] == [1, 1]
     shot_of(speaker, f"speaker-waits-{number}-{tag[id(speaker)]}")
     assert heading(listener) == "Which picture does your partner mean?"
     assert listener.execute_script("return window.sameDocument === true")  # no reload

@@ -171,8 +171,6 @@ _OURS = or_(_MINE, _E.c.pair_id == bindparam("pair"))
 _AFTER = _E.c.id > bindparam("after")
 _NEWS = select(_E.c.id, _E.c.kind, _E.c.round).order_by(_E.c.id)
 _NEWS_OF = {False: _NEWS.where(_MINE, _AFTER), True: _NEWS.where(_OURS, _AFTER)}
-_LATEST = select(func.max(_E.c.id))
-_LATEST_OF = {False: _LATEST.where(_MINE), True: _LATEST.where(_OURS)}
 
 
 def _scope_params(participant_id: int, pair_id: int | None) -> dict[str, int]:
@@ -186,13 +184,6 @@ def events_after(
     params = _scope_params(participant_id, pair_id) | {"after": after}
     rows = session.connection().execute(_NEWS_OF[pair_id is not None], params)
     return [Announced(int(r.id), str(r.kind), r.round) for r in rows]
-
-
-def last_seq(session: Session, run: Run) -> int:
-    """The sequence number of this participant's latest event (0: none yet)."""
-    statement = _LATEST_OF[run.pair_id is not None]
-    latest = session.connection().execute(statement, _scope_params(run.id, run.pair_id))
-    return int(latest.scalar() or 0)
 
 
 # --- presence ------------------------------------------------------------------------------------

@@ -12,10 +12,10 @@ from dataclasses import dataclass
 from datetime import datetime
 from typing import Any
 
-from sqlalchemy import Connection, Table, Update, bindparam, func, insert, select, update
+from sqlalchemy import Connection, Table, Update, bindparam, func, insert, or_, select, update
 from sqlalchemy.orm import Session
 
-from app.models import Participant, Study, Trial, utcnow
+from app.models import GameEvent, Participant, Study, Trial, utcnow
 from app.services import plot
 from app.services.assets.lru import LruCache
 from app.services.design import TrialSpec
@@ -86,12 +86,26 @@ class Run:
     pair_id: int | None = None
     """Games between people: the participant's pair (app.services.game.pairs)."""
     outcome: str | None = None
+    last_seq: int = 0
+    """The latest event of the participant's and their pair's log, read with the rest: a page
+    built from this read reflects every event up to it (0: none yet)."""
 
 
 _P: Table = Participant.__table__  # type: ignore[assignment]
 _S: Table = Study.__table__  # type: ignore[assignment]
 _T: Table = Trial.__table__  # type: ignore[assignment]
+_E: Table = GameEvent.__table__  # type: ignore[assignment]
 _NOW = bindparam("now", type_=_T.c.submitted_at.type)
+_ME = _P.alias("me")
+# In the statement that reads the state, so in its snapshot: an event committed after it is
+# not counted, though the page's later reads may show it (its stream then sends it again,
+# which changes nothing); counted but unseen, a page would wait for it for ever.
+_LATEST_SEQ = (
+    select(func.coalesce(func.max(_E.c.id), 0))
+    .select_from(_ME.join(_E, or_(_E.c.participant_id == _ME.c.id, _E.c.pair_id == _ME.c.pair_id)))
+    .where(_ME.c.token == bindparam("token"))
+    .scalar_subquery()
+)
 # The participant pages run on prebuilt Core statements: the ORM's loading, flushing and
 # per-query cache keys cost several times the SQL itself on every answer.
 _STATE = (
@@ -105,6 +119,7 @@ _STATE = (
         _T.c.id.label("trial_id"),
         _T.c.submitted_at.is_not(None).label("answered"),
         _T.c.shown_at.is_(None).label("unshown"),
+        _LATEST_SEQ.label("last_seq"),
     )
     .select_from(
         _P.join(_S, _S.c.id == _P.c.study_id).outerjoin(_T, _T.c.participant_id == _P.c.id)
@@ -176,6 +191,7 @@ def by_token(session: Session, token: str) -> Run:
         unshown=[bool(row.unshown) for row in trial_rows],
         pair_id=first.pair_id,
         outcome=first.outcome,
+        last_seq=int(first.last_seq),
     )
 
 
