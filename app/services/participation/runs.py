@@ -98,8 +98,8 @@ _E: Table = GameEvent.__table__  # type: ignore[assignment]
 _NOW = bindparam("now", type_=_T.c.submitted_at.type)
 _ME = _P.alias("me")
 # In the statement that reads the state, so in its snapshot: an event committed after it is
-# not counted, though the page's later reads may show it (its stream then sends it again,
-# which changes nothing); counted but unseen, a page would wait for it for ever.
+# not counted, though the page's later reads may show it (its stream then sends it, and the
+# page takes a second look); counted but unseen, a page would wait for it for ever.
 _LATEST_SEQ = (
     select(func.coalesce(func.max(_E.c.id), 0))
     .select_from(_ME.join(_E, or_(_E.c.participant_id == _ME.c.id, _E.c.pair_id == _ME.c.pair_id)))
