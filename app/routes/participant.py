@@ -145,7 +145,8 @@ def _current_page(request: Request, session: Session, p: Run, settings: Settings
             return _done_page(request, session, p, base)
         if p.state == "lobby":
             return _lobby_page(request, session, p)
-    trial = runs.current_trial(session, p)
+    # A round against a person records its display with the page's sign of life (one commit).
+    trial = runs.current_trial(session, p, record_shown=not pairs.follows_live(p))
     if trial is None:  # all answered between requests
         return _done_page(request, session, p, base)
     if p.study.kind == "game":
@@ -275,7 +276,10 @@ def _person_round_page(
     context.update(_live(p), sent=state.message, partner_away=state.partner_away)
     context["read"] = state.read
     # The page is the participant's sign of life; a form (the answer is theirs) for longer.
+    # Its first display is recorded in the same commit, after the pair's lock (if the read
+    # took it), as a pick takes them: the trial's row is never held waiting for the pair's.
     asks = (trial.role == "speaker") == (state.message is None)
+    runs.note_shown(session, p, index)
     pairs.touch(session, p, answer=asks, seats=seats)
     if trial.role == "speaker":
         assert trial.target_image is not None

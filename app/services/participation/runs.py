@@ -216,21 +216,29 @@ def reload(session: Session, run: Run) -> None:
     vars(run).update(vars(by_token(session, run.token)))
 
 
-def current_trial(session: Session, run: Run) -> TrialContent | None:
+def current_trial(session: Session, run: Run, record_shown: bool = True) -> TrialContent | None:
     """The first unanswered trial.
 
     Its shown time is normally set by the commit that sends the participant on to it
     (``start`` or the previous answer), so showing a page writes nothing; a trial without
-    one (rows from before that rule) gets it here, on first display (committed).
+    one (a round between people, or rows from before that rule) gets it here, on first
+    display (committed), unless ``record_shown`` is False: the caller's page records it
+    with :func:`note_shown`, in a transaction it commits anyway.
     """
     index = current_index(run)
     if index is None:
         return None
+    if record_shown and run.unshown[index]:
+        note_shown(session, run, index)
+        session.commit()
+    return run.trials[index]
+
+
+def note_shown(session: Session, run: Run, index: int) -> None:
+    """Record the first display of trial ``index``, if it has none (not committed)."""
     if run.unshown[index]:
         session.connection().execute(_SHOWN, {"trial": run.trials[index].id, "now": utcnow()})
-        session.commit()
         run.unshown[index] = False
-    return run.trials[index]
 
 
 def current_index(run: Run) -> int | None:
