@@ -492,3 +492,12 @@ def _sqlite_failure(path: str, cause: BaseException) -> str:
 
 def session_factory(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(engine, expire_on_commit=False)
+
+
+def outside_a_transaction(session: Session) -> None:
+    """Let ``session``'s reads run without a transaction on PostgreSQL (autocommit): a read
+    of one statement then costs one round trip, not three (BEGIN, the statement, and the
+    ROLLBACK at the close), and sees what it would see in one (READ COMMITTED gives each
+    statement its own snapshot). SQLite's stays as it is. Call it before the first query."""
+    if session.get_bind().dialect.name == "postgresql":
+        session.connection(execution_options={"isolation_level": "AUTOCOMMIT"})

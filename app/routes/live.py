@@ -25,6 +25,7 @@ from fastapi import APIRouter, Query, Request
 from fastapi.responses import Response, StreamingResponse
 from sqlalchemy.orm import Session, sessionmaker
 
+from app import db
 from app.deps import SessionDep
 from app.services.assets.resources import Resources
 from app.services.errors import Invalid
@@ -82,6 +83,7 @@ def _news(sessions: sessionmaker[Session], tick: _Tick, after: int) -> list[pair
     """An announcement's wake-up: only the new events (one query, where a whole tick also
     checks presence, the partner and the deadlines)."""
     with sessions() as session:
+        db.outside_a_transaction(session)
         return pairs.events_after(session, tick.participant_id, tick.pair_id, after)
 
 

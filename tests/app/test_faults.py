@@ -21,12 +21,10 @@ import httpx
 import pytest
 from fastapi.testclient import TestClient
 from live_server import LiveServer, free_port, server_env
-from service_fixtures import _postgres_database
-from sqlalchemy import create_engine, select, text
+from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
 from study_helpers import ADMIN_TOKEN, CHOICE, TRIAL_FORM, consent_and_start, create_study, enter
 
-from app import db
 from app.models import Participant, Trial
 from app.services.participation import runs
 
@@ -392,38 +390,6 @@ def test_database_outage_gives_503_with_retry_after_then_recovers(
         export = client.get(url, params={"include_partial": "true"}, headers=admin)
         assert export.text.count("\n") == 2  # header + the one answer, recorded once
     app.state.engine.dispose()
-
-
-@pytest.mark.postgres
-def test_a_pooled_connection_is_pinged_only_after_it_sat_idle(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    """A connection back from use just now goes out again unpinged (under load each is such a
-    one); one that sat idle is pinged, and if the database closed it meanwhile (a restart)
-    the pool hands out a new one instead of an error."""
-    url = next(databases := _postgres_database())
-    engine = db.make_engine(url)
-    pings: list[object] = []
-    ping = engine.dialect.do_ping
-    monkeypatch.setattr(engine.dialect, "do_ping", lambda c: pings.append(c) or ping(c))
-    backend = text("SELECT pg_backend_pid()")
-    try:
-        with engine.connect() as conn:
-            first = conn.execute(backend).scalar()
-        with engine.connect() as conn:
-            assert conn.execute(backend).scalar() == first
-        assert pings == [], "a connection made or used just now needs no ping"
-        admin = create_engine(url)  # the database ends the pooled one, as a restart does
-        with admin.connect() as other:
-            other.execute(text("SELECT pg_terminate_backend(:pid)"), {"pid": first})
-        admin.dispose()
-        monkeypatch.setattr(db, "PING_IDLE_S", 0.0)  # ... and it has sat idle since
-        with engine.connect() as conn:
-            assert conn.execute(backend).scalar() not in (None, first)
-        assert len(pings) >= 1
-    finally:
-        engine.dispose()
-        databases.close()
 
 
 def test_a_value_postgresql_refuses_gets_a_page_in_browsers_and_json_in_the_api(

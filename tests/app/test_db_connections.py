@@ -1,0 +1,80 @@
+"""The database connections: PostgreSQL's pool pings only what sat idle, and one-statement
+reads run outside a transaction."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from psycopg.pq import TransactionStatus
+from service_fixtures import _postgres_database
+from sqlalchemy import create_engine, text
+from sqlalchemy.orm import Session
+
+from app import db
+
+
+@pytest.fixture
+def pg_url() -> Iterator[str]:
+    yield from _postgres_database()
+
+
+@pytest.mark.postgres
+def test_a_pooled_connection_is_pinged_only_after_it_sat_idle(
+    pg_url: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A connection back from use just now goes out again unpinged (under load each is such a
+    one); one that sat idle is pinged, and if the database closed it meanwhile (a restart)
+    the pool hands out a new one instead of an error."""
+    engine = db.make_engine(pg_url)
+    pings: list[object] = []
+    ping = engine.dialect.do_ping
+    monkeypatch.setattr(engine.dialect, "do_ping", lambda c: pings.append(c) or ping(c))
+    backend = text("SELECT pg_backend_pid()")
+    try:
+        with engine.connect() as conn:
+            first = conn.execute(backend).scalar()
+        with engine.connect() as conn:
+            assert conn.execute(backend).scalar() == first
+        assert pings == [], "a connection made or used just now needs no ping"
+        admin = create_engine(pg_url)  # the database ends the pooled one, as a restart does
+        with admin.connect() as other:
+            other.execute(text("SELECT pg_terminate_backend(:pid)"), {"pid": first})
+        admin.dispose()
+        monkeypatch.setattr(db, "PING_IDLE_S", 0.0)  # ... and it has sat idle since
+        with engine.connect() as conn:
+            assert conn.execute(backend).scalar() not in (None, first)
+        assert len(pings) >= 1
+    finally:
+        engine.dispose()
+
+
+@pytest.mark.postgres
+def test_a_read_outside_a_transaction_sends_no_begin_and_leaves_the_pool_as_it_was(
+    pg_url: str,
+) -> None:
+    engine = db.make_engine(pg_url)
+    try:
+        with Session(engine) as session:
+            db.outside_a_transaction(session)
+            assert session.execute(text("SELECT 1")).scalar() == 1
+            raw = session.connection().connection.dbapi_connection
+            assert raw is not None and raw.info.transaction_status == TransactionStatus.IDLE
+        with Session(engine) as session:  # the same pooled connection, in a transaction again
+            session.execute(text("SELECT 1"))
+            raw = session.connection().connection.dbapi_connection
+            assert raw is not None and raw.info.transaction_status == TransactionStatus.INTRANS
+    finally:
+        engine.dispose()
+
+
+def test_a_read_outside_a_transaction_on_sqlite_reads(tmp_path: Path) -> None:
+    """SQLite's connections stay as they are (the writer queue and WAL keep their ways)."""
+    engine = db.make_engine(f"sqlite:///{tmp_path / 'x.db'}")
+    try:
+        with Session(engine) as session:
+            db.outside_a_transaction(session)
+            assert session.execute(text("SELECT 1")).scalar() == 1
+    finally:
+        engine.dispose()
