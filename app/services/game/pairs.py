@@ -37,7 +37,7 @@ from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import Connection, Table, bindparam, delete, func, insert, or_, select, update
+from sqlalchemy import Connection, Table, and_, bindparam, delete, func, insert, or_, select, update
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, joinedload
 
@@ -650,9 +650,15 @@ def _pick(
             raise Conflict("your partner has not sent their message yet; wait for it")
         raise Invalid("choose one of the pictures shown")
     chosen = trial.image_ids[trial.image_keys.index(choice)]
-    partner_trial = connection.execute(
-        select(_T).where(_T.c.participant_id == sent.participant_id, _T.c.index == index)
-    ).one()
+    both = connection.execute(  # the speaker's trial of the round, and this one's shown time
+        select(_T).where(
+            or_(
+                _T.c.id == trial.id,
+                and_(_T.c.participant_id == sent.participant_id, _T.c.index == index),
+            )
+        )
+    ).all()
+    partner_trial = next(row for row in both if row.id != trial.id)
     classes = [res.image_class(i) for i in trial.image_ids]
     log = _PairedLog(
         run=run,
@@ -663,7 +669,7 @@ def _pick(
         speaker_id=int(sent.participant_id),
         message=str(sent.data["text"]),
         message_at=sent.at,
-        shown=connection.execute(select(_T.c.shown_at).where(_T.c.id == trial.id)).scalar(),
+        shown=next(row.shown_at for row in both if row.id == trial.id),
     )
     participants.submit_round(session, run, index, chosen, log)
     if log.written:
