@@ -526,14 +526,15 @@ def feedback(session: Session, run: Run, trial_id: str) -> Feedback | None:
     # loading each played round would cost more with every round of the game).
     mine = Round.participant_id == run.id
     so_far = select(func.sum(Round.reward)).where(mine, Round.index <= index).scalar_subquery()
+    config = select(Study.config).where(Study.id == run.study.id).scalar_subquery()
     found = session.execute(
-        select(Round, so_far).where(mine, Round.index == index).order_by(Round.id).limit(1)
+        select(Round, so_far, config).where(mine, Round.index == index).order_by(Round.id).limit(1)
     ).one_or_none()
     if found is None:
         return None
     this, points = found[0], float(found[1])
     trial = run.trials[index]
-    settings = _config(session, run)
+    settings = game_settings(found[2] or {})  # the study's, in the same statement
     per_point = settings.bonus_per_point
     return Feedback(
         played=this,
