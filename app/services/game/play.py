@@ -36,7 +36,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, Table, func, insert, select
+from sqlalchemy import Connection, Select, Table, func, insert, select
 from sqlalchemy.orm import Session
 
 from agents import data, language, methods
@@ -482,9 +482,13 @@ class _RoundLog:
         self.written = True
 
 
+def _study_config(run: Run) -> Select[tuple[Any]]:
+    """The statement that reads ``run``'s study settings (alone, or inside another)."""
+    return select(Study.config).where(Study.id == run.study.id)
+
+
 def _config(session: Session, run: Run) -> GameSettings:
-    config = session.scalar(select(Study.config).where(Study.id == run.study.id))
-    return game_settings(config or {})
+    return game_settings(session.scalar(_study_config(run)) or {})
 
 
 # --- feedback -------------------------------------------------------------------------------
@@ -526,7 +530,7 @@ def feedback(session: Session, run: Run, trial_id: str) -> Feedback | None:
     # loading each played round would cost more with every round of the game).
     mine = Round.participant_id == run.id
     so_far = select(func.sum(Round.reward)).where(mine, Round.index <= index).scalar_subquery()
-    config = select(Study.config).where(Study.id == run.study.id).scalar_subquery()
+    config = _study_config(run).scalar_subquery()
     found = session.execute(
         select(Round, so_far, config).where(mine, Round.index == index).order_by(Round.id).limit(1)
     ).one_or_none()
