@@ -494,6 +494,15 @@ def session_factory(engine: Engine) -> sessionmaker[Session]:
     return sessionmaker(engine, expire_on_commit=False)
 
 
+def end_reads(session: Session) -> None:
+    """End a transaction that has only read with a COMMIT, not the close's ROLLBACK: at every
+    ROLLBACK psycopg forgets the statements it has prepared on that connection (and sends
+    DEALLOCATE ALL), so a frequent read that ends in one leaves the pool's other requests
+    to be parsed and planned again. The same round trip either way."""
+    if session.in_transaction():
+        session.commit()
+
+
 def outside_a_transaction(session: Session) -> None:
     """Let ``session``'s reads run without a transaction on PostgreSQL (autocommit): a read
     of one statement then costs one round trip, not three (BEGIN, the statement, and the

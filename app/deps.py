@@ -7,12 +7,14 @@ import ipaddress
 from collections.abc import AsyncIterator, Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from typing import Annotated
 
 from fastapi import Depends, HTTPException, Request, Response
 from fastapi.responses import RedirectResponse
 from sqlalchemy.orm import Session
 
+from app import db
 from app.config import Settings
 from app.models import Study
 from app.services import auth, export
@@ -32,15 +34,31 @@ _closer = ThreadPoolExecutor(max_workers=4, thread_name_prefix="session-close")
 route thread waits for a pooled connection, the sessions holding them must still close."""
 
 
+READS = frozenset({"GET", "HEAD"})
+
+
 async def get_session(request: Request) -> AsyncIterator[Session]:
+    """The request's session. A page or picture that has only read (GET, answered without an
+    error) ends its transaction with a COMMIT, not the close's ROLLBACK (db.end_reads); a
+    write commits where it is made, and an error rolls back what it left."""
     session = request.app.state.sessions()
+    read_through = False
     try:
         yield session
+        read_through = request.method in READS
     finally:
-        if session.in_transaction():  # a rollback may talk to the database: not on the loop
-            await asyncio.get_running_loop().run_in_executor(_closer, session.close)
+        if session.in_transaction():  # ending it talks to the database: not on the loop
+            end = partial(_end_reads, session) if read_through else session.close
+            await asyncio.get_running_loop().run_in_executor(_closer, end)
         else:
             session.close()
+
+
+def _end_reads(session: Session) -> None:
+    try:
+        db.end_reads(session)
+    finally:
+        session.close()
 
 
 async def get_resources(request: Request) -> Resources:

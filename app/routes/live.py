@@ -76,6 +76,7 @@ def _tick(
         events = pairs.events_after(session, run.id, run.pair_id, after)
         state = run.state if pairs.follows_live(run) else FOLLOWS_NOTHING
         due_s = pairs.next_due_s(session, run, kept.seats)
+        db.end_reads(session)
         return _Tick(run.id, run.pair_id, state, events, due_s)
 
 

@@ -1,5 +1,5 @@
 """The database connections: PostgreSQL's pool pings only what sat idle, and one-statement
-reads run outside a transaction."""
+reads run outside a transaction or end in a commit."""
 
 from __future__ import annotations
 
@@ -76,5 +76,45 @@ def test_a_read_outside_a_transaction_on_sqlite_reads(tmp_path: Path) -> None:
         with Session(engine) as session:
             db.outside_a_transaction(session)
             assert session.execute(text("SELECT 1")).scalar() == 1
+    finally:
+        engine.dispose()
+
+
+@pytest.mark.postgres
+def test_reads_ended_by_end_reads_leave_the_connections_prepared_statements(pg_url: str) -> None:
+    """psycopg prepares a statement run often on a connection; a ROLLBACK makes it forget them
+    all (DEALLOCATE ALL), a COMMIT does not: end_reads ends a read with one."""
+    engine = db.make_engine(pg_url)
+    prepared = text("SELECT count(*) FROM pg_prepared_statements")
+    often = text("SELECT 1 + 1")
+
+    def read_often(session: Session) -> int:
+        for _ in range(6):  # past psycopg's prepare_threshold (5)
+            session.execute(often)
+        return int(session.execute(prepared).scalar_one())
+
+    try:
+        with Session(engine) as session:
+            assert read_often(session) >= 1
+            db.end_reads(session)
+            assert not session.in_transaction()
+        with Session(engine) as session:  # the same pooled connection
+            assert int(session.execute(prepared).scalar_one()) >= 1
+        with Session(engine) as session:
+            read_often(session)
+        with Session(engine) as session:  # closed in a transaction: rolled back
+            assert int(session.execute(prepared).scalar_one()) == 0
+    finally:
+        engine.dispose()
+
+
+def test_end_reads_on_sqlite_commits(tmp_path: Path) -> None:
+    engine = db.make_engine(f"sqlite:///{tmp_path / 'x.db'}")
+    try:
+        with Session(engine) as session:
+            assert session.execute(text("SELECT 1")).scalar() == 1
+            db.end_reads(session)
+            assert not session.in_transaction()
+            db.end_reads(session)  # nothing to end: nothing happens
     finally:
         engine.dispose()

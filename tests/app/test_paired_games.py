@@ -8,7 +8,8 @@ nothing and get a sentence."""
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from datetime import timedelta
 
 import pytest
@@ -23,6 +24,7 @@ from study_helpers import ADMIN_TOKEN, CHOICE, TRIAL_FORM, enter
 from test_game_study import create_game, describe, refusal, trial_of
 
 from app.models import GameEvent, Pair, Participant, Round, Trial, utcnow
+from app.routes import live
 from app.services.game import pairs
 from app.services.game.live import announcer
 from app.services.participation import runs
@@ -502,3 +504,59 @@ def test_a_page_reflects_every_event_up_to_the_one_it_follows_from(
         run = runs.by_token(session, l_page.rsplit("/", 1)[1])
         news = pairs.events_after(session, run.id, run.pair_id, after)  # what its stream sends
     assert ("message", sent[0]) in [(e.kind, e.seq) for e in news]
+
+
+@contextmanager
+def ends_of_transactions(engine: object) -> Iterator[list[str]]:
+    """The transactions' ends ("commit", "rollback") while the block runs."""
+    ended: list[str] = []
+    listeners = {k: (lambda _conn, k=k: ended.append(k)) for k in ("commit", "rollback")}
+    for kind, listener in listeners.items():
+        event.listen(engine, kind, listener)
+    try:
+        yield ended
+    finally:
+        for kind, listener in listeners.items():
+            event.remove(engine, kind, listener)
+
+
+def test_a_request_that_only_reads_ends_in_a_commit_and_a_refused_move_rolls_back(
+    client: TestClient,
+) -> None:
+    """A picture's GET only reads: its transaction ends in a COMMIT (deps.get_session), as a
+    ROLLBACK would make psycopg forget its prepared statements. A move for a round that is not the player's rolls back."""
+    study = people_study(client)
+    b = other_browser(client)
+    page_a = arrive(client, study["slug"], "A")
+    arrive(b, study["slug"], "B")
+    html = client.get(page_a).text
+    picture = re.search(r'src="(/p/[^"]+/img/[^"]+\.png)"', html)
+    assert picture, html
+    engine = client.app.state.engine  # type: ignore[attr-defined]
+    with ends_of_transactions(engine) as ended:
+        assert client.get(picture.group(1)).status_code == 200
+    assert ended == ["commit"]
+    action = TRIAL_FORM.search(html)
+    assert action
+    with ends_of_transactions(engine) as ended:
+        elsewhere = f"{action.group(1).rsplit('/', 1)[0]}/nope"
+        refused = client.post(elsewhere, data={"message": "the red one"})
+    assert refused.status_code >= 400
+    assert "commit" not in ended, ended
+
+
+def test_a_streams_look_ends_its_reads_in_a_commit_not_a_rollback(client: TestClient) -> None:
+    """A stream looks every few seconds for each open page; its reads end in a COMMIT, because
+    at a ROLLBACK psycopg forgets every statement it has prepared on the connection
+    (db.end_reads)."""
+    study = people_study(client)
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    play_round(client, page_a, b, page_b)
+    engine = client.app.state.engine  # type: ignore[attr-defined]
+    sessions, res = client.app.state.sessions, client.app.state.resources  # type: ignore[attr-defined]
+    with ends_of_transactions(engine) as ended:
+        tick = live._tick(sessions, page_a.rsplit("/", 1)[1], 0, res)
+    moves = [e.kind for e in tick.events if e.kind in ("message", "read", "pick")]
+    assert moves == ["message", "read", "pick"]
+    assert ended and "rollback" not in ended, ended
