@@ -503,6 +503,14 @@ def end_reads(session: Session) -> None:
         session.commit()
 
 
+def only_reads_from_here(session: Session) -> None:
+    """The request's writes are done: end its transaction (end_reads) and read on outside
+    one (outside_a_transaction), which spares a BEGIN and a COMMIT. Only where nothing after
+    writes: a pair's lock (pairs.lock_pair) holds only within a transaction."""
+    end_reads(session)
+    outside_a_transaction(session)
+
+
 def outside_a_transaction(session: Session) -> None:
     """Let ``session``'s reads run without a transaction on PostgreSQL (autocommit): a read
     of one statement then costs one round trip, not three (BEGIN, the statement, and the

@@ -69,14 +69,16 @@ def _tick(
     with sessions() as session:
         run = runs.by_token(session, token)
         if run.study.status == "closed":  # nothing falls due in a closed study
+            db.end_reads(session)
             return _Tick(run.id, run.pair_id, CLOSED, [], None)
         kept = pairs.keep_going(session, run, res, note_life=beat)
+        db.only_reads_from_here(session)
         if kept.changed:
             run = runs.by_token(session, token)
         events = pairs.events_after(session, run.id, run.pair_id, after)
         state = run.state if pairs.follows_live(run) else FOLLOWS_NOTHING
         due_s = pairs.next_due_s(session, run, kept.seats)
-        db.end_reads(session)
+        db.end_reads(session)  # SQLite's (PostgreSQL's read outside one: nothing to end)
         return _Tick(run.id, run.pair_id, state, events, due_s)
 
 

@@ -13,6 +13,7 @@ from fastapi import APIRouter, Form, Request
 from fastapi.responses import RedirectResponse, Response
 from sqlalchemy.orm import Session
 
+from app import db
 from app.config import Settings
 from app.deps import ResourcesDep, SecretsDep, SessionDep, SettingsDep, set_framed_cookie
 from app.models import Participant, Study
@@ -418,6 +419,8 @@ def _play(
         # event, which its stream would otherwise send it as news.
         return _after_post(request, session, runs.by_token(session, p.token), settings)
     if request.headers.get(INLINE) == "inline":
+        if person:  # the round is recorded (committed): its feedback only reads, or notes life
+            db.only_reads_from_here(session)
         return _feedback_page(request, session, p, trial_id)
     return RedirectResponse(f"/p/{p.token}/feedback/{trial_id}", status_code=303)
 

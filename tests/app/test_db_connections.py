@@ -118,3 +118,23 @@ def test_end_reads_on_sqlite_commits(tmp_path: Path) -> None:
             db.end_reads(session)  # nothing to end: nothing happens
     finally:
         engine.dispose()
+
+
+@pytest.mark.postgres
+def test_only_reads_from_here_commits_what_was_written_and_reads_on_outside_a_transaction(
+    pg_url: str,
+) -> None:
+    engine = db.make_engine(pg_url)
+    try:
+        with engine.begin() as conn:
+            conn.execute(text("CREATE TABLE written (x integer)"))
+        with Session(engine) as session:
+            session.execute(text("INSERT INTO written VALUES (1)"))
+            db.only_reads_from_here(session)
+            with engine.connect() as other:  # committed: another connection sees it
+                assert other.execute(text("SELECT count(*) FROM written")).scalar() == 1
+            assert session.execute(text("SELECT count(*) FROM written")).scalar() == 1
+            raw = session.connection().connection.dbapi_connection
+            assert raw is not None and raw.info.transaction_status == TransactionStatus.IDLE
+    finally:
+        engine.dispose()
