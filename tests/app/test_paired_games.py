@@ -524,7 +524,8 @@ def test_a_request_that_only_reads_ends_in_a_commit_and_a_refused_move_rolls_bac
     client: TestClient,
 ) -> None:
     """A picture's GET only reads: its transaction ends in a COMMIT (deps.get_session), as a
-    ROLLBACK would make psycopg forget its prepared statements. A move for a round that is not the player's rolls back."""
+    ROLLBACK would make psycopg forget its prepared statements. A move for a round that is
+    not the player's rolls back."""
     study = people_study(client)
     b = other_browser(client)
     page_a = arrive(client, study["slug"], "A")
