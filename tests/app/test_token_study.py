@@ -177,20 +177,21 @@ def test_showing_a_trial_writes_nothing_and_times_run_from_the_previous_answer(
     study = create_study(client, admin, trials_per_participant=3)
     page = enter(client, study["slug"], participant="timed")
     consent_and_start(client, page)
-    commits: list[object] = []
+    writes: list[str] = []
 
-    def count(connection: object) -> None:
-        commits.append(connection)
+    def count(_conn: object, _cursor: object, statement: str, *_args: object) -> None:
+        if not statement.lstrip().upper().startswith("SELECT"):
+            writes.append(statement)
 
-    event.listen(engine, "commit", count)
+    event.listen(engine, "before_cursor_execute", count)
     try:
         for _ in range(3):
-            before = len(commits)
+            before = len(writes)
             client.get(page)
-            assert len(commits) == before  # a page view commits nothing
+            assert writes[before:] == []  # a page view writes nothing (its reads may commit)
             answer_token_trial(client, page)
     finally:
-        event.remove(engine, "commit", count)
+        event.remove(engine, "before_cursor_execute", count)
     with Session(engine) as session:
         token = page.rsplit("/", 1)[1]
         participant = session.scalars(select(Participant).where(Participant.token == token)).one()
