@@ -69,13 +69,16 @@ def test_a_read_outside_a_transaction_sends_no_begin_and_leaves_the_pool_as_it_w
         engine.dispose()
 
 
-def test_a_read_outside_a_transaction_on_sqlite_reads(tmp_path: Path) -> None:
+def test_a_read_outside_a_transaction_on_sqlite_reads_and_ends_in_a_commit(tmp_path: Path) -> None:
     """SQLite's connections stay as they are (the writer queue and WAL keep their ways)."""
     engine = db.make_engine(f"sqlite:///{tmp_path / 'x.db'}")
     try:
         with Session(engine) as session:
             db.outside_a_transaction(session)
             assert session.execute(text("SELECT 1")).scalar() == 1
+            db.end_reads(session)
+            assert not session.in_transaction()
+            db.end_reads(session)  # nothing to end: nothing happens
     finally:
         engine.dispose()
 
@@ -104,18 +107,6 @@ def test_reads_ended_by_end_reads_leave_the_connections_prepared_statements(pg_u
             read_often(session)
         with Session(engine) as session:  # closed in a transaction: rolled back
             assert int(session.execute(prepared).scalar_one()) == 0
-    finally:
-        engine.dispose()
-
-
-def test_end_reads_on_sqlite_commits(tmp_path: Path) -> None:
-    engine = db.make_engine(f"sqlite:///{tmp_path / 'x.db'}")
-    try:
-        with Session(engine) as session:
-            assert session.execute(text("SELECT 1")).scalar() == 1
-            db.end_reads(session)
-            assert not session.in_transaction()
-            db.end_reads(session)  # nothing to end: nothing happens
     finally:
         engine.dispose()
 
