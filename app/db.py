@@ -506,7 +506,8 @@ def end_reads(session: Session) -> None:
 def only_reads_from_here(session: Session) -> None:
     """The request's writes are done: end its transaction (end_reads) and read on outside
     one (outside_a_transaction), which spares a BEGIN and a COMMIT. Only where nothing after
-    writes: a pair's lock (pairs.lock_pair) holds only within a transaction."""
+    needs a transaction: a lone write (a sign of life) commits by itself, but a pair's lock
+    (pairs.lock_pair) holds only within one."""
     end_reads(session)
     outside_a_transaction(session)
 
