@@ -198,6 +198,44 @@ def test_bad_moves_change_nothing_and_get_a_sentence(client: TestClient) -> None
         assert len(list(session.scalars(select(Round)))) == 2
 
 
+def test_a_pick_whose_partners_seat_is_recorded_already_records_neither(
+    client: TestClient,
+) -> None:
+    """The pick claims both seats' trials in one commit: if the speaker's was recorded first
+    (another request), the pick is refused with a sentence and the listener's stays open."""
+    study = people_study(client, conditions=[{"name": "people", "partner": "human"}])
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    a_speaks = "Tell your partner" in client.get(page_a).text
+    (speaker, s_page), (listener, l_page) = (
+        ((client, page_a), (b, page_b)) if a_speaks else ((b, page_b), (client, page_a))
+    )
+    s_action = TRIAL_FORM.search(speaker.get(s_page).text)
+    assert s_action
+    speaker.post(s_action.group(1), data={"message": "a small dog"})
+    listening = listener.get(l_page).text
+    action = TRIAL_FORM.search(listening)
+    assert action
+    speaker_id = participant(speaker, s_page).id
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        session.execute(
+            update(Trial)
+            .where(Trial.participant_id == speaker_id, Trial.index == 0)
+            .values(submitted_at=utcnow())
+        )
+        session.commit()
+    refused = listener.post(action.group(1), data={"choice": CHOICE.findall(listening)[0]})
+    assert refused.status_code == 409 and "already played" in refused.text
+    listener_id = participant(listener, l_page).id
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        assert list(session.scalars(select(Round))) == []
+        mine = session.scalars(
+            select(Trial).where(Trial.participant_id == listener_id, Trial.index == 0)
+        ).one()
+        assert mine.submitted_at is None and mine.chosen_image is None
+        assert session.scalar(select(func.count()).where(GameEvent.kind == "pick")) == 0
+
+
 def _age(client: TestClient, page: str, **times: timedelta) -> None:
     token = page.rsplit("/", 1)[1]
     values = {name: utcnow() - ago for name, ago in times.items()}

@@ -43,6 +43,7 @@ from sqlalchemy.orm import Session, joinedload
 
 from app.models import Condition, GameEvent, Pair, Participant, Round, Study, Trial, utcnow
 from app.services import design
+from app.services.assets.lru import LruCache
 from app.services.assets.resources import Resources
 from app.services.errors import Conflict, Invalid
 from app.services.game import play as game
@@ -80,6 +81,17 @@ _LOCK_PAIR = update(_PAIRS).where(_PAIRS.c.id == bindparam("pair")).values(id=_P
 _STAMP = bindparam("stamp", type_=_P.c.live_at.type)
 _TOUCH = update(_P).where(_P.c.id == bindparam("participant")).values(live_at=_STAMP)
 _SEAT_IDS = select(_P.c.id).where(_P.c.pair_id == bindparam("pair"))
+_INSERT_EVENT = insert(_E)
+_INSERT_ROUNDS = insert(_R)
+_MESSAGE_OF = select(_E.c.data, _E.c.at, _E.c.participant_id).where(
+    _E.c.pair_id == bindparam("pair"), _E.c.once == bindparam("once")
+)
+_ROUND_TRIALS = select(_T).where(  # a round's two trials: the pick's and its speaker's
+    or_(
+        _T.c.id == bindparam("trial"),
+        and_(_T.c.participant_id == bindparam("speaker"), _T.c.index == bindparam("index")),
+    )
+)
 _MESSAGE_AND_READ = select(_E.c.once, _E.c.data).where(
     _E.c.pair_id == bindparam("pair"), _E.c.once.in_([bindparam("message"), bindparam("read")])
 )
@@ -141,7 +153,7 @@ def log_event(
     """Append one event (not committed). ``once``: a key the pair may log only once
     (IntegrityError on a second)."""
     connection.execute(
-        insert(_E),
+        _INSERT_EVENT,
         {
             "study_id": study_id,
             "pair_id": pair_id,
@@ -254,13 +266,12 @@ class Seats:
         return [self.me.id] + ([self.partner.id] if self.partner is not None else [])
 
 
+# Not ``kind.in_(("away", "back"))``: an IN of literals is an expanding parameter, rendered
+# again at every execution, and seats_of runs on every page and stream tick.
+_PRESENCE_KIND = or_(_E.c.kind == "away", _E.c.kind == "back")
 _PRESENCE = (
     select(_E.c.kind)
-    .where(
-        _E.c.pair_id == _P.c.pair_id,
-        _E.c.participant_id == _P.c.id,
-        _E.c.kind.in_(("away", "back")),
-    )
+    .where(_E.c.pair_id == _P.c.pair_id, _E.c.participant_id == _P.c.id, _PRESENCE_KIND)
     .order_by(_E.c.id.desc())
     .limit(1)
     .correlate(_P)
@@ -640,9 +651,7 @@ def _pick(
     connection = session.connection()
     lock_pair(connection, run.pair_id)  # first: the pick's claims of both trials come after it
     sent = connection.execute(
-        select(_E.c.data, _E.c.at, _E.c.participant_id).where(
-            _E.c.pair_id == run.pair_id, _E.c.once == f"message:{index}"
-        )
+        _MESSAGE_OF, {"pair": run.pair_id, "once": f"message:{index}"}
     ).one_or_none()
     if sent is None or choice is None or choice not in trial.image_keys:
         session.rollback()  # the pair's lock goes at once, not after the error page
@@ -651,12 +660,7 @@ def _pick(
         raise Invalid("choose one of the pictures shown")
     chosen = trial.image_ids[trial.image_keys.index(choice)]
     both = connection.execute(  # the speaker's trial of the round, and this one's shown time
-        select(_T).where(
-            or_(
-                _T.c.id == trial.id,
-                and_(_T.c.participant_id == sent.participant_id, _T.c.index == index),
-            )
-        )
+        _ROUND_TRIALS, {"trial": trial.id, "speaker": sent.participant_id, "index": index}
     ).all()
     partner_trial = next(row for row in both if row.id != trial.id)
     classes = [res.image_class(i) for i in trial.image_ids]
@@ -737,19 +741,10 @@ class _PairedLog:
             {**self.listener_row, **shared, "shown_at": self.shown or now},
             {**speaker_row, **shared, "shown_at": self.speaker_trial.shown_at or self.message_at},
         ]
-        claimed = connection.execute(
-            update(_T)
-            .where(_T.c.id == self.speaker_trial.id, _T.c.submitted_at.is_(None))
-            .values(
-                submitted_at=now,
-                shown_at=func.coalesce(_T.c.shown_at, now),
-                chosen_image=chosen,
-                correct=speaker_row["correct"],
-            )
-        ).rowcount
-        if claimed != 1:
+        right = speaker_row["correct"]
+        if not participants.claim_choice(connection, self.speaker_trial.id, chosen, right, now):
             raise Conflict("this round was already played; reload the page")
-        connection.execute(insert(_R), rows)
+        connection.execute(_INSERT_ROUNDS, rows)
         log_event(
             connection,
             self.run.study.id,
@@ -762,9 +757,7 @@ class _PairedLog:
             data={"choice": chosen, "correct": speaker_row["correct"]},
         )
         if self.index + 1 == len(self.run.trials):  # the last round: both are done
-            connection.execute(
-                update(_P).where(_P.c.id == self.speaker_id).values(state="done", completed_at=now)
-            )
+            participants.finish_participant(connection, self.speaker_id, now)
             connection.execute(
                 update(_PAIRS)
                 .where(_PAIRS.c.id == self.run.pair_id)
@@ -776,9 +769,19 @@ class _PairedLog:
 # --- partners who leave ------------------------------------------------------------------------
 
 
+_PAIRED: LruCache[str, tuple[int, ...]] = LruCache(4096)
+"""Both seats' participant ids by the token of either: a pair's seats never change once it
+is made, and each message would otherwise read them again to announce itself."""
+
+
 def _seats(session: Session, run: Run) -> list[int]:
-    found = session.connection().execute(_SEAT_IDS, {"pair": run.pair_id})
-    return [int(r.id) for r in found]
+    ids = _PAIRED.get(run.token)
+    if ids is None:
+        found = session.connection().execute(_SEAT_IDS, {"pair": run.pair_id})
+        ids = tuple(int(r.id) for r in found)
+        if len(ids) == 2:  # both seated (a pair is always made whole: kept)
+            _PAIRED.put(run.token, ids)
+    return list(ids)
 
 
 def _away_since(live_at: datetime | None) -> datetime:
@@ -797,9 +800,7 @@ def _noted_away(connection: Connection, run: Run, pid: int) -> bool:
     """The pair's log says ``pid`` is away (their latest away/back event is an away)."""
     latest = connection.execute(
         select(_E.c.kind)
-        .where(
-            _E.c.pair_id == run.pair_id, _E.c.kind.in_(("away", "back")), _E.c.participant_id == pid
-        )
+        .where(_E.c.pair_id == run.pair_id, _PRESENCE_KIND, _E.c.participant_id == pid)
         .order_by(_E.c.id.desc())
         .limit(1)
     ).scalar_one_or_none()

@@ -354,7 +354,7 @@ def _finish_trial(
     run.answered[index] = True
     following = current_index(run)
     if following is None:
-        connection.execute(_DONE, {"participant": run.id, "now": now})
+        finish_participant(connection, run.id, now)
         run.state = "done"
     elif run.unshown[following] and log is None:
         # The answer's response shows the next trial at once (a game round's shows its
@@ -362,6 +362,20 @@ def _finish_trial(
         connection.execute(_SHOWN, {"trial": run.trials[following].id, "now": now})
         run.unshown[following] = False
     session.commit()
+
+
+def claim_choice(
+    connection: Connection, trial_id: int, chosen: str, right: bool, now: datetime
+) -> bool:
+    """Record a pick on a trial not answered yet (not committed); False: another request
+    recorded it first. For a game round's other seat, which its partner's pick answers."""
+    params = {"trial": trial_id, "chosen": chosen, "right": right, "now": now}
+    return connection.execute(_CLAIM_CHOICE, params).rowcount == 1
+
+
+def finish_participant(connection: Connection, participant_id: int, now: datetime) -> None:
+    """The participant has done every trial (not committed)."""
+    connection.execute(_DONE, {"participant": participant_id, "now": now})
 
 
 def store_trials(
