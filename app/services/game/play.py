@@ -36,7 +36,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, Select, Table, func, insert, select
+from sqlalchemy import Connection, Select, Table, bindparam, func, insert, select
 from sqlalchemy.orm import Session
 
 from agents import data, language, methods
@@ -494,11 +494,25 @@ def _config(session: Session, run: Run) -> GameSettings:
 # --- feedback -------------------------------------------------------------------------------
 
 
+FEEDBACK_COLUMNS = (
+    "role",
+    "message",
+    "choice",
+    "target_image",
+    "target_class",
+    "correct",
+    "reward",
+    "partner_source",
+)
+"""The columns of a played round that its feedback shows (``Feedback.played``)."""
+
+
 @dataclass(frozen=True)
 class Feedback:
     """What the page after a round shows: what happened, the reward and the score so far."""
 
-    played: Round
+    played: Any
+    """The round's ``FEEDBACK_COLUMNS``, by name (a row of ``_FEEDBACK``)."""
     number: int
     """The round's number, from 1."""
     total: int
@@ -518,6 +532,24 @@ class Feedback:
         return "vehicles" if self.played.target_class in data.VEHICLES else "animals"
 
 
+# A played round as its feedback page shows it, the points of it and every round before
+# (summed by the database: loading each played round would cost more with every round of
+# the game), and the study's settings, in one statement built once: both seats of every
+# round between people read it, and an ORM query of the whole row cost several times more.
+_MINE = _R.c.participant_id == bindparam("participant")
+_SO_FAR = select(func.sum(_R.c.reward)).where(_MINE, _R.c.index <= bindparam("index"))
+_FEEDBACK = (
+    select(
+        *(_R.c[name] for name in FEEDBACK_COLUMNS),
+        _SO_FAR.scalar_subquery().label("points"),
+        select(Study.config).where(Study.id == bindparam("study")).scalar_subquery(),
+    )
+    .where(_MINE, _R.c.index == bindparam("index"))
+    .order_by(_R.c.id)
+    .limit(1)
+)
+
+
 def feedback(session: Session, run: Run, trial_id: str) -> Feedback | None:
     """The feedback on a played round of this participant; None when it is not played yet.
 
@@ -526,19 +558,13 @@ def feedback(session: Session, run: Run, trial_id: str) -> Feedback | None:
     index = next((i for i, t in enumerate(run.trials) if t.public_id == trial_id), None)
     if index is None:
         raise NotFound("that round does not belong to this participant")
-    # This round, and the points of it and every round before (summed by the database:
-    # loading each played round would cost more with every round of the game).
-    mine = Round.participant_id == run.id
-    so_far = select(func.sum(Round.reward)).where(mine, Round.index <= index).scalar_subquery()
-    config = _study_config(run).scalar_subquery()
-    found = session.execute(
-        select(Round, so_far, config).where(mine, Round.index == index).order_by(Round.id).limit(1)
-    ).one_or_none()
-    if found is None:
+    params = {"participant": run.id, "index": index, "study": run.study.id}
+    this = session.connection().execute(_FEEDBACK, params).one_or_none()
+    if this is None:
         return None
-    this, points = found[0], float(found[1])
+    points = float(this.points)
     trial = run.trials[index]
-    settings = game_settings(found[2] or {})  # the study's, in the same statement
+    settings = game_settings(this[-1] or {})  # the study's, in the same statement
     per_point = settings.bonus_per_point
     return Feedback(
         played=this,
