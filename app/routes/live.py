@@ -35,8 +35,10 @@ from app.services.participation import runs
 
 router = APIRouter(tags=["participant"], include_in_schema=False)  # a page's, as theirs are
 
-HEARTBEAT_S = 5.0
-"""How often an open stream renews the participant's sign of life (and sends a comment)."""
+HEARTBEAT_S = 10.0
+"""How often an open stream renews the participant's sign of life (and sends a comment):
+a third of pairs.LIVE_S, and a tick is each open page's largest share of the service's
+work when nothing happens (100 pairs: 20 ticks a second)."""
 LIVE_STATES = ("lobby", "task")
 CLOSED = "study closed"
 """A tick's state when the study has closed: the stream says so and ends."""

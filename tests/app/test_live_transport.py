@@ -207,7 +207,7 @@ def test_the_stream_orders_resumes_and_tells_away_and_back(
     for s in (partner, back):
         s.close()
     print(f"partner's stream across hosts: {[round(x * 1000) for x in latencies]} ms")
-    # Redis carried the move across hosts: streams wake at once (not at their 5 s re-read,
+    # Redis carried the move across hosts: streams wake at once (not at their 10 s re-read,
     # live.IDLE_S). Not a speed check: bench/paired_games.py measures the latency targets.
     assert max(latencies) < IDLE_S / 2, latencies
 
@@ -396,7 +396,7 @@ def test_a_study_closed_mid_game_ends_the_streams_and_records_nothing(
         timeout=10,
     )
     assert closing.status_code == 200, closing.text
-    note = stream.until("closed", timeout=10)[-1]  # at the stream's next tick (5 s at most)
+    note = stream.until("closed", timeout=HEARTBEAT_S + 5)[-1]  # at the stream's next tick
     assert note.kind == "closed" and note.seq is None and stream.ended.wait(5)
     refused = speaker.post(action.group(1), data={"message": MESSAGE})
     assert refused.status_code == 409 and "closed" in refused.text

@@ -23,7 +23,7 @@ log = logging.getLogger(__name__)
 CHANNEL = "protocomm:live"
 POLL_S = 1.0
 """How often a stream re-reads the database when announcements cannot cross workers."""
-IDLE_S = 5.0
+IDLE_S = 10.0
 """How often a stream re-reads it anyway while Redis carries the announcements."""
 RETRY_S = 2.0
 
