@@ -311,9 +311,10 @@ def create_study(base: str, name: str, rounds: int, max_wait: int, grace: int) -
 
 
 class People:
-    """Simulated people on the servers, alternating; one cookie jar each."""
+    """Simulated people on the servers in turn, each server as often as its weight (as a
+    weighted load balancer spreads them); one cookie jar each."""
 
-    def __init__(self, urls: list[str]) -> None:
+    def __init__(self, urls: list[str], weights: list[int] | None = None) -> None:
         # Idle connections are dropped before the server's keep-alive timeout (5 s), else a
         # request can go out on a connection the server is closing (httpx.ReadError).
         limits = httpx.Limits(
@@ -321,10 +322,11 @@ class People:
         )
         self.transports = [httpx.AsyncHTTPTransport(limits=limits) for _ in urls]
         self.urls = urls
+        self.turns = [i for i, w in enumerate(weights or [1] * len(urls)) for _ in range(w)]
         self.count = 0
 
     def new(self, name: str) -> Person:
-        i = self.count % len(self.urls)
+        i = self.turns[self.count % len(self.turns)]
         self.count += 1
         client = httpx.AsyncClient(base_url=self.urls[i], transport=self.transports[i], timeout=60)
         return Person(name, client)
@@ -561,7 +563,11 @@ async def run(args: argparse.Namespace, url: str, folder: Path, dirs: tuple[Path
         for s in (a, b):
             live = httpx.get(f"{s.url}/health").json().get("live")
             print(f"server {s.url}: {s.workers} worker(s), live {live}")
-        people = People([a.url, b.url])
+        # "workers": each worker process as many people (a balancer weighted by workers);
+        # "hosts": each server as many, so the one-worker server serves half of everyone.
+        weights = [a.workers, b.workers] if args.spread == "workers" else [1, 1]
+        print(f"people spread by {args.spread}: {weights[0]} to {weights[1]}")
+        people = People([a.url, b.url], weights)
         lone = create_study(a.url, "bench lone pair", args.rounds, args.max_wait, args.grace)
         crowd = create_study(a.url, "bench burst", args.rounds, args.max_wait, args.grace)
         drop = create_study(a.url, "bench dropouts", args.rounds, args.max_wait, args.grace)
@@ -660,6 +666,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--max-wait", type=int, default=15, help="the studies' max_wait_s")
     parser.add_argument("--grace", type=int, default=10, help="the studies' grace_s")
     parser.add_argument("--dropouts", type=int, default=5, help="pairs of each dropout kind")
+    parser.add_argument(
+        "--spread",
+        choices=("workers", "hosts"),
+        default="workers",
+        help="people per server: in proportion to its workers, or the same on each",
+    )
     args = parser.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")
     print(f"{load()} on {os.cpu_count()} cores at start")
