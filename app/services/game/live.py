@@ -36,6 +36,7 @@ class Announcer:
         self._loop: asyncio.AbstractEventLoop | None = None
         self._redis: aioredis.Redis | None = None
         self._task: asyncio.Task[None] | None = None
+        self._publishing: set[asyncio.Future[None]] = set()
         self.state = "local"
         """"local" (no Redis configured: streams poll), "redis", or "redis unavailable"."""
 
@@ -85,13 +86,18 @@ class Announcer:
         wanted = [int(i) for i in ids]
         if not wanted or self._loop is None:
             return
-        try:
-            self._loop.call_soon_threadsafe(self._wake, wanted)
-            if self._redis is not None and self.state == "redis":
-                payload = ",".join(map(str, wanted))
-                asyncio.run_coroutine_threadsafe(self._publish(payload), self._loop)
+        try:  # one hand-over to the loop, not two: each wakes it from another thread
+            self._loop.call_soon_threadsafe(self._announced, wanted)
         except RuntimeError:  # the loop has closed: the worker is stopping
             return
+
+    def _announced(self, ids: list[int]) -> None:
+        """In the loop: wake this worker's streams, and publish to the others."""
+        self._wake(ids)
+        if self._redis is not None and self.state == "redis":
+            task = asyncio.ensure_future(self._publish(",".join(map(str, ids))))
+            self._publishing.add(task)  # held until done: the loop keeps only a weak reference
+            task.add_done_callback(self._publishing.discard)
 
     async def _publish(self, payload: str) -> None:
         assert self._redis is not None
