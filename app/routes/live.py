@@ -132,16 +132,21 @@ async def events(
         try:
             yield "retry: 1000\n\n"
             while True:
+                # What a pass has to send goes out in one write: each is a send through
+                # the middleware and a system call.
+                chunk = []
                 for event in tick.events:
                     last = event.seq
                     data = json.dumps({"seq": event.seq, "kind": event.kind, "round": event.round})
-                    yield f"id: {event.seq}\nevent: game\ndata: {data}\n\n"
+                    chunk.append(f"id: {event.seq}\nevent: game\ndata: {data}\n\n")
                 if tick.state == CLOSED:  # no id: not an event of the game's log
                     data = json.dumps({"seq": None, "kind": "closed", "round": None})
-                    yield f"event: game\ndata: {data}\n\n"
+                    chunk.append(f"event: game\ndata: {data}\n\n")
                 if tick.state not in LIVE_STATES:
+                    if chunk:
+                        yield "".join(chunk)
                     return  # finished: the page follows its last event and needs no more
-                yield ": beat\n\n"
+                yield "".join(chunk) + ": beat\n\n"
                 wait_s = min(announcer.wait_s, HEARTBEAT_S)
                 if tick.due_s is not None:  # a little after it, so that it is due
                     wait_s = min(wait_s, tick.due_s + DUE_MARGIN_S)
