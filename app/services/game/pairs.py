@@ -754,7 +754,7 @@ class _PairedLog:
             participant_id=self.run.id,
             round_index=self.index,
             once=f"pick:{self.index}",
-            data={"choice": chosen, "correct": speaker_row["correct"]},
+            data={"choice": chosen, "correct": right},
         )
         if self.index + 1 == len(self.run.trials):  # the last round: both are done
             participants.finish_participant(connection, self.speaker_id, now)

@@ -36,7 +36,7 @@ from datetime import datetime
 from typing import Any
 
 import numpy as np
-from sqlalchemy import Connection, Select, Table, bindparam, func, insert, select
+from sqlalchemy import Connection, Table, bindparam, func, insert, select
 from sqlalchemy.orm import Session
 
 from agents import data, language, methods
@@ -482,13 +482,12 @@ class _RoundLog:
         self.written = True
 
 
-def _study_config(run: Run) -> Select[tuple[Any]]:
-    """The statement that reads ``run``'s study settings (alone, or inside another)."""
-    return select(Study.config).where(Study.id == run.study.id)
+_STUDY_CONFIG = select(Study.config).where(Study.id == bindparam("study"))
+"""A study's settings (alone, or inside another statement: the feedback's)."""
 
 
 def _config(session: Session, run: Run) -> GameSettings:
-    return game_settings(session.scalar(_study_config(run)) or {})
+    return game_settings(session.scalar(_STUDY_CONFIG, {"study": run.study.id}) or {})
 
 
 # --- feedback -------------------------------------------------------------------------------
@@ -542,7 +541,7 @@ _FEEDBACK = (
     select(
         *(_R.c[name] for name in FEEDBACK_COLUMNS),
         _SO_FAR.scalar_subquery().label("points"),
-        select(Study.config).where(Study.id == bindparam("study")).scalar_subquery(),
+        _STUDY_CONFIG.scalar_subquery().label("config"),
     )
     .where(_MINE, _R.c.index == bindparam("index"))
     .order_by(_R.c.id)
@@ -564,7 +563,7 @@ def feedback(session: Session, run: Run, trial_id: str) -> Feedback | None:
         return None
     points = float(this.points)
     trial = run.trials[index]
-    settings = game_settings(this[-1] or {})  # the study's, in the same statement
+    settings = game_settings(this.config or {})  # the study's, in the same statement
     per_point = settings.bonus_per_point
     return Feedback(
         played=this,
