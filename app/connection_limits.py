@@ -33,7 +33,7 @@ from uvicorn.protocols.http.httptools_impl import (
 )
 
 from app.config import Settings
-from app.middleware import ASGIApp, Receive, Scope, Send, send_json
+from app.middleware import MAX_BODY_BYTES, ASGIApp, Receive, Scope, Send, send_json
 
 log = logging.getLogger(__name__)
 
@@ -69,7 +69,14 @@ class ConnectionLimits:
     def uvicorn_kwargs(self) -> dict[str, Any]:
         """The ``uvicorn.Config`` arguments that apply these limits."""
         protocol = type("LimitedHttpProtocol", (LimitedHttpProtocol,), {"limits": self})
-        return {"http": protocol, "timeout_keep_alive": self.keep_alive_timeout_s}
+        return {
+            "http": protocol,
+            "timeout_keep_alive": self.keep_alive_timeout_s,
+            # A live page's socket (app.routes.live): its frames as large as a request's
+            # body may be, and not compressed, as no page over HTTP is.
+            "ws_max_size": MAX_BODY_BYTES,
+            "ws_per_message_deflate": False,
+        }
 
 
 def _json_error(status: int, detail: str, extra: list[tuple[bytes, bytes]]) -> bytes:

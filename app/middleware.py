@@ -9,7 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
-from collections.abc import Awaitable, Callable, MutableMapping
+from collections.abc import Awaitable, Callable, Mapping, MutableMapping
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -19,6 +19,7 @@ from sqlalchemy.exc import DataError, InterfaceError, OperationalError
 from uvicorn.middleware.proxy_headers import ProxyHeadersMiddleware
 
 from app.services.auth import COOKIE
+from app.services.errors import ServiceError
 
 log = logging.getLogger(__name__)
 
@@ -137,6 +138,21 @@ def _origin_of(value: str) -> str:
     return f"{parts.scheme}://{parts.netloc}".lower() if parts.netloc else ""
 
 
+def cross_site(headers: Mapping[str, str]) -> bool:
+    """A browser's request from another site's page (by its standard headers; a request
+    with none of them is not from a browser, and carries no victim's cookie)."""
+    if headers.get("sec-fetch-site", "") in ("cross-site", "same-site"):
+        return True
+    host = headers.get("x-forwarded-host") or headers.get("host", "")
+    claimed = headers.get("origin") or headers.get("referer") or ""
+    if not claimed:
+        return False
+    if claimed == "null":  # sandboxed frames and privacy redirects: never our own pages
+        return True
+    origin = _origin_of(claimed)
+    return not origin or origin.split("://", 1)[1] != host.lower()
+
+
 class CrossSiteGuard:
     """Refuse (403) cross-site form posts to the experimenters' pages (CSRF).
 
@@ -155,7 +171,7 @@ class CrossSiteGuard:
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] == "http" and scope["method"] in UNSAFE and self._guarded(scope):
             headers = {k.decode("latin-1"): v.decode("latin-1") for k, v in scope["headers"]}
-            if self._cross_site(headers):
+            if cross_site(headers):
                 await _send_detail(send, 403, "cross-site request refused (CSRF protection)", [])
                 return
         await self.app(scope, receive, send)
@@ -169,19 +185,6 @@ class CrossSiteGuard:
         # first (app.deps.authenticate), and a page's script can add any bearer header.
         cookie = dict(scope["headers"]).get(b"cookie", b"").decode("latin-1")
         return path.startswith("/api/") and f"{COOKIE}=" in cookie
-
-    @staticmethod
-    def _cross_site(headers: dict[str, str]) -> bool:
-        if headers.get("sec-fetch-site", "") in ("cross-site", "same-site"):
-            return True
-        host = headers.get("x-forwarded-host") or headers.get("host", "")
-        claimed = headers.get("origin") or headers.get("referer") or ""
-        if not claimed:
-            return False
-        if claimed == "null":  # sandboxed frames and privacy redirects: never our own pages
-            return True
-        origin = _origin_of(claimed)
-        return not origin or origin.split("://", 1)[1] != host.lower()
 
 
 class ForwardedHeaders:
@@ -275,6 +278,11 @@ def _error(
     return request.app.state.templates.TemplateResponse(
         request=request, name=name, context=context, status_code=status, headers=headers
     )
+
+
+ANSWERED_ERRORS = (ServiceError, OperationalError, InterfaceError, DataError)
+"""The errors the app answers with a page of their own (a user's mistake, the database
+away, a value it cannot store); any other is a bug (500)."""
 
 
 def install(app: FastAPI) -> None:

@@ -2,33 +2,36 @@
 
 It starts ``protocomm serve --workers W`` and a second ``protocomm serve`` on another port
 (loopback), both on one fresh PostgreSQL database and one Redis (``PROTOCOMM_REDIS_URL``),
-and plays ``partner: human`` game studies with simulated people over HTTP (asyncio; httpx
-for entering, one cookie jar per person, and the event stream, read as a browser's
-EventSource does; the play phase's pages and moves on the lean client of bench/http1.py,
-whose CPU per request is a fraction of httpx's). Each person is served by one of the two
-servers (alternating), so most pairs span them.
+and plays ``partner: human`` game studies with simulated people (asyncio; httpx for
+entering, one cookie jar per person). ``--transport socket`` (the default, as pages with
+JavaScript do): each person's live link is the page's WebSocket, over which it also asks
+for the play phase's pages and posts its moves. ``--transport sse`` (as where no socket
+opens): the event stream, read as a browser's EventSource does, and the pages and moves
+over HTTP on the lean client of bench/http1.py, whose CPU per request is a fraction of
+httpx's. People are spread over the two servers by ``--spread``, so most pairs span them.
 
 1. **Lone pair**: one pair plays ``--rounds`` rounds alone: the round duration to compare.
 2. **Arrival burst, then play**: ``--participants`` people (plus ``--odd`` more, who find
    nobody) arrive within ``--arrive-s`` seconds; each enters, consents, starts and opens
-   its event stream in the lobby. From the database: people paired twice, pairs without
+   its live link in the lobby. From the database: people paired twice, pairs without
    two players, the longest time two or more live people of the group waited at once
    (target <= 1 s), and the longest wait (everyone paired or released by ``max_wait_s`` +
    5 s). Then the pairs play their ``--rounds`` rounds at once, with the requests the
    pages' script makes (``play_pair``), each player pausing 0.5-1.5 s (uniform) before
-   each action: from the moment a message or pick is posted to
-   the moment the partner's event stream delivers it (targets p95 < 150 ms, p99 < 500 ms);
+   each action: from the moment a message or pick is posted to the moment the partner's
+   live link delivers it (targets p95 < 150 ms, p99 < 500 ms);
    round duration against the lone pair's, with the pauses (the same distribution, not the
    same draws) taken out: ``(mean pause + overhead under load) / (mean pause + lone
    overhead)``; the event log and the rounds against what was acknowledged.
 3. **Dropouts** (``grace_s`` = ``--grace``): in ``--dropouts`` pairs a player closes its
-   stream and stops; the time until the partner's stream says ``away`` (target <= grace_s
-   + 2 s) and then ``gone``. In as many pairs a player closes its stream, stays away past
+   live link and stops; the time until the partner's link says ``away`` (target <= grace_s
+   + 2 s) and then ``gone``. In as many pairs a player closes its link, stays away past
    the lapse (the partner sees ``away``) and comes back within the grace period: the time
    from reopening until its page and stream show the current state (target <= 2 s).
 
     .venv/bin/python bench/paired_games.py [--participants 200] [--odd 1] [--rounds 20] \\
-        [--workers 2] [--arrive-s 10] [--max-wait 15] [--grace 10] [--dropouts 5]
+        [--workers 2] [--arrive-s 10] [--max-wait 15] [--grace 10] [--dropouts 5] \\
+        [--spread workers|hosts] [--transport socket|sse]
 
 Pictures are not what this measures: unless ``PROTOCOMM_DATA_DIR`` holds CIFAR-10, a tiny
 synthetic image set (10 pictures per class) and its features are written to a temporary
@@ -51,11 +54,14 @@ import time
 from collections import defaultdict
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import httpx
 import numpy as np
 from sqlalchemy import create_engine, select
 from sqlalchemy.orm import Session
+from websockets.asyncio.client import ClientConnection, connect
+from websockets.exceptions import WebSocketException
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests" / "app"))
@@ -85,10 +91,12 @@ PAUSE = (0.5, 1.5)
 
 @dataclass
 class Person:
-    """A simulated person: one cookie jar, one page, one event stream."""
+    """A simulated person: one cookie jar, one page, one live link (``transport``: the
+    page's WebSocket, over which it also asks for its pages, or its event stream)."""
 
     name: str
     client: httpx.AsyncClient
+    transport: str = "socket"
     page: str = ""
     seen: dict[tuple[str, int | None], float] = field(default_factory=dict)
     """(kind, round) -> when the stream delivered it (perf_counter)."""
@@ -99,9 +107,35 @@ class Person:
     failures: int = 0
     lean: Connection | None = None
     cookie: str = ""
+    socket: ClientConnection | None = None
+    asks: int = 0
+    answers: dict[int, asyncio.Future[dict[str, Any]]] = field(default_factory=dict)
 
     async def fetch(
         self, method: str, path: str, data: dict[str, str] | None = None, inline: bool = False
+    ) -> Reply:
+        """A page of the play phase, as static/study.js asks for it: over the live socket
+        where one is open (an answer that says "over HTTP" goes there), else over HTTP."""
+        if self.socket is not None and path.startswith(self.page):
+            answer = await self._ask(path, data if method == "POST" else None)
+            if answer.get("status") is not None:
+                return Reply(answer["status"], {}, answer["html"].encode())
+        return await self._http(method, path, data, inline)
+
+    async def _ask(self, path: str, form: dict[str, str] | None) -> dict[str, Any]:
+        assert self.socket is not None
+        self.asks += 1
+        answer = self.answers[self.asks] = asyncio.get_running_loop().create_future()
+        try:
+            await self.socket.send(json.dumps({"ask": self.asks, "path": path, "form": form}))
+            return await asyncio.wait_for(answer, 30)
+        except (TimeoutError, WebSocketException):
+            return {"status": None}
+        finally:
+            self.answers.pop(self.asks, None)
+
+    async def _http(
+        self, method: str, path: str, data: dict[str, str] | None, inline: bool
     ) -> Reply:
         """A request of the play phase on the lean client (bench/http1.py), with the cookies
         the person got on entering: httpx's own CPU per request would be taken from the
@@ -128,7 +162,8 @@ class Person:
         return started.text
 
     def open_stream(self) -> None:
-        self.stream = asyncio.create_task(self._follow())
+        follow = self._follow_socket if self.transport == "socket" else self._follow
+        self.stream = asyncio.create_task(follow())
 
     async def close_stream(self) -> None:
         if self.stream is not None:
@@ -160,6 +195,42 @@ class Person:
             except (httpx.HTTPError, OSError):
                 self.failures += 1
                 await asyncio.sleep(1.0)
+
+    async def _follow_socket(self) -> None:
+        """The page's socket: its events, and the answers to its asks; opened again after
+        the last event received when it drops, until the server closes it (finished)."""
+        cookie = "; ".join(f"{c.name}={c.value}" for c in self.client.cookies.jar)
+        base = str(self.client.base_url).replace("http", "ws", 1).rstrip("/")
+        while True:
+            try:
+                url = f"{base}{self.page}/events?after={self.last_seq}"
+                headers = {"cookie": cookie}
+                async with connect(url, additional_headers=headers, compression=None) as ws:
+                    self.socket, self.stream_opened = ws, time.perf_counter()
+                    async for text in ws:
+                        self._frame(json.loads(text))
+                    if ws.close_code == 1000:
+                        return  # the server ended it: finished
+            except (OSError, WebSocketException):
+                self.failures += 1
+            finally:
+                self.socket = None
+                for waiting in self.answers.values():  # asked over HTTP instead
+                    if not waiting.done():
+                        waiting.set_result({"status": None})
+            await asyncio.sleep(1.0)
+
+    def _frame(self, frame: dict[str, Any]) -> None:
+        if "answer" in frame:
+            waiting = self.answers.get(frame["answer"])
+            if waiting is not None and not waiting.done():
+                waiting.set_result(frame)
+            return
+        for event in frame["events"]:
+            self.seen.setdefault((event["kind"], event["round"]), time.perf_counter())
+            if event["seq"] is not None:
+                self.last_seq = max(self.last_seq, event["seq"])
+        self.changed.set()
 
     async def wait_for(self, kind: str, rnd: int | None, timeout: float) -> float | None:
         """When the stream delivered (kind, round), waiting at most ``timeout`` s."""
@@ -199,18 +270,20 @@ GO = re.compile(r'data-go="([^"]+)"')
 async def play_pair(
     a: Person, b: Person, rounds: int, rng: np.random.Generator, st: PlayStats, stop: int = -1
 ) -> None:
-    """Both players' rounds, with the requests static/study.js makes (one event stream per
-    person for the whole game; answers posted inline; Next shown in place): the speaker
-    posts the message (the answer is its waiting page, on which the listener's reading
-    shows in place) and fetches the feedback when the pick comes; the listener fetches its page
-    when the message comes and posts the pick (the answer is the feedback); both then ask
-    for the next round. ``stop``: return at that round."""
+    """Both players' rounds, with the asks static/study.js makes (one live link per person
+    for the whole game; answers posted inline; Next shown in place): the speaker posts the
+    message (the answer is its waiting page, on which the listener's reading shows in place)
+    and asks for the feedback when the pick comes; the listener asks for its page when the
+    message comes and posts the pick (the answer is the feedback); both then ask for the
+    next round, each at once (two browsers). ``stop``: return at that round."""
     last_pick: float | None = None
     last_pause = 0.0
     for r in range(rounds):
         if r == stop:
             return
-        html_a, html_b = (await a.fetch("GET", a.page)).text, (await b.fetch("GET", b.page)).text
+        # Each player's Next (or first page): two browsers, so both at once.
+        shown_a, shown_b = await asyncio.gather(a.fetch("GET", a.page), b.fetch("GET", b.page))
+        html_a, html_b = shown_a.text, shown_b.text
         if "Tell your partner" in html_a:
             (s, s_html), (listener, _) = (a, html_a), (b, html_b)
         elif "Tell your partner" in html_b:
@@ -314,7 +387,9 @@ class People:
     """Simulated people on the servers in turn, each server as often as its weight (as a
     weighted load balancer spreads them); one cookie jar each."""
 
-    def __init__(self, urls: list[str], weights: list[int] | None = None) -> None:
+    def __init__(
+        self, urls: list[str], weights: list[int] | None = None, transport: str = "socket"
+    ) -> None:
         # Idle connections are dropped before the server's keep-alive timeout (5 s), else a
         # request can go out on a connection the server is closing (httpx.ReadError).
         limits = httpx.Limits(
@@ -324,12 +399,13 @@ class People:
         self.urls = urls
         self.turns = [i for i, w in enumerate(weights or [1] * len(urls)) for _ in range(w)]
         self.count = 0
+        self.transport = transport
 
     def new(self, name: str) -> Person:
         i = self.turns[self.count % len(self.turns)]
         self.count += 1
         client = httpx.AsyncClient(base_url=self.urls[i], transport=self.transports[i], timeout=60)
-        return Person(name, client)
+        return Person(name, client, self.transport)
 
     async def close(self) -> None:
         for t in self.transports:
@@ -567,7 +643,8 @@ async def run(args: argparse.Namespace, url: str, folder: Path, dirs: tuple[Path
         # "hosts": each server as many, so the one-worker server serves half of everyone.
         weights = [a.workers, b.workers] if args.spread == "workers" else [1, 1]
         print(f"people spread by {args.spread}: {weights[0]} to {weights[1]}")
-        people = People([a.url, b.url], weights)
+        print(f"pages follow and ask over: {args.transport}")
+        people = People([a.url, b.url], weights, args.transport)
         lone = create_study(a.url, "bench lone pair", args.rounds, args.max_wait, args.grace)
         crowd = create_study(a.url, "bench burst", args.rounds, args.max_wait, args.grace)
         drop = create_study(a.url, "bench dropouts", args.rounds, args.max_wait, args.grace)
@@ -671,6 +748,13 @@ def main(argv: list[str] | None = None) -> int:
         choices=("workers", "hosts"),
         default="workers",
         help="people per server: in proportion to its workers, or the same on each",
+    )
+    parser.add_argument(
+        "--transport",
+        choices=("socket", "sse"),
+        default="socket",
+        help="as pages with JavaScript: the WebSocket (pages asked over it), or, as without "
+        "WebSocket, the event stream (pages over HTTP)",
     )
     args = parser.parse_args(argv)
     os.environ.setdefault("HF_HUB_OFFLINE", "1")

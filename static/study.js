@@ -123,11 +123,21 @@ function show(page, { newEntry, address }) {
   focusPage(main);
 }
 
-async function fetchPage(url, init) {
+// The page at `url` (with `body`, URLSearchParams: the answer posted there): { page, ok }.
+// Over the live socket where one is open, else (or where the socket says so) over HTTP.
+async function fetchPage(url, body) {
+  const asked = await askSocket(url, body);
+  if (asked) return asked;
+  const init = body ? { method: "POST", body, headers: { "X-Next-Page": "inline" } } : {};
   const response = await fetch(url, { credentials: "same-origin", cache: "no-store", ...init });
-  const page = new DOMParser().parseFromString(await response.text(), "text/html");
-  if (!page.querySelector("main")) throw new Error(`no page in the answer (HTTP ${response.status})`);
+  const page = pageOf(await response.text());
+  if (!page) throw new Error(`no page in the answer (HTTP ${response.status})`);
   return { page, ok: response.ok };
+}
+
+function pageOf(html) {
+  const page = new DOMParser().parseFromString(html, "text/html");
+  return page.querySelector("main") ? page : null;
 }
 
 // Back (or Forward) to one of this study's entries, or a page restored from the browser's
@@ -149,24 +159,36 @@ async function showCurrent() {
 // notice (and as the participant's sign of life): its Next button moves on. A "read" on
 // the speaker's waiting page shows its data-read texts in place, and moves no page on.
 //
-// One stream per document: the pages shown in place (an answer's, an event's, Next's) keep
-// following it, so moving on costs no reconnect (each would cost the server a full look at
-// presence, the partner and the deadlines, and a closed stream counts towards "away"). The
-// browser's EventSource reconnects by itself after a network error and resumes after the
-// last event it received (Last-Event-ID). A page knows the last event it reflects (its
+// One live link per document: the pages shown in place (an answer's, an event's, Next's)
+// keep following it, so moving on costs no reconnect (each would cost the server a full look
+// at presence, the partner and the deadlines, and a closed link counts towards "away").
+// The link is a WebSocket to the stream's address where one opens, else an EventSource.
+// Over the socket the page also asks for the pages it shows (the answer's, an event's,
+// Next's): one frame each way instead of a request; an ask the server answers "over HTTP"
+// (an error, a page of another kind), or does not answer in time, is made over HTTP.
+// A dropped socket is opened again after a second, from the last event it received, as
+// EventSource does by itself (Last-Event-ID). A page knows the last event it reflects (its
 // stream address's after=N, read with the state it shows): events up to it change nothing
 // on it; one after it that the page shows already costs a second look, never a missed one.
 // While the next page is on its way (the participant's own move, or a page an event asked
 // for), events wait and are handled once it shows: the move's own event is then one the
 // page reflects.
-let stream = null;
-let streamPath = "";
+const ASK_TIMEOUT_MS = 10000;
+const RECONNECT_MS = 1000;
+const CLOSE_DONE = 1000; // the server has nothing more to follow
+let liveLink = null; // { path, prefix, socket | source }: the live link open
+let socketsOpen = false; // a socket has opened in this document
+let socketsFail = false; // the first never did: this document uses EventSource
+let lastSeq = 0; // the last event the link received
 let following = null; // { main, live, after }: the page shown; null while the next one comes
 let held = []; // events received while no page followed
+let asks = 0;
+const asked = new Map(); // ask number -> its answer's resolve
 
 function stopFollowing() {
-  if (stream) stream.close();
-  stream = null;
+  const old = liveLink;
+  liveLink = null; // first: the closing link's events and close are no longer this page's
+  if (old) (old.socket || old.source).close();
   following = null;
   held = [];
 }
@@ -175,21 +197,90 @@ function holdEvents() {
   following = null;
 }
 
+function receive(from, event) {
+  if (from !== liveLink) return; // a link this page no longer follows
+  if (event.seq !== null) lastSeq = Math.max(lastSeq, event.seq);
+  if (following) react(event);
+  else held.push(event);
+}
+
+function openSocket(path) {
+  const address = new URL(`${path}?after=${lastSeq}`, location.href);
+  address.protocol = address.protocol === "https:" ? "wss:" : "ws:";
+  const socket = new WebSocket(address.href);
+  const mine = { path, prefix: path.replace(/\/events$/, ""), socket, opened: false };
+  liveLink = mine;
+  socket.addEventListener("open", () => {
+    mine.opened = socketsOpen = true;
+  });
+  socket.addEventListener("message", (message) => {
+    const frame = JSON.parse(message.data);
+    if ("answer" in frame) return answered(frame);
+    for (const event of frame.events || []) receive(mine, event);
+  });
+  socket.addEventListener("close", (closing) => {
+    for (const [number, resolve] of asked) if (resolve.socket === socket) answered({ answer: number, status: null });
+    if (liveLink !== mine) return;
+    if (!socketsOpen) {
+      socketsFail = true; // no socket this way (a proxy, a policy): the event stream instead
+      openSource(path);
+    } else if (closing.code === CLOSE_DONE) {
+      liveLink = null; // a next page that is live opens one again
+    } else {
+      setTimeout(() => { if (liveLink === mine) openSocket(path); }, RECONNECT_MS);
+    }
+  });
+}
+
+function openSource(path) {
+  const source = new EventSource(new URL(`${path}?after=${lastSeq}`, location.href).href);
+  const mine = { path, source };
+  liveLink = mine;
+  source.addEventListener("game", (message) => receive(mine, JSON.parse(message.data)));
+  source.addEventListener("error", () => {
+    if (source.readyState === EventSource.CLOSED && liveLink === mine) liveLink = null;
+  });
+}
+
+// The page at `url` (`body`: an answer posted there) over the open socket: { page, ok }, or
+// null where it is to come over HTTP (no socket, another address, the server says so).
+function askSocket(url, body) {
+  const socket = liveLink && liveLink.socket;
+  const address = new URL(url, location.href);
+  const ours = address.origin === location.origin && !address.search
+    && (address.pathname === liveLink?.prefix || address.pathname.startsWith(`${liveLink?.prefix}/`));
+  const form = body ? Object.fromEntries(body) : null;
+  const plain = !body || [...body.keys()].length === Object.keys(form).length; // no name twice
+  if (!socket || socket.readyState !== WebSocket.OPEN || !ours || !plain) return Promise.resolve(null);
+  const number = ++asks;
+  return new Promise((resolve) => {
+    const timer = setTimeout(() => answered({ answer: number, status: null }), ASK_TIMEOUT_MS);
+    const done = (frame) => {
+      clearTimeout(timer);
+      const page = frame.status === null ? null : pageOf(frame.html);
+      resolve(page ? { page, ok: frame.status < 300 } : null);
+    };
+    done.socket = socket;
+    asked.set(number, done);
+    socket.send(JSON.stringify({ ask: number, path: address.pathname, form }));
+  });
+}
+
+function answered(frame) {
+  const done = asked.get(frame.answer);
+  asked.delete(frame.answer);
+  if (done) done(frame);
+}
+
 function followLive(main) {
   const live = main.querySelector("[data-live]");
-  if (!live || !window.EventSource) return stopFollowing();
+  if (!live || !(window.WebSocket || window.EventSource)) return stopFollowing();
   const url = new URL(live.dataset.live, location.href);
-  if (!stream || stream.readyState === EventSource.CLOSED || url.pathname !== streamPath) {
+  if (!liveLink || url.pathname !== liveLink.path) {
     stopFollowing();
-    const source = new EventSource(url.href);
-    source.addEventListener("game", (message) => {
-      if (source !== stream) return; // a stream this page no longer follows
-      const event = JSON.parse(message.data);
-      if (following) react(event);
-      else held.push(event);
-    });
-    stream = source;
-    streamPath = url.pathname;
+    lastSeq = Number(url.searchParams.get("after") || 0);
+    if (window.WebSocket && !socketsFail) openSocket(url.pathname);
+    else openSource(url.pathname);
   }
   const countdown = main.querySelector("#countdown");
   if (countdown) tick(countdown);
@@ -248,11 +339,8 @@ document.addEventListener("submit", async (event) => {
   form.dataset.sending = "yes";
   holdEvents(); // the page that answers follows the game from after this move
   try {
-    const { page, ok } = await fetchPage(form.action, {
-      method: "POST",
-      body: new URLSearchParams(new FormData(form, event.submitter)),
-      headers: { "X-Next-Page": "inline" },
-    });
+    const body = new URLSearchParams(new FormData(form, event.submitter));
+    const { page, ok } = await fetchPage(form.action, body);
     show(page, { newEntry: ok }); // a refused answer (422) shows the same trial again
   } catch (error) {
     // Network trouble or a non-page answer (503 while the database restarts): post the

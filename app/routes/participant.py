@@ -37,6 +37,16 @@ router = APIRouter(tags=["participant"], include_in_schema=False)
 NO_STORE = {"Cache-Control": "no-store"}
 INLINE = "x-next-page"
 """Header set by static/study.js: answer a form post with the next page itself, not a redirect."""
+CHOICE_MAX_CHARS = 64
+TEXT_MAX_CHARS = 2000
+ANSWER_FIELDS = {
+    "choice": CHOICE_MAX_CHARS,
+    "label_1": TEXT_MAX_CHARS,
+    "label_2": TEXT_MAX_CHARS,
+    "label_3": TEXT_MAX_CHARS,
+    "message": TEXT_MAX_CHARS,
+}
+"""An answer's form fields and their longest values (longer: 422)."""
 
 
 def _page(request: Request, name: str, context: dict[str, Any], status: int = 200) -> Response:
@@ -363,11 +373,11 @@ def answer(
     session: SessionDep,
     res: ResourcesDep,
     settings: SettingsDep,
-    choice: Annotated[str | None, Form(max_length=64)] = None,
-    label_1: Annotated[str, Form(max_length=2000)] = "",
-    label_2: Annotated[str, Form(max_length=2000)] = "",
-    label_3: Annotated[str, Form(max_length=2000)] = "",
-    message: Annotated[str | None, Form(max_length=2000)] = None,
+    choice: Annotated[str | None, Form(max_length=CHOICE_MAX_CHARS)] = None,
+    label_1: Annotated[str, Form(max_length=TEXT_MAX_CHARS)] = "",
+    label_2: Annotated[str, Form(max_length=TEXT_MAX_CHARS)] = "",
+    label_3: Annotated[str, Form(max_length=TEXT_MAX_CHARS)] = "",
+    message: Annotated[str | None, Form(max_length=TEXT_MAX_CHARS)] = None,
 ) -> Response:
     """Record an answer (committed), then show the next page (a game round's feedback).
     Resubmitting changes nothing."""
@@ -423,6 +433,31 @@ def _play(
             db.only_reads_from_here(session)
         return _feedback_page(request, session, p, trial_id)
     return RedirectResponse(f"/p/{p.token}/feedback/{trial_id}", status_code=303)
+
+
+def page_at(
+    request: Request, session: Session, token: str, path: str, form: dict[str, str] | None
+) -> Response | None:
+    """The page at ``path`` (``form``: an answer posted there) of the run ``token``, by the
+    route's own function, for a page's live socket (app.routes.live): a run's page, a
+    round's feedback, an answer. None: not one of them, or a field the form route would
+    refuse (the page asks over HTTP, which answers with its own error page)."""
+    settings: Settings = request.app.state.settings
+    prefix = f"/p/{token}"
+    if path != prefix and not path.startswith(f"{prefix}/"):
+        return None
+    rest = path[len(prefix) :].split("/")[1:]  # the run's page: []
+    if form is None and not rest:
+        return participant_page(token, request, session, settings)
+    if form is None and len(rest) == 2 and rest[0] == "feedback":
+        return round_feedback(token, rest[1], request, session)
+    if form is None or len(rest) != 2 or rest[0] != "trial":
+        return None
+    fields = {name: form[name] for name in ANSWER_FIELDS if name in form}
+    if any(len(value) > ANSWER_FIELDS[name] for name, value in fields.items()):
+        return None
+    res = request.app.state.resources
+    return answer(token, rest[1], request, session, res, settings, **fields)
 
 
 @router.get("/p/{token}/img/{key}.png")

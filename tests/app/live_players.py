@@ -16,6 +16,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import httpx
+from websockets.sync.client import connect as ws_connect
 
 TRIAL_FORM = re.compile(r'action="(/p/[^"]+/trial/[^"]+)"')
 CHOICE = re.compile(r'name="choice" value="([^"]+)"')
@@ -154,3 +155,42 @@ class Stream:
             self._socket.shutdown(socket.SHUT_RDWR)
         self._client.close()
         self._thread.join(timeout=10)
+
+
+class Socket:
+    """A page's live socket (``ws://…/p/TOKEN/events``), as static/study.js uses it: its
+    events, and the pages asked for over it."""
+
+    def __init__(self, player: Player, after: int = 0) -> None:
+        url = f"{player.base.replace('http', 'ws', 1)}{player.page}/events?after={after}"
+        self._open = contextlib.ExitStack()
+        self.ws = self._open.enter_context(ws_connect(url, compression=None, open_timeout=30))
+        self.events: list[dict[str, Any]] = []
+        self.asks = 0
+
+    def _frame(self, timeout: float) -> dict[str, Any]:
+        frame: dict[str, Any] = json.loads(self.ws.recv(timeout=timeout))
+        self.events += frame.get("events", [])
+        return frame
+
+    def until(self, kind: str, round: int | None = None, timeout: float = 15.0) -> dict:
+        """The next event ``kind`` (of ``round``, if given), from those received or to come."""
+        deadline = time.monotonic() + timeout
+        while True:
+            for i, event in enumerate(self.events):
+                if event["kind"] == kind and round in (None, event["round"]):
+                    del self.events[: i + 1]
+                    return event
+            self._frame(max(0.01, deadline - time.monotonic()))
+
+    def ask(self, path: str, form: dict[str, str] | None = None) -> dict[str, Any]:
+        """The answer to an ask for the page at ``path`` (``form``: an answer posted)."""
+        self.asks += 1
+        self.ws.send(json.dumps({"ask": self.asks, "path": path, "form": form}))
+        while "answer" not in (frame := self._frame(30)):
+            pass
+        assert frame["answer"] == self.asks, frame
+        return frame
+
+    def close(self) -> None:
+        self._open.close()

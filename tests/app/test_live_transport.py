@@ -27,9 +27,11 @@ import httpx
 import pytest
 from game_fixtures import game_models  # noqa: F401 - a fixture
 from live_players import (
+    CHOICE,
     MESSAGE,
     TRIAL_FORM,
     Player,
+    Socket,
     Stream,
     pick_first,
     send_message,
@@ -432,6 +434,42 @@ def test_a_worker_killed_mid_game_its_stream_resumes_on_another(
     assert_played_once(database, pair_id, 4)
     assert victim not in host.worker_pids()
     resumed.close()
+
+
+def test_a_pair_on_two_hosts_plays_a_whole_game_over_their_sockets(
+    hosts: list[LiveServer], database: Engine
+) -> None:
+    """Pages with JavaScript follow the game, and ask for their pages, over one WebSocket
+    each: with the two players' sockets on two hosts, each move's event crosses over Redis
+    at once, and every page and answer asked over a socket is the one HTTP gives."""
+    study = people_study(hosts[0].url)
+    a, b = pair_of(hosts[0].url, hosts[1].url, study["slug"])
+    pair_id = int(row(database, a.token).pair_id)
+    sockets = {a.token: Socket(a), b.token: Socket(b)}
+    try:
+        for number in range(4):
+            speaker, listener = speaker_first(a, b)
+            said, heard = sockets[speaker.token], sockets[listener.token]
+            action = TRIAL_FORM.search(said.ask(speaker.page)["html"])
+            assert action
+            started = time.monotonic()
+            waiting = said.ask(action.group(1), {"message": MESSAGE})
+            assert waiting["status"] == 200 and "Message sent" in waiting["html"]
+            heard.until("message", round=number)
+            assert time.monotonic() - started < 1.0  # announced, not found at the next look
+            shown = heard.ask(listener.page)["html"]
+            assert MESSAGE in shown
+            said.until("read", round=number)
+            pick, keys = TRIAL_FORM.search(shown), CHOICE.findall(shown)
+            assert pick and keys
+            feedback = heard.ask(pick.group(1), {"choice": keys[0]})
+            assert feedback["status"] == 200 and "Your score" in feedback["html"]
+            said.until("pick", round=number)
+        assert_played_once(database, pair_id, 4)
+        assert row(database, a.token).state == row(database, b.token).state == "done"
+    finally:
+        for one in sockets.values():
+            one.close()
 
 
 def test_a_pairs_events_commit_in_the_order_of_their_ids(

@@ -2,11 +2,12 @@
 own cookies): two wait in the lobby, are paired and play a whole game live, one on a
 desktop and one on a phone; one closes their tab mid-game and the other is told, then
 plays the fallback team; a lobby nobody else comes to releases with a code; a pair with
-JavaScript switched off completes by the pages' own refreshing.
+JavaScript switched off completes by the pages' own refreshing; a browser whose WebSockets
+cannot open plays on the event stream; a socket that drops opens again and misses nothing.
 
-Nobody reloads a page by hand here: the pages follow their event streams (static/study.js)
-or, without JavaScript, refresh themselves (<noscript> meta refresh). Every key page is
-screenshotted into test-artifacts/browser/.
+Nobody reloads a page by hand here: the pages follow their live links (static/study.js: a
+WebSocket, else the event stream) or, without JavaScript, refresh themselves (<noscript>
+meta refresh). Every key page is screenshotted into test-artifacts/browser/.
 """
 
 from __future__ import annotations
@@ -89,24 +90,41 @@ def reads(speaker: WebDriver, timeout: float = 20) -> None:
 
 
 def count_new_streams(driver: WebDriver) -> None:
-    """From now on, count the event streams the page's script opens (window.newStreams)."""
+    """From now on, count the live links the page's script opens (window.newStreams): its
+    sockets and event streams (window.liveLinks: those)."""
     driver.execute_script(
         """window.newStreams = 0;
-        const Real = window.EventSource;
-        window.EventSource = Object.assign(function (...args) {
-          window.newStreams += 1;
-          return new Real(...args);
-        }, { CLOSED: Real.CLOSED, OPEN: Real.OPEN, CONNECTING: Real.CONNECTING });"""
+        window.liveLinks = [];
+        for (const name of ["WebSocket", "EventSource"]) {
+          const Real = window[name];
+          window[name] = Object.assign(function (...args) {
+            window.newStreams += 1;
+            const link = new Real(...args);
+            window.liveLinks.push(link);
+            return link;
+          }, {
+            CLOSED: Real.CLOSED, OPEN: Real.OPEN, CONNECTING: Real.CONNECTING,
+            prototype: Real.prototype,  // what count_requests counts on
+          });
+        }"""
     )
 
 
 def count_requests(driver: WebDriver) -> None:
-    """From now on, count the requests the page's script makes (window.requests)."""
+    """From now on, count the pages the page's script asks for (window.requests): over
+    HTTP, and over its live socket (window.socketAsks: those)."""
     driver.execute_script(
         """window.requests = 0;
+        window.socketAsks = 0;
         if (!window.countsRequests) {
           const real = window.fetch;
           window.fetch = (...args) => { window.requests += 1; return real(...args); };
+          const send = WebSocket.prototype.send;
+          WebSocket.prototype.send = function (...args) {
+            window.requests += 1;
+            window.socketAsks += 1;
+            return send.apply(this, args);
+          };
           window.countsRequests = true;
         }"""
     )
@@ -129,14 +147,21 @@ def speaker_first(a: WebDriver, b: WebDriver, number: int, total: int) -> tuple[
 
 
 def live_round(
-    server: GameServer, a: WebDriver, b: WebDriver, number: int, total: int, shot_of: Shot
+    server: GameServer,
+    a: WebDriver,
+    b: WebDriver,
+    number: int,
+    total: int,
+    shot_of: Shot,
+    no_socket: tuple[WebDriver, ...] = (),
 ) -> tuple[WebDriver, WebDriver]:
     """One round between the two browsers: the speaker writes the marked picture's label
     word, the listener sees it arrive (same document, no reload) and picks the first
     picture; the speaker's waiting page moves to the feedback by itself. Returns (speaker,
     listener), both on their feedback pages. In the first round the two wait a heartbeat
     once the message is read: the events each stream sends then (the mover's own, at its
-    next look) must not cost a page a second request."""
+    next look) must not cost a page a second request (over the page's socket; over HTTP for
+    the browsers in ``no_socket``, where none opens)."""
     speaker, listener = speaker_first(a, b, number, total)
     for driver in (speaker, listener):
         count_requests(driver)
@@ -155,8 +180,13 @@ def live_round(
     reads(speaker)  # told live that the partner has the message on screen
     if number == 1:
         time.sleep(HEARTBEAT_S + 1)
-        # The message posted (its answer the waiting page); the message's page fetched.
+        # The message posted (its answer the waiting page); the message's page fetched;
+        # both over the live socket where one opened.
         assert [d.execute_script("return window.requests") for d in (speaker, listener)] == [1, 1]
+        over_socket = [int(d not in no_socket) for d in (speaker, listener)]
+        assert [d.execute_script("return window.socketAsks") for d in (speaker, listener)] == (
+            over_socket
+        )
     shot_of(speaker, f"speaker-waits-{number}-{tag[id(speaker)]}")
     assert heading(listener) == "Which picture does your partner mean?"
     assert listener.execute_script("return window.sameDocument === true")  # no reload
@@ -222,6 +252,88 @@ def test_two_browsers_pair_in_the_lobby_and_play_a_whole_game_live(
             ("listener", "listener", "speaker", "speaker"),
             ("speaker", "speaker", "listener", "listener"),
         ]
+
+
+def record_sockets(driver: WebDriver) -> None:
+    """Keep every WebSocket the browser's pages open in window.sockets, from before any page
+    script runs."""
+    source = """const Real = window.WebSocket;
+      window.sockets = [];
+      window.WebSocket = class extends Real {
+        constructor(...args) {
+          super(...args);
+          window.sockets.push(this);
+        }
+      };"""
+    driver.execute_cdp_cmd("Page.addScriptToEvaluateOnNewDocument", {"source": source})
+
+
+@pytest.mark.slow
+def test_a_dropped_socket_opens_again_and_misses_nothing(
+    game_server,
+    more_browsers,
+    admin,
+) -> None:
+    """The listener's socket drops (a network hiccup) just before the message is sent: the
+    page opens a new one a second later, from the last event it received, and the message
+    sent meanwhile still shows; the round plays on."""
+    study = people_game(game_server, admin)
+    a, b = more_browsers(size=DESKTOP), more_browsers(size=PHONE)
+    for driver in (a, b):
+        record_sockets(driver)
+    enter(a, game_server, study, "P-a")
+    enter(b, game_server, study, "P-b")
+    speaker, listener = speaker_first(a, b, 1, 4)
+    listener.execute_script("window.sameDocument = true")
+    assert listener.execute_script("return window.sockets.length") == 1
+    listener.execute_script("window.sockets[0].close(4000, 'a hiccup')")  # not 1000: not done
+    speaker.find_element(By.ID, "message").send_keys("the first one")
+    click(speaker, "#send")
+    assert "the first one" in shows(listener, "#partner-message").text
+    assert listener.execute_script("return window.sockets.length") == 2  # opened once more
+    assert listener.execute_script("return window.sameDocument === true")
+    reads(speaker)
+    click(listener, "#pick-1")
+    for driver in (listener, speaker):
+        assert shows(driver, "#result").text in ("Right!", "Not this time")
+
+
+def block_sockets(driver: WebDriver) -> None:
+    """Make every WebSocket the browser's pages open fail, as behind a proxy without them:
+    each goes to a port nobody listens on (9, discard) before any page script runs."""
+    source = """const Real = window.WebSocket;
+      window.WebSocket = class extends Real {
+        constructor(url, ...rest) {
+          const nowhere = new URL(url);
+          nowhere.port = "9";
+          super(nowhere.href, ...rest);
+        }
+      };"""
+    driver.execute_cdp_cmd("Page.addScriptToEvaluateOnNewDocument", {"source": source})
+
+
+@pytest.mark.slow
+def test_where_no_socket_opens_a_page_follows_the_event_stream(
+    game_server,
+    more_browsers,
+    shot_of,
+    admin,
+) -> None:
+    """A browser whose WebSockets cannot open (a proxy, a policy) plays the same game on the
+    event stream, asking for its pages over HTTP, beside a partner on a socket."""
+    study = people_game(game_server, admin, completion_code="NO-SOCKET")
+    blocked, partner = more_browsers(size=DESKTOP), more_browsers(size=PHONE)
+    block_sockets(blocked)
+    enter(blocked, game_server, study, "P-blocked")
+    enter(partner, game_server, study, "P-partner")
+    for number in range(1, 5):
+        for driver in live_round(game_server, blocked, partner, number, 4, shot_of, (blocked,)):
+            click(driver, "#next")
+    for driver in (blocked, partner):
+        assert shows(driver, "#completion-code").text == "NO-SOCKET"
+    with game_server.app.state.sessions() as session:
+        rounds = list(session.scalars(select(Round)))
+        assert len(rounds) == 8 and {r.partner_source for r in rounds} == {"human"}
 
 
 @pytest.mark.slow
