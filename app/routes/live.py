@@ -108,9 +108,9 @@ def _sooner(due_s: float | None, waited_s: float) -> float | None:
     return None if due_s is None else max(0.0, due_s - waited_s)
 
 
-def _closed(sessions: sessionmaker[Session], participant_id: int) -> None:
+def _closed(sessions: sessionmaker[Session], tick: _Tick) -> None:
     with sessions() as session:
-        pairs.closed(session, participant_id)
+        pairs.closed(session, tick.participant_id, tick.pair_id)
 
 
 def _resume_from(request: Request, after: int | None) -> int:
@@ -155,7 +155,9 @@ async def _passes(
             beat = time.monotonic() - beaten >= HEARTBEAT_S
             if woken and not beat:
                 news = await anyio.to_thread.run_sync(_news, sessions, tick, last)
-                if all(event.kind in NEWS_ONLY for event in news):
+                # A wake-up with no news: something changed that is not an event (the
+                # partner's link closed), and the whole look tells what falls due.
+                if news and all(event.kind in NEWS_ONLY for event in news):
                     waited = time.monotonic() - waited_from
                     tick = replace(tick, events=news, due_s=_sooner(tick.due_s, waited))
                     continue
@@ -164,7 +166,7 @@ async def _passes(
     finally:
         # A closed tab cancels the stream: the note of it must still be written.
         with anyio.CancelScope(shield=True):
-            await anyio.to_thread.run_sync(_closed, sessions, first.participant_id)
+            await anyio.to_thread.run_sync(_closed, sessions, tick)
 
 
 def _event(event: pairs.Announced) -> dict[str, Any]:

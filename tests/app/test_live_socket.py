@@ -7,6 +7,7 @@ frame that is not an ask: refused with a code and a reason."""
 from __future__ import annotations
 
 import re
+from collections.abc import Iterable
 from typing import Any
 
 import pytest
@@ -23,9 +24,10 @@ from study_helpers import CHOICE, TRIAL_FORM
 from test_game_study import create_game, describe, trial_of
 from test_paired_games import ADMIN, arrive, other_browser, people_study
 
-from app.models import GameEvent, Round
+from app.models import GameEvent, Participant, Round
 from app.routes.live import FINISHED, POLICY, UNSUPPORTED
 from app.routes.participant import CHOICE_MAX_CHARS
+from app.services.game.live import announcer
 
 HEADING = re.compile(r'id="question"[^>]*>([^<]+)<')
 GO = re.compile(r'data-go="([^"]+)"')
@@ -152,3 +154,28 @@ def test_a_page_with_nothing_to_follow_is_told_so_at_once(client: TestClient) ->
     with socket(client, page) as ws, pytest.raises(WebSocketDisconnect) as closed:
         ws.receive_json()
     assert closed.value.code == FINISHED
+
+
+def test_a_closed_link_wakes_the_partners(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A page's link that closes (a closed tab) wakes the partner's, which then looks again
+    when the lapse falls due (pairs.next_due_s), not at its next heartbeat."""
+    study = people_study(client)
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    with socket(b, page_b) as ws:
+        events_until(ws, "paired")
+    woken: list[list[int]] = []
+    real = announcer.announce
+
+    def record(ids: Iterable[int]) -> None:
+        woken.append(list(ids))
+        real(woken[-1])
+
+    monkeypatch.setattr(announcer, "announce", record)  # the real one, recorded
+    with socket(client, page_a):
+        pass  # the tab closes
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        ids = {p.token: p.id for p in session.scalars(select(Participant))}
+    assert woken == [[ids[page_b.rsplit("/", 1)[1]]]]

@@ -198,9 +198,11 @@ def test_the_stream_orders_resumes_and_tells_away_and_back(
     again.close()
     away = partner.until("away", timeout=CLOSED_LAPSE_S + 20)[-1]
     noticed = away.at - closed_at
-    # From the close note, long before the 30 s lapse of its last sign of life (the figure
-    # itself, against the grace_s + 2 s, is bench/paired_games.py's).
-    assert noticed < pairs.LIVE_S / 2, noticed
+    # From the close note, long before the 30 s lapse of its last sign of life: the close
+    # wakes the partner's stream, which looks again when the lapse falls due, not at its
+    # next heartbeat (the figure itself, against the grace_s + 2 s, is
+    # bench/paired_games.py's).
+    assert noticed < CLOSED_LAPSE_S + HEARTBEAT_S / 4, noticed
     assert row(database, a.token).state == "task"  # away, not gone: grace_s is 30 s
     back_at = time.monotonic()
     back = Stream(a.events_url(after=away.seq))

@@ -215,13 +215,18 @@ def touch(session: Session, run: Run, answer: bool = False, seats: Seats | None 
         session.commit()
 
 
-def closed(session: Session, run_id: int) -> None:
-    """A page's event stream closed: away in ``CLOSED_LAPSE_S`` unless a new one opens."""
+def closed(session: Session, run_id: int, pair_id: int | None) -> None:
+    """A page's live link closed: away in ``CLOSED_LAPSE_S`` unless a new one opens. The
+    partner's link is woken to look again (its next look finds that moment due, next_due_s),
+    else it would learn of the close only at its next heartbeat."""
     gone = utcnow() - timedelta(seconds=LIVE_S - CLOSED_LAPSE_S)
-    session.connection().execute(
+    connection = session.connection()
+    connection.execute(
         update(_P).where(_P.c.id == run_id, _P.c.live_at > gone).values(live_at=gone)
     )
+    seats = [] if pair_id is None else connection.execute(_SEAT_IDS, {"pair": pair_id}).all()
     session.commit()
+    announcer.announce(row.id for row in seats if row.id != run_id)
 
 
 def _aware(moment: datetime) -> datetime:
