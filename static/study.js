@@ -207,11 +207,18 @@ function receive(from, event) {
 function openSocket(path) {
   const address = new URL(`${path}?after=${lastSeq}`, location.href);
   address.protocol = address.protocol === "https:" ? "wss:" : "ws:";
-  const socket = new WebSocket(address.href);
-  const mine = { path, prefix: path.replace(/\/events$/, ""), socket, opened: false };
+  let socket;
+  try {
+    socket = new WebSocket(address.href);
+  } catch (error) { // refused before it tries (a policy of the page or the browser)
+    console.warn(error);
+    socketsFail = true;
+    return openSource(path);
+  }
+  const mine = { path, prefix: path.replace(/\/events$/, ""), socket };
   liveLink = mine;
   socket.addEventListener("open", () => {
-    mine.opened = socketsOpen = true;
+    socketsOpen = true;
   });
   socket.addEventListener("message", (message) => {
     const frame = JSON.parse(message.data);

@@ -39,7 +39,7 @@ from app.routes.participant import INLINE
 from app.services.assets.resources import Resources
 from app.services.errors import Invalid, NotFound
 from app.services.game import pairs
-from app.services.game.live import announcer
+from app.services.game.live import NEWS, announcer
 from app.services.participation import runs
 
 log = logging.getLogger(__name__)
@@ -153,11 +153,10 @@ async def _passes(
             waited_from = time.monotonic()
             woken = await announcer.wait(tick.participant_id, wait_s)
             beat = time.monotonic() - beaten >= HEARTBEAT_S
-            if woken and not beat:
+            # A look again (the partner's link closed): the whole look tells what falls due.
+            if woken == NEWS and not beat:
                 news = await anyio.to_thread.run_sync(_news, sessions, tick, last)
-                # A wake-up with no news: something changed that is not an event (the
-                # partner's link closed), and the whole look tells what falls due.
-                if news and all(event.kind in NEWS_ONLY for event in news):
+                if all(event.kind in NEWS_ONLY for event in news):
                     waited = time.monotonic() - waited_from
                     tick = replace(tick, events=news, due_s=_sooner(tick.due_s, waited))
                     continue

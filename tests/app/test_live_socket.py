@@ -159,23 +159,25 @@ def test_a_page_with_nothing_to_follow_is_told_so_at_once(client: TestClient) ->
 def test_a_closed_link_wakes_the_partners(
     client: TestClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    """A page's link that closes (a closed tab) wakes the partner's, which then looks again
-    when the lapse falls due (pairs.next_due_s), not at its next heartbeat."""
+    """A page's link that closes (a closed tab) wakes the partner's to look at everything
+    again: it then looks when the lapse falls due (pairs.next_due_s), not at its next
+    heartbeat."""
     study = people_study(client)
     b = other_browser(client)
     page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
     with socket(b, page_b) as ws:
         events_until(ws, "paired")
-    woken: list[list[int]] = []
+    woken: list[tuple[list[int], bool]] = []
     real = announcer.announce
 
-    def record(ids: Iterable[int]) -> None:
-        woken.append(list(ids))
-        real(woken[-1])
+    def record(ids: Iterable[int], look: bool = False) -> None:
+        woken.append((list(ids), look))
+        real(*woken[-1])
 
     monkeypatch.setattr(announcer, "announce", record)  # the real one, recorded
     with socket(client, page_a):
         pass  # the tab closes
     with client.app.state.sessions() as session:  # type: ignore[attr-defined]
         ids = {p.token: p.id for p in session.scalars(select(Participant))}
-    assert woken == [[ids[page_b.rsplit("/", 1)[1]]]]
+    # To look at everything again (what changed is not an event of the log).
+    assert woken == [([ids[page_b.rsplit("/", 1)[1]]], True)]

@@ -4,7 +4,8 @@ costs only latency (every stream also re-reads on a timer).
 
 Within a worker the announcer sets the waiting streams' asyncio events. Across worker
 processes and hosts it publishes the ids on a Redis channel (``PROTOCOMM_REDIS_URL``) that
-every worker subscribes to. Without Redis, or while it is unreachable, the streams poll
+every worker subscribes to (``look:`` before them: what changed is not an event, and the
+streams look at everything again). Without Redis, or while it is unreachable, the streams poll
 (``POLL_S``) and ``state`` says so on /health.
 """
 
@@ -21,6 +22,7 @@ import redis.asyncio as aioredis
 log = logging.getLogger(__name__)
 
 CHANNEL = "protocomm:live"
+LOOK = "look:"
 POLL_S = 1.0
 """How often a stream re-reads the database when announcements cannot cross workers."""
 IDLE_S = 10.0
@@ -32,7 +34,7 @@ class Announcer:
     """One per worker process: waiting streams by participant id, and the Redis link."""
 
     def __init__(self) -> None:
-        self._waiting: defaultdict[int, set[asyncio.Event]] = defaultdict(set)
+        self._waiting: defaultdict[int, set[_Waiter]] = defaultdict(set)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._redis: aioredis.Redis | None = None
         self._task: asyncio.Task[None] | None = None
@@ -72,7 +74,7 @@ class Announcer:
                     self.state = "redis"
                     async for message in pubsub.listen():
                         if message.get("type") == "message":
-                            self._wake(_ids(message["data"]))
+                            self._wake(*_heard(message["data"]))
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # noqa: BLE001 - any Redis failure: poll and retry
@@ -81,21 +83,24 @@ class Announcer:
                 self.state = "redis unavailable"
                 await asyncio.sleep(RETRY_S)
 
-    def announce(self, ids: Iterable[int]) -> None:
-        """Wake these participants' streams on every worker; callable from any thread."""
+    def announce(self, ids: Iterable[int], look: bool = False) -> None:
+        """Wake these participants' streams on every worker; callable from any thread.
+        ``look``: what changed is not an event (a partner's link closed), so the streams
+        look at everything again, where a wake-up otherwise reads only the new events."""
         wanted = [int(i) for i in ids]
         if not wanted or self._loop is None:
             return
         try:  # one hand-over to the loop, not two: each wakes it from another thread
-            self._loop.call_soon_threadsafe(self._announced, wanted)
+            self._loop.call_soon_threadsafe(self._announced, wanted, look)
         except RuntimeError:  # the loop has closed: the worker is stopping
             return
 
-    def _announced(self, ids: list[int]) -> None:
+    def _announced(self, ids: list[int], look: bool) -> None:
         """In the loop: wake this worker's streams, and publish to the others."""
-        self._wake(ids)
+        self._wake(ids, look)
         if self._redis is not None and self.state == "redis":
-            task = asyncio.ensure_future(self._publish(",".join(map(str, ids))))
+            payload = (LOOK if look else "") + ",".join(map(str, ids))
+            task = asyncio.ensure_future(self._publish(payload))
             self._publishing.add(task)  # held until done: the loop keeps only a weak reference
             task.add_done_callback(self._publishing.discard)
 
@@ -106,29 +111,48 @@ class Announcer:
         except Exception as exc:  # noqa: BLE001 - the listener notices and reports the loss
             log.debug("live announcement not published: %s", exc)
 
-    def _wake(self, ids: Iterable[int]) -> None:
+    def _wake(self, ids: Iterable[int], look: bool = False) -> None:
         for pid in ids:
-            for event in self._waiting.get(pid, ()):
-                event.set()
+            for waiter in self._waiting.get(pid, ()):
+                waiter.look = waiter.look or look
+                waiter.set()
 
-    async def wait(self, participant_id: int, timeout: float) -> bool:
-        """Until an announcement for this participant (True), or ``timeout`` seconds."""
-        event = asyncio.Event()
-        self._waiting[participant_id].add(event)
+    async def wait(self, participant_id: int, timeout: float) -> str | None:
+        """Until an announcement for this participant (``NEWS``, or ``LOOK_AGAIN`` where
+        what changed is not an event), or ``timeout`` seconds (None)."""
+        waiter = _Waiter()
+        self._waiting[participant_id].add(waiter)
         try:
             with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(event.wait(), timeout)
-            return event.is_set()
+                await asyncio.wait_for(waiter.wait(), timeout)
+            if not waiter.is_set():
+                return None
+            return LOOK_AGAIN if waiter.look else NEWS
         finally:
             waiting = self._waiting[participant_id]
-            waiting.discard(event)
+            waiting.discard(waiter)
             if not waiting:
                 del self._waiting[participant_id]
 
 
-def _ids(data: bytes | str) -> list[int]:
+NEWS = "news"
+LOOK_AGAIN = "look again"
+
+
+class _Waiter(asyncio.Event):
+    """A waiting stream's wake-up, and whether it is to look at everything again."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.look = False
+
+
+def _heard(data: bytes | str) -> tuple[list[int], bool]:
+    """The ids of a published announcement, and whether the streams are to look again."""
     text = data.decode() if isinstance(data, bytes) else data
-    return [int(part) for part in text.split(",") if part.strip().isdigit()]
+    look = text.startswith(LOOK)
+    text = text.removeprefix(LOOK)
+    return [int(part) for part in text.split(",") if part.strip().isdigit()], look
 
 
 announcer = Announcer()

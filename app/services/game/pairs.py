@@ -226,7 +226,7 @@ def closed(session: Session, run_id: int, pair_id: int | None) -> None:
     )
     seats = [] if pair_id is None else connection.execute(_SEAT_IDS, {"pair": pair_id}).all()
     session.commit()
-    announcer.announce(row.id for row in seats if row.id != run_id)
+    announcer.announce((row.id for row in seats if row.id != run_id), look=True)
 
 
 def _aware(moment: datetime) -> datetime:
