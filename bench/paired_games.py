@@ -109,6 +109,8 @@ class Person:
     cookie: str = ""
     socket: ClientConnection | None = None
     asks: int = 0
+    over_http: int = 0
+    """Asks the socket answered "over HTTP" (or not at all), made over HTTP then."""
     answers: dict[int, asyncio.Future[dict[str, Any]]] = field(default_factory=dict)
 
     async def fetch(
@@ -120,6 +122,7 @@ class Person:
             answer = await self._ask(path, data if method == "POST" else None)
             if answer.get("status") is not None:
                 return Reply(answer["status"], {}, answer["html"].encode())
+            self.over_http += 1
         return await self._http(method, path, data, inline)
 
     async def _ask(self, path: str, form: dict[str, str] | None) -> dict[str, Any]:
@@ -275,15 +278,13 @@ async def play_pair(
     message (the answer is its waiting page, on which the listener's reading shows in place)
     and asks for the feedback when the pick comes; the listener asks for its page when the
     message comes and posts the pick (the answer is the feedback); both then ask for the
-    next round, each at once (two browsers). ``stop``: return at that round."""
+    next round. ``stop``: return at that round."""
     last_pick: float | None = None
     last_pause = 0.0
     for r in range(rounds):
         if r == stop:
             return
-        # Each player's Next (or first page): two browsers, so both at once.
-        shown_a, shown_b = await asyncio.gather(a.fetch("GET", a.page), b.fetch("GET", b.page))
-        html_a, html_b = shown_a.text, shown_b.text
+        html_a, html_b = (await a.fetch("GET", a.page)).text, (await b.fetch("GET", b.page)).text
         if "Tell your partner" in html_a:
             (s, s_html), (listener, _) = (a, html_a), (b, html_b)
         elif "Tell your partner" in html_b:
@@ -692,6 +693,12 @@ async def run(args: argparse.Namespace, url: str, folder: Path, dirs: tuple[Path
         print(f"  played in {time.perf_counter() - t0:.1f} s; {load()}")
         report_play("crowd", st)
         print("  " + cpu_per_round(cpu, cpu_seconds([a, b]), args.rounds * len(games)))
+        playing = [p for g in games.values() for p in g]
+        print(
+            f"  links: {sum(p.failures for p in playing)} dropped and opened again; "
+            f"{sum(p.asks for p in playing)} asks over sockets, "
+            f"{sum(p.over_http for p in playing)} of them then over HTTP"
+        )
         lobby = lobby_figures(url, "burst-", args.max_wait)
         print("  lobby: " + ", ".join(f"{k} {v:.3g}" for k, v in lobby.items()))
         ratio = (np.mean(alone.pauses) / 2 + np.mean(st.overheads) / 2) / (
