@@ -298,6 +298,16 @@ def test_a_dropped_socket_opens_again_and_misses_nothing(
         assert shows(driver, "#result").text in ("Right!", "Not this time")
 
 
+def both_finish(server: GameServer, drivers: tuple[WebDriver, ...], code: str, rounds: int) -> None:
+    """Both browsers show the completion code, and the database has every round of the
+    game, each against a person."""
+    for driver in drivers:
+        assert shows(driver, "#completion-code").text == code
+    with server.app.state.sessions() as session:
+        played = list(session.scalars(select(Round)))
+        assert len(played) == rounds and {r.partner_source for r in played} == {"human"}
+
+
 def block_sockets(driver: WebDriver) -> None:
     """Make every WebSocket the browser's pages open fail, as behind a proxy without them:
     each goes to a port nobody listens on (9, discard) before any page script runs."""
@@ -329,11 +339,7 @@ def test_where_no_socket_opens_a_page_follows_the_event_stream(
     for number in range(1, 5):
         for driver in live_round(game_server, blocked, partner, number, 4, shot_of, (blocked,)):
             click(driver, "#next")
-    for driver in (blocked, partner):
-        assert shows(driver, "#completion-code").text == "NO-SOCKET"
-    with game_server.app.state.sessions() as session:
-        rounds = list(session.scalars(select(Round)))
-        assert len(rounds) == 8 and {r.partner_source for r in rounds} == {"human"}
+    both_finish(game_server, (blocked, partner), "NO-SOCKET", rounds=8)
 
 
 @pytest.mark.slow
@@ -452,8 +458,4 @@ def test_without_javascript_a_pair_completes_by_refreshing(
         shot_of(speaker, f"speaker-feedback-nojs-{number}")
         for driver in (speaker, listener):
             moves_on(driver, "#next")
-    for driver in (a, b):
-        assert shows(driver, "#completion-code").text == "G-1"
-    with game_server.app.state.sessions() as session:
-        rounds = list(session.scalars(select(Round)))
-        assert len(rounds) == 4 and {r.partner_source for r in rounds} == {"human"}
+    both_finish(game_server, (a, b), "G-1", rounds=4)
