@@ -57,6 +57,8 @@ FOLLOWS_NOTHING = "nothing to follow"
 """A tick's state when the participant neither waits nor plays a person (an agent game, a
 token study, a finished run): the stream sends what it has and ends."""
 DUE_MARGIN_S = 0.05
+LAST_SEQ = 2**62
+"""The largest resume point a page may give (``after``)."""
 
 
 NEWS_ONLY = ("message", "read", "pick", "away", "back")
@@ -73,6 +75,11 @@ class _Tick:
     events: list[pairs.Announced]
     due_s: float | None
     """When to look again at the latest, because something falls due (pairs.next_due_s)."""
+
+    @property
+    def nothing_more(self) -> bool:
+        """Nothing more will come to this page (a finished run, a closed study)."""
+        return self.state not in LIVE_STATES and not self.events
 
 
 def _tick(
@@ -189,14 +196,14 @@ def _sse(one: _Pass) -> str:
 async def events(
     token: str,
     request: Request,
-    after: int | None = Query(default=None, ge=0, le=2**62),
+    after: int | None = Query(default=None, ge=0, le=LAST_SEQ),
 ) -> Response:
     """Server-sent events of this participant's lobby and game (see the module docstring)."""
     sessions = request.app.state.sessions
     res = request.app.state.resources
     start = _resume_from(request, after)
     first = await anyio.to_thread.run_sync(_tick, sessions, token, start, res)  # 404: a bad link
-    if first.state not in LIVE_STATES and not first.events:
+    if first.nothing_more:
         # Nothing more will come (a finished run, a closed study): 204 tells EventSource to
         # stop reconnecting, where an ended stream would be opened again every second.
         return Response(status_code=204)
@@ -224,7 +231,7 @@ async def live_socket(websocket: WebSocket, token: str) -> None:
         await websocket.close(code=POLICY, reason="cross-site socket refused")
         return
     after = websocket.query_params.get("after", "0")
-    if not after.isdigit() or int(after) > 2**62:
+    if not after.isdigit() or int(after) > LAST_SEQ:
         await websocket.close(code=POLICY, reason="after is the number of the last event received")
         return
     sessions = websocket.app.state.sessions
@@ -235,7 +242,7 @@ async def live_socket(websocket: WebSocket, token: str) -> None:
         await websocket.close(code=POLICY, reason=str(exc))
         return
     await websocket.accept()
-    if first.state not in LIVE_STATES and not first.events:
+    if first.nothing_more:
         await websocket.close(code=FINISHED, reason=FOLLOWS_NOTHING)  # the page stops there
         return
     sending = anyio.Lock()  # the passes and the answers share the socket
