@@ -619,7 +619,8 @@ def report_play(name: str, st: PlayStats) -> None:
         values = st.latency[kind]
         print(f"  {kind} -> partner's stream  n={len(values):5d}  {percentiles(values)}")
     both = st.latency["message"] + st.latency["pick"]
-    print(f"  both                      n={len(both):5d}  {percentiles(both)}")
+    slowest = f"max {1000 * max(both, default=0.0):.0f} ms"
+    print(f"  both                      n={len(both):5d}  {percentiles(both)}  {slowest}")
     if st.rounds:
         print(
             f"  round duration mean {np.mean(st.rounds):.3f} s (pauses {np.mean(st.pauses):.3f} s,"

@@ -39,7 +39,7 @@ from app.routes.participant import INLINE
 from app.services.assets.resources import Resources
 from app.services.errors import Invalid, NotFound
 from app.services.game import pairs
-from app.services.game.live import NEWS, announcer
+from app.services.game.live import NEWS, Announced, announcer, continuing
 from app.services.participation import runs
 
 log = logging.getLogger(__name__)
@@ -72,7 +72,7 @@ class _Tick:
     participant_id: int
     pair_id: int | None
     state: str
-    events: list[pairs.Announced]
+    events: list[Announced]
     due_s: float | None
     """When to look again at the latest, because something falls due (pairs.next_due_s)."""
 
@@ -102,7 +102,7 @@ def _tick(
         return _Tick(run.id, run.pair_id, state, events, due_s)
 
 
-def _news(sessions: sessionmaker[Session], tick: _Tick, after: int) -> list[pairs.Announced]:
+def _news(sessions: sessionmaker[Session], tick: _Tick, after: int) -> list[Announced]:
     """An announcement's wake-up: only the new events (one query, where a whole tick also
     checks presence, the partner and the deadlines)."""
     with sessions() as session:
@@ -133,7 +133,7 @@ def _resume_from(request: Request, after: int | None) -> int:
 class _Pass:
     """What one pass of a page's stream sends: the new events, and whether it is the last."""
 
-    events: list[pairs.Announced]
+    events: list[Announced]
     closed: bool
     """The study closed (a note of it goes with the events)."""
     last: bool
@@ -144,38 +144,43 @@ async def _passes(
 ) -> AsyncGenerator[_Pass, None]:
     """A live page's passes, from ``first`` on: each wakes at an announcement, a deadline or
     the heartbeat, and reads what it must (the transport sends them: server-sent events or
-    the socket). Its end, or the page's going, is noted for the partner (pairs.closed)."""
+    the socket). An announcement whose events continue from the last one sent is sent
+    without reading the database. Its end, or the page's going, is noted for the partner
+    (pairs.closed)."""
     tick, last, beaten = first, start, time.monotonic()
     try:
-        while True:
-            if tick.events:
-                last = tick.events[-1].seq
-            ends = tick.state not in LIVE_STATES  # finished: the page needs no more
-            yield _Pass(tick.events, tick.state == CLOSED, ends)
-            if ends:
-                return
-            wait_s = min(announcer.wait_s, HEARTBEAT_S)
-            if tick.due_s is not None:  # a little after it, so that it is due
-                wait_s = min(wait_s, tick.due_s + DUE_MARGIN_S)
-            waited_from = time.monotonic()
-            woken = await announcer.wait(tick.participant_id, wait_s)
-            beat = time.monotonic() - beaten >= HEARTBEAT_S
-            # A look again (the partner's link closed): the whole look tells what falls due.
-            if woken == NEWS and not beat:
-                news = await anyio.to_thread.run_sync(_news, sessions, tick, last)
-                if all(event.kind in NEWS_ONLY for event in news):
-                    waited = time.monotonic() - waited_from
-                    tick = replace(tick, events=news, due_s=_sooner(tick.due_s, waited))
-                    continue
-            beaten = time.monotonic() if beat else beaten
-            tick = await anyio.to_thread.run_sync(_tick, sessions, token, last, res, beat)
+        async with announcer.follow(first.participant_id) as follower:
+            while True:
+                if tick.events:
+                    last = tick.events[-1].seq
+                ends = tick.state not in LIVE_STATES  # finished: the page needs no more
+                yield _Pass(tick.events, tick.state == CLOSED, ends)
+                if ends:
+                    return
+                wait_s = min(announcer.wait_s, HEARTBEAT_S)
+                if tick.due_s is not None:  # a little after it, so that it is due
+                    wait_s = min(wait_s, tick.due_s + DUE_MARGIN_S)
+                waited_from = time.monotonic()
+                woken = await follower.wait(wait_s)
+                beat = time.monotonic() - beaten >= HEARTBEAT_S
+                # A look again (the partner's link closed): the whole look tells what is due.
+                if woken is not None and woken.why == NEWS and not beat:
+                    news = continuing(woken.events, last)
+                    if news is None:
+                        news = await anyio.to_thread.run_sync(_news, sessions, tick, last)
+                    if all(event.kind in NEWS_ONLY for event in news):
+                        waited = time.monotonic() - waited_from
+                        tick = replace(tick, events=news, due_s=_sooner(tick.due_s, waited))
+                        continue
+                beaten = time.monotonic() if beat else beaten
+                tick = await anyio.to_thread.run_sync(_tick, sessions, token, last, res, beat)
     finally:
         # A closed tab cancels the stream: the note of it must still be written.
         with anyio.CancelScope(shield=True):
             await anyio.to_thread.run_sync(_closed, sessions, tick)
 
 
-def _event(event: pairs.Announced) -> dict[str, Any]:
+def _event(event: Announced) -> dict[str, Any]:
     return {"seq": event.seq, "kind": event.kind, "round": event.round}
 
 

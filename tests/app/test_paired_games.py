@@ -8,7 +8,7 @@ nothing and get a sentence."""
 from __future__ import annotations
 
 import re
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from datetime import timedelta
 
@@ -26,7 +26,7 @@ from test_game_study import create_game, describe, refusal, trial_of
 from app.models import GameEvent, Pair, Participant, Round, Trial, utcnow
 from app.routes import live
 from app.services.game import pairs
-from app.services.game.live import announcer
+from app.services.game.live import Announced, announcer
 from app.services.participation import runs
 
 ADMIN = {"Authorization": f"Bearer {ADMIN_TOKEN}"}
@@ -393,28 +393,40 @@ def test_a_move_wakes_the_partners_stream_not_the_movers(
     client: TestClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """The page that answers a move already shows it: only the partner's stream is woken
-    (the mover's sends the event at its next look)."""
+    (the mover's keeps the event quietly). The announcement carries the event and the pair's
+    event before it, so a stream that sent that one sends this one without a read."""
     study = people_study(client)
     b = other_browser(client)
     page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
-    woken: list[list[int]] = []
+    told: list[tuple[list[int], list[int], list[Announced]]] = []
     real = announcer.announce
 
-    def record(ids: Iterable[int]) -> None:
-        wanted = list(ids)
-        woken.append(wanted)
-        real(wanted)
+    def record(
+        ids: Iterable[int],
+        look: bool = False,
+        events: Sequence[Announced] = (),
+        quiet: Iterable[int] = (),
+    ) -> None:
+        told.append((list(ids), list(quiet), list(events)))
+        real(told[-1][0], look, events, told[-1][1])
 
     monkeypatch.setattr(announcer, "announce", record)  # the real one, recorded
     play_round(client, page_a, b, page_b)
     monkeypatch.undo()
     with client.app.state.sessions() as session:  # type: ignore[attr-defined]
-        moves = session.scalars(
-            select(GameEvent).where(GameEvent.kind.in_(("message", "read", "pick")))
-        ).all()
+        logged = session.scalars(select(GameEvent).order_by(GameEvent.id)).all()
         seats = {r.id for r in session.scalars(select(Participant))}
+    moves = [e for e in logged if e.kind in ("message", "read", "pick")]
     assert [e.kind for e in moves] == ["message", "read", "pick"]
-    assert woken == [sorted(seats - {e.participant_id}) for e in moves]
+    before = {e.id: max(o.id for o in logged if o.id < e.id) for e in moves}
+    assert told == [
+        (
+            sorted(seats - {e.participant_id}),
+            [e.participant_id],
+            [Announced(e.id, e.kind, e.round, after=before[e.id])],
+        )
+        for e in moves
+    ]
 
 
 def test_a_page_with_nothing_to_follow_gets_no_stream(client: TestClient) -> None:

@@ -1,28 +1,32 @@
-"""Wake-ups for the pages' event streams: "something happened to participant N, read the
-database". The database is the truth; an announcement carries no content, so a lost one
-costs only latency (every stream also re-reads on a timer).
+"""Wake-ups for the pages' event streams: "something happened to participant N". The
+database is the truth; an announcement may carry the events it tells of (``Announced``,
+each with the pair's event before it), and a stream sends them without reading the
+database only where they continue from the last event it sent. A lost announcement costs
+only latency (every stream also re-reads on a timer).
 
-Within a worker the announcer sets the waiting streams' asyncio events. Across worker
-processes and hosts it publishes the ids on a Redis channel (``PROTOCOMM_REDIS_URL``) that
-every worker subscribes to (``look:`` before them: what changed is not an event, and the
-streams look at everything again). Without Redis, or while it is unreachable, the streams poll
-(``POLL_S``) and ``state`` says so on /health.
+A stream follows its participant's announcements for as long as it is open
+(``Announcer.follow``): one that comes while the stream reads or sends waits for its next
+wait, none is lost between two. Within a worker the announcer wakes the following streams
+at once; across worker processes and hosts it publishes the announcement on a Redis channel
+(``PROTOCOMM_REDIS_URL``) that every worker subscribes to. Without Redis, or while it is
+unreachable, the streams poll (``POLL_S``) and ``state`` says so on /health.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import logging
 from collections import defaultdict
-from collections.abc import Iterable
+from collections.abc import AsyncIterator, Iterable, Sequence
+from dataclasses import dataclass
 
 import redis.asyncio as aioredis
 
 log = logging.getLogger(__name__)
 
 CHANNEL = "protocomm:live"
-LOOK = "look:"
 POLL_S = 1.0
 """How often a stream re-reads the database when announcements cannot cross workers."""
 IDLE_S = 10.0
@@ -30,11 +34,23 @@ IDLE_S = 10.0
 RETRY_S = 2.0
 
 
+@dataclass(frozen=True)
+class Announced:
+    """An event as the pages' stream sends it: no content, only what happened. ``after``:
+    the pair's event before it (read under the pair's lock), where an announcement carries
+    it; None where the database was read."""
+
+    seq: int
+    kind: str
+    round: int | None
+    after: int | None = None
+
+
 class Announcer:
-    """One per worker process: waiting streams by participant id, and the Redis link."""
+    """One per worker process: the following streams by participant id, and the Redis link."""
 
     def __init__(self) -> None:
-        self._waiting: defaultdict[int, set[_Waiter]] = defaultdict(set)
+        self._following: defaultdict[int, set[Follower]] = defaultdict(set)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._redis: aioredis.Redis | None = None
         self._task: asyncio.Task[None] | None = None
@@ -74,7 +90,9 @@ class Announcer:
                     self.state = "redis"
                     async for message in pubsub.listen():
                         if message.get("type") == "message":
-                            self._wake(*_heard(message["data"]))
+                            heard = _heard(message["data"])
+                            if heard is not None:
+                                self._tell(heard)
             except asyncio.CancelledError:
                 raise
             except Exception as exc:  # noqa: BLE001 - any Redis failure: poll and retry
@@ -83,24 +101,31 @@ class Announcer:
                 self.state = "redis unavailable"
                 await asyncio.sleep(RETRY_S)
 
-    def announce(self, ids: Iterable[int], look: bool = False) -> None:
+    def announce(
+        self,
+        ids: Iterable[int],
+        look: bool = False,
+        events: Sequence[Announced] = (),
+        quiet: Iterable[int] = (),
+    ) -> None:
         """Wake these participants' streams on every worker; callable from any thread.
         ``look``: what changed is not an event (a partner's link closed), so the streams
-        look at everything again, where a wake-up otherwise reads only the new events."""
-        wanted = [int(i) for i in ids]
-        if not wanted or self._loop is None:
+        look at everything again, where a wake-up otherwise reads only the new events.
+        ``events``: the events told of, each with its ``after``; ``quiet``: participants
+        whose streams keep them without waking (the mover, whose page shows its move)."""
+        told = _Told([int(i) for i in ids], [int(i) for i in quiet], look, tuple(events))
+        if not (told.wake or told.quiet) or self._loop is None:
             return
         try:  # one hand-over to the loop, not two: each wakes it from another thread
-            self._loop.call_soon_threadsafe(self._announced, wanted, look)
+            self._loop.call_soon_threadsafe(self._announced, told)
         except RuntimeError:  # the loop has closed: the worker is stopping
             return
 
-    def _announced(self, ids: list[int], look: bool) -> None:
-        """In the loop: wake this worker's streams, and publish to the others."""
-        self._wake(ids, look)
+    def _announced(self, told: _Told) -> None:
+        """In the loop: tell this worker's streams, and publish to the others."""
+        self._tell(told)
         if self._redis is not None and self.state == "redis":
-            payload = (LOOK if look else "") + ",".join(map(str, ids))
-            task = asyncio.ensure_future(self._publish(payload))
+            task = asyncio.ensure_future(self._publish(told.payload()))
             self._publishing.add(task)  # held until done: the loop keeps only a weak reference
             task.add_done_callback(self._publishing.discard)
 
@@ -111,48 +136,121 @@ class Announcer:
         except Exception as exc:  # noqa: BLE001 - the listener notices and reports the loss
             log.debug("live announcement not published: %s", exc)
 
-    def _wake(self, ids: Iterable[int], look: bool = False) -> None:
-        for pid in ids:
-            for waiter in self._waiting.get(pid, ()):
-                waiter.look = waiter.look or look
-                waiter.set()
+    def _tell(self, told: _Told) -> None:
+        for pid in told.wake:
+            for follower in self._following.get(pid, ()):
+                follower.tell(told.events, wake=True, look=told.look)
+        for pid in told.quiet:
+            for follower in self._following.get(pid, ()):
+                follower.tell(told.events, wake=False, look=False)
 
-    async def wait(self, participant_id: int, timeout: float) -> str | None:
-        """Until an announcement for this participant (``NEWS``, or ``LOOK_AGAIN`` where
-        what changed is not an event), or ``timeout`` seconds (None)."""
-        waiter = _Waiter()
-        self._waiting[participant_id].add(waiter)
+    @contextlib.asynccontextmanager
+    async def follow(self, participant_id: int) -> AsyncIterator[Follower]:
+        """A stream's announcements while it is open. Its first wait returns at once and
+        tells nothing (``events`` None): what came before it began is for the database."""
+        follower = Follower()
+        self._following[participant_id].add(follower)
         try:
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(waiter.wait(), timeout)
-            if not waiter.is_set():
-                return None
-            return LOOK_AGAIN if waiter.look else NEWS
+            yield follower
         finally:
-            waiting = self._waiting[participant_id]
-            waiting.discard(waiter)
-            if not waiting:
-                del self._waiting[participant_id]
+            following = self._following[participant_id]
+            following.discard(follower)
+            if not following:
+                del self._following[participant_id]
 
 
 NEWS = "news"
 LOOK_AGAIN = "look again"
 
 
-class _Waiter(asyncio.Event):
-    """A waiting stream's wake-up, and whether it is to look at everything again."""
+@dataclass(frozen=True)
+class Woken:
+    """What a follower's wait brought: ``NEWS`` or ``LOOK_AGAIN`` (what changed is not an
+    event), and the events told of since the last wait, in order (None: not all of them
+    were told, read the database)."""
+
+    why: str
+    events: list[Announced] | None
+
+
+class Follower:
+    """One open stream's wake-ups, kept between its waits."""
 
     def __init__(self) -> None:
-        super().__init__()
-        self.look = False
+        self._woken = asyncio.Event()
+        self._woken.set()  # the first wait reads the database: what came before following
+        self._look = False
+        self._told: dict[int, Announced] | None = None  # None: not all told since the last wait
+
+    def tell(self, events: Sequence[Announced], wake: bool, look: bool) -> None:
+        if not events:  # a wake-up that tells nothing: the database has it
+            self._told = None if wake else self._told
+        elif self._told is not None:
+            self._told.update((event.seq, event) for event in events)
+        if wake:
+            self._look = self._look or look
+            self._woken.set()
+
+    async def wait(self, timeout: float) -> Woken | None:
+        """Until an announcement wakes this stream (or one has since its last wait), or
+        ``timeout`` seconds (None)."""
+        if not self._woken.is_set():
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(self._woken.wait(), timeout)
+        told, self._told = self._told, {}
+        if not self._woken.is_set():
+            return None
+        look, self._look = self._look, False
+        self._woken.clear()
+        events = None if told is None else [told[seq] for seq in sorted(told)]
+        return Woken(LOOK_AGAIN if look else NEWS, events)
 
 
-def _heard(data: bytes | str) -> tuple[list[int], bool]:
-    """The ids of a published announcement, and whether the streams are to look again."""
-    text = data.decode() if isinstance(data, bytes) else data
-    look = text.startswith(LOOK)
-    text = text.removeprefix(LOOK)
-    return [int(part) for part in text.split(",") if part.strip().isdigit()], look
+def continuing(events: Sequence[Announced] | None, last: int) -> list[Announced] | None:
+    """The told ``events`` a stream that sent everything up to ``last`` has not sent, where
+    each continues from the one before (its ``after``); None where one does not: an event
+    between them was not told (the stream reads the database)."""
+    if events is None:
+        return None
+    new: list[Announced] = []
+    for event in events:
+        if event.seq <= last:
+            continue  # sent already
+        if event.after != last:
+            return None
+        new.append(event)
+        last = event.seq
+    return new
+
+
+@dataclass(frozen=True)
+class _Told:
+    """One announcement: whom it wakes, whom it tells quietly, and what."""
+
+    wake: list[int]
+    quiet: list[int]
+    look: bool
+    events: tuple[Announced, ...]
+
+    def payload(self) -> str:
+        rows = [[e.after, e.seq, e.kind, e.round] for e in self.events]
+        body = {"wake": self.wake, "quiet": self.quiet, "look": self.look, "events": rows}
+        return json.dumps(body)
+
+
+def _heard(data: bytes | str) -> _Told | None:
+    """A published announcement (None, logged: not one of ours)."""
+    try:
+        body = json.loads(data)
+        events = tuple(
+            Announced(int(seq), str(kind), None if r is None else int(r), int(after))
+            for after, seq, kind, r in body["events"]
+        )
+        wake = [int(i) for i in body["wake"]]
+        return _Told(wake, [int(i) for i in body["quiet"]], bool(body["look"]), events)
+    except (ValueError, TypeError, KeyError) as exc:
+        log.warning("live announcements: not one of ours on %s (%s)", CHANNEL, exc)
+        return None
 
 
 announcer = Announcer()

@@ -47,7 +47,7 @@ from app.services.assets.lru import LruCache
 from app.services.assets.resources import Resources
 from app.services.errors import Conflict, Invalid
 from app.services.game import play as game
-from app.services.game.live import announcer
+from app.services.game.live import Announced, announcer
 from app.services.participation import runs as participants
 from app.services.participation.runs import Run, TrialContent
 
@@ -78,6 +78,9 @@ _C: Table = Condition.__table__  # type: ignore[assignment]
 # Statements of every page and move, built once (as in participation.runs): building one
 # costs the worker about as much CPU as running it.
 _LOCK_PAIR = update(_PAIRS).where(_PAIRS.c.id == bindparam("pair")).values(id=_PAIRS.c.id)
+_LATEST_OF_PAIR = select(func.coalesce(func.max(_E.c.id), 0)).where(
+    _E.c.pair_id == bindparam("pair")
+)
 _STAMP = bindparam("stamp", type_=_P.c.live_at.type)
 _TOUCH = update(_P).where(_P.c.id == bindparam("participant")).values(live_at=_STAMP)
 _SEAT_IDS = select(_P.c.id).where(_P.c.pair_id == bindparam("pair"))
@@ -126,16 +129,23 @@ def other(role: str) -> str:
 # --- the event log -----------------------------------------------------------------------------
 
 
-def lock_pair(connection: Connection, pair_id: int | None) -> None:
-    """Hold the pair's row until the commit, before logging one of its events.
+def lock_pair(connection: Connection, pair_id: int | None) -> int:
+    """Hold the pair's row until the commit, before logging one of its events; returns the
+    pair's latest event (0: none), which the next one will follow.
 
     The streams read a pair's events after the last id they sent, so the pair's events must
     commit in the order of their ids: two moves at once (a pick and the partner noted away,
     on two workers) each take an id as they insert, and the later id could commit first; a
     stream that read it then would never send the earlier one. Under the lock, the id is
-    taken only after the previous event of the pair has committed."""
-    if pair_id is not None:  # an UPDATE, not FOR UPDATE: on SQLite it takes the write lock now
-        connection.execute(_LOCK_PAIR, {"pair": pair_id})
+    taken only after the previous event of the pair has committed, so the latest one read
+    here (its own statement: it sees what committed while the lock was awaited) is the one
+    before it, and an announcement can say so (live.Announced's ``after``). Every event of
+    a pair is logged under its lock, and a paired participant has no events outside it."""
+    if pair_id is None:
+        return 0
+    # An UPDATE, not FOR UPDATE: on SQLite it takes the write lock now.
+    connection.execute(_LOCK_PAIR, {"pair": pair_id})
+    return int(connection.execute(_LATEST_OF_PAIR, {"pair": pair_id}).scalar_one())
 
 
 def log_event(
@@ -149,10 +159,10 @@ def log_event(
     round_index: int | None = None,
     once: str | None = None,
     data: dict[str, Any] | None = None,
-) -> None:
-    """Append one event (not committed). ``once``: a key the pair may log only once
-    (IntegrityError on a second)."""
-    connection.execute(
+) -> int:
+    """Append one event (not committed): its sequence number. ``once``: a key the pair may
+    log only once (IntegrityError on a second)."""
+    result = connection.execute(
         _INSERT_EVENT,
         {
             "study_id": study_id,
@@ -165,15 +175,9 @@ def log_event(
             "data": data,
         },
     )
-
-
-@dataclass(frozen=True)
-class Announced:
-    """An event as the pages' stream sends it: no content, only what happened."""
-
-    seq: int
-    kind: str
-    round: int | None
+    key = result.inserted_primary_key
+    assert key is not None
+    return int(key[0])
 
 
 # A participant's events: their lobby's, and their pair's once they have one. Every page and
@@ -591,12 +595,10 @@ def _log_once(
     seats: Seats | None = None,
 ) -> None:
     """Log the pair's ``kind`` of round ``index`` unless it is logged already (a repeat
-    changes nothing), commit and tell the partner (``seats``, if read already). The mover's
-    own stream is not woken: the page that answers the move already shows it, and the
-    stream sends it at its next look (its heartbeat, every few seconds): a wake-up saved."""
+    changes nothing), commit and tell the partner (``seats``, if read already)."""
     try:
-        lock_pair(session.connection(), run.pair_id)
-        log_event(
+        after = lock_pair(session.connection(), run.pair_id)
+        seq = log_event(
             session.connection(),
             run.study.id,
             kind,
@@ -612,7 +614,15 @@ def _log_once(
         session.rollback()
         return
     ids = seats.ids if seats is not None else _seats(session, run)
-    announcer.announce(pid for pid in ids if pid != run.id)
+    _tell_move(run, ids, Announced(seq, kind, index, after))
+
+
+def _tell_move(run: Run, ids: Iterable[int], event: Announced) -> None:
+    """Wake the partner's stream with the mover's event. The mover's own keeps it without
+    waking: the page that answers the move already shows it (a wake-up saved), and the
+    stream sends it with the next event it is woken for, which follows it."""
+    partner = [pid for pid in ids if pid != run.id]
+    announcer.announce(partner, events=[event], quiet=[run.id])
 
 
 def play(
@@ -654,7 +664,7 @@ def _pick(
     res: Resources,
 ) -> None:
     connection = session.connection()
-    lock_pair(connection, run.pair_id)  # first: the pick's claims of both trials come after it
+    after = lock_pair(connection, run.pair_id)  # first: the claims of both trials come after it
     sent = connection.execute(
         _MESSAGE_OF, {"pair": run.pair_id, "once": f"message:{index}"}
     ).one_or_none()
@@ -681,8 +691,8 @@ def _pick(
         shown=next(row.shown_at for row in both if row.id == trial.id),
     )
     participants.submit_round(session, run, index, chosen, log)
-    if log.written:
-        announcer.announce([log.speaker_id])  # the partner: as _log_once, for the same reason
+    if log.seq is not None:
+        _tell_move(run, [log.speaker_id], Announced(log.seq, "pick", index, after))
 
 
 def _paired_row(
@@ -728,7 +738,8 @@ class _PairedLog:
     message: str
     message_at: datetime
     shown: datetime | None
-    written: bool = False
+    seq: int | None = None
+    """The pick's event, once written."""
 
     def __call__(self, connection: Connection, now: datetime) -> None:
         chosen = self.listener_row["choice"]
@@ -750,7 +761,7 @@ class _PairedLog:
         if not participants.claim_choice(connection, self.speaker_trial.id, chosen, right, now):
             raise Conflict("this round was already played; reload the page")
         connection.execute(_INSERT_ROUNDS, rows)
-        log_event(
+        self.seq = log_event(
             connection,
             self.run.study.id,
             "pick",
@@ -768,7 +779,6 @@ class _PairedLog:
                 .where(_PAIRS.c.id == self.run.pair_id)
                 .values(state="done", ended_at=now)
             )
-        self.written = True
 
 
 # --- partners who leave ------------------------------------------------------------------------
@@ -816,13 +826,13 @@ def _log_presence(session: Session, run: Run, pid: int, kind: str, now: datetime
     """Log ``pid`` away or back, once: both seats' pages look, maybe on two workers at once,
     so under the pair's row lock and only if the log does not already say so."""
     connection = session.connection()
-    lock_pair(connection, run.pair_id)
+    after = lock_pair(connection, run.pair_id)
     if _noted_away(connection, run, pid) == (kind == "away"):
         session.commit()
         return
-    log_event(connection, run.study.id, kind, now, pair_id=run.pair_id, participant_id=pid)
+    seq = log_event(connection, run.study.id, kind, now, pair_id=run.pair_id, participant_id=pid)
     session.commit()
-    announcer.announce(_seats(session, run))
+    announcer.announce(_seats(session, run), events=[Announced(seq, kind, None, after)])
 
 
 def _check_partner(session: Session, run: Run, res: Resources) -> Kept:
