@@ -425,9 +425,9 @@ def _play(
         max_chars = settings.max_caption_chars
         return _round_page(request, session, p, trial, max_chars, str(exc), message or "", 422)
     if person and current is not None and current.role == "speaker":
-        # The page that waits for the pick, read after the message: it reflects the message's
-        # event, which its stream would otherwise send it as news.
-        return _after_post(request, session, runs.by_token(session, p.token), settings)
+        # The page that waits for the pick: ``p`` reflects the message's event (pairs.play
+        # keeps it in step), which its stream would otherwise send it as news.
+        return _after_post(request, session, p, settings)
     if request.headers.get(INLINE) == "inline":
         if person:  # the round is recorded (committed): its feedback only reads, or notes life
             db.only_reads_from_here(session)

@@ -37,7 +37,20 @@ from dataclasses import dataclass, replace
 from datetime import datetime, timedelta
 from typing import Any
 
-from sqlalchemy import Connection, Table, and_, bindparam, delete, func, insert, or_, select, update
+from sqlalchemy import (
+    Connection,
+    Integer,
+    Table,
+    and_,
+    bindparam,
+    delete,
+    func,
+    insert,
+    literal_column,
+    or_,
+    select,
+    update,
+)
 from sqlalchemy.exc import IntegrityError
 from sqlalchemy.orm import Session, joinedload
 
@@ -78,13 +91,18 @@ _C: Table = Condition.__table__  # type: ignore[assignment]
 # Statements of every page and move, built once (as in participation.runs): building one
 # costs the worker about as much CPU as running it.
 _LOCK_PAIR = update(_PAIRS).where(_PAIRS.c.id == bindparam("pair")).values(id=_PAIRS.c.id)
-_LATEST_OF_PAIR = select(func.coalesce(func.max(_E.c.id), 0)).where(
-    _E.c.pair_id == bindparam("pair")
-)
 _STAMP = bindparam("stamp", type_=_P.c.live_at.type)
 _TOUCH = update(_P).where(_P.c.id == bindparam("participant")).values(live_at=_STAMP)
 _SEAT_IDS = select(_P.c.id).where(_P.c.pair_id == bindparam("pair"))
-_INSERT_EVENT = insert(_E)
+# The pair's event before the new one, in the insert's RETURNING (one statement, on both
+# PostgreSQL and SQLite), as text: SQLAlchemy renders a subquery correlated to the
+# inserted row there with the table in its FROM.
+_EVENT_BEFORE = literal_column(
+    "(SELECT coalesce(max(b.id), 0) FROM game_events AS b"
+    " WHERE b.pair_id = game_events.pair_id AND b.id < game_events.id)",
+    Integer,
+)
+_INSERT_EVENT = insert(_E).returning(_E.c.id, _EVENT_BEFORE)
 _INSERT_ROUNDS = insert(_R)
 _MESSAGE_OF = select(_E.c.data, _E.c.at, _E.c.participant_id).where(
     _E.c.pair_id == bindparam("pair"), _E.c.once == bindparam("once")
@@ -129,23 +147,20 @@ def other(role: str) -> str:
 # --- the event log -----------------------------------------------------------------------------
 
 
-def lock_pair(connection: Connection, pair_id: int | None) -> int:
-    """Hold the pair's row until the commit, before logging one of its events; returns the
-    pair's latest event (0: none), which the next one will follow.
+def lock_pair(connection: Connection, pair_id: int | None) -> None:
+    """Hold the pair's row until the commit, before logging one of its events.
 
     The streams read a pair's events after the last id they sent, so the pair's events must
     commit in the order of their ids: two moves at once (a pick and the partner noted away,
     on two workers) each take an id as they insert, and the later id could commit first; a
     stream that read it then would never send the earlier one. Under the lock, the id is
-    taken only after the previous event of the pair has committed, so the latest one read
-    here (its own statement: it sees what committed while the lock was awaited) is the one
-    before it, and an announcement can say so (live.Announced's ``after``). Every event of
-    a pair is logged under its lock, and a paired participant has no events outside it."""
-    if pair_id is None:
-        return 0
-    # An UPDATE, not FOR UPDATE: on SQLite it takes the write lock now.
-    connection.execute(_LOCK_PAIR, {"pair": pair_id})
-    return int(connection.execute(_LATEST_OF_PAIR, {"pair": pair_id}).scalar_one())
+    taken only after the previous event of the pair has committed, so the insert (a
+    statement after the lock's: it sees what committed while the lock was awaited) can
+    read the one before it, which an announcement tells (live.Announced's ``after``).
+    Every event of a pair is logged under its lock (or under the pair row's own update),
+    and a paired participant has no events outside the pair's."""
+    if pair_id is not None:  # an UPDATE, not FOR UPDATE: on SQLite it takes the write lock now
+        connection.execute(_LOCK_PAIR, {"pair": pair_id})
 
 
 def log_event(
@@ -159,10 +174,11 @@ def log_event(
     round_index: int | None = None,
     once: str | None = None,
     data: dict[str, Any] | None = None,
-) -> int:
-    """Append one event (not committed): its sequence number. ``once``: a key the pair may
-    log only once (IntegrityError on a second)."""
-    result = connection.execute(
+) -> Announced:
+    """Append one event (not committed): as an announcement tells it, with the pair's event
+    before it (see lock_pair). ``once``: a key the pair may log only once (IntegrityError on
+    a second)."""
+    seq, after = connection.execute(
         _INSERT_EVENT,
         {
             "study_id": study_id,
@@ -174,10 +190,8 @@ def log_event(
             "at": now,
             "data": data,
         },
-    )
-    key = result.inserted_primary_key
-    assert key is not None
-    return int(key[0])
+    ).one()
+    return Announced(int(seq), kind, round_index, None if pair_id is None else int(after))
 
 
 # A participant's events: their lobby's, and their pair's once they have one. Every page and
@@ -597,8 +611,8 @@ def _log_once(
     """Log the pair's ``kind`` of round ``index`` unless it is logged already (a repeat
     changes nothing), commit and tell the partner (``seats``, if read already)."""
     try:
-        after = lock_pair(session.connection(), run.pair_id)
-        seq = log_event(
+        lock_pair(session.connection(), run.pair_id)
+        logged = log_event(
             session.connection(),
             run.study.id,
             kind,
@@ -614,13 +628,14 @@ def _log_once(
         session.rollback()
         return
     ids = seats.ids if seats is not None else _seats(session, run)
-    _tell_move(run, ids, Announced(seq, kind, index, after))
+    _tell_move(run, ids, logged)
 
 
 def _tell_move(run: Run, ids: Iterable[int], event: Announced) -> None:
-    """Wake the partner's stream with the mover's event. The mover's own keeps it without
-    waking: the page that answers the move already shows it (a wake-up saved), and the
-    stream sends it with the next event it is woken for, which follows it."""
+    """Wake the partner's stream with the mover's event (committed). The mover's own keeps
+    it without waking: the page that answers the move shows it (``run`` reflects it now),
+    a wake-up saved, and the stream sends it with the next event it is woken for."""
+    run.last_seq = max(run.last_seq, event.seq)
     partner = [pid for pid in ids if pid != run.id]
     announcer.announce(partner, events=[event], quiet=[run.id])
 
@@ -664,7 +679,7 @@ def _pick(
     res: Resources,
 ) -> None:
     connection = session.connection()
-    after = lock_pair(connection, run.pair_id)  # first: the claims of both trials come after it
+    lock_pair(connection, run.pair_id)  # first: the pick's claims of both trials come after it
     sent = connection.execute(
         _MESSAGE_OF, {"pair": run.pair_id, "once": f"message:{index}"}
     ).one_or_none()
@@ -691,8 +706,8 @@ def _pick(
         shown=next(row.shown_at for row in both if row.id == trial.id),
     )
     participants.submit_round(session, run, index, chosen, log)
-    if log.seq is not None:
-        _tell_move(run, [log.speaker_id], Announced(log.seq, "pick", index, after))
+    if log.logged is not None:
+        _tell_move(run, [log.speaker_id], log.logged)
 
 
 def _paired_row(
@@ -738,7 +753,7 @@ class _PairedLog:
     message: str
     message_at: datetime
     shown: datetime | None
-    seq: int | None = None
+    logged: Announced | None = None
     """The pick's event, once written."""
 
     def __call__(self, connection: Connection, now: datetime) -> None:
@@ -761,7 +776,7 @@ class _PairedLog:
         if not participants.claim_choice(connection, self.speaker_trial.id, chosen, right, now):
             raise Conflict("this round was already played; reload the page")
         connection.execute(_INSERT_ROUNDS, rows)
-        self.seq = log_event(
+        self.logged = log_event(
             connection,
             self.run.study.id,
             "pick",
@@ -826,13 +841,13 @@ def _log_presence(session: Session, run: Run, pid: int, kind: str, now: datetime
     """Log ``pid`` away or back, once: both seats' pages look, maybe on two workers at once,
     so under the pair's row lock and only if the log does not already say so."""
     connection = session.connection()
-    after = lock_pair(connection, run.pair_id)
+    lock_pair(connection, run.pair_id)
     if _noted_away(connection, run, pid) == (kind == "away"):
         session.commit()
         return
-    seq = log_event(connection, run.study.id, kind, now, pair_id=run.pair_id, participant_id=pid)
+    logged = log_event(connection, run.study.id, kind, now, pair_id=run.pair_id, participant_id=pid)
     session.commit()
-    announcer.announce(_seats(session, run), events=[Announced(seq, kind, None, after)])
+    announcer.announce(_seats(session, run), events=[logged])
 
 
 def _check_partner(session: Session, run: Run, res: Resources) -> Kept:
