@@ -7,6 +7,7 @@ frame that is not an ask: refused with a code and a reason."""
 from __future__ import annotations
 
 import re
+import time
 from collections.abc import Iterable
 from typing import Any
 
@@ -25,6 +26,7 @@ from test_game_study import create_game, describe, trial_of
 from test_paired_games import ADMIN, arrive, other_browser, people_study
 
 from app.models import GameEvent, Participant, Round
+from app.routes import live
 from app.routes.live import FINISHED, POLICY, UNSUPPORTED
 from app.routes.participant import CHOICE_MAX_CHARS
 from app.services.game.live import announcer
@@ -154,6 +156,64 @@ def test_a_page_with_nothing_to_follow_is_told_so_at_once(client: TestClient) ->
     with socket(client, page) as ws, pytest.raises(WebSocketDisconnect) as closed:
         ws.receive_json()
     assert closed.value.code == FINISHED
+
+
+def test_a_round_s_moves_reach_the_partner_without_a_read_of_the_log(
+    client: TestClient, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each move's announcement carries its event and the pair's event before it: a stream
+    that sent that one sends the move as it comes, with no read of the event log (each
+    stream's one read when it begins aside), and the events arrive in order, once each."""
+    study = people_study(client)
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    reads: list[int] = []
+    real = live._news
+
+    def counted(sessions: Any, tick: Any, after: int) -> Any:
+        reads.append(after)
+        return real(sessions, tick, after)
+
+    monkeypatch.setattr(live, "_news", counted)
+    with socket(client, page_a) as ws_a, socket(b, page_b) as ws_b:
+        events_until(ws_a, "paired")
+        events_until(ws_b, "paired")
+        deadline = time.monotonic() + 10
+        while len(reads) < 2 and time.monotonic() < deadline:  # each stream's first read
+            time.sleep(0.01)
+        assert len(reads) == 2
+        reads.clear()
+        first_a, first_b = ask(ws_a, 1, page_a), ask(ws_b, 1, page_b)
+        a_speaks = "Tell your partner" in first_a["html"]
+        (s_ws, s_html, s_client), (l_ws, l_page) = (
+            ((ws_a, first_a["html"], client), (ws_b, page_b))
+            if a_speaks
+            else ((ws_b, first_b["html"], b), (ws_a, page_a))
+        )
+        action = TRIAL_FORM.search(s_html)
+        assert action
+        waiting = ask(s_ws, 2, action.group(1), {"message": describe(trial_of(s_client, s_html))})
+        go = GO.search(waiting["html"])
+        assert go
+        heard = events_until(l_ws, "message")
+        shown = ask(l_ws, 2, l_page)
+        read = events_until(s_ws, "read")
+        pick, keys = TRIAL_FORM.search(shown["html"]), CHOICE.findall(shown["html"])
+        assert pick and keys
+        ask(l_ws, 3, pick.group(1), {"choice": keys[0]})
+        picked = events_until(s_ws, "pick")
+        assert "Your partner picked" in ask(s_ws, 3, go.group(1))["html"]
+    assert reads == []
+    with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+        logged = session.scalars(select(GameEvent).order_by(GameEvent.id)).all()
+    seqs = {e.kind: e.id for e in logged if e.kind in ("message", "read", "pick")}
+    assert [e["seq"] for e in heard] == [seqs["message"]]
+    # The speaker's stream sends its own message (kept quietly) before the read it follows.
+    assert [(e["kind"], e["seq"]) for e in read + picked] == [
+        ("message", seqs["message"]),
+        ("read", seqs["read"]),
+        ("pick", seqs["pick"]),
+    ]
 
 
 def test_a_closed_link_wakes_the_partners(

@@ -158,7 +158,8 @@ def lock_pair(connection: Connection, pair_id: int | None) -> None:
     statement after the lock's: it sees what committed while the lock was awaited) can
     read the one before it, which an announcement tells (live.Announced's ``after``).
     Every event of a pair is logged under its lock (or under the pair row's own update),
-    and a paired participant has no events outside the pair's."""
+    and a participant playing a person has none outside the pair's (a refusal, the other
+    kind, is an agent round's: after a takeover, when the stream no longer follows)."""
     if pair_id is not None:  # an UPDATE, not FOR UPDATE: on SQLite it takes the write lock now
         connection.execute(_LOCK_PAIR, {"pair": pair_id})
 
