@@ -100,6 +100,12 @@ def test_an_announcement_crosses_workers_through_redis_with_its_events() -> None
             here.announce([42], events=[event(13, 12, "read")])
             woken = await mover.wait(5)  # the quiet one first, then the one that woke it
             assert woken is not None and woken.events == [event(12, 11), event(13, 12, "read")]
+        async with here.follow(43) as local:
+            await local.wait(1)
+            here.announce([43], events=[event(20, 19)])
+            woken = await local.wait(5)  # told at once, in the worker
+            assert woken is not None and woken.events == [event(20, 19)]
+            assert await local.wait(0.5) is None  # and not again when Redis brings it back
         await here.stop()
         await there.stop()
 
@@ -108,7 +114,7 @@ def test_an_announcement_crosses_workers_through_redis_with_its_events() -> None
 
 def test_a_published_announcement_reads_back_and_a_foreign_one_is_ignored() -> None:
     told = _Told([3], [4], True, (event(7, 6), Announced(8, "away", None, after=7)))
-    assert _heard(told.payload()) == told
-    assert _heard(told.payload().encode()) == told
+    assert _heard(told.payload("w1")) == ("w1", told)
+    assert _heard(told.payload("w1").encode()) == ("w1", told)
     for foreign in ("3,4", "look:3", "{}", '{"wake": "x"}', b"\xff"):
-        assert _heard(foreign) is None
+        assert _heard(foreign) == (None, None)

@@ -18,6 +18,7 @@ import asyncio
 import contextlib
 import json
 import logging
+import secrets
 from collections import defaultdict
 from collections.abc import AsyncIterator, Iterable, Sequence
 from dataclasses import dataclass
@@ -55,6 +56,8 @@ class Announcer:
         self._redis: aioredis.Redis | None = None
         self._task: asyncio.Task[None] | None = None
         self._publishing: set[asyncio.Future[None]] = set()
+        self._origin = secrets.token_hex(8)
+        """This announcer's mark on what it publishes: its own, heard back, it told already."""
         self.state = "local"
         """"local" (no Redis configured: streams poll), "redis", or "redis unavailable"."""
 
@@ -90,8 +93,8 @@ class Announcer:
                     self.state = "redis"
                     async for message in pubsub.listen():
                         if message.get("type") == "message":
-                            heard = _heard(message["data"])
-                            if heard is not None:
+                            origin, heard = _heard(message["data"])
+                            if heard is not None and origin != self._origin:
                                 self._tell(heard)
             except asyncio.CancelledError:
                 raise
@@ -125,7 +128,7 @@ class Announcer:
         """In the loop: tell this worker's streams, and publish to the others."""
         self._tell(told)
         if self._redis is not None and self.state == "redis":
-            task = asyncio.ensure_future(self._publish(told.payload()))
+            task = asyncio.ensure_future(self._publish(told.payload(self._origin)))
             self._publishing.add(task)  # held until done: the loop keeps only a weak reference
             task.add_done_callback(self._publishing.discard)
 
@@ -232,14 +235,15 @@ class _Told:
     look: bool
     events: tuple[Announced, ...]
 
-    def payload(self) -> str:
+    def payload(self, origin: str) -> str:
+        """As published (``origin``: the announcer's mark)."""
         rows = [[e.after, e.seq, e.kind, e.round] for e in self.events]
         body = {"wake": self.wake, "quiet": self.quiet, "look": self.look, "events": rows}
-        return json.dumps(body)
+        return json.dumps({"from": origin, **body})
 
 
-def _heard(data: bytes | str) -> _Told | None:
-    """A published announcement (None, logged: not one of ours)."""
+def _heard(data: bytes | str) -> tuple[str | None, _Told | None]:
+    """A published announcement and its announcer's mark (None, logged: not one of ours)."""
     try:
         body = json.loads(data)
         events = tuple(
@@ -247,10 +251,11 @@ def _heard(data: bytes | str) -> _Told | None:
             for after, seq, kind, r in body["events"]
         )
         wake = [int(i) for i in body["wake"]]
-        return _Told(wake, [int(i) for i in body["quiet"]], bool(body["look"]), events)
+        told = _Told(wake, [int(i) for i in body["quiet"]], bool(body["look"]), events)
+        return str(body["from"]), told
     except (ValueError, TypeError, KeyError) as exc:
         log.warning("live announcements: not one of ours on %s (%s)", CHANNEL, exc)
-        return None
+        return None, None
 
 
 announcer = Announcer()
