@@ -513,6 +513,40 @@ def test_the_speakers_refresh_before_the_pick_waits_at_the_feedback_address(
     assert feedback.status_code == 200 and "Your partner picked" in feedback.text
 
 
+def test_the_pairs_seats_carry_the_log_of_a_round(client: TestClient) -> None:
+    """A round's page reads the pair and what the log says of the round (its message, and
+    whether the listener has read it) in one query: the seats carry the current round's
+    log, or that of the round asked for."""
+    study = people_study(client)
+    b = other_browser(client)
+    page_a, page_b = arrive(client, study["slug"], "A"), arrive(b, study["slug"], "B")
+    speaker, s_page, listener, l_page = client, page_a, b, page_b
+    if "Tell your partner" not in client.get(page_a).text:
+        speaker, s_page, listener, l_page = b, page_b, client, page_a
+
+    def logs() -> list[pairs.RoundLog]:
+        with client.app.state.sessions() as session:  # type: ignore[attr-defined]
+            found = [runs.by_token(session, page.rsplit("/", 1)[1]) for page in (s_page, l_page)]
+            connection = session.connection()
+            return [pairs.seats_of(connection, run).round for run in found] + [
+                pairs.seats_of(connection, found[0], 1).round
+            ]
+
+    assert logs() == [pairs.RoundLog(0, None, False)] * 2 + [pairs.RoundLog(1, None, False)]
+    s_html = speaker.get(s_page).text
+    text = describe(trial_of(speaker, s_html))
+    action = TRIAL_FORM.search(s_html)
+    assert action
+    speaker.post(action.group(1), data={"message": text})
+    assert logs()[:2] == [pairs.RoundLog(0, text, False)] * 2
+    shown = listener.get(l_page).text  # the listener's page shows it: read
+    assert logs()[:2] == [pairs.RoundLog(0, text, True)] * 2
+    keys, pick = CHOICE.findall(shown), TRIAL_FORM.search(shown)
+    assert keys and pick
+    listener.post(pick.group(1), data={"choice": keys[0]})
+    assert logs() == [pairs.RoundLog(1, None, False)] * 3
+
+
 def test_a_page_reflects_every_event_up_to_the_one_it_follows_from(
     client: TestClient, monkeypatch: pytest.MonkeyPatch
 ) -> None:

@@ -104,17 +104,22 @@ _EVENT_BEFORE = literal_column(
 )
 _INSERT_EVENT = insert(_E).returning(_E.c.id, _EVENT_BEFORE)
 _INSERT_ROUNDS = insert(_R)
-_MESSAGE_OF = select(_E.c.data, _E.c.at, _E.c.participant_id).where(
-    _E.c.pair_id == bindparam("pair"), _E.c.once == bindparam("once")
-)
-_ROUND_TRIALS = select(_T).where(  # a round's two trials: the pick's and its speaker's
-    or_(
-        _T.c.id == bindparam("trial"),
-        and_(_T.c.participant_id == bindparam("speaker"), _T.c.index == bindparam("index")),
+_PICKED_ROUND = (  # a round's message, with its two trials: the pick's and its speaker's
+    select(
+        _T,
+        _E.c.data.label("message"),
+        _E.c.at.label("message_at"),
+        _E.c.participant_id.label("speaker_id"),
     )
-)
-_MESSAGE_AND_READ = select(_E.c.once, _E.c.data).where(
-    _E.c.pair_id == bindparam("pair"), _E.c.once.in_([bindparam("message"), bindparam("read")])
+    .join_from(
+        _E,
+        _T,
+        or_(
+            _T.c.id == bindparam("trial"),
+            and_(_T.c.participant_id == _E.c.participant_id, _T.c.index == bindparam("index")),
+        ),
+    )
+    .where(_E.c.pair_id == bindparam("pair"), _E.c.once == bindparam("once"))
 )
 
 
@@ -271,12 +276,24 @@ class Seat:
 
 
 @dataclass(frozen=True)
+class RoundLog:
+    """What the pair's log says of one round so far, read with the seats."""
+
+    index: int | None
+    message: str | None
+    """The message sent (None: not yet)."""
+    read: bool
+    """The listener has seen the message (their page showed it)."""
+
+
+@dataclass(frozen=True)
 class Seats:
-    """A pair's state and both seats' presence, read in one query."""
+    """A pair's state, both seats' presence and a round's log, read in one query."""
 
     pair_state: str
     me: Seat
     partner: Seat | None
+    round: RoundLog
 
     @property
     def partner_away(self) -> bool:
@@ -303,19 +320,52 @@ _PRESENCE = (
 )
 
 
+_ROUND_MESSAGE = (
+    select(_E.c.data)
+    .where(_E.c.pair_id == _P.c.pair_id, _E.c.once == bindparam("message"))
+    .correlate(_P)
+    .scalar_subquery()
+    .label("message")
+)
+_ROUND_READ = (
+    select(_E.c.id)
+    .where(_E.c.pair_id == _P.c.pair_id, _E.c.once == bindparam("read"))
+    .correlate(_P)
+    .exists()
+    .label("read")
+)
 _SEATS = (
-    select(_P.c.id, _P.c.live_at, _P.c.state, _PAIRS.c.state.label("pair_state"), _PRESENCE)
+    select(
+        _P.c.id,
+        _P.c.live_at,
+        _P.c.state,
+        _PAIRS.c.state.label("pair_state"),
+        _PRESENCE.label("presence"),
+        _ROUND_MESSAGE,
+        _ROUND_READ,
+    )
     .join_from(_P, _PAIRS, _PAIRS.c.id == _P.c.pair_id)
     .where(_P.c.pair_id == bindparam("pair"))
 )
 
 
-def seats_of(connection: Connection, run: Run) -> Seats:
-    """``run``'s pair: its state, and each seat's last sign of life and noted presence."""
-    rows = connection.execute(_SEATS, {"pair": run.pair_id}).all()
-    seats = {int(r.id): Seat(int(r.id), r.live_at, str(r.state), r[4] == "away") for r in rows}
+def seats_of(connection: Connection, run: Run, index: int | None = None) -> Seats:
+    """``run``'s pair: its state, each seat's last sign of life and noted presence, and the
+    log of round ``index`` (None: the run's current round), in one query: the pages of a
+    round need both, and this runs on every page and stream tick."""
+    if index is None:
+        index = participants.current_index(run)
+    at = "" if index is None else str(index)  # "message:" is no round's
+    onces = {"pair": run.pair_id, "message": f"message:{at}", "read": f"read:{at}"}
+    rows = connection.execute(_SEATS, onces).all()
+    seats = {
+        int(r.id): Seat(int(r.id), r.live_at, str(r.state), r.presence == "away") for r in rows
+    }
     partner = next((seat for pid, seat in seats.items() if pid != run.id), None)
-    return Seats(str(rows[0].pair_state), seats[run.id], partner)
+    first = rows[0]
+    message = None if first.message is None else str(first.message["text"])
+    logged = RoundLog(index, message, bool(first.read))
+    return Seats(str(first.pair_state), seats[run.id], partner, logged)
 
 
 @dataclass(frozen=True)
@@ -584,14 +634,10 @@ def plays_a_person(run: Run, trial: TrialContent) -> bool:
 
 def round_state(session: Session, run: Run, index: int, seats: Seats | None = None) -> RoundState:
     """Round ``index`` between the pair as its pages show it (``seats``: the pair as just
-    read, else read here)."""
-    connection = session.connection()
-    onces = {"pair": run.pair_id, "message": f"message:{index}", "read": f"read:{index}"}
-    logged = dict(connection.execute(_MESSAGE_AND_READ, onces).all())
-    text = logged.get(f"message:{index}")
-    away = (seats or seats_of(connection, run)).partner_away
-    message = None if text is None else str(text["text"])
-    return RoundState(message, away, read=f"read:{index}" in logged)
+    read, with that round's log, else read here)."""
+    if seats is None or seats.round.index != index:
+        seats = seats_of(session.connection(), run, index)
+    return RoundState(seats.round.message, seats.partner_away, seats.round.read)
 
 
 def mark_read(session: Session, run: Run, index: int, seats: Seats | None = None) -> None:
@@ -681,18 +727,15 @@ def _pick(
 ) -> None:
     connection = session.connection()
     lock_pair(connection, run.pair_id)  # first: the pick's claims of both trials come after it
-    sent = connection.execute(
-        _MESSAGE_OF, {"pair": run.pair_id, "once": f"message:{index}"}
-    ).one_or_none()
-    if sent is None or choice is None or choice not in trial.image_keys:
+    onces = {"pair": run.pair_id, "once": f"message:{index}", "trial": trial.id, "index": index}
+    both = connection.execute(_PICKED_ROUND, onces).all()  # none: no message yet
+    if not both or choice is None or choice not in trial.image_keys:
         session.rollback()  # the pair's lock goes at once, not after the error page
-        if sent is None:
+        if not both:
             raise Conflict("your partner has not sent their message yet; wait for it")
         raise Invalid("choose one of the pictures shown")
     chosen = trial.image_ids[trial.image_keys.index(choice)]
-    both = connection.execute(  # the speaker's trial of the round, and this one's shown time
-        _ROUND_TRIALS, {"trial": trial.id, "speaker": sent.participant_id, "index": index}
-    ).all()
+    sent = both[0]
     partner_trial = next(row for row in both if row.id != trial.id)
     classes = [res.image_class(i) for i in trial.image_ids]
     log = _PairedLog(
@@ -701,9 +744,9 @@ def _pick(
         listener_row=_paired_row(run.id, run, index, trial, classes, chosen),
         speaker_trial=partner_trial,
         speaker_classes=[res.image_class(i) for i in partner_trial.image_ids],
-        speaker_id=int(sent.participant_id),
-        message=str(sent.data["text"]),
-        message_at=sent.at,
+        speaker_id=int(sent.speaker_id),
+        message=str(sent.message["text"]),
+        message_at=sent.message_at,
         shown=next(row.shown_at for row in both if row.id == trial.id),
     )
     participants.submit_round(session, run, index, chosen, log)
