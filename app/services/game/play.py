@@ -424,10 +424,14 @@ def _picked(trial: TrialContent, key: str | None) -> str:
     return trial.image_ids[trial.image_keys.index(key)]
 
 
+_REWARDS: list[list[float]] = reward_matrix("paper").tolist()
+"""The paper's reward matrix as plain numbers: every round's pick looks it up, and building
+the tensor each time was a percent of the servers' CPU under load."""
+
+
 def reward(target_class: str, chosen_class: str) -> float:
     """The paper's reward: 1 for the target's class, 0.75 for its group, else 0."""
-    matrix = reward_matrix("paper")
-    return float(matrix[data.CLASSES.index(target_class), data.CLASSES.index(chosen_class)])
+    return _REWARDS[data.CLASSES.index(target_class)][data.CLASSES.index(chosen_class)]
 
 
 def _round_row(
