@@ -320,20 +320,14 @@ _PRESENCE = (
 )
 
 
-_ROUND_MESSAGE = (
-    select(_E.c.data)
-    .where(_E.c.pair_id == _P.c.pair_id, _E.c.once == bindparam("message"))
-    .correlate(_P)
-    .scalar_subquery()
-    .label("message")
-)
-_ROUND_READ = (
-    select(_E.c.id)
-    .where(_E.c.pair_id == _P.c.pair_id, _E.c.once == bindparam("read"))
-    .correlate(_P)
-    .exists()
-    .label("read")
-)
+def _logged_once(column: Any, once: str) -> Any:
+    """``column`` of the seat's pair's event logged once as the parameter ``once`` names."""
+    key = _E.c.once == bindparam(once)
+    return select(column).where(_E.c.pair_id == _P.c.pair_id, key).correlate(_P)
+
+
+_ROUND_MESSAGE = _logged_once(_E.c.data, "message").scalar_subquery().label("message")
+_ROUND_READ = _logged_once(_E.c.id, "read").exists().label("read")
 _SEATS = (
     select(
         _P.c.id,
