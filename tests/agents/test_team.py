@@ -252,15 +252,19 @@ def test_loading_something_that_is_not_a_team_is_refused(tmp_path: Path) -> None
 
 
 def test_human_study_recipe_learns_where_the_printed_tau_does_not() -> None:
-    """Issue 20's fix, at 20,000 of the recipe's 50,000 episodes on the committed features:
-    with the printed human-agent tau (1e-4) the listener stays at chance; with the
-    recipe's (0.01) the team understands itself (seed 0: 51% and 70% when measured)."""
+    """Issue 20's fix, with the recipe's 50,000 episodes on the committed features: with the
+    printed human-agent tau (1e-4) the listener stays near chance; with the recipe's (0.01)
+    the team understands itself. Seed 0, one thread, on an AVX-512 CPU: 56% and 80% (the
+    seeds 1 and 2: 51% and 74%, 49% and 77%). At 20,000 episodes, as this test was first,
+    the printed tau reached 51% on one CPU and 58% on another: training's sums differ by
+    CPU, and the shorter run left too little room between the two."""
     from agents import sweep
 
     context = sweep.load_context(None, None)
-    recipe = replace(teams.human_study_config(seed=0), episodes=20_000)
-    assert recipe.tau == teams.HUMAN_STUDY_TAU == 0.01
+    recipe = teams.human_study_config(seed=0)
+    assert recipe.tau == teams.HUMAN_STUDY_TAU == 0.01 and recipe.episodes == 50_000
     printed = replace(recipe, tau=1e-4)
     new, _ = sweep.run_team(recipe, context, trials=500)
     old, _ = sweep.run_team(printed, context, trials=500)
-    assert old["self_in"] < 0.56 < 0.65 < new["self_in"]
+    assert old["self_in"] < 0.65 < new["self_in"]
+    assert new["self_in"] - old["self_in"] >= 0.1
