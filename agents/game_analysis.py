@@ -664,7 +664,7 @@ def clustered_slope_text(fit: LearningFit) -> str:
     """The primary learning slope in words (the report's and the admin page's)."""
     s = fit.clustered_slope
     if s is None or fit.clustered_p is None:
-        return "clustered slope: the GEE did not converge"
+        return f"clustered slope: {clustered.NO_GEE}"
     return (
         f"clustered slope (GEE) {s.estimate:+.3f} [{s.low:+.3f}, {s.high:+.3f}], "
         f"p = {fit.clustered_p:.3g}"

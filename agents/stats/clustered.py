@@ -166,13 +166,10 @@ def compare(
     exog = np.column_stack([np.ones_like(y), *(g == k for k in range(1, len(order)))])
     fit = gee_fit(y, exog, codes)
     if fit is None:
-        return _with(base, note="the GEE did not converge")
+        return _with(base, note=NO_GEE)
     b, cov = fit
     dof = len(order) - 1
-    try:
-        wald = float(b[1:] @ np.linalg.solve(cov[1:, 1:], b[1:]))
-    except np.linalg.LinAlgError:
-        return _with(base, note="the robust covariance is singular: too few participants")
+    wald = float(b[1:] @ np.linalg.solve(cov[1:, 1:], b[1:]))
     result = _with(base, wald=wald, dof=dof, p=float(stats.chi2.sf(wald, dof)))
     if len(order) != 2:
         return result
@@ -235,11 +232,24 @@ def _no_test(y: np.ndarray, g: np.ndarray, codes: np.ndarray, order: Sequence[st
     return None
 
 
+NO_GEE = (
+    "the GEE gave no test: it did not converge, or its robust covariance is singular "
+    "(too few participants, or groups that differ in none of them)"
+)
+SINGULAR = 1e-10
+"""The smallest eigenvalue of the effects' covariance, relative to the largest variance of
+the fit: below it, the eigenvalue is rounding (of either sign, by CPU), and a test or an
+interval from it meaningless."""
+
+
 def gee_fit(
     y: np.ndarray, exog: np.ndarray, codes: np.ndarray, maxiter: int = 60
 ) -> tuple[np.ndarray, np.ndarray] | None:
-    """A logistic GEE's coefficients and bias-reduced robust covariance; None if it did not
-    converge."""
+    """A logistic GEE's coefficients and bias-reduced robust covariance (``exog``'s first
+    column: the intercept); None if it did not converge or the covariance of the effects
+    (all but the intercept) is singular, as with very few participants it can be. The
+    intercept's own variance may be zero (a reference group every participant of which
+    answers alike): the effects' tests stand."""
     model = GEE(y, exog, groups=codes, family=Binomial(), cov_struct=Exchangeable())
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # convergence and domain warnings: checked below
@@ -249,6 +259,9 @@ def gee_fit(
     params, cov = np.asarray(fit.params), np.asarray(fit.cov_params())
     if not (np.isfinite(params).all() and np.isfinite(cov).all()) or fit.converged is False:
         return None
+    effects = cov[1:, 1:]
+    if np.linalg.eigvalsh((effects + effects.T) / 2).min() <= SINGULAR * np.abs(cov).max():
+        return None
     return params, cov
 
 
@@ -256,7 +269,7 @@ def slope(
     correct: Sequence[bool] | np.ndarray, x: Sequence[float] | np.ndarray, cluster: Sequence[str]
 ) -> tuple[Interval, float] | None:
     """GEE slope of log-odds on ``x`` (round number), clustered, with its 95% interval and
-    p-value; None if it did not converge."""
+    p-value; None if the GEE gave no test (see gee_fit)."""
     y = np.asarray(correct, dtype=float)
     xs = np.asarray(x, dtype=float)
     codes = np.unique(np.asarray(cluster), return_inverse=True)[1]

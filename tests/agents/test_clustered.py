@@ -122,6 +122,21 @@ def test_a_group_all_right_has_a_sentence_instead_of_numbers() -> None:
     assert one.note is not None and "1 participant(s)" in one.note
 
 
+def test_groups_that_differ_in_no_participant_get_a_sentence_not_numbers() -> None:
+    """Each of two people answers the same in both groups (a caption study's two captioners,
+    say): the robust covariance is zero up to rounding, whose sign depends on the CPU; a
+    negative variance once ended the request in a traceback."""
+    y, group, person = [], [], []
+    for who, right, answers in (("1", 10, 23), ("2", 13, 27)):
+        for name in ("a", "b"):
+            y += [True] * right + [False] * (answers - right)
+            group += [name] * answers
+            person += [who] * answers
+    result = clustered.compare(y, group, person, ["a", "b"], image=[""] * len(y))
+    assert (result.n, result.clusters, result.p, result.odds_ratio) == (100, 2, None, None)
+    assert result.note == clustered.NO_GEE
+
+
 def simulate_images(
     rng: np.random.Generator, images: int = 20, answers: int = 20
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
