@@ -281,15 +281,16 @@ def _person_round_page(
     """A round against the partner: the speaker writes, then waits for the pick; the listener
     waits for the message, then picks. Waiting pages follow the event stream (or refresh)."""
     index = context["number"] - 1
-    state = pairs.round_state(session, p, index, seats)
-    if trial.role == "listener" and state.message is not None and not state.read:
+    seats = pairs.round_seats(session, p, index, seats)
+    sent = seats.round.message
+    if trial.role == "listener" and sent is not None and not seats.round.read:
         pairs.mark_read(session, p, index, seats)
-    context.update(_live(p), sent=state.message, partner_away=state.partner_away)
-    context["read"] = state.read
+    context.update(_live(p), sent=sent, partner_away=seats.partner_away)
+    context["read"] = seats.round.read
     # The page is the participant's sign of life; a form (the answer is theirs) for longer.
     # Its first display is recorded in the same commit, after the pair's lock (if the read
     # took it), as a pick takes them: the trial's row is never held waiting for the pair's.
-    asks = (trial.role == "speaker") == (state.message is None)
+    asks = (trial.role == "speaker") == (sent is None)
     runs.note_shown(session, p, index)
     pairs.touch(session, p, answer=asks, seats=seats)
     if trial.role == "speaker":

@@ -563,7 +563,7 @@ def test_a_page_reflects_every_event_up_to_the_one_it_follows_from(
     if "Tell your partner" in b.get(page_b).text:
         listener, l_page, speaker_page = client, page_a, page_b
     speaker_token = speaker_page.rsplit("/", 1)[1]
-    real = pairs.round_state
+    real = pairs.round_seats
 
     def message_meanwhile(session, run, index, seats=None):  # type: ignore[no-untyped-def]
         state = real(session, run, index, seats)
@@ -578,7 +578,7 @@ def test_a_page_reflects_every_event_up_to_the_one_it_follows_from(
 
     sent: list[int] = []
     resources = client.app.state.resources  # type: ignore[attr-defined]
-    monkeypatch.setattr(pairs, "round_state", message_meanwhile)
+    monkeypatch.setattr(pairs, "round_seats", message_meanwhile)
     waiting = listener.get(l_page).text
     monkeypatch.undo()
     after = int(re.search(r"events\?after=(\d+)", waiting).group(1))  # type: ignore[union-attr]

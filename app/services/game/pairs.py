@@ -603,17 +603,6 @@ def _play_fallback(
 # --- a round between people -------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
-class RoundState:
-    """What a paired round's page shows beyond the trial: the message sent so far (None:
-    not yet) and whether the partner is away."""
-
-    message: str | None
-    partner_away: bool
-    read: bool = False
-    """The listener has seen the message (their page showed it)."""
-
-
 def follows_live(run: Run) -> bool:
     """The participant waits in the lobby or plays their partner: their pages follow the
     event stream (an agent game, or the fallback after a takeover, has nothing to follow)."""
@@ -626,12 +615,12 @@ def plays_a_person(run: Run, trial: TrialContent) -> bool:
     return run.pair_id is not None and run.outcome != "takeover"
 
 
-def round_state(session: Session, run: Run, index: int, seats: Seats | None = None) -> RoundState:
-    """Round ``index`` between the pair as its pages show it (``seats``: the pair as just
-    read, with that round's log, else read here)."""
+def round_seats(session: Session, run: Run, index: int, seats: Seats | None = None) -> Seats:
+    """The pair with round ``index``'s log, as its pages show them (``seats``: the pair as
+    just read, used if they carry that round's log, else read here)."""
     if seats is None or seats.round.index != index:
         seats = seats_of(session.connection(), run, index)
-    return RoundState(seats.round.message, seats.partner_away, seats.round.read)
+    return seats
 
 
 def mark_read(session: Session, run: Run, index: int, seats: Seats | None = None) -> None:
