@@ -278,7 +278,7 @@ def slope(
         return None
     b, cov = fit
     se = math.sqrt(cov[1, 1])
-    p = float(2 * stats.norm.sf(abs(b[1]) / se)) if se > 0 else math.nan
+    p = float(2 * stats.norm.sf(abs(b[1]) / se))  # se > 0: gee_fit refuses a singular fit
     return Interval(float(b[1]), float(b[1] - Z95 * se), float(b[1] + Z95 * se)), p
 
 
